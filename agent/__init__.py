@@ -1,0 +1,1 @@
+"""The agent: per-device estimator, cooperative fusion and Zenoh node."""

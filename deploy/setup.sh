@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Idempotent set-up: system packages (when root and missing), a virtual environment in
+# .venv, and zenvio installed into it in editable mode with the dev extras.
+# Safe to run again: every step is skipped when already done.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+venv="${ZENVIO_VENV:-$root/.venv}"
+py="${PYTHON:-python3.11}"
+command -v "$py" >/dev/null 2>&1 || py=python3
+
+need_apt=()
+[ -f /usr/include/suitesparse/cholmod.h ] || need_apt+=(libsuitesparse-dev)
+command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
+"$py" -c "import venv, ensurepip" >/dev/null 2>&1 || need_apt+=(python3-venv)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "[setup] apt-get install ${need_apt[*]}" >&2
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq >&2
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >&2
+  else
+    echo "[setup] missing system packages: ${need_apt[*]} (install them, or run as root)" >&2
+    exit 1
+  fi
+fi
+
+if [ ! -x "$venv/bin/python" ]; then
+  echo "[setup] creating $venv" >&2
+  "$py" -m venv "$venv"
+fi
+stamp="$venv/.zenvio-installed"
+want="$(sha256sum "$root/pyproject.toml" | cut -d' ' -f1)"
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  echo "[setup] installing zenvio and its dependencies into $venv (first run takes a few minutes)" >&2
+  "$venv/bin/python" -m pip install -q --upgrade pip >&2
+  "$venv/bin/python" -m pip install -q -e "$root[dev]" --config-settings editable_mode=compat >&2
+  echo "$want" > "$stamp"
+fi

@@ -1,0 +1,1 @@
+"""Evaluation: ATE / RPE / NEES, alignment, plots and reports."""

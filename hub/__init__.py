@@ -1,0 +1,1 @@
+"""The hub: durable history, single-map BLS and cooperative-mapping merges."""

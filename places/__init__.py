@@ -1,0 +1,1 @@
+"""Keyframe database: binary descriptor index with geometric verification."""

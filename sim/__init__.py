@@ -1,0 +1,1 @@
+"""Multi-agent visual-inertial simulator (worlds, trajectories, IMU, camera)."""

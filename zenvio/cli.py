@@ -1,0 +1,74 @@
+"""The ``zenvio`` command: one entry point, one subcommand per subsystem.
+
+Each subsystem's CLI module exposes ``register(subparsers)``, which adds its
+subcommand(s) and sets ``func`` (called with the parsed namespace, returns an exit
+code). Library code never exits; only ``main`` turns errors into exit codes.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from zenvio import __version__
+
+# Order is the order in --help. A module that does not exist yet is skipped, so a
+# partial checkout still runs what it has.
+SUBCOMMAND_MODULES = (
+    "sim.cli",
+    "agent.cli",
+    "zenvio.fleet",
+    "hub.cli",
+    "eval.cli",
+    "protocol.cli",
+    "zenvio.demo",
+)
+
+
+class UserError(Exception):
+    """A problem with the user's input: printed without a traceback."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="zenvio",
+        description="Cooperative visual-inertial localization and mapping over Zenoh.",
+    )
+    parser.add_argument("--version", action="version", version=f"zenvio {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (UserError, ValueError, FileNotFoundError) as exc:
+        # Bad input (a ValueError from config/file parsing names the field or line).
+        print(f"zenvio {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"zenvio {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
