@@ -17,8 +17,10 @@ from zenvio import __version__
 # partial checkout still runs what it has.
 SUBCOMMAND_MODULES = (
     "sim.cli",
-    "agent.cli",
+    "eval.harness",
+    "agent.node_cli",
     "zenvio.fleet",
+    "hub.merge_cli",
     "hub.cli",
     "eval.cli",
     "protocol.cli",

@@ -1,0 +1,122 @@
+"""Drive one agent's estimator over its sensor stream, frame by frame.
+
+The same stepping is used in-process (``zenvio run``) and inside the agent's Zenoh node,
+so both give identical trajectories for a given input.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.sensors import AgentSensors, Calibration, CameraFrame, ImuData, InitialState, PoseEstimates
+
+
+@dataclass
+class AgentRun:
+    """The outcome of running one agent: estimates plus timing.
+
+    frame_time_s (F,): compute time per frame (propagate + update), s;
+    wall_s: total wall time; sim_duration_s: sensor time covered.
+    """
+
+    agent_id: int
+    variant: str
+    estimates: PoseEstimates
+    frame_time_s: np.ndarray
+    wall_s: float
+    sim_duration_s: float
+    counters: dict = field(default_factory=dict)
+
+
+class AgentPipeline:
+    """Feeds IMU samples and camera frames to one estimator and keeps its pose history."""
+
+    def __init__(self, variant: str, calibration: Calibration, initial: InitialState, options=None):
+        from agent.variants import make_estimator  # estimator import is heavy; keep it lazy
+
+        self.variant = variant
+        self.estimator = make_estimator(variant, calibration, initial, options)
+        self._t: list[float] = []
+        self._q: list[np.ndarray] = []
+        self._p: list[np.ndarray] = []
+        self._cov: list[np.ndarray] = []
+        self.frame_time_s: list[float] = []
+        self.counters: dict[str, float] = {}
+
+    def process_frame(self, imu: ImuData, frame: CameraFrame) -> dict:
+        """Feed ``imu`` (all samples after the previous frame up to ``frame.t``), then ``frame``.
+
+        Returns the estimator's per-frame result as a dict plus ``compute_s``.
+        """
+        t0 = time.perf_counter()
+        if len(imu):
+            self.estimator.feed_imu_batch(imu.t, imu.gyro, imu.accel)
+        result = self.estimator.feed_frame(frame)
+        compute_s = time.perf_counter() - t0
+        t, q, p, cov = self.estimator.pose()
+        self._t.append(float(t))
+        self._q.append(np.asarray(q, dtype=float))
+        self._p.append(np.asarray(p, dtype=float))
+        self._cov.append(np.asarray(cov, dtype=float))
+        self.frame_time_s.append(compute_s)
+        info = _as_dict(result)
+        for key, value in info.items():
+            if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
+                self.counters[key] = self.counters.get(key, 0.0) + float(value)
+        info["compute_s"] = compute_s
+        return info
+
+    def estimates(self) -> PoseEstimates:
+        """All poses so far, one per processed frame."""
+        if not self._t:
+            return PoseEstimates(np.zeros(0), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros((0, 6, 6)))
+        return PoseEstimates(
+            np.asarray(self._t), np.stack(self._q), np.stack(self._p), np.stack(self._cov)
+        )
+
+
+def _as_dict(result) -> dict:
+    if result is None:
+        return {}
+    if isinstance(result, dict):
+        return dict(result)
+    if hasattr(result, "__dataclass_fields__"):
+        return {k: getattr(result, k) for k in result.__dataclass_fields__}
+    return dict(vars(result))
+
+
+def imu_slices(imu: ImuData, frame_times: np.ndarray):
+    """Yield, per frame time, the IMU samples after the previous frame up to and at it."""
+    ends = np.searchsorted(imu.t, frame_times, side="right")
+    start = 0
+    for end in ends:
+        yield ImuData(imu.t[start:end], imu.gyro[start:end], imu.accel[start:end])
+        start = max(start, end)
+
+
+def run_agent(variant: str, sensors: AgentSensors, options=None, progress=None) -> AgentRun:
+    """Run one agent's estimator over its whole stream, deterministically.
+
+    progress: optional callable(frame_index, n_frames) for long runs.
+    """
+    pipeline = AgentPipeline(variant, sensors.calibration, sensors.initial, options)
+    frames = sensors.frames
+    frame_times = np.array([f.t for f in frames])
+    wall0 = time.perf_counter()
+    for k, (imu, frame) in enumerate(zip(imu_slices(sensors.imu, frame_times), frames)):
+        pipeline.process_frame(imu, frame)
+        if progress is not None:
+            progress(k + 1, len(frames))
+    wall_s = time.perf_counter() - wall0
+    duration = float(frame_times[-1] - frame_times[0]) if len(frames) > 1 else 0.0
+    return AgentRun(
+        agent_id=sensors.agent_id,
+        variant=variant,
+        estimates=pipeline.estimates(),
+        frame_time_s=np.asarray(pipeline.frame_time_s),
+        wall_s=wall_s,
+        sim_duration_s=duration,
+        counters=pipeline.counters,
+    )

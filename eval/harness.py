@@ -1,0 +1,198 @@
+"""``zenvio run``: the whole fleet in one process, deterministically, judged against truth.
+
+Lives in ``eval`` because judging needs ground truth, which only ``sim`` and ``eval`` may
+read (DESIGN.md); the estimators it drives see sensor data only.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from agent.pipeline import AgentRun, run_agent
+
+
+@dataclass
+class SeedRun:
+    """One seed's (or one recording's) runs, with the truth they are judged against."""
+
+    seed: int
+    runs: list[AgentRun]
+    truths: list  # list[sim.types.AgentTruth], same order as runs
+    sensors: list  # list[AgentSensors]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'3' -> [3]; '0-4' -> [0..4]; '1,5,7' -> [1, 5, 7]."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = part.split("-", 1)
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                seeds.extend(range(lo, hi + 1))
+            else:
+                seeds.append(int(part))
+    except ValueError:
+        raise ValueError(f"--seeds: expected K, A-B or A,B,C with integers, got {text!r}") from None
+    return seeds
+
+
+def _progress_printer(label: str, stream=sys.stderr):
+    last = [0.0]
+
+    def progress(k: int, n: int) -> None:
+        now = time.monotonic()
+        if k == n or now - last[0] > 0.5:
+            last[0] = now
+            end = "\n" if k == n else "\r"
+            print(f"  {label}: frame {k}/{n} ({100.0 * k / max(n, 1):5.1f} %)", end=end, file=stream, flush=True)
+
+    return progress
+
+
+def run_seed(variant: str, sensors: list, truths: list, seed: int, options=None, quiet=False) -> SeedRun:
+    """Run every agent of one source through ``variant``."""
+    runs = []
+    for s in sensors:
+        progress = None if quiet else _progress_printer(f"seed {seed} agent {s.agent_id} [{variant}]")
+        runs.append(run_agent(variant, s, options, progress=progress))
+    by_id = {t.agent_id: t for t in truths}
+    missing = [s.agent_id for s in sensors if s.agent_id not in by_id]
+    if missing:
+        raise ValueError(f"no ground truth for agent(s) {missing}")
+    return SeedRun(seed, runs, [by_id[s.agent_id] for s in sensors], sensors)
+
+
+def simulated_seed_runs(variant: str, config, seeds: list[int], options=None, quiet=False) -> list[SeedRun]:
+    """Simulate ``config`` with each seed and run the fleet on it."""
+    from sim.simulate import simulate
+
+    out = []
+    for seed in seeds:
+        result = simulate(config, seed)
+        out.append(run_seed(variant, result.sensors, result.truth, seed, options, quiet))
+    return out
+
+
+def recorded_seed_run(variant: str, path: str | Path, options=None, quiet=False) -> SeedRun:
+    """Run the fleet on an MCAP recording written by ``zenvio sim``."""
+    from protocol.recording import read_sensors
+    from sim.recording import read_truth
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--input: no such recording: {path}")
+    sensors = read_sensors(path)
+    truths, _landmarks = read_truth(path)
+    seed = 0  # a recording is one noise draw; its seed is in the recording's metadata
+    return run_seed(variant, sensors, truths, seed, options, quiet)
+
+
+def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
+    """The run report (DESIGN.md "Reports") for a list of seed runs."""
+    from eval.report import evaluate_agent, run_report
+
+    per_seed = {}
+    for sr in seed_runs:
+        rows = []
+        for run, truth in zip(sr.runs, sr.truths):
+            row = evaluate_agent(
+                run.estimates,
+                truth,
+                frame_times_s=run.frame_time_s,
+                sim_duration_s=run.sim_duration_s,
+                wall_s=run.wall_s,
+            )
+            row["id"] = run.agent_id
+            rows.append(row)
+        per_seed[sr.seed] = rows
+    return run_report(variant, per_seed)
+
+
+def write_plots(out_dir: Path, seed_run: SeedRun, tag: str = "") -> list[Path]:
+    """Trajectory, error and NEES plots of one seed run into ``out_dir``."""
+    from eval.plots import plot_errors, plot_nees, plot_trajectories
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ests = [r.estimates for r in seed_run.runs]
+    paths = [out_dir / f"trajectories{tag}.png", out_dir / f"errors{tag}.png", out_dir / f"nees{tag}.png"]
+    plot_trajectories(paths[0], ests, seed_run.truths, title=f"{seed_run.runs[0].variant}: estimate vs truth (top view)")
+    plot_errors(paths[1], ests, seed_run.truths)
+    plot_nees(paths[2], ests, seed_run.truths)
+    return paths
+
+
+def simulate_record_and_evaluate(config, seed: int, variants: list[str], out: Path) -> dict[str, dict]:
+    """Simulate once, record to ``out/recording.mcap``, run and judge every variant.
+
+    Writes ``report_<variant>.json`` and ``plots/*_<variant>.png``; returns the reports.
+    """
+    from eval.report import write_json
+    from sim.recording import write_recording
+    from sim.simulate import simulate
+
+    print(f"[1/3] simulating (seed {seed}) ...", file=sys.stderr)
+    result = simulate(config, seed)
+    recording = out / "recording.mcap"
+    write_recording(recording, result)
+    print(f"      {len(result.sensors)} agents, recording -> {recording}", file=sys.stderr)
+    print(f"[2/3] running variants: {', '.join(variants)}", file=sys.stderr)
+    reports = {}
+    for variant in variants:
+        seed_run = run_seed(variant, result.sensors, result.truth, seed)
+        reports[variant] = report_for(variant, [seed_run])
+        write_json(out / f"report_{variant}.json", reports[variant])
+        write_plots(out / "plots", seed_run, tag=f"_{variant}")
+    print("[3/3] summary", file=sys.stderr)
+    return reports
+
+
+def main(args: argparse.Namespace) -> int:
+    from eval.report import write_json
+
+    if args.input:
+        if args.seeds:
+            raise ValueError("--seeds needs a simulated source: a recording holds one noise draw")
+        seed_runs = [recorded_seed_run(args.variant, args.input, quiet=args.quiet)]
+    else:
+        from sim.cli import config_from_args
+
+        config = config_from_args(args)
+        seeds = parse_seeds(args.seeds) if args.seeds else [int(getattr(args, "seed", 0) or 0)]
+        seed_runs = simulated_seed_runs(args.variant, config, seeds, quiet=args.quiet)
+    report = report_for(args.variant, seed_runs)
+    write_json(args.report, report)
+    if args.plots:
+        write_plots(Path(args.plots), seed_runs[0])
+    avg = report.get("average", {})
+    print(
+        f"{args.variant}: ATE {avg.get('ate_pos_m', float('nan')):.3f} m / "
+        f"{avg.get('ate_rot_deg', float('nan')):.3f} deg, NEES pos {avg.get('nees_pos', float('nan')):.2f} "
+        f"ori {avg.get('nees_ori', float('nan')):.2f} over {len(seed_runs)} seed(s) -> {args.report}"
+    )
+    return 0
+
+
+def register(subparsers) -> None:
+    from sim.cli import add_source_args
+
+    p = subparsers.add_parser(
+        "run",
+        help="run the whole fleet in one process and evaluate it",
+        description="Run every agent of a simulated or recorded source through one estimator "
+        "variant, deterministically, and write the report JSON.",
+    )
+    p.add_argument("--input", metavar="FILE.mcap", help="a recording from `zenvio sim` (instead of simulating)")
+    add_source_args(p)
+    p.add_argument("--seeds", metavar="A-B", help="Monte Carlo seeds (simulated sources only), e.g. 0-19")
+    p.add_argument("--variant", default="indp-slam", help="estimator variant (default indp-slam)")
+    p.add_argument("--report", required=True, metavar="FILE.json", help="where to write the report")
+    p.add_argument("--plots", metavar="DIR", help="also write PNG plots of the first seed here")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=main)
