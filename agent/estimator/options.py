@@ -1,0 +1,112 @@
+"""Typed estimator options, loadable from a dict / TOML section (unknown keys rejected)."""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+INIT_MODES = ("given", "static")
+
+
+@dataclass
+class EstimatorOptions:
+    """Options of the MSCKF + FEJ-SLAM estimator (defaults: CI-VIO paper Table I).
+
+    num_clones: sliding-window size; max_slam: SLAM features kept in the state (3 AR, 5 ETH);
+    max_msckf_per_update: cap on MSCKF features per frame (longest tracks first);
+    chi2_multiplier: scales the 95 % chi-square gate; slam_init_track_length: clones a
+    track must span before it may become a SLAM feature (0 = num_clones);
+    min_track_length: observations an MSCKF feature needs; use_fej: first-estimate
+    Jacobians for propagation and SLAM features; calib_extrinsics / calib_time_offset:
+    online camera-IMU calibration (off by default); init_mode: "given" | "static";
+    static_window_s / static_gyro_thresh: static-initialization window and motion
+    threshold (rad/s); triangulation_min_depth_m / max_depth_m: accepted depths;
+    max_triangulation_iters: Gauss-Newton iterations; sigma_* : priors of calibration
+    states when calibrated online.
+    """
+
+    num_clones: int = 11
+    max_slam: int = 5
+    max_msckf_per_update: int = 40
+    chi2_multiplier: float = 1.0
+    slam_init_track_length: int = 0
+    min_track_length: int = 3
+    use_fej: bool = True
+    calib_extrinsics: bool = False
+    calib_time_offset: bool = False
+    init_mode: str = "given"
+    static_window_s: float = 1.0
+    static_gyro_thresh: float = 0.05
+    triangulation_min_depth_m: float = 0.1
+    triangulation_max_depth_m: float = 60.0
+    max_triangulation_iters: int = 8
+    sigma_extrinsic_rot_rad: float = 0.005
+    sigma_extrinsic_pos_m: float = 0.01
+    sigma_time_offset_s: float = 0.005
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the offending field."""
+        if self.num_clones < 3:
+            raise ValueError(f"estimator option num_clones must be >= 3, got {self.num_clones}")
+        if self.max_slam < 0:
+            raise ValueError(f"estimator option max_slam must be >= 0, got {self.max_slam}")
+        if self.max_msckf_per_update < 1:
+            raise ValueError("estimator option max_msckf_per_update must be >= 1")
+        if not self.chi2_multiplier > 0:
+            raise ValueError("estimator option chi2_multiplier must be > 0")
+        if self.min_track_length < 2:
+            raise ValueError("estimator option min_track_length must be >= 2")
+        if self.init_mode not in INIT_MODES:
+            raise ValueError(
+                f"estimator option init_mode must be one of {INIT_MODES}, got {self.init_mode!r}")
+        if not 0 < self.triangulation_min_depth_m < self.triangulation_max_depth_m:
+            raise ValueError("estimator options triangulation_min_depth_m/max_depth_m invalid")
+
+    @property
+    def slam_track_length(self) -> int:
+        return self.slam_init_track_length or self.num_clones
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "estimator") -> "EstimatorOptions":
+        """Build from a mapping; an unknown key or a wrongly typed value raises ValueError."""
+        known = {f.name: f for f in fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for key, value in data.items():
+            if key not in known:
+                raise ValueError(f"[{where}] unknown option {key!r}; known: {sorted(known)}")
+            default = getattr(cls(), key)
+            if isinstance(default, bool):
+                if not isinstance(value, bool):
+                    raise ValueError(f"[{where}] option {key!r} must be true/false")
+            elif isinstance(default, int):
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(f"[{where}] option {key!r} must be an integer")
+            elif isinstance(default, float):
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise ValueError(f"[{where}] option {key!r} must be a number")
+                value = float(value)
+            elif isinstance(default, str) and not isinstance(value, str):
+                raise ValueError(f"[{where}] option {key!r} must be a string")
+            kwargs[key] = value
+        return cls(**kwargs)
+
+    @classmethod
+    def from_toml(cls, path: str | Path, section: str = "estimator") -> "EstimatorOptions":
+        """Load the ``[section]`` table of a TOML file (missing section = defaults)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"estimator options file not found: {path}")
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+        table = data
+        for part in section.split("."):
+            table = table.get(part, {}) if isinstance(table, dict) else {}
+        return cls.from_dict(table, where=f"{path}:{section}")
+
+    def replace(self, **changes: Any) -> "EstimatorOptions":
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,184 @@
+"""Covariance-intersection EKF update and the nullspace projections of CI-VIO §IV-C/D/E.
+
+Pure linear algebra on numpy arrays; the estimator's covariance owner applies the result.
+Robot ``i`` (this agent) updates only its own state x_i and auto-covariance P_ii; the
+other robots' states x_o enter the measurement, and their unknown cross-correlations with
+x_i are bounded by covariance intersection (eq 19):
+
+    Diag(P_ii / w_i, P_11 / w_1, ..., P_LL / w_L) >= P,   w > 0, sum(w) = 1.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+
+@dataclass(frozen=True)
+class OtherRobot:
+    """One other robot's part of a measurement: H_o (m, n_o) and its covariance P_oo (n_o, n_o)."""
+
+    H: np.ndarray
+    P: np.ndarray
+
+
+def innovation_covariance(P_ii, H_i, others: list[OtherRobot], R, weights) -> np.ndarray:
+    """S (m, m) of eq 22: sum_o H_o P_oo H_o^T / w_o + R.  weights[0] is w_i."""
+    S = (H_i @ P_ii @ H_i.T) / weights[0] + R
+    for w, other in zip(weights[1:], others):
+        S = S + (other.H @ other.P @ other.H.T) / w
+    return 0.5 * (S + S.T)
+
+
+def ci_ekf_update(P_ii, H_i, others: list[OtherRobot], r, R, weights):
+    """The CI-EKF update of robot i (eqs 20–22).
+
+    P_ii (n, n), H_i (m, n), r (m,), R (m, m), weights (1 + L,) with weights[0] = w_i.
+    Returns (dx_i (n,), P_ii_post (n, n)).
+    """
+    weights = np.asarray(weights, dtype=float)
+    if weights.shape != (1 + len(others),) or np.any(weights <= 0) or abs(weights.sum() - 1) > 1e-9:
+        raise ValueError(f"CI weights must be positive, one per robot, and sum to 1: {weights}")
+    P_scaled = P_ii / weights[0]
+    S = innovation_covariance(P_ii, H_i, others, R, weights)
+    PHt = P_scaled @ H_i.T
+    cho = scipy.linalg.cho_factor(S)
+    K = scipy.linalg.cho_solve(cho, PHt.T).T  # (n, m) = P H^T S^-1 / w_i
+    dx = K @ r  # eq 20
+    # Joseph-like symmetric form of eq 21: P/w - (P/w) H^T S^-1 H (P/w).
+    P_post = P_scaled - K @ PHt.T
+    return dx, 0.5 * (P_post + P_post.T)
+
+
+def fixed_weights(n_others: int, w_other: float = 0.001) -> np.ndarray:
+    """The paper's fixed weights (§V): each other robot w_o, this robot 1 - L w_o."""
+    if n_others * w_other >= 1.0:
+        raise ValueError(f"{n_others} other robots at weight {w_other} leave no weight for this robot")
+    return np.array([1.0 - n_others * w_other] + [w_other] * n_others)
+
+
+def _posterior_cost(P_ii, H_i, others, R, weights, criterion: str) -> float:
+    _, P_post = ci_ekf_update(P_ii, H_i, others, np.zeros(H_i.shape[0]), R, weights)
+    if criterion == "trace":
+        return float(np.trace(P_post))
+    sign, logdet = np.linalg.slogdet(P_post)
+    return float(logdet) if sign > 0 else np.inf
+
+
+def optimal_weights(P_ii, H_i, others: list[OtherRobot], R, criterion: str = "trace") -> np.ndarray:
+    """CI weights minimizing the trace or log-determinant of P_ii,k|k ([24], §IV-C.1).
+
+    Weights live on the simplex; parameterized by a softmax so the search is unconstrained.
+    """
+    if criterion not in ("trace", "det"):
+        raise ValueError(f"criterion must be 'trace' or 'det', got {criterion!r}")
+    n = 1 + len(others)
+
+    def weights_of(z):
+        logits = np.concatenate([[0.0], np.atleast_1d(z)])
+        w = np.exp(logits - logits.max())
+        w = np.clip(w / w.sum(), 1e-9, None)
+        return w / w.sum()
+
+    cost = lambda z: _posterior_cost(P_ii, H_i, others, R, weights_of(z), criterion)
+    if n == 2:
+        res = scipy.optimize.minimize_scalar(cost, bounds=(-20.0, 20.0), method="bounded")
+        return weights_of(np.array([res.x]))
+    res = scipy.optimize.minimize(cost, np.zeros(n - 1), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-12})
+    return weights_of(res.x)
+
+
+def left_nullspace_split(H_f: np.ndarray):
+    """Q1 (m, r), Q2 (m, m - r), U (r, k) with H_f = [Q1 Q2] [U; 0] (full QR, rank r = k)."""
+    Q, U = scipy.linalg.qr(H_f, mode="full")
+    k = H_f.shape[1]
+    return Q[:, :k], Q[:, k:], U[:k]
+
+
+@dataclass
+class SplitSystem:
+    """Result of the split projection (eqs 23–24).
+
+    joint: (H_x_i (p, n_i), H_x_others list of (p, n_o), r (p,)) — depends on x_i and the others,
+        feature eliminated by the second nullspace projection; goes to the CI-EKF update.
+    own: (H_x_i (q, n_i), r (q,)) — depends on x_i alone; a standard EKF update.
+    Noise stays isotropic (orthonormal projections), sigma^2 I in both.
+    """
+
+    joint_H_i: np.ndarray
+    joint_H_others: list[np.ndarray]
+    joint_r: np.ndarray
+    own_H_i: np.ndarray
+    own_r: np.ndarray
+
+
+def split_projection(H_x_i, H_f_i, r_i, others: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> SplitSystem:
+    """The proposed projection of §IV-D.
+
+    H_x_i (m_i, n_i), H_f_i (m_i, 3), r_i (m_i,): this robot's rows of eq 23;
+    others: per other robot (H_x_o (m_o, n_o), H_f_o (m_o, 3), r_o (m_o,)).
+    Each robot's rows are projected onto the range and left nullspace of its own feature
+    Jacobian; the other robots' nullspace rows are dropped (they do not involve x_i, and
+    without cross-covariances they cannot update it); the stacked range rows
+    [U_i; U_o...] are projected once more onto the left nullspace of that (small) stack.
+    Requires every other robot's observations to constrain the feature (m_o >= 3).
+    """
+    Q1, Q2, U_i = left_nullspace_split(H_f_i)
+    own_H, own_r = Q2.T @ H_x_i, Q2.T @ r_i  # eq 24, second equation
+    rows_H_i = [Q1.T @ H_x_i]
+    rows_r = [Q1.T @ r_i]
+    rows_U = [U_i]
+    rows_H_o = []
+    for H_x_o, H_f_o, r_o in others:
+        Q1o, _, U_o = left_nullspace_split(H_f_o)
+        rows_H_o.append(Q1o.T @ H_x_o)
+        rows_r.append(Q1o.T @ r_o)
+        rows_U.append(U_o)
+    U = np.vstack(rows_U)  # (3 (1 + L), 3)
+    _, N, _ = left_nullspace_split(U)  # second projection, on a 3(1+L) x 3 matrix only
+    sizes = [3] * (1 + len(others))
+    offsets = np.cumsum([0] + sizes)
+    # Block structure: robot l's range rows occupy rows offsets[l]:offsets[l+1] of the stack.
+    H_i_stack = np.zeros((offsets[-1], H_x_i.shape[1]))
+    H_i_stack[: offsets[1]] = rows_H_i[0]
+    joint_H_i = N.T @ H_i_stack
+    joint_H_others = []
+    for l, H_o in enumerate(rows_H_o, start=1):
+        stack = np.zeros((offsets[-1], H_o.shape[1]))
+        stack[offsets[l] : offsets[l + 1]] = H_o
+        joint_H_others.append(N.T @ stack)
+    joint_r = N.T @ np.concatenate(rows_r)
+    return SplitSystem(joint_H_i, joint_H_others, joint_r, own_H, own_r)
+
+
+def combined_projection(H_x_i, H_f_i, r_i, others):
+    """The naive "combined" projection (Table V baseline): one nullspace of the stacked H_f.
+
+    Returns (H_i (p, n_i), [H_o (p, n_o)], r (p,)), every row possibly involving all robots.
+    """
+    H_f = np.vstack([H_f_i] + [o[1] for o in others])
+    _, N, _ = left_nullspace_split(H_f)
+    m_i = H_x_i.shape[0]
+    blocks_H = []
+    offset = m_i
+    total = H_f.shape[0]
+    H_i_full = np.zeros((total, H_x_i.shape[1]))
+    H_i_full[:m_i] = H_x_i
+    for H_x_o, H_f_o, _ in others:
+        full = np.zeros((total, H_x_o.shape[1]))
+        full[offset : offset + H_x_o.shape[0]] = H_x_o
+        blocks_H.append(N.T @ full)
+        offset += H_x_o.shape[0]
+    r = N.T @ np.concatenate([r_i] + [o[2] for o in others])
+    return N.T @ H_i_full, blocks_H, r
+
+
+def feature_constraint(p_fa: np.ndarray, p_fb: np.ndarray):
+    """The SLAM-feature constraint of eqs 27–29: p_fa - p_fb = 0.
+
+    Returns (r (3,), H_fa (3, 3), H_fb (3, 3)) with r = 0 - r_c(x_hat) ≈ H_fa dp_fa + H_fb dp_fb.
+    """
+    r = -(np.asarray(p_fa, float) - np.asarray(p_fb, float))
+    return r, np.eye(3), -np.eye(3)

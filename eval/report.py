@@ -1,0 +1,171 @@
+"""Run reports (DESIGN.md "Reports"): one agent's metrics, averages over agents and seeds.
+
+Fixed keys, per agent and averaged: ``ate_pos_m``, ``ate_rot_deg``, ``rpe`` (by segment
+length, see ``eval.metrics``), ``nees_pos``, ``nees_ori``, ``frame_time_ms``
+{median, p95}, ``realtime_factor``, ``bandwidth`` {sent_Bps, received_Bps, by_type};
+plus ``path_length_m`` beside every ATE. Top level: ``variant``, ``seeds``,
+``agents`` [{"id", ..., "per_seed": [...]}], ``average``.
+
+Missing values (no covariance, no timing, a segment longer than the path) are NaN in the
+returned dicts, so callers can format them, and averages skip them (NaN-safe means). The
+JSON file written by ``write_json`` holds ``null`` for them (strict JSON has no NaN).
+"""
+from __future__ import annotations
+
+import json
+import math
+from numbers import Integral, Real
+from pathlib import Path
+
+import numpy as np
+
+from eval import metrics
+
+NAN = float("nan")
+
+
+def _frame_time_ms(frame_times_s) -> dict:
+    if frame_times_s is None or len(frame_times_s) == 0:
+        return {"median": NAN, "p95": NAN, "mean": NAN, "n": 0}
+    ms = 1e3 * np.asarray(frame_times_s, dtype=float).reshape(-1)
+    ms = ms[np.isfinite(ms)]
+    if len(ms) == 0:
+        return {"median": NAN, "p95": NAN, "mean": NAN, "n": 0}
+    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
+            "mean": float(np.mean(ms)), "n": int(len(ms))}
+
+
+def _bandwidth(bandwidth) -> dict:
+    out = {"sent_Bps": NAN, "received_Bps": NAN, "by_type": {}}
+    if bandwidth:
+        out.update(to_plain(dict(bandwidth), nan_to_none=False))
+    return out
+
+
+def evaluate_agent(est, truth, *, frame_times_s=None, sim_duration_s=None, wall_s=None,
+                   bandwidth=None, align: str = "none", segments_m=None,
+                   max_dt: float = metrics.DEFAULT_MAX_DT) -> dict:
+    """One agent's report entry.
+
+    est: PoseEstimates; truth: AgentTruth; frame_times_s (F,) compute time per frame, s;
+    sim_duration_s: sensor time covered, s; wall_s: wall time, s; bandwidth: dict
+    {"sent_Bps", "received_Bps", "by_type": {...}} measured by the caller.
+    -> dict with "id" (truth.agent_id), the fixed metric keys, "path_length_m" (true path
+    over the estimated time span), "duration_s", "n_poses", "n_unmatched", "align".
+    No alignment by default (DESIGN.md "Metrics"). An empty estimate gives NaN metrics.
+    """
+    row: dict = {"id": int(truth.agent_id), "align": align}
+    n = len(est.t)
+    t_truth = np.asarray(truth.t, dtype=float)
+    if n:
+        span = (t_truth >= est.t[0] - max_dt) & (t_truth <= est.t[-1] + max_dt)
+        row["path_length_m"] = metrics.path_length(np.asarray(truth.p_IinG)[span])
+        row["duration_s"] = float(est.t[-1] - est.t[0])
+    else:
+        row["path_length_m"] = NAN
+        row["duration_s"] = 0.0
+    if n:
+        a = metrics.ate(est, truth, align=align, max_dt=max_dt)
+        e = metrics.nees(est, truth, max_dt=max_dt)
+        row.update(ate_pos_m=a["ate_pos_m"], ate_rot_deg=a["ate_rot_deg"],
+                   rpe=metrics.rpe(est, truth, segments_m, max_dt=max_dt),
+                   nees_pos=e["nees_pos"], nees_ori=e["nees_ori"],
+                   n_poses=a["n"], n_unmatched=a["n_unmatched"])
+    else:
+        row.update(ate_pos_m=NAN, ate_rot_deg=NAN, rpe={}, nees_pos=NAN, nees_ori=NAN,
+                   n_poses=0, n_unmatched=0)
+    row["frame_time_ms"] = _frame_time_ms(frame_times_s)
+    if sim_duration_s is not None and wall_s is not None and wall_s > 0:
+        row["realtime_factor"] = float(sim_duration_s) / float(wall_s)
+    else:
+        row["realtime_factor"] = NAN
+    row["wall_s"] = NAN if wall_s is None else float(wall_s)
+    row["bandwidth"] = _bandwidth(bandwidth)
+    return row
+
+
+# --------------------------------------------------------------------------- averaging
+def _is_num(v) -> bool:
+    return isinstance(v, (Real, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def mean_dicts(rows: list[dict]) -> dict:
+    """NaN-safe average of report dicts, key by key over the union of keys.
+
+    Numbers -> mean of the finite values (NaN if none); nested dicts -> recursively
+    (so rpe segments and bandwidth types missing in some rows average over the rows that
+    have them); strings -> kept if all rows agree; anything else is dropped.
+    """
+    out: dict = {}
+    keys: list = []
+    for r in rows:
+        keys.extend(k for k in r if k not in keys)
+    for k in keys:
+        vals = [r[k] for r in rows if k in r]
+        if all(isinstance(v, dict) for v in vals):
+            out[k] = mean_dicts(vals)
+        elif all(_is_num(v) or v is None for v in vals):
+            finite = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
+            out[k] = float(np.mean(finite)) if finite else NAN
+        elif all(isinstance(v, str) for v in vals) and len(set(vals)) == 1:
+            out[k] = vals[0]
+    return out
+
+
+def run_report(variant: str, per_seed_agents: dict[int, list[dict]]) -> dict:
+    """The whole run report from {seed: [evaluate_agent(...) rows]}.
+
+    -> {"variant", "seeds" [sorted], "n_runs", "agents": [one per id, sorted: the mean over
+    seeds of that agent's rows, with "id", "n_seeds" and "per_seed": [{"seed", ...row}]],
+    "average": mean over all (agent, seed) rows, i.e. over agents and seeds}.
+    Values are plain Python (no numpy types); missing ones are NaN (see module doc).
+    """
+    seeds = sorted(int(s) for s in per_seed_agents)
+    by_id: dict = {}
+    all_rows: list[dict] = []
+    for seed in seeds:
+        rows = per_seed_agents[seed] if seed in per_seed_agents else per_seed_agents[str(seed)]
+        for i, row in enumerate(rows):
+            row = to_plain(row, nan_to_none=False)
+            aid = row.get("id", i)
+            by_id.setdefault(aid, []).append(dict(row, seed=seed))
+            all_rows.append(row)
+    agents = []
+    for aid in sorted(by_id, key=lambda a: (str(type(a)), a)):
+        rows = by_id[aid]
+        avg = mean_dicts([{k: v for k, v in r.items() if k not in ("id", "seed")} for r in rows])
+        agents.append({"id": aid, **avg, "n_seeds": len(rows), "per_seed": rows})
+    average = mean_dicts([{k: v for k, v in r.items() if k != "id"} for r in all_rows])
+    average["n_runs"] = len(all_rows)
+    return {"variant": variant, "seeds": seeds, "n_runs": len(all_rows),
+            "agents": agents, "average": average}
+
+
+# --------------------------------------------------------------------------- JSON
+def to_plain(obj, nan_to_none: bool = True):
+    """Recursively convert numpy scalars/arrays to Python, dict keys to str, tuples to
+    lists; non-finite floats to None when ``nan_to_none``."""
+    if isinstance(obj, dict):
+        return {str(k): to_plain(v, nan_to_none) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v, nan_to_none) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_plain(obj.tolist(), nan_to_none)
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (Integral, np.integer)):
+        return int(obj)
+    if isinstance(obj, (Real, np.floating)):
+        f = float(obj)
+        return None if (nan_to_none and not math.isfinite(f)) else f
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def write_json(path, report: dict) -> None:
+    """Write ``report`` as strict JSON (NaN/inf -> null), creating parent folders."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(to_plain(report), indent=2, allow_nan=False)
+    path.write_text(text + "\n", encoding="utf-8")

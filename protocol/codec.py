@@ -1,0 +1,604 @@
+"""Encode and decode zenvio's wire messages (protocol/proto/messages.proto).
+
+One function pair for every message: ``encode(msg) -> bytes`` dispatches on the dataclass
+type; ``decode(kind, payload) -> dataclass`` checks, in order, the size limit, the
+trailing CRC-32 (so truncation and corruption are caught even where protobuf would parse
+a prefix), the protobuf parse, the schema version, then every array's dtype / length /
+finiteness. Anything wrong raises :class:`ProtocolError` — the only error a receiver
+has to catch.
+
+Covariances travel as standard deviations plus the lower Cholesky factor of the
+correlation matrix (P = D L L^T D), so every decoded covariance is positive
+semi-definite by construction, whatever the bytes said.
+"""
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+from google.protobuf.message import DecodeError
+
+from protocol import messages_pb2 as pb
+from protocol.sensors import DESCRIPTOR_BYTES, CameraModel, Calibration, ImuNoise
+
+SCHEMA_VERSION = 1
+PROTO_PACKAGE = "zenvio.v1"
+
+# Tag of `fixed32 crc32 = 1000` (field 1000, wire type 5) as a varint: 0xC5 0x3E.
+_CRC_TAG = b"\xc5\x3e"
+_CRC_LEN = len(_CRC_TAG) + 4
+
+
+class ProtocolError(ValueError):
+    """A payload that is not a valid zenvio message (size, CRC, parse, version, arrays).
+
+    ``reason`` is a short stable category ("size", "crc", "parse", "version", "field",
+    "type") for counting; the message says what and where.
+    """
+
+    def __init__(self, message: str, reason: str = "field"):
+        super().__init__(message)
+        self.reason = reason
+
+
+# --------------------------------------------------------------------------- dataclasses
+
+
+@dataclass
+class AgentInfo:
+    """Identity and sensor models of an agent (or the hub, role="hub")."""
+
+    agent_id: str
+    role: str = "agent"
+    software_version: str = ""
+    capabilities: list[str] = field(default_factory=list)
+    calibration: Calibration | None = None
+    variant: str = ""
+    frame_mode: str = "shared"
+
+
+@dataclass
+class StateSummary:
+    """Filter state: t s; imu_state (16,) = q_ItoG, p_IinG, v_IinG, bg, ba;
+    clone_t (K,) s, clone_q_ItoG (K, 4), clone_p_IinG (K, 3); slam_ids (S,),
+    slam_p_FinG (S, 3); covariance (15+6K+3S, 15+6K+3S) in that order."""
+
+    agent_id: str
+    seq: int
+    t: float
+    imu_state: np.ndarray
+    clone_t: np.ndarray
+    clone_q_ItoG: np.ndarray
+    clone_p_IinG: np.ndarray
+    slam_ids: np.ndarray
+    slam_p_FinG: np.ndarray
+    covariance: np.ndarray
+
+    @property
+    def dim(self) -> int:
+        return 15 + 6 * len(self.clone_t) + 3 * len(self.slam_ids)
+
+
+@dataclass
+class Keyframe:
+    """t s; q_ItoG (4,), p_IinG (3,), pose_covariance (6, 6) [dtheta, dp]; track_ids (M,),
+    keypoints (M, 2) normalized image coordinates, descriptors (M, 32) uint8."""
+
+    agent_id: str
+    frame_id: int
+    t: float
+    q_ItoG: np.ndarray
+    p_IinG: np.ndarray
+    pose_covariance: np.ndarray
+    track_ids: np.ndarray
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+
+
+@dataclass
+class HistoryWindow:
+    """Clones in (t_start, t_end] with their (6K, 6K) covariance, SLAM features,
+    observations (clone index, track id, normalized uv, optional descriptors), IMU."""
+
+    agent_id: str
+    window_id: int
+    t_start: float
+    t_end: float
+    clone_t: np.ndarray
+    clone_q_ItoG: np.ndarray
+    clone_p_IinG: np.ndarray
+    clone_covariance: np.ndarray
+    slam_ids: np.ndarray
+    slam_p_FinG: np.ndarray
+    obs_clone: np.ndarray
+    obs_track_ids: np.ndarray
+    obs_uv: np.ndarray
+    imu_t: np.ndarray
+    imu_gyro: np.ndarray
+    imu_accel: np.ndarray
+    obs_descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, DESCRIPTOR_BYTES), np.uint8))
+
+
+@dataclass
+class AgentTransform:
+    """q_AtoRoot (4,), p_AinRoot (3,), covariance (6, 6) [dtheta, dp]."""
+
+    agent_id: str
+    q_AtoRoot: np.ndarray
+    p_AinRoot: np.ndarray
+    covariance: np.ndarray
+
+
+@dataclass
+class MergeResult:
+    hub_id: str
+    seq: int
+    t: float
+    root_agent: str
+    transforms: list[AgentTransform]
+    iterations: int = 0
+    constraint_dim: int = 0
+    common_features: int = 0
+    solve_time_s: float = 0.0
+    stats: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class FeatureHistoryRequest:
+    """track_ids (T,) of the answering agent (empty = all) seen in [t_start, t_end] s."""
+
+    requester_id: str
+    request_id: int
+    track_ids: np.ndarray
+    t_start: float
+    t_end: float
+
+
+@dataclass
+class FeatureHistoryResponse:
+    """obs_t (N,) s, obs_track_ids (N,), obs_uv (N, 2) normalized; error non-empty on failure."""
+
+    agent_id: str
+    request_id: int
+    obs_t: np.ndarray
+    obs_track_ids: np.ndarray
+    obs_uv: np.ndarray
+    error: str = ""
+
+
+@dataclass
+class HistoryRequest:
+    """Windows overlapping [t_start, t_end] s; agent_id empty = the answering agent."""
+
+    requester_id: str
+    request_id: int
+    t_start: float
+    t_end: float
+    agent_id: str = ""
+
+
+# Size limits (bytes) per type, checked before parsing. Generous for real use (a
+# 400 Hz, 2 s window with 2000 observations is ~100 kB) but bounded so that a bad or
+# hostile payload cannot make a node allocate without limit.
+DEFAULT_MAX_BYTES: dict[str, int] = {
+    "AgentInfo": 64 * 1024,
+    "StateSummary": 2 * 1024 * 1024,
+    "Keyframe": 1024 * 1024,
+    "HistoryWindow": 8 * 1024 * 1024,
+    "MergeResult": 1024 * 1024,
+    "FeatureHistoryRequest": 256 * 1024,
+    "FeatureHistoryResponse": 8 * 1024 * 1024,
+    "HistoryRequest": 4 * 1024,
+}
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _ns(t: float) -> int:
+    return int(round(float(t) * 1e9))
+
+
+def _s(t_ns: int) -> float:
+    return t_ns * 1e-9
+
+
+def _ns_array(t: np.ndarray) -> bytes:
+    return np.round(np.asarray(t, dtype=np.float64) * 1e9).astype("<i8").tobytes()
+
+
+def _pack(arr, dtype: str, shape_tail: tuple[int, ...], name: str) -> bytes:
+    a = np.asarray(arr)
+    if a.size == 0:
+        return b""
+    a = a.reshape((-1,) + shape_tail) if shape_tail else a.reshape(-1)
+    return np.ascontiguousarray(a, dtype=np.dtype(dtype).newbyteorder("<")).tobytes()
+
+
+def _unpack(data: bytes, dtype: str, shape_tail: tuple[int, ...], name: str, count: int | None = None) -> np.ndarray:
+    """Little-endian bytes -> array (n, *shape_tail) as native dtype; checks length,
+    expected row count and finiteness (floats)."""
+    dt = np.dtype(dtype).newbyteorder("<")
+    row = int(np.prod(shape_tail)) if shape_tail else 1
+    if len(data) % (dt.itemsize * row):
+        raise ProtocolError(f"{name}: {len(data)} bytes is not a whole number of {dtype}{shape_tail} rows")
+    a = np.frombuffer(data, dtype=dt).astype(np.dtype(dtype), copy=True)
+    n = a.size // row
+    if count is not None and n != count:
+        raise ProtocolError(f"{name}: {n} rows, expected {count}")
+    a = a.reshape((n,) + shape_tail) if shape_tail else a
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise ProtocolError(f"{name}: non-finite values")
+    return a
+
+
+def _fixed(data: bytes, n: int, name: str) -> np.ndarray:
+    return _unpack(data, "f8", (), name, count=n)
+
+
+def _chol_psd(corr: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of a correlation matrix; a tiny diagonal jitter is added
+    if it is singular (PSD but not PD). Raises ProtocolError if it is indefinite."""
+    n = corr.shape[0]
+    for jitter in (0.0, 1e-12, 1e-10, 1e-8, 1e-6):
+        try:
+            return np.linalg.cholesky(corr + jitter * np.eye(n))
+        except np.linalg.LinAlgError:
+            continue
+    raise ProtocolError("covariance is not positive semi-definite", reason="field")
+
+
+def _enc_cov(out: pb.Covariance, P: np.ndarray, name: str, bits: int = 64) -> None:
+    P = np.asarray(P, dtype=np.float64)
+    if P.ndim != 2 or P.shape[0] != P.shape[1]:
+        raise ProtocolError(f"{name}: expected a square matrix, got shape {P.shape}")
+    n = P.shape[0]
+    out.dim = n
+    out.corr_bits = bits
+    if n == 0:
+        return
+    if not np.all(np.isfinite(P)):
+        raise ProtocolError(f"{name}: non-finite covariance")
+    P = 0.5 * (P + P.T)
+    var = np.diag(P)
+    if np.any(var < 0):
+        raise ProtocolError(f"{name}: negative variance")
+    std = np.sqrt(var)
+    zero = std <= 0.0
+    inv = np.where(zero, 0.0, 1.0 / np.where(zero, 1.0, std))
+    corr = P * inv[:, None] * inv[None, :]
+    # A zero-variance state is uncorrelated with everything (exactly known).
+    corr[zero, :] = 0.0
+    corr[:, zero] = 0.0
+    corr[np.diag_indices(n)] = 1.0
+    L = _chol_psd(corr)
+    out.std = std.astype("<f8").tobytes()
+    out.corr_chol = L[np.tril_indices(n)].astype("<f4" if bits == 32 else "<f8").tobytes()
+
+
+def _dec_cov(msg: pb.Covariance, name: str, dim: int | None = None) -> np.ndarray:
+    n = int(msg.dim)
+    if dim is not None and n != dim:
+        raise ProtocolError(f"{name}: dimension {n}, expected {dim}")
+    if n > 4096:
+        raise ProtocolError(f"{name}: dimension {n} too large", reason="size")
+    if n == 0:
+        return np.zeros((0, 0))
+    if msg.corr_bits not in (32, 64):
+        raise ProtocolError(f"{name}: corr_bits {msg.corr_bits} (expected 32 or 64)")
+    std = _unpack(msg.std, "f8", (), f"{name}.std", count=n)
+    if np.any(std < 0):
+        raise ProtocolError(f"{name}.std: negative standard deviation")
+    tri = _unpack(msg.corr_chol, "f4" if msg.corr_bits == 32 else "f8", (), f"{name}.corr_chol", count=n * (n + 1) // 2)
+    L = np.zeros((n, n))
+    L[np.tril_indices(n)] = tri
+    # Renormalise rows so that diag(L L^T) = 1 exactly (float32 rounding); stays PSD.
+    norms = np.linalg.norm(L, axis=1)
+    norms[norms == 0] = 1.0
+    L /= norms[:, None]
+    A = L * std[:, None]
+    return A @ A.T
+
+
+def _enc_calib(out: pb.SensorModel, c: Calibration) -> None:
+    cam = c.camera
+    out.camera.width, out.camera.height = int(cam.width), int(cam.height)
+    out.camera.fx, out.camera.fy, out.camera.cx, out.camera.cy = cam.fx, cam.fy, cam.cx, cam.cy
+    out.camera.distortion[:] = [float(d) for d in cam.distortion]
+    out.R_CtoI = _pack(c.R_CtoI, "f8", (3, 3), "R_CtoI")
+    out.p_CinI = _pack(c.p_CinI, "f8", (3,), "p_CinI")
+    n = c.imu_noise
+    out.imu_noise.gyro_white, out.imu_noise.gyro_walk = n.gyro_white, n.gyro_walk
+    out.imu_noise.accel_white, out.imu_noise.accel_walk = n.accel_white, n.accel_walk
+    out.pixel_sigma = c.pixel_sigma
+    out.imu_rate_hz = c.imu_rate_hz
+    out.camera_rate_hz = c.camera_rate_hz
+    out.time_offset_s = c.time_offset_s
+    out.gravity_mps2 = c.gravity_mps2
+
+
+def _dec_calib(m: pb.SensorModel) -> Calibration:
+    if len(m.camera.distortion) != 4:
+        raise ProtocolError(f"sensors.camera.distortion: {len(m.camera.distortion)} values, expected 4")
+    vals = [m.camera.fx, m.camera.fy, m.camera.cx, m.camera.cy, m.pixel_sigma, m.imu_rate_hz,
+            m.camera_rate_hz, m.time_offset_s, m.gravity_mps2, *m.camera.distortion]
+    if not np.all(np.isfinite(vals)):
+        raise ProtocolError("sensors: non-finite value")
+    cam = CameraModel(int(m.camera.width), int(m.camera.height), m.camera.fx, m.camera.fy,
+                      m.camera.cx, m.camera.cy, tuple(float(d) for d in m.camera.distortion))
+    noise = ImuNoise(m.imu_noise.gyro_white, m.imu_noise.gyro_walk, m.imu_noise.accel_white, m.imu_noise.accel_walk)
+    return Calibration(
+        camera=cam,
+        R_CtoI=_unpack(m.R_CtoI, "f8", (3, 3), "sensors.R_CtoI", count=1)[0],
+        p_CinI=_unpack(m.p_CinI, "f8", (3,), "sensors.p_CinI", count=1)[0],
+        imu_noise=noise,
+        pixel_sigma=m.pixel_sigma,
+        imu_rate_hz=m.imu_rate_hz,
+        camera_rate_hz=m.camera_rate_hz,
+        time_offset_s=m.time_offset_s,
+        gravity_mps2=m.gravity_mps2,
+    )
+
+
+def _rows(a, name: str) -> int:
+    return 0 if np.asarray(a).size == 0 else len(np.asarray(a))
+
+
+# --------------------------------------------------------------------------- per type
+
+
+def _enc_AgentInfo(x: AgentInfo) -> pb.AgentInfo:
+    m = pb.AgentInfo(agent_id=x.agent_id, role=x.role, software_version=x.software_version,
+                     variant=x.variant, frame_mode=x.frame_mode)
+    m.capabilities[:] = list(x.capabilities)
+    if x.calibration is not None:
+        _enc_calib(m.sensors, x.calibration)
+    return m
+
+
+def _dec_AgentInfo(m: pb.AgentInfo) -> AgentInfo:
+    return AgentInfo(m.agent_id, m.role, m.software_version, list(m.capabilities),
+                     _dec_calib(m.sensors) if m.HasField("sensors") else None, m.variant, m.frame_mode)
+
+
+def _enc_StateSummary(x: StateSummary, cov_bits: int = 32) -> pb.StateSummary:
+    K, S = _rows(x.clone_t, "clone_t"), _rows(x.slam_ids, "slam_ids")
+    m = pb.StateSummary(agent_id=x.agent_id, seq=int(x.seq), t_ns=_ns(x.t))
+    m.imu_state = _pack(x.imu_state, "f8", (), "imu_state")
+    m.clone_t_ns = _ns_array(x.clone_t)
+    m.clone_q_ItoG = _pack(x.clone_q_ItoG, "f8", (4,), "clone_q_ItoG")
+    m.clone_p_IinG = _pack(x.clone_p_IinG, "f8", (3,), "clone_p_IinG")
+    m.slam_ids = _pack(x.slam_ids, "i8", (), "slam_ids")
+    m.slam_p_FinG = _pack(x.slam_p_FinG, "f8", (3,), "slam_p_FinG")
+    dim = 15 + 6 * K + 3 * S
+    if np.shape(x.covariance) != (dim, dim):
+        raise ProtocolError(f"StateSummary.covariance: shape {np.shape(x.covariance)}, expected ({dim}, {dim})")
+    _enc_cov(m.covariance, x.covariance, "StateSummary.covariance", bits=cov_bits)
+    return m
+
+
+def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
+    clone_t = _unpack(m.clone_t_ns, "i8", (), "clone_t_ns") * 1e-9
+    K = len(clone_t)
+    slam_ids = _unpack(m.slam_ids, "i8", (), "slam_ids")
+    S = len(slam_ids)
+    return StateSummary(
+        agent_id=m.agent_id, seq=int(m.seq), t=_s(m.t_ns),
+        imu_state=_fixed(m.imu_state, 16, "imu_state"),
+        clone_t=clone_t,
+        clone_q_ItoG=_unpack(m.clone_q_ItoG, "f8", (4,), "clone_q_ItoG", count=K),
+        clone_p_IinG=_unpack(m.clone_p_IinG, "f8", (3,), "clone_p_IinG", count=K),
+        slam_ids=slam_ids,
+        slam_p_FinG=_unpack(m.slam_p_FinG, "f8", (3,), "slam_p_FinG", count=S),
+        covariance=_dec_cov(m.covariance, "covariance", dim=15 + 6 * K + 3 * S),
+    )
+
+
+def _enc_Keyframe(x: Keyframe) -> pb.Keyframe:
+    m = pb.Keyframe(agent_id=x.agent_id, frame_id=int(x.frame_id), t_ns=_ns(x.t))
+    m.q_ItoG = _pack(x.q_ItoG, "f8", (), "q_ItoG")
+    m.p_IinG = _pack(x.p_IinG, "f8", (), "p_IinG")
+    _enc_cov(m.pose_covariance, x.pose_covariance, "Keyframe.pose_covariance")
+    m.track_ids = _pack(x.track_ids, "i8", (), "track_ids")
+    m.keypoints = _pack(x.keypoints, "f8", (2,), "keypoints")
+    m.descriptors = _pack(x.descriptors, "u1", (DESCRIPTOR_BYTES,), "descriptors")
+    return m
+
+
+def _dec_Keyframe(m: pb.Keyframe) -> Keyframe:
+    ids = _unpack(m.track_ids, "i8", (), "track_ids")
+    M = len(ids)
+    return Keyframe(
+        agent_id=m.agent_id, frame_id=int(m.frame_id), t=_s(m.t_ns),
+        q_ItoG=_fixed(m.q_ItoG, 4, "q_ItoG"), p_IinG=_fixed(m.p_IinG, 3, "p_IinG"),
+        pose_covariance=_dec_cov(m.pose_covariance, "pose_covariance", dim=6),
+        track_ids=ids,
+        keypoints=_unpack(m.keypoints, "f8", (2,), "keypoints", count=M),
+        descriptors=_unpack(m.descriptors, "u1", (DESCRIPTOR_BYTES,), "descriptors", count=M),
+    )
+
+
+def _enc_HistoryWindow(x: HistoryWindow) -> pb.HistoryWindow:
+    K = _rows(x.clone_t, "clone_t")
+    m = pb.HistoryWindow(agent_id=x.agent_id, window_id=int(x.window_id),
+                         t_start_ns=_ns(x.t_start), t_end_ns=_ns(x.t_end))
+    m.clone_t_ns = _ns_array(x.clone_t)
+    m.clone_q_ItoG = _pack(x.clone_q_ItoG, "f8", (4,), "clone_q_ItoG")
+    m.clone_p_IinG = _pack(x.clone_p_IinG, "f8", (3,), "clone_p_IinG")
+    if np.shape(x.clone_covariance) != (6 * K, 6 * K):
+        raise ProtocolError(f"HistoryWindow.clone_covariance: shape {np.shape(x.clone_covariance)}, expected ({6 * K}, {6 * K})")
+    _enc_cov(m.clone_covariance, x.clone_covariance, "HistoryWindow.clone_covariance", bits=32)
+    m.slam_ids = _pack(x.slam_ids, "i8", (), "slam_ids")
+    m.slam_p_FinG = _pack(x.slam_p_FinG, "f8", (3,), "slam_p_FinG")
+    m.obs_clone = _pack(x.obs_clone, "i8", (), "obs_clone")
+    m.obs_track_ids = _pack(x.obs_track_ids, "i8", (), "obs_track_ids")
+    m.obs_uv = _pack(x.obs_uv, "f8", (2,), "obs_uv")
+    m.obs_descriptors = _pack(x.obs_descriptors, "u1", (DESCRIPTOR_BYTES,), "obs_descriptors")
+    m.imu_t_ns = _ns_array(x.imu_t)
+    m.imu_gyro = _pack(x.imu_gyro, "f8", (3,), "imu_gyro")
+    m.imu_accel = _pack(x.imu_accel, "f8", (3,), "imu_accel")
+    return m
+
+
+def _dec_HistoryWindow(m: pb.HistoryWindow) -> HistoryWindow:
+    clone_t = _unpack(m.clone_t_ns, "i8", (), "clone_t_ns") * 1e-9
+    K = len(clone_t)
+    slam_ids = _unpack(m.slam_ids, "i8", (), "slam_ids")
+    obs_clone = _unpack(m.obs_clone, "i8", (), "obs_clone")
+    N = len(obs_clone)
+    if N and (obs_clone.min() < 0 or obs_clone.max() >= K):
+        raise ProtocolError(f"obs_clone: index out of range [0, {K})")
+    imu_t = _unpack(m.imu_t_ns, "i8", (), "imu_t_ns") * 1e-9
+    L = len(imu_t)
+    desc = _unpack(m.obs_descriptors, "u1", (DESCRIPTOR_BYTES,), "obs_descriptors")
+    if len(desc) not in (0, N):
+        raise ProtocolError(f"obs_descriptors: {len(desc)} rows, expected 0 or {N}")
+    return HistoryWindow(
+        agent_id=m.agent_id, window_id=int(m.window_id), t_start=_s(m.t_start_ns), t_end=_s(m.t_end_ns),
+        clone_t=clone_t,
+        clone_q_ItoG=_unpack(m.clone_q_ItoG, "f8", (4,), "clone_q_ItoG", count=K),
+        clone_p_IinG=_unpack(m.clone_p_IinG, "f8", (3,), "clone_p_IinG", count=K),
+        clone_covariance=_dec_cov(m.clone_covariance, "clone_covariance", dim=6 * K),
+        slam_ids=slam_ids,
+        slam_p_FinG=_unpack(m.slam_p_FinG, "f8", (3,), "slam_p_FinG", count=len(slam_ids)),
+        obs_clone=obs_clone,
+        obs_track_ids=_unpack(m.obs_track_ids, "i8", (), "obs_track_ids", count=N),
+        obs_uv=_unpack(m.obs_uv, "f8", (2,), "obs_uv", count=N),
+        imu_t=imu_t,
+        imu_gyro=_unpack(m.imu_gyro, "f8", (3,), "imu_gyro", count=L),
+        imu_accel=_unpack(m.imu_accel, "f8", (3,), "imu_accel", count=L),
+        obs_descriptors=desc if len(desc) else np.zeros((0, DESCRIPTOR_BYTES), np.uint8),
+    )
+
+
+def _enc_MergeResult(x: MergeResult) -> pb.MergeResult:
+    m = pb.MergeResult(hub_id=x.hub_id, seq=int(x.seq), t_ns=_ns(x.t), root_agent=x.root_agent,
+                       iterations=int(x.iterations), constraint_dim=int(x.constraint_dim),
+                       common_features=int(x.common_features), solve_time_s=float(x.solve_time_s))
+    for tr in x.transforms:
+        t = m.transforms.add(agent_id=tr.agent_id)
+        t.q_AtoRoot = _pack(tr.q_AtoRoot, "f8", (), "q_AtoRoot")
+        t.p_AinRoot = _pack(tr.p_AinRoot, "f8", (), "p_AinRoot")
+        _enc_cov(t.covariance, tr.covariance, f"MergeResult.transforms[{tr.agent_id}].covariance")
+    for k, v in x.stats.items():
+        m.stats[str(k)] = float(v)
+    return m
+
+
+def _dec_MergeResult(m: pb.MergeResult) -> MergeResult:
+    trs = [
+        AgentTransform(t.agent_id, _fixed(t.q_AtoRoot, 4, f"transforms[{i}].q_AtoRoot"),
+                       _fixed(t.p_AinRoot, 3, f"transforms[{i}].p_AinRoot"),
+                       _dec_cov(t.covariance, f"transforms[{i}].covariance", dim=6))
+        for i, t in enumerate(m.transforms)
+    ]
+    return MergeResult(m.hub_id, int(m.seq), _s(m.t_ns), m.root_agent, trs, int(m.iterations),
+                       int(m.constraint_dim), int(m.common_features), float(m.solve_time_s), dict(m.stats))
+
+
+def _enc_FeatureHistoryRequest(x: FeatureHistoryRequest) -> pb.FeatureHistoryRequest:
+    return pb.FeatureHistoryRequest(requester_id=x.requester_id, request_id=int(x.request_id),
+                                    track_ids=_pack(x.track_ids, "i8", (), "track_ids"),
+                                    t_start_ns=_ns(x.t_start), t_end_ns=_ns(x.t_end))
+
+
+def _dec_FeatureHistoryRequest(m: pb.FeatureHistoryRequest) -> FeatureHistoryRequest:
+    return FeatureHistoryRequest(m.requester_id, int(m.request_id), _unpack(m.track_ids, "i8", (), "track_ids"),
+                                 _s(m.t_start_ns), _s(m.t_end_ns))
+
+
+def _enc_FeatureHistoryResponse(x: FeatureHistoryResponse) -> pb.FeatureHistoryResponse:
+    return pb.FeatureHistoryResponse(agent_id=x.agent_id, request_id=int(x.request_id),
+                                     obs_t_ns=_ns_array(x.obs_t),
+                                     obs_track_ids=_pack(x.obs_track_ids, "i8", (), "obs_track_ids"),
+                                     obs_uv=_pack(x.obs_uv, "f8", (2,), "obs_uv"), error=x.error)
+
+
+def _dec_FeatureHistoryResponse(m: pb.FeatureHistoryResponse) -> FeatureHistoryResponse:
+    t = _unpack(m.obs_t_ns, "i8", (), "obs_t_ns") * 1e-9
+    N = len(t)
+    return FeatureHistoryResponse(m.agent_id, int(m.request_id), t,
+                                  _unpack(m.obs_track_ids, "i8", (), "obs_track_ids", count=N),
+                                  _unpack(m.obs_uv, "f8", (2,), "obs_uv", count=N), m.error)
+
+
+def _enc_HistoryRequest(x: HistoryRequest) -> pb.HistoryRequest:
+    return pb.HistoryRequest(requester_id=x.requester_id, request_id=int(x.request_id),
+                             t_start_ns=_ns(x.t_start), t_end_ns=_ns(x.t_end), agent_id=x.agent_id)
+
+
+def _dec_HistoryRequest(m: pb.HistoryRequest) -> HistoryRequest:
+    return HistoryRequest(m.requester_id, int(m.request_id), _s(m.t_start_ns), _s(m.t_end_ns), m.agent_id)
+
+
+_TYPES = {
+    cls.__name__: (cls, getattr(pb, cls.__name__), globals()[f"_enc_{cls.__name__}"], globals()[f"_dec_{cls.__name__}"])
+    for cls in (AgentInfo, StateSummary, Keyframe, HistoryWindow, MergeResult,
+                FeatureHistoryRequest, FeatureHistoryResponse, HistoryRequest)
+}
+MESSAGE_TYPES: tuple[str, ...] = tuple(_TYPES)
+
+
+def schema_name(kind: str) -> str:
+    """Fully qualified protobuf name, e.g. 'zenvio.v1.StateSummary' (MCAP schema name)."""
+    return f"{PROTO_PACKAGE}.{kind}"
+
+
+def kind_of(msg) -> str:
+    name = type(msg).__name__
+    if name not in _TYPES:
+        raise ProtocolError(f"not a zenvio message: {type(msg)!r}", reason="type")
+    return name
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def encode(msg, *, cov_bits: int = 32) -> bytes:
+    """Serialize a message dataclass to its wire bytes (protobuf + trailing CRC-32).
+
+    cov_bits: float width of StateSummary's correlation factor (32 halves the size;
+    the decoded covariance stays PSD either way).
+    """
+    kind = kind_of(msg)
+    _, _, enc, _ = _TYPES[kind]
+    m = enc(msg, cov_bits) if kind == "StateSummary" else enc(msg)
+    m.schema_version = SCHEMA_VERSION
+    body = m.SerializeToString()
+    return body + _CRC_TAG + struct.pack("<I", zlib.crc32(body))
+
+
+def decode(kind: str, payload, *, max_bytes: int | None = None):
+    """Parse wire bytes of message ``kind`` (a name in MESSAGE_TYPES) into its dataclass.
+
+    Raises ProtocolError (with ``.reason``) for oversized, truncated, corrupted,
+    unparsable, wrong-version or inconsistent payloads.
+    """
+    if kind not in _TYPES:
+        raise ProtocolError(f"unknown message type {kind!r}", reason="type")
+    data = bytes(payload)
+    limit = DEFAULT_MAX_BYTES[kind] if max_bytes is None else max_bytes
+    if len(data) > limit:
+        raise ProtocolError(f"{kind}: {len(data)} bytes exceeds the limit of {limit}", reason="size")
+    if len(data) < _CRC_LEN or data[-_CRC_LEN:-4] != _CRC_TAG:
+        raise ProtocolError(f"{kind}: missing trailing crc32 (truncated or not a zenvio message)", reason="crc")
+    body = data[:-_CRC_LEN]
+    if zlib.crc32(body) != struct.unpack("<I", data[-4:])[0]:
+        raise ProtocolError(f"{kind}: crc32 mismatch (corrupted or truncated)", reason="crc")
+    _, pbcls, _, dec = _TYPES[kind]
+    m = pbcls()
+    try:
+        m.ParseFromString(body)
+    except (DecodeError, RuntimeError, ValueError) as exc:
+        raise ProtocolError(f"{kind}: protobuf parse failed: {exc}", reason="parse") from None
+    if m.schema_version != SCHEMA_VERSION:
+        raise ProtocolError(
+            f"{kind}: schema_version {m.schema_version} not supported (this build speaks {SCHEMA_VERSION})",
+            reason="version")
+    try:
+        return dec(m)
+    except ProtocolError as exc:
+        raise ProtocolError(f"{kind}.{exc}", reason=exc.reason) from None
+    except (ValueError, TypeError, IndexError) as exc:
+        raise ProtocolError(f"{kind}: malformed field: {exc}") from None
