@@ -44,14 +44,21 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def _progress_printer(label: str, stream=sys.stderr):
-    last = [0.0]
+    """Progress on one line on a terminal; a line per quarter when logging to a file."""
+    tty = stream.isatty()
+    state = {"last": 0.0, "quarter": 0}
 
     def progress(k: int, n: int) -> None:
-        now = time.monotonic()
-        if k == n or now - last[0] > 0.5:
-            last[0] = now
-            end = "\n" if k == n else "\r"
-            print(f"  {label}: frame {k}/{n} ({100.0 * k / max(n, 1):5.1f} %)", end=end, file=stream, flush=True)
+        pct = 100.0 * k / max(n, 1)
+        if tty:
+            now = time.monotonic()
+            if k == n or now - state["last"] > 0.5:
+                state["last"] = now
+                end = "\n" if k == n else "\r"
+                print(f"  {label}: frame {k}/{n} ({pct:5.1f} %)", end=end, file=stream, flush=True)
+        elif pct >= 25.0 * (state["quarter"] + 1) or k == n:
+            state["quarter"] = int(pct // 25)
+            print(f"  {label}: frame {k}/{n} ({pct:5.1f} %)", file=stream, flush=True)
 
     return progress
 
