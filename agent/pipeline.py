@@ -68,6 +68,20 @@ class AgentPipeline:
         info["compute_s"] = compute_s
         return info
 
+    def __len__(self) -> int:
+        """Number of frames processed."""
+        return len(self._t)
+
+    def pose_at(self, k: int):
+        """(t, q_ItoG (4,), p_IinG (3,), cov (6, 6)) after frame ``k`` (negative counts back)."""
+        if not self._t:
+            raise RuntimeError("no frame processed yet")
+        return self._t[k], self._q[k], self._p[k], self._cov[k]
+
+    def last_pose(self):
+        """The pose after the latest frame, as ``pose_at``."""
+        return self.pose_at(-1)
+
     def estimates(self) -> PoseEstimates:
         """All poses so far, one per processed frame."""
         if not self._t:

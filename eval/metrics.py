@@ -70,6 +70,8 @@ def _pairs(est, truth, max_dt: float):
     """Associated arrays: (i_est, i_gt, R_est Rotation, p_est, R_gt Rotation, p_gt)."""
     if len(est.t) == 0:
         raise ValueError("no estimated poses to evaluate")
+    if np.any(np.diff(np.asarray(est.t, dtype=float)) < 0):
+        raise ValueError("estimated pose times must be sorted ascending")
     i_est, i_gt = associate(est.t, truth.t, max_dt)
     if len(i_est) == 0:
         raise ValueError(
@@ -196,6 +198,23 @@ def segment_key(seg: float) -> str:
     return f"{float(seg):g}"
 
 
+def relative_pose_errors(R_est, p_est, R_gt, p_gt, k: np.ndarray, j: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Errors of the relative poses T_k^-1 T_j for pose pairs (k, j).
+
+    R_* scipy Rotation (N,), p_* (N, 3) associated poses; k, j (P,) indices ->
+    (rot_deg (P,), pos_m (P,)): angle and translation norm of
+    E = (T_gt_k^-1 T_gt_j)^-1 (T_est_k^-1 T_est_j) (TUM RGB-D / evo convention).
+    """
+    Rg_rel = R_gt[k].inv() * R_gt[j]
+    Re_rel = R_est[k].inv() * R_est[j]
+    dpg = R_gt[k].inv().apply(p_gt[j] - p_gt[k])
+    dpe = R_est[k].inv().apply(p_est[j] - p_est[k])
+    rot = np.degrees((Rg_rel.inv() * Re_rel).magnitude())
+    pos = np.linalg.norm(Rg_rel.inv().apply(dpe - dpg), axis=1)
+    return rot, pos
+
+
 def rpe(est, truth, segments_m: list[float] | None = None,
         max_dt: float = DEFAULT_MAX_DT) -> dict:
     """Relative pose error by segment length (see module docstring).
@@ -222,14 +241,7 @@ def rpe(est, truth, segments_m: list[float] | None = None,
         if len(k) == 0:
             out[segment_key(seg)] = {"rot_deg": float("nan"), "pos_m": float("nan"), "n": 0}
             continue
-        # Relative poses T_k^-1 T_j; error E = T_gt_rel^-1 T_est_rel. Its translation
-        # norm is ||dp_est - dp_gt|| with both expressed in their own frame k.
-        Rg_rel = R_gt[k].inv() * R_gt[j]
-        Re_rel = R_est[k].inv() * R_est[j]
-        dpg = R_gt[k].inv().apply(p_gt[j] - p_gt[k])
-        dpe = R_est[k].inv().apply(p_est[j] - p_est[k])
-        rot = np.degrees((Rg_rel.inv() * Re_rel).magnitude())
-        pos = np.linalg.norm(Rg_rel.inv().apply(dpe - dpg), axis=1)
+        rot, pos = relative_pose_errors(R_est, p_est, R_gt, p_gt, k, j)
         out[segment_key(seg)] = {"rot_deg": float(np.mean(rot)), "pos_m": float(np.mean(pos)),
                                  "n": int(len(k))}
     return out
@@ -283,3 +295,49 @@ def nees(est, truth, max_dt: float = DEFAULT_MAX_DT) -> dict:
         "nees_pos_t": n_pos,
         "nees_ori_t": n_ori,
     }
+
+
+# --------------------------------------------------------------------------- Monte Carlo
+def over_runs(runs: list, max_dt: float = DEFAULT_MAX_DT) -> dict:
+    """Per-time statistics over Monte-Carlo runs of one agent (CI-VIO paper Fig. 3).
+
+    runs: list of (PoseEstimates, AgentTruth) sharing one truth time grid (same
+    scenario, different seeds). Poses are matched across runs by their truth sample.
+    -> dict(t (T,) s, n_runs (T,) runs present at each time, rmse_pos_m (T,),
+    rmse_rot_deg (T,): RMSE over runs; nees_pos (T,), nees_ori (T,): mean over runs,
+    NaN where no run has a covariance).
+    """
+    if not runs:
+        raise ValueError("over_runs needs at least one (estimate, truth) run")
+    per = []
+    for est, truth in runs:
+        n = nees(est, truth, max_dt)
+        e = pose_errors(est, truth, "none", max_dt)
+        per.append((np.asarray(truth.t, dtype=float)[e["i_gt"]], e["i_gt"], e["pos_err_m"],
+                    e["rot_err_deg"], n["nees_pos_t"], n["nees_ori_t"]))
+    keys = np.unique(np.concatenate([p[1] for p in per]))
+    T = len(keys)
+    acc = {k: np.zeros(T) for k in ("n", "p2", "r2", "np", "no", "nn")}
+    t = np.zeros(T)
+    for tt, ig, pe, re, npos, nori in per:
+        # one value per truth sample per run (a duplicate match keeps the last)
+        slot = np.searchsorted(keys, ig)
+        t[slot] = tt
+        u_slot, last = np.unique(slot[::-1], return_index=True)
+        idx = len(slot) - 1 - last
+        acc["n"][u_slot] += 1
+        acc["p2"][u_slot] += pe[idx] ** 2
+        acc["r2"][u_slot] += re[idx] ** 2
+        ok = np.isfinite(npos[idx]) & np.isfinite(nori[idx])
+        acc["nn"][u_slot[ok]] += 1
+        acc["np"][u_slot[ok]] += npos[idx][ok]
+        acc["no"][u_slot[ok]] += nori[idx][ok]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return {
+            "t": t,
+            "n_runs": acc["n"].astype(int),
+            "rmse_pos_m": np.sqrt(acc["p2"] / acc["n"]),
+            "rmse_rot_deg": np.sqrt(acc["r2"] / acc["n"]),
+            "nees_pos": np.where(acc["nn"] > 0, acc["np"] / acc["nn"], np.nan),
+            "nees_ori": np.where(acc["nn"] > 0, acc["no"] / acc["nn"], np.nan),
+        }

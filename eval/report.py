@@ -7,7 +7,8 @@ plus ``path_length_m`` beside every ATE. Top level: ``variant``, ``seeds``,
 ``agents`` [{"id", ..., "per_seed": [...]}], ``average``.
 
 Missing values (no covariance, no timing, a segment longer than the path) are NaN in the
-returned dicts, so callers can format them, and averages skip them (NaN-safe means). The
+returned dicts, so callers can format them, and averages skip them (NaN-safe means);
+counts (``n``, ``n_*``) are summed, not averaged. The
 JSON file written by ``write_json`` holds ``null`` for them (strict JSON has no NaN).
 """
 from __future__ import annotations
@@ -89,10 +90,15 @@ def _is_num(v) -> bool:
     return isinstance(v, (Real, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
 
 
+def _is_count(key) -> bool:
+    return isinstance(key, str) and (key == "n" or key.startswith("n_"))
+
+
 def mean_dicts(rows: list[dict]) -> dict:
     """NaN-safe average of report dicts, key by key over the union of keys.
 
-    Numbers -> mean of the finite values (NaN if none); nested dicts -> recursively
+    Numbers -> mean of the finite values (NaN if none), except counts (keys "n" and
+    "n_*"), which are summed into totals; nested dicts -> recursively
     (so rpe segments and bandwidth types missing in some rows average over the rows that
     have them); strings -> kept if all rows agree; anything else is dropped.
     """
@@ -104,6 +110,8 @@ def mean_dicts(rows: list[dict]) -> dict:
         vals = [r[k] for r in rows if k in r]
         if all(isinstance(v, dict) for v in vals):
             out[k] = mean_dicts(vals)
+        elif _is_count(k) and all(isinstance(v, (Integral, np.integer)) for v in vals):
+            out[k] = int(sum(int(v) for v in vals))
         elif all(_is_num(v) or v is None for v in vals):
             finite = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
             out[k] = float(np.mean(finite)) if finite else NAN
@@ -137,6 +145,7 @@ def run_report(variant: str, per_seed_agents: dict[int, list[dict]]) -> dict:
         agents.append({"id": aid, **avg, "n_seeds": len(rows), "per_seed": rows})
     average = mean_dicts([{k: v for k, v in r.items() if k != "id"} for r in all_rows])
     average["n_runs"] = len(all_rows)
+    average["n_agents"] = len(agents)
     return {"variant": variant, "seeds": seeds, "n_runs": len(all_rows),
             "agents": agents, "average": average}
 
@@ -169,3 +178,31 @@ def write_json(path, report: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(to_plain(report), indent=2, allow_nan=False)
     path.write_text(text + "\n", encoding="utf-8")
+
+
+def evaluate_recording(recording, variant: str, results: dict[int, dict]) -> dict:
+    """The run report for estimates produced outside this process (``zenvio fleet``).
+
+    recording: the MCAP the agents ran on (its ground truth is read here, in eval);
+    results: {agent id: {"estimates": PoseEstimates, "frame_time_s", "sim_duration_s",
+    "wall_s", "bandwidth"}}. Agents missing from the recording's truth raise ValueError.
+    """
+    from sim.recording import read_truth
+
+    truths, _ = read_truth(recording)
+    by_id = {int(t.agent_id): t for t in truths}
+    rows = []
+    for agent_id, r in sorted(results.items()):
+        if int(agent_id) not in by_id:
+            raise ValueError(f"{recording}: no ground truth for agent {agent_id}")
+        row = evaluate_agent(
+            r["estimates"],
+            by_id[int(agent_id)],
+            frame_times_s=r.get("frame_time_s"),
+            sim_duration_s=r.get("sim_duration_s"),
+            wall_s=r.get("wall_s"),
+            bandwidth=r.get("bandwidth"),
+        )
+        row["id"] = int(agent_id)
+        rows.append(row)
+    return run_report(variant, {0: rows})

@@ -1,4 +1,5 @@
-"""TUM trajectory files: ``timestamp tx ty tz qx qy qz qw`` per line.
+"""Trajectory files: TUM (``timestamp tx ty tz qx qy qz qw`` per line), and EuRoC ASL
+ground-truth CSV (``#timestamp [ns], px, py, pz, qw, qx, qy, qz, ...``) for reading.
 
 Lines starting with ``#`` and blank lines are skipped; columns may be separated by
 spaces, tabs or commas; extra columns after the eighth (covariances, as in the
@@ -23,7 +24,24 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     with fewer than 8 numbers, a non-finite value, a zero or far-from-unit quaternion,
     a time not strictly after the previous row's, or a file with no poses.
     """
+    return _read(path, "tum")
+
+
+def read_euroc_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read EuRoC ASL ground truth ``#timestamp [ns], px, py, pz, qw, qx, qy, qz, ...``
+    -> (t (N,) s, p (N, 3), q_xyzw (N, 4)); same checks and errors as ``read_tum``."""
+    return _read(path, "euroc")
+
+
+def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A ``.csv`` file is read as EuRoC ASL ground truth, anything else as TUM."""
+    return read_euroc_csv(path) if Path(path).suffix.lower() == ".csv" else read_tum(path)
+
+
+def _read(path, fmt: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     path = Path(path)
+    columns = ("'timestamp tx ty tz qx qy qz qw'" if fmt == "tum"
+               else "'timestamp[ns],px,py,pz,qw,qx,qy,qz'")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such trajectory file")
     rows: list[list[float]] = []
@@ -36,11 +54,11 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                 continue
             fields = [f for f in _SPLIT.split(s) if f]
             if len(fields) < 8:
-                raise ValueError(
-                    f"{path}:{lineno}: expected 8 columns 'timestamp tx ty tz qx qy qz qw', "
-                    f"got {len(fields)}")
+                raise ValueError(f"{path}:{lineno}: expected 8 columns {columns}, got {len(fields)}")
             try:
                 vals = [float(f) for f in fields[:8]]
+                if fmt == "euroc":  # ns integer stamps, quaternion w first
+                    vals = [int(fields[0]) * 1e-9, *vals[1:4], *vals[5:8], vals[4]]
             except ValueError:
                 raise ValueError(f"{path}:{lineno}: non-numeric value in {s[:80]!r}") from None
             if not all(np.isfinite(vals)):

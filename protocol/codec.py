@@ -13,6 +13,7 @@ semi-definite by construction, whatever the bytes said.
 """
 from __future__ import annotations
 
+import functools
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -21,7 +22,8 @@ import numpy as np
 from google.protobuf.message import DecodeError
 
 from protocol import messages_pb2 as pb
-from protocol.sensors import DESCRIPTOR_BYTES, CameraModel, Calibration, ImuNoise
+from protocol.sensors import (DESCRIPTOR_BYTES, CameraFrame, CameraModel, Calibration, ImuData, ImuNoise,
+                              InitialState)
 
 SCHEMA_VERSION = 1
 PROTO_PACKAGE = "zenvio.v1"
@@ -179,6 +181,34 @@ class HistoryRequest:
     agent_id: str = ""
 
 
+@dataclass
+class SensorInit:
+    """A device's calibration and the estimator's initial state (exact covariance)."""
+
+    agent_id: str
+    calibration: Calibration
+    initial: InitialState
+    frame_mode: str = "shared"
+
+
+@dataclass
+class ImuSamples:
+    """IMU samples (after the previous frame up to and at the next one)."""
+
+    agent_id: str
+    seq: int
+    imu: ImuData
+
+
+@dataclass
+class CameraObservations:
+    """One camera frame's observations."""
+
+    agent_id: str
+    frame_id: int
+    frame: CameraFrame
+
+
 # Size limits (bytes) per type, checked before parsing. Generous for real use (a
 # 400 Hz, 2 s window with 2000 observations is ~100 kB) but bounded so that a bad or
 # hostile payload cannot make a node allocate without limit.
@@ -191,6 +221,9 @@ DEFAULT_MAX_BYTES: dict[str, int] = {
     "FeatureHistoryRequest": 256 * 1024,
     "FeatureHistoryResponse": 8 * 1024 * 1024,
     "HistoryRequest": 4 * 1024,
+    "SensorInit": 64 * 1024,
+    "ImuSamples": 4 * 1024 * 1024,
+    "CameraObservations": 4 * 1024 * 1024,
 }
 
 # --------------------------------------------------------------------------- helpers
@@ -237,6 +270,14 @@ def _fixed(data: bytes, n: int, name: str) -> np.ndarray:
     return _unpack(data, "f8", (), name, count=n)
 
 
+@functools.lru_cache(maxsize=64)
+def _tri_mask(n: int) -> np.ndarray:
+    """(n, n) bool, True on and below the diagonal (row-major order = the wire order)."""
+    m = np.tri(n, dtype=bool)
+    m.setflags(write=False)
+    return m
+
+
 def _chol_psd(corr: np.ndarray) -> np.ndarray:
     """Lower Cholesky factor of a correlation matrix; a tiny diagonal jitter is added
     if it is singular (PSD but not PD). Raises ProtocolError if it is indefinite."""
@@ -265,16 +306,24 @@ def _enc_cov(out: pb.Covariance, P: np.ndarray, name: str, bits: int = 64) -> No
     if np.any(var < 0):
         raise ProtocolError(f"{name}: negative variance")
     std = np.sqrt(var)
-    zero = std <= 0.0
-    inv = np.where(zero, 0.0, 1.0 / np.where(zero, 1.0, std))
-    corr = P * inv[:, None] * inv[None, :]
-    # A zero-variance state is uncorrelated with everything (exactly known).
-    corr[zero, :] = 0.0
-    corr[:, zero] = 0.0
-    corr[np.diag_indices(n)] = 1.0
-    L = _chol_psd(corr)
+    L = None
+    if np.all(std > 0):
+        # Fast path: Cholesky of P itself (P = C C^T, C = D L), then L = D^-1 C.
+        try:
+            L = np.linalg.cholesky(P) / std[:, None]
+        except np.linalg.LinAlgError:
+            L = None
+    if L is None:
+        zero = std <= 0.0
+        inv = np.where(zero, 0.0, 1.0 / np.where(zero, 1.0, std))
+        corr = P * inv[:, None] * inv[None, :]
+        # A zero-variance state is uncorrelated with everything (exactly known).
+        corr[zero, :] = 0.0
+        corr[:, zero] = 0.0
+        corr[np.diag_indices(n)] = 1.0
+        L = _chol_psd(corr)
     out.std = std.astype("<f8").tobytes()
-    out.corr_chol = L[np.tril_indices(n)].astype("<f4" if bits == 32 else "<f8").tobytes()
+    out.corr_chol = L[_tri_mask(n)].astype("<f4" if bits == 32 else "<f8").tobytes()
 
 
 def _dec_cov(msg: pb.Covariance, name: str, dim: int | None = None) -> np.ndarray:
@@ -292,11 +341,12 @@ def _dec_cov(msg: pb.Covariance, name: str, dim: int | None = None) -> np.ndarra
         raise ProtocolError(f"{name}.std: negative standard deviation")
     tri = _unpack(msg.corr_chol, "f4" if msg.corr_bits == 32 else "f8", (), f"{name}.corr_chol", count=n * (n + 1) // 2)
     L = np.zeros((n, n))
-    L[np.tril_indices(n)] = tri
-    # Renormalise rows so that diag(L L^T) = 1 exactly (float32 rounding); stays PSD.
-    norms = np.linalg.norm(L, axis=1)
-    norms[norms == 0] = 1.0
-    L /= norms[:, None]
+    L[_tri_mask(n)] = tri
+    if msg.corr_bits == 32:
+        # Renormalise rows so that diag(L L^T) = 1 exactly despite float32 rounding; stays PSD.
+        norms = np.sqrt(np.einsum("ij,ij->i", L, L))
+        norms[norms == 0] = 1.0
+        std = std / norms
     A = L * std[:, None]
     return A @ A.T
 
@@ -532,10 +582,57 @@ def _dec_HistoryRequest(m: pb.HistoryRequest) -> HistoryRequest:
     return HistoryRequest(m.requester_id, int(m.request_id), _s(m.t_start_ns), _s(m.t_end_ns), m.agent_id)
 
 
+def _enc_SensorInit(x: SensorInit) -> pb.SensorInit:
+    i = x.initial
+    m = pb.SensorInit(agent_id=x.agent_id, t_ns=_ns(i.t), frame_mode=x.frame_mode)
+    _enc_calib(m.sensors, x.calibration)
+    m.q_ItoG, m.p_IinG, m.v_IinG = (_pack(v, "f8", (), n) for v, n in ((i.q_ItoG, "q"), (i.p_IinG, "p"), (i.v_IinG, "v")))
+    m.bg, m.ba = _pack(i.bg, "f8", (), "bg"), _pack(i.ba, "f8", (), "ba")
+    if np.shape(i.covariance) != (15, 15):
+        raise ProtocolError(f"SensorInit.covariance: shape {np.shape(i.covariance)}, expected (15, 15)")
+    m.covariance = _pack(i.covariance, "f8", (15,), "covariance")
+    return m
+
+
+def _dec_SensorInit(m: pb.SensorInit) -> SensorInit:
+    if not m.HasField("sensors"):
+        raise ProtocolError("sensors: missing")
+    init = InitialState(_s(m.t_ns), _fixed(m.q_ItoG, 4, "q_ItoG"), _fixed(m.p_IinG, 3, "p_IinG"),
+                        _fixed(m.v_IinG, 3, "v_IinG"), _fixed(m.bg, 3, "bg"), _fixed(m.ba, 3, "ba"),
+                        _unpack(m.covariance, "f8", (15,), "covariance", count=15))
+    return SensorInit(m.agent_id, _dec_calib(m.sensors), init, m.frame_mode)
+
+
+def _enc_ImuSamples(x: ImuSamples) -> pb.ImuSamples:
+    return pb.ImuSamples(agent_id=x.agent_id, seq=int(x.seq), t_ns=_ns_array(x.imu.t),
+                         gyro=_pack(x.imu.gyro, "f8", (3,), "gyro"), accel=_pack(x.imu.accel, "f8", (3,), "accel"))
+
+
+def _dec_ImuSamples(m: pb.ImuSamples) -> ImuSamples:
+    t = _unpack(m.t_ns, "i8", (), "t_ns")
+    return ImuSamples(m.agent_id, int(m.seq), ImuData(t / 1e9, _unpack(m.gyro, "f8", (3,), "gyro", count=len(t)),
+                                                      _unpack(m.accel, "f8", (3,), "accel", count=len(t))))
+
+
+def _enc_CameraObservations(x: CameraObservations) -> pb.CameraObservations:
+    f = x.frame
+    return pb.CameraObservations(agent_id=x.agent_id, frame_id=int(x.frame_id), t_ns=_ns(f.t),
+                                 track_ids=_pack(f.track_ids, "i8", (), "track_ids"), uv=_pack(f.uv, "f8", (2,), "uv"),
+                                 descriptors=_pack(f.descriptors, "u1", (DESCRIPTOR_BYTES,), "descriptors"))
+
+
+def _dec_CameraObservations(m: pb.CameraObservations) -> CameraObservations:
+    ids = _unpack(m.track_ids, "i8", (), "track_ids")
+    return CameraObservations(m.agent_id, int(m.frame_id), CameraFrame(
+        m.t_ns / 1e9, ids, _unpack(m.uv, "f8", (2,), "uv", count=len(ids)),
+        _unpack(m.descriptors, "u1", (DESCRIPTOR_BYTES,), "descriptors", count=len(ids))))
+
+
 _TYPES = {
     cls.__name__: (cls, getattr(pb, cls.__name__), globals()[f"_enc_{cls.__name__}"], globals()[f"_dec_{cls.__name__}"])
     for cls in (AgentInfo, StateSummary, Keyframe, HistoryWindow, MergeResult,
-                FeatureHistoryRequest, FeatureHistoryResponse, HistoryRequest)
+                FeatureHistoryRequest, FeatureHistoryResponse, HistoryRequest,
+                SensorInit, ImuSamples, CameraObservations)
 }
 MESSAGE_TYPES: tuple[str, ...] = tuple(_TYPES)
 

@@ -3,6 +3,7 @@
     zv/<fleet>/agent/<id>/{state,keyframe,window,info}   publications (message per key)
     zv/<fleet>/agent/<id>/history                         queryable (HistoryRequest,
                                                           FeatureHistoryRequest)
+    zv/<fleet>/agent/<id>/sensors/{init,imu,camera}       live sensor streams
     zv/<fleet>/hub/{merge,history}                        hub publication / queryable
     zv/<fleet>/alive/{agent,hub}/<id>                     liveliness tokens (join / leave)
 
@@ -24,6 +25,9 @@ AGENT_TOPICS: dict[str, str] = {
     "window": "HistoryWindow",
     "info": "AgentInfo",
 }
+# Live sensor streams: zv/<fleet>/agent/<id>/sensors/<channel> (not matched by the
+# agents' zv/<fleet>/agent/*/* subscription, so peers never receive raw sensor data).
+SENSOR_CHANNELS: dict[str, str] = {"init": "SensorInit", "imu": "ImuSamples", "camera": "CameraObservations"}
 HUB_TOPICS: dict[str, str] = {"merge": "MergeResult"}
 ROLES = ("agent", "hub")
 
@@ -43,6 +47,13 @@ def agent_key(fleet: str, agent_id: str, topic: str) -> str:
     if topic not in AGENT_TOPICS and topic != "history":
         raise ValueError(f"unknown agent topic {topic!r} (expected one of {sorted(AGENT_TOPICS) + ['history']})")
     return f"{ROOT}/{validate_name(fleet, 'fleet')}/agent/{validate_name(agent_id, 'agent id')}/{topic}"
+
+
+def sensor_key(fleet: str, agent_id: str, channel: str) -> str:
+    """zv/<fleet>/agent/<id>/sensors/<channel>, channel in SENSOR_CHANNELS."""
+    if channel not in SENSOR_CHANNELS and channel != "*":
+        raise ValueError(f"unknown sensor channel {channel!r} (expected one of {sorted(SENSOR_CHANNELS)})")
+    return f"{ROOT}/{validate_name(fleet, 'fleet')}/agent/{validate_name(agent_id, 'agent id')}/sensors/{channel}"
 
 
 def agent_history_key(fleet: str, agent_id: str) -> str:
@@ -102,6 +113,8 @@ def parse_key(key: str) -> ParsedKey:
         topic = parts[4]
         if topic in AGENT_TOPICS or topic == "history":
             return ParsedKey(fleet, "agent", parts[3], topic, AGENT_TOPICS.get(topic))
+    elif kind == "agent" and len(parts) == 6 and parts[4] == "sensors" and parts[5] in SENSOR_CHANNELS:
+        return ParsedKey(fleet, "sensors", parts[3], parts[5], SENSOR_CHANNELS[parts[5]])
     elif kind == "hub" and len(parts) == 4 and parts[3] in (*HUB_TOPICS, "history"):
         return ParsedKey(fleet, "hub", None, parts[3], HUB_TOPICS.get(parts[3]))
     elif kind == "alive" and len(parts) == 5 and parts[3] in ROLES:

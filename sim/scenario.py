@@ -138,6 +138,7 @@ class CameraConfig:
         default_factory=lambda: [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]
     )
     fps: float = 10.0
+    real_imu_fps: float = 20.0  # EuRoC-like camera rate used with imu.files
     pixel_sigma: float = 1.0
     noise: bool = True
     min_depth_m: float = 0.2
@@ -161,10 +162,10 @@ class DescriptorConfig:
     observations moved to a random wrong pixel (same track id).
     """
 
-    flip_base: float = 0.02
-    flip_per_rad: float = 0.12
-    flip_per_log_scale: float = 0.08
-    flip_max: float = 0.35
+    flip_base: float = 0.03
+    flip_per_rad: float = 0.06
+    flip_per_log_scale: float = 0.05
+    flip_max: float = 0.3
     lookalike_fraction: float = 0.1
     lookalike_group_size: int = 4
     lookalike_bits: int = 12
@@ -195,6 +196,7 @@ class ScenarioConfig:
     name: str = "ar_table"
     frames: str = "shared"
     duration_s: float = 60.0
+    layout_seed: int = 0  # world + trajectories; -1: use the run seed
     world: WorldConfig = field(default_factory=WorldConfig)
     agents: AgentsConfig = field(default_factory=AgentsConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
@@ -316,6 +318,18 @@ def load_scenario(name_or_path: str, **overrides) -> ScenarioConfig:
     return cfg
 
 
+def config_from_dict(data: dict, src: str = "scenario") -> ScenarioConfig:
+    """ScenarioConfig from a nested dict (e.g. ``ScenarioConfig.to_dict()`` stored in a
+    recording's /world/scenario message); validated like a TOML file."""
+    data = dict(data)
+    source = data.pop("source", "")
+    cfg = ScenarioConfig()
+    _fill(cfg, data, "", src)
+    cfg.source = source
+    validate(cfg, src)
+    return cfg
+
+
 def validate(cfg: ScenarioConfig, src: str = "scenario") -> None:
     """Range checks; raises ValueError('<src>: <key>: expected ...')."""
 
@@ -325,6 +339,7 @@ def validate(cfg: ScenarioConfig, src: str = "scenario") -> None:
 
     need(cfg.frames in ("shared", "own"), "frames", '"shared" or "own"')
     need(cfg.duration_s > 0, "duration_s", "> 0")
+    need(cfg.layout_seed >= -1, "layout_seed", ">= -1")
     w = cfg.world
     need(w.kind in ("ar_table", "building", "room"), "world.kind", '"ar_table", "building" or "room"')
     need(w.landmarks in ("world", "openvins"), "world.landmarks", '"world" or "openvins"')
@@ -372,7 +387,7 @@ def validate(cfg: ScenarioConfig, src: str = "scenario") -> None:
     c = cfg.camera
     need(c.width > 0, "camera.width", "> 0")
     need(c.height > 0, "camera.height", "> 0")
-    for key in ("fx", "fy", "fps", "min_depth_m", "track_life_s"):
+    for key in ("fx", "fy", "fps", "real_imu_fps", "min_depth_m", "track_life_s"):
         need(getattr(c, key) > 0, f"camera.{key}", "> 0")
     need(c.pixel_sigma >= 0, "camera.pixel_sigma", ">= 0")
     need(c.max_range_m > c.min_depth_m, "camera.max_range_m", "> camera.min_depth_m")

@@ -76,6 +76,7 @@ class SlamFeature:
     var: Var
     p_fej: np.ndarray = None
     last_seen: float = 0.0
+    n_rejected: int = 0          # consecutive gated-out updates
 
 
 @dataclass
@@ -176,10 +177,14 @@ def apply_correction_inplace(st: State, dx: np.ndarray) -> None:
         st.p_CinI = st.p_CinI + dx[j + 3:j + 6]
     if st.td_var is not None:
         st.time_offset += float(dx[st.td_var.idx])
-    for c in st.clones.values():
-        j = c.var.idx
-        c.R_ItoG = exp_so3(dx[j:j + 3]) @ c.R_ItoG
-        c.p_IinG = c.p_IinG + dx[j + 3:j + 6]
+    if st.clones:
+        cl = list(st.clones.values())
+        idx = np.array([c.var.idx for c in cl])
+        d = dx[idx[:, None] + np.arange(6)]                 # (C,6), one batched Exp
+        E = exp_so3(d[:, :3])
+        for k, c in enumerate(cl):
+            c.R_ItoG = E[k] @ c.R_ItoG
+            c.p_IinG = c.p_IinG + d[k, 3:]
     for f in st.slam.values():
         j = f.var.idx
         f.p_FinG = f.p_FinG + dx[j:j + 3]
@@ -196,7 +201,7 @@ def ekf_update_inplace(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarr
     PHt = P[:, cols] @ H.T                       # (n, m)
     S = H @ PHt[cols, :]
     if R is None:
-        S[np.diag_indices_from(S)] += 1.0
+        S.flat[::len(S) + 1] += 1.0
     else:
         S += R
     S = 0.5 * (S + S.T)
@@ -217,15 +222,11 @@ def chi2_value(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray) -> f
     """r^T (H P H^T + I)^-1 r for whitened measurements."""
     cols = st.cols(H_order)
     S = H @ st.P[np.ix_(cols, cols)] @ H.T
-    S[np.diag_indices_from(S)] += 1.0
+    S.flat[::len(S) + 1] += 1.0
     try:
-        L = np.linalg.cholesky(S)
+        return float(r @ np.linalg.solve(S, r))
     except np.linalg.LinAlgError:
         return np.inf
-    from scipy.linalg import solve_triangular
-
-    w = solve_triangular(L, r, lower=True, check_finite=False)
-    return float(w @ w)
 
 
 # ---------------------------------------------------------------------- clones

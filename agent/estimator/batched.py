@@ -1,0 +1,261 @@
+"""Vectorized MSCKF and SLAM updaters: all features of one frame in batched numpy.
+
+Same math as agent.estimator.updaters (CI-VIO eqs 15-17, FEJ SLAM), padded to the
+longest track: padded observations get zero whitening, so they add zero rows that change
+neither triangulation, nullspace projection, chi2 (dof counted from real rows) nor the
+update.  The per-feature reference implementation stays in updaters.py (tests compare).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2
+
+from agent.estimator import state as sh
+from agent.estimator.features import project_jacobian
+from agent.estimator.so3 import skew
+from agent.estimator.updaters import chi2_threshold, compress
+
+_OBS_GATE = float(chi2.ppf(0.999, 2))
+
+
+def _pad(tracks: dict, col_of_time: dict):
+    ids = list(tracks)
+    F = len(ids)
+    M = max(len(tracks[i].times) for i in ids)
+    CI = np.zeros((F, M), dtype=np.int64)
+    XN = np.zeros((F, M, 2))
+    W = np.zeros((F, M, 2, 2))
+    mask = np.zeros((F, M), bool)
+    for f, i in enumerate(ids):
+        tr = tracks[i]
+        m = len(tr.times)
+        CI[f, :m] = [col_of_time[t] for t in tr.times]
+        XN[f, :m] = tr.xn
+        W[f, :m] = tr.W
+        mask[f, :m] = True
+    return ids, CI, XN, W, mask
+
+
+def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
+    """Linear init + Gauss-Newton for F padded features (anchor = first observation).
+
+    Returns p_FinG (F,3), valid (F,), per-observation whitened squared residual e2 (F,M).
+    """
+    F, M = CI.shape
+    R_CtoG = Rc[CI] @ R_CtoI                                   # (F,M,3,3)
+    p_CinG = pc[CI] + (Rc[CI] @ p_CinI)                        # (F,M,3)
+    RA = R_CtoG[:, 0]                                          # (F,3,3)
+    R_GtoC = R_CtoG.transpose(0, 1, 3, 2)
+    R_AtoC = R_GtoC @ RA[:, None]                              # (F,M,3,3)
+    p_AinC = (R_GtoC @ (p_CinG[:, :1] - p_CinG)[..., None])[..., 0]
+    b = np.concatenate([XN, np.ones((F, M, 1))], axis=2)
+    Bx = skew(b) * mask[..., None, None]
+    A = (Bx @ R_AtoC).reshape(F, 3 * M, 3)
+    y = -(Bx @ p_AinC[..., None]).reshape(F, 3 * M)
+    AtA = A.transpose(0, 2, 1) @ A
+    Aty = (A.transpose(0, 2, 1) @ y[..., None])[..., 0]
+    ev = np.linalg.eigvalsh(AtA)
+    valid = (ev[:, 0] > 1e-8 * ev[:, 2]) & (ev[:, 0] > 1e-16)   # some parallax
+    AtA_safe = AtA + np.where(valid, 0.0, 1.0)[:, None, None] * np.eye(3)
+    pA = np.linalg.solve(AtA_safe, Aty[..., None])[..., 0]
+    valid &= (pA[:, 2] > opts.triangulation_min_depth_m) & (pA[:, 2] < opts.triangulation_max_depth_m)
+    z0 = np.where(valid, pA[:, 2], 1.0)
+    x = np.stack([pA[:, 0] / z0, pA[:, 1] / z0, 1.0 / z0], axis=1)
+    dh = np.concatenate([R_AtoC[..., :2], p_AinC[..., None]], axis=3)   # (F,M,3,3)
+
+    def residual(x):
+        h = (R_AtoC @ np.concatenate([x[:, :2], np.ones((F, 1))], 1)[:, None, :, None])[..., 0] \
+            + x[:, None, 2:3] * p_AinC                          # (F,M,3) = rho p_FinC
+        bad = np.any(mask & (h[..., 2] <= 1e-9), axis=1)
+        h[..., 2] = np.where(mask & (h[..., 2] > 1e-9), h[..., 2], 1.0)
+        z = h[..., :2] / h[..., 2:3]
+        e = (W @ (XN - z)[..., None])[..., 0]
+        return h, e, bad
+
+    bad = np.zeros(F, bool)
+    for _ in range(opts.max_triangulation_iters):
+        h, e, bad = residual(x)
+        Jz = project_jacobian(h.reshape(-1, 3)).reshape(F, M, 2, 3) @ dh
+        J = (W @ Jz).reshape(F, 2 * M, 3)
+        JtJ = J.transpose(0, 2, 1) @ J + 1e-12 * np.eye(3)
+        dx = np.linalg.solve(JtJ, J.transpose(0, 2, 1) @ e.reshape(F, 2 * M, 1))[..., 0]
+        x = x + np.where((valid & ~bad)[:, None], dx, 0.0)
+    h, e, bad = residual(x)
+    valid &= ~bad
+    e2 = np.where(mask, np.sum(e * e, axis=2), 0.0)
+    rho = x[:, 2]
+    valid &= (rho > 1.0 / opts.triangulation_max_depth_m) & (rho < 1.0 / opts.triangulation_min_depth_m)
+    rs = np.where(valid, rho, 1.0)
+    p_FinA = np.stack([x[:, 0], x[:, 1], np.ones(F)], 1) / rs[:, None]
+    p_FinG = (RA @ p_FinA[..., None])[..., 0] + p_CinG[:, 0]
+    pc_all = (R_GtoC @ (p_FinG[:, None] - p_CinG)[..., None])[..., 0]
+    valid &= ~np.any(mask & (pc_all[..., 2] < opts.triangulation_min_depth_m), axis=1)
+    return p_FinG, valid, e2
+
+
+def triangulate_batch(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts, stats):
+    """Anchored inverse-depth Gauss-Newton for F features at once, with the per-
+    observation gross-outlier gate of updaters.robust_triangulate (drop the worst
+    observation if it fails a 99.9 % 2-dof gate, re-triangulate; at most twice).
+
+    Rc (C,3,3), pc (C,3) current clone poses; CI (F,M) clone index per observation.
+    Returns p_FinG (F,3), valid (F,), and the arrays with dropped observations removed.
+    """
+    CI, XN, W, mask = CI.copy(), XN.copy(), W.copy(), mask.copy()
+    F = len(CI)
+    for it in range(3):
+        pf, valid, e2 = _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts)
+        if it == 2:
+            break
+        worst = np.argmax(e2, axis=1)
+        drop = valid & (e2[np.arange(F), worst] > _OBS_GATE * opts.chi2_multiplier) \
+            & (mask.sum(1) > opts.min_track_length)
+        if not drop.any():
+            break
+        stats["outlier_obs"] = stats.get("outlier_obs", 0) + int(drop.sum())
+        for f in np.flatnonzero(drop):
+            # Remove observation `worst` by shifting the rest left (keeps padding at the end).
+            k = worst[f]
+            for arr in (CI, XN, W, mask):
+                arr[f, k:-1] = arr[f, k + 1:].copy()
+            mask[f, -1] = False
+            W[f, -1] = 0.0
+            CI[f, -1] = CI[f, 0]
+    return pf, valid, mask, W, CI, XN
+
+
+def _system(st, Rl, pl, Rcur, pcur, CI, XN, W, mask, pf_lin, pf_res, C):
+    """Whitened batched system: H_x (F,2M,6C[+6]), H_f (F,2M,3), r (F,2M)."""
+    F, M = CI.shape
+    R_CtoI, p_CinI = st.R_CtoI, st.p_CinI
+    R_ItoC = R_CtoI.T
+    # Residual at the current estimates.
+    d = pf_res[:, None] - pcur[CI]
+    pI = (d[..., None, :] @ Rcur[CI])[..., 0, :]
+    pC = (pI - p_CinI) @ R_CtoI
+    pz = np.where(np.abs(pC[..., 2]) > 1e-9, pC[..., 2], 1.0)
+    z = pC[..., :2] / pz[..., None]
+    r = (W @ (XN - z)[..., None])[..., 0].reshape(F, 2 * M)
+    # Jacobians at the linearization point.
+    dl = pf_lin[:, None] - pl[CI]
+    RlT = Rl[CI].transpose(0, 1, 3, 2)                         # R_GtoI (F,M,3,3)
+    pIl = (RlT @ dl[..., None])[..., 0]
+    pCl = (pIl - p_CinI) @ R_CtoI
+    pCl[..., 2] = np.where(np.abs(pCl[..., 2]) > 1e-9, pCl[..., 2], 1.0)
+    Hp = project_jacobian(pCl.reshape(-1, 3)).reshape(F, M, 2, 3)
+    WHp = W @ Hp
+    WHpR = WHp @ (R_ItoC @ RlT)                                # (F,M,2,3)
+    Hf = WHpR
+    Hth = WHpR @ skew(dl)
+    extra = 6 if st.extr_var is not None else 0
+    nx = 6 * C + extra
+    Hx = np.zeros((F, M, 2, C, 6))
+    fi = np.broadcast_to(np.arange(F)[:, None], (F, M))
+    mi = np.broadcast_to(np.arange(M)[None, :], (F, M))
+    Hx[fi, mi, :, CI, 0:3] = Hth
+    Hx[fi, mi, :, CI, 3:6] = -WHpR
+    Hx = Hx.reshape(F, M, 2, 6 * C)
+    if extra:
+        WHpRic = WHp @ R_ItoC
+        He = np.concatenate([WHpRic @ skew(pIl - p_CinI), -np.broadcast_to(WHpRic, (F, M, 2, 3))], axis=3)
+        Hx = np.concatenate([Hx, He], axis=3)
+    return Hx.reshape(F, 2 * M, nx), Hf.reshape(F, 2 * M, 3), r
+
+
+def _clone_arrays(st, use_fej):
+    cl = list(st.clones.values())
+    Rc = np.stack([c.R_ItoG for c in cl])
+    pc = np.stack([c.p_IinG for c in cl])
+    if use_fej:
+        Rl = np.stack([c.R_fej for c in cl])
+        pl = np.stack([c.p_fej for c in cl])
+    else:
+        Rl, pl = Rc, pc
+    return cl, Rc, pc, Rl, pl
+
+
+def msckf_update_batch_inplace(st, tracks: dict, opts, stats) -> list:
+    """Batched MSCKF update (eqs 15-17) of all given tracks. Returns used ids."""
+    if not tracks:
+        return []
+    cl, Rc, pc, Rl, pl = _clone_arrays(st, opts.use_fej)
+    col_of_time = {c.t: k for k, c in enumerate(cl)}
+    C = len(cl)
+    ids, CI, XN, W, mask = _pad(tracks, col_of_time)
+    pf, valid, mask, W, CI, XN = triangulate_batch(Rc, pc, CI, XN, W, mask, st.R_CtoI, st.p_CinI,
+                                                   opts, stats)
+    stats["triangulation_failed"] += int((~valid).sum())
+    if not valid.any():
+        return []
+    sel = np.flatnonzero(valid)
+    CI, XN, W, mask, pf = CI[sel], XN[sel], W[sel], mask[sel], pf[sel]
+    Hx, Hf, r = _system(st, Rl, pl, Rc, pc, CI, XN, W, mask, pf, pf, C)
+    Q, _ = np.linalg.qr(Hf, mode="complete")
+    Q2T = Q[:, :, 3:].transpose(0, 2, 1)
+    Hx = Q2T @ Hx
+    r = (Q2T @ r[..., None])[..., 0]
+    order = [c.var for c in cl] + ([st.extr_var] if st.extr_var is not None else [])
+    cols = st.cols(order)
+    Pxx = st.P[np.ix_(cols, cols)]
+    S = Hx @ Pxx @ Hx.transpose(0, 2, 1)
+    S[:, np.arange(S.shape[1]), np.arange(S.shape[1])] += 1.0
+    c2 = np.einsum("fi,fi->f", r, np.linalg.solve(S, r[..., None])[..., 0])
+    dof = 2 * mask.sum(1) - 3
+    thr = np.array([chi2_threshold(int(k), opts.chi2_multiplier) for k in dof])
+    ok = c2 <= thr
+    stats["rejected_chi2"] += int((~ok).sum())
+    if not ok.any():
+        return []
+    H = Hx[ok].reshape(-1, Hx.shape[2])
+    rr = r[ok].reshape(-1)
+    keep = np.any(H != 0.0, axis=1) | (rr != 0.0)
+    H, rr = compress(H[keep], rr[keep])
+    sh.ekf_update_inplace(st, order, H, rr)
+    return [ids[k] for k in sel[ok]]
+
+
+def slam_update_batch_inplace(st, obs: dict, opts, stats) -> list:
+    """Batched FEJ update of SLAM features seen in the newest clone. Returns rejected ids."""
+    if not obs:
+        return []
+    cl = list(st.clones.values())
+    newest = cl[-1]
+    ids = list(obs)
+    F = len(ids)
+    feats = [st.slam[i] for i in ids]
+    XN = np.stack([obs[i].xn[0] for i in ids])[:, None]
+    W = np.stack([obs[i].W[0] for i in ids])[:, None]
+    mask = np.ones((F, 1), bool)
+    CI = np.zeros((F, 1), dtype=np.int64)
+    Rc = newest.R_ItoG[None]
+    pc = newest.p_IinG[None]
+    Rl = (newest.R_fej if opts.use_fej else newest.R_ItoG)[None]
+    pl = (newest.p_fej if opts.use_fej else newest.p_IinG)[None]
+    pf_res = np.stack([f.p_FinG for f in feats])
+    pf_lin = np.stack([f.p_fej for f in feats]) if opts.use_fej else pf_res
+    Hx, Hf, r = _system(st, Rl, pl, Rc, pc, CI, XN, W, mask, pf_lin, pf_res, 1)
+    # Depth check at the current estimate.
+    d = pf_res - newest.p_IinG
+    pC = ((d @ newest.R_ItoG) - st.p_CinI) @ st.R_CtoI
+    front = pC[:, 2] > 0
+    base = [newest.var] + ([st.extr_var] if st.extr_var is not None else [])
+    bcols = st.cols(base)
+    fcols = np.stack([np.arange(f.var.idx, f.var.idx + 3) for f in feats])
+    I = np.concatenate([np.broadcast_to(bcols, (F, len(bcols))), fcols], axis=1)
+    Pb = st.P[I[:, :, None], I[:, None, :]]
+    Hfull = np.concatenate([Hx, Hf], axis=2)                   # (F,2,nb+3)
+    S = Hfull @ Pb @ Hfull.transpose(0, 2, 1) + np.eye(2)
+    c2 = np.einsum("fi,fi->f", r, np.linalg.solve(S, r[..., None])[..., 0])
+    ok = front & (c2 <= chi2_threshold(2, opts.chi2_multiplier))
+    stats["rejected_chi2"] += int((front & ~ok).sum())
+    rejected = [ids[k] for k in np.flatnonzero(~ok)]
+    if ok.any():
+        sel = np.flatnonzero(ok)
+        nb = len(bcols)
+        order = base + [feats[k].var for k in sel]
+        H = np.zeros((2 * len(sel), nb + 3 * len(sel)))
+        for j, k in enumerate(sel):
+            H[2 * j:2 * j + 2, :nb] = Hx[k]
+            H[2 * j:2 * j + 2, nb + 3 * j:nb + 3 * j + 3] = Hf[k]
+        sh.ekf_update_inplace(st, order, H, r[sel].reshape(-1))
+    return rejected

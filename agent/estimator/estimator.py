@@ -1,0 +1,308 @@
+"""The per-device estimator: MSCKF VIO with FEJ SLAM features (CI-VIO §III, §IV-A/B).
+
+Frame pipeline (OpenVINS order): propagate to the camera time (batched, eqs 8-11) ->
+clone -> MSCKF update with tracks that were lost or reach the oldest clone (eqs 15-17)
+-> FEJ SLAM update -> delayed SLAM initialization -> marginalize lost SLAM features and
+the oldest clone.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.estimator import state as sh
+from agent.estimator.batched import msckf_update_batch_inplace, slam_update_batch_inplace
+from agent.estimator.camera import undistort, whitening
+from agent.estimator.options import EstimatorOptions
+from agent.estimator.propagator import imu_segment, integrate
+from agent.estimator.so3 import quat_to_rot, rot_to_quat
+from agent.estimator.static_init import static_initialize
+from agent.estimator.updaters import Track, slam_initialize_inplace
+from protocol.sensors import Calibration, CameraFrame, InitialState
+
+
+@dataclass
+class FrameResult:
+    """What one camera frame cost and did.
+
+    propagate_s / update_s: wall time (s); msckf_used: MSCKF features in the update;
+    slam_in_state: SLAM features after the frame; rejected_chi2: features gated out;
+    slam_initialized / slam_marginalized: counts this frame; outlier_observations: single observations
+    dropped by the per-observation gate before triangulation; initialized: the filter is
+    running (False while waiting for a static interval).
+    """
+
+    t: float
+    propagate_s: float = 0.0
+    update_s: float = 0.0
+    msckf_used: int = 0
+    slam_in_state: int = 0
+    rejected_chi2: int = 0
+    slam_initialized: int = 0
+    slam_marginalized: int = 0
+    triangulation_failed: int = 0
+    outlier_observations: int = 0
+    initialized: bool = True
+
+    @property
+    def total_s(self) -> float:
+        return self.propagate_s + self.update_s
+
+
+@dataclass
+class _ImuBuffer:
+    t: list = field(default_factory=list)
+    g: list = field(default_factory=list)
+    a: list = field(default_factory=list)
+    _arr: tuple | None = None
+
+    def append(self, t, g, a):
+        self.t.append(np.atleast_1d(np.asarray(t, float)))
+        self.g.append(np.atleast_2d(np.asarray(g, float)))
+        self.a.append(np.atleast_2d(np.asarray(a, float)))
+        self._arr = None
+
+    def arrays(self):
+        if self._arr is None:
+            if self.t:
+                t = np.concatenate(self.t)
+                g = np.concatenate(self.g)
+                a = np.concatenate(self.a)
+            else:
+                t, g, a = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+            self.t, self.g, self.a = [t], [g], [a]
+            self._arr = (t, g, a)
+        return self._arr
+
+    def trim(self, t_keep: float):
+        """Drop samples before the last one at or before t_keep."""
+        t, g, a = self.arrays()
+        i = max(int(np.searchsorted(t, t_keep, side="right")) - 1, 0)
+        if i > 0:
+            self.t, self.g, self.a = [t[i:]], [g[i:]], [a[i:]]
+            self._arr = None
+
+
+class Estimator:
+    """MSCKF + FEJ SLAM estimator of one device (see module docstring)."""
+
+    def __init__(self, calibration: Calibration, initial: InitialState | None,
+                 options: EstimatorOptions | None = None, use_vision: bool = True,
+                 max_slam: int | None = None):
+        self.calib = calibration
+        self.opts = options or EstimatorOptions()
+        self.use_vision = use_vision
+        self.max_slam = self.opts.max_slam if max_slam is None else max_slam
+        self.gravity = np.array([0.0, 0.0, -calibration.gravity_mps2])
+        self.imu = _ImuBuffer()
+        self.tracks: dict[int, Track] = {}
+        self.st: sh.State | None = None
+        self._last_imu_t = -np.inf
+        self._last_w = np.zeros(3)
+        if self.opts.init_mode == "given":
+            if initial is None:
+                raise ValueError("init_mode 'given' needs an InitialState")
+            self._init_from(initial.t, quat_to_rot(initial.q_ItoG), initial.p_IinG,
+                            initial.v_IinG, initial.bg, initial.ba, initial.covariance)
+
+    # ------------------------------------------------------------------ init
+    def _init_from(self, t, R, p, v, bg, ba, cov):
+        o = self.opts
+        self.st = sh.make_state(t, R, p, v, bg, ba, cov, self.calib.R_CtoI, self.calib.p_CinI,
+                                self.calib.time_offset_s, o.calib_extrinsics,
+                                o.calib_time_offset, o.sigma_extrinsic_rot_rad,
+                                o.sigma_extrinsic_pos_m, o.sigma_time_offset_s)
+
+    @property
+    def initialized(self) -> bool:
+        return self.st is not None
+
+    # ------------------------------------------------------------------ input
+    def feed_imu(self, t: float, gyro, accel) -> None:
+        """One IMU sample (time order): gyro (3,) rad/s, accel (3,) m/s^2."""
+        if t < self._last_imu_t:
+            raise ValueError(f"IMU sample at t={t} is older than the previous one")
+        self._last_imu_t = float(t)
+        self.imu.append(t, gyro, accel)
+
+    def feed_imu_batch(self, t, gyro, accel) -> None:
+        """Many IMU samples at once: t (N,), gyro (N,3), accel (N,3)."""
+        t = np.asarray(t, float)
+        if len(t) == 0:
+            return
+        if t[0] < self._last_imu_t or np.any(np.diff(t) < 0):
+            raise ValueError("IMU batch is not in time order")
+        self._last_imu_t = float(t[-1])
+        self.imu.append(t, gyro, accel)
+
+    # ------------------------------------------------------------------ propagation
+    def _propagate_to(self, t1: float) -> None:
+        st = self.st
+        if t1 <= st.t:
+            return
+        tb, gb, ab = self.imu.arrays()
+        if len(tb) < 1 or tb[0] > st.t + 1e-9:
+            raise ValueError(f"IMU data does not cover [{st.t:.6f}, {t1:.6f}] s")
+        if tb[-1] < t1:
+            # A positive camera-IMU time offset asks for a few ms past the newest sample:
+            # hold the last reading (bounded so a missing IMU stream is still an error).
+            if t1 - tb[-1] > 0.05:
+                raise ValueError(f"IMU data ends at {tb[-1]:.6f} s, frame needs {t1:.6f} s")
+            tb = np.append(tb, t1)
+            gb = np.vstack([gb, gb[-1:]])
+            ab = np.vstack([ab, ab[-1:]])
+        dt, g, a = imu_segment(tb, gb, ab, st.t, t1)
+        imu = st.imu
+        fej = self.opts.use_fej
+        R, p, v, Phi, Q = integrate(imu.R_ItoG, imu.p_IinG, imu.v_IinG, imu.bg, imu.ba, dt, g, a,
+                                    self.gravity, self.calib.imu_noise,
+                                    imu.p_fej if fej else None, imu.v_fej if fej else None)
+        sh.propagate_covariance_inplace(st, Phi, Q)
+        imu.R_ItoG, imu.p_IinG, imu.v_IinG = R, p, v
+        imu.set_fej()
+        st.t = t1
+        self._last_w = g[-1] - imu.bg
+        self.imu.trim(min(t1, self.imu.arrays()[0][-1]))
+
+    # ------------------------------------------------------------------ frames
+    def feed_frame(self, frame: CameraFrame) -> FrameResult:
+        """Process one camera frame (all IMU samples up to frame.t already fed)."""
+        res = FrameResult(t=float(frame.t))
+        t0 = time.perf_counter()
+        if self.st is None:
+            if not self._try_static_init(frame.t):
+                res.initialized = False
+                res.propagate_s = time.perf_counter() - t0
+                return res
+        st = self.st
+        t_cam = float(frame.t) + st.time_offset
+        self._propagate_to(t_cam)
+        t1 = time.perf_counter()
+        res.propagate_s = t1 - t0
+        if not self.use_vision:
+            return res
+        omega_G = st.imu.R_ItoG @ self._last_w
+        sh.augment_clone_inplace(st, t_cam, omega_G)
+        self._process_observations(frame, t_cam, res)
+        res.slam_in_state = len(st.slam)
+        res.update_s = time.perf_counter() - t1
+        return res
+
+    def _process_observations(self, frame: CameraFrame, t_cam: float, res: FrameResult):
+        st, o = self.st, self.opts
+        stats = {"rejected_chi2": 0, "triangulation_failed": 0}
+        cam = self.calib.camera
+        ids = np.asarray(frame.track_ids, dtype=np.int64)
+        if len(ids):
+            xn = undistort(cam, np.asarray(frame.uv, float))
+            W = whitening(cam, xn, self.calib.pixel_sigma)
+        seen = set()
+        slam_obs: dict[int, Track] = {}
+        for k, tid in enumerate(ids.tolist()):
+            if tid in seen:
+                continue
+            seen.add(tid)
+            if tid in st.slam:
+                slam_obs[tid] = Track([t_cam], [xn[k]], [W[k]])
+                continue
+            tr = self.tracks.get(tid)
+            if tr is None:
+                tr = self.tracks[tid] = Track([], [], [])
+            tr.times.append(t_cam)
+            tr.xn.append(xn[k])
+            tr.W.append(W[k])
+
+        # MSCKF candidates: lost tracks, and tracks reaching the clone about to leave.
+        lost = {tid: tr for tid, tr in self.tracks.items() if tid not in seen}
+        marg_time = None
+        clone_times = list(st.clones.keys())
+        if len(clone_times) > o.num_clones:
+            marg_time = clone_times[0]
+        full = {}
+        if marg_time is not None:
+            full = {tid: tr for tid, tr in self.tracks.items()
+                    if tid in seen and tr.times[0] == marg_time}
+        slam_cand = {}
+        if self.max_slam > 0:
+            free = self.max_slam - len(st.slam)
+            long_ = sorted((tid for tid, tr in full.items()
+                            if len(tr.times) >= o.slam_track_length),
+                           key=lambda i: -len(full[i].times))
+            for tid in long_[:max(free, 0)]:
+                slam_cand[tid] = full.pop(tid)
+        msckf = {tid: tr for tid, tr in lost.items() if len(tr.times) >= o.min_track_length}
+        msckf.update({tid: tr for tid, tr in full.items() if len(tr.times) >= o.min_track_length})
+        if len(msckf) > o.max_msckf_per_update:
+            keep = sorted(msckf, key=lambda i: -len(msckf[i].times))[:o.max_msckf_per_update]
+            msckf = {i: msckf[i] for i in keep}
+        res.msckf_used = len(msckf_update_batch_inplace(st, msckf, o, stats))
+        for tid in lost:
+            self.tracks.pop(tid, None)
+        for tid in full:
+            self.tracks.pop(tid, None)
+
+        # SLAM update (FEJ), then delayed initialization.
+        if slam_obs:
+            rejected = set(slam_update_batch_inplace(st, slam_obs, o, stats))
+            for tid in slam_obs:
+                f = st.slam[tid]
+                f.last_seen = t_cam
+                f.n_rejected = f.n_rejected + 1 if tid in rejected else 0
+                if f.n_rejected >= 3:
+                    # A feature the data keeps rejecting is wrong (bad triangulation or a
+                    # switched track): free its slot rather than let it linger.
+                    sh.marginalize_inplace(st, f.var)
+                    res.slam_marginalized += 1
+        for tid, tr in slam_cand.items():
+            if slam_initialize_inplace(st, tid, tr, o, stats):
+                res.slam_initialized += 1
+            self.tracks.pop(tid, None)
+        # Marginalize SLAM features that were lost.
+        for tid in [t for t in st.slam if t not in seen]:
+            sh.marginalize_inplace(st, st.slam[tid].var)
+            res.slam_marginalized += 1
+        # Marginalize the oldest clone and forget its observations.
+        if marg_time is not None:
+            sh.marginalize_inplace(st, st.clones[marg_time].var)
+            for tid in list(self.tracks):
+                tr = self.tracks[tid]
+                if tr.times and tr.times[0] == marg_time:
+                    del tr.times[0], tr.xn[0], tr.W[0]
+                    if not tr.times:
+                        del self.tracks[tid]
+        res.rejected_chi2 = stats["rejected_chi2"]
+        res.triangulation_failed = stats["triangulation_failed"]
+        res.outlier_observations = stats.get("outlier_obs", 0)
+
+    # ------------------------------------------------------------------ static init
+    def _try_static_init(self, t: float) -> bool:
+        tb, gb, ab = self.imu.arrays()
+        out = static_initialize(tb, gb, ab, t, self.opts.static_window_s,
+                                self.opts.static_gyro_thresh, self.calib.gravity_mps2)
+        if out is None:
+            return False
+        R, bg, ba, cov = out
+        self._init_from(float(t) + self.calib.time_offset_s, R, np.zeros(3), np.zeros(3), bg, ba,
+                        cov)
+        self.imu.trim(self.st.t)
+        return True
+
+    # ------------------------------------------------------------------ output
+    def pose(self):
+        """(t, q_ItoG (4,), p_IinG (3,), cov (6,6) over [dtheta_global, dp])."""
+        st = self.st
+        if st is None:
+            raise RuntimeError("estimator not initialized yet")
+        i = st.imu_var.idx
+        cov = st.P[i:i + 6, i:i + 6].copy()
+        return st.t, rot_to_quat(st.imu.R_ItoG), st.imu.p_IinG.copy(), cov
+
+    def imu_state(self):
+        """(R_ItoG, p, v, bg, ba, cov15) of the current IMU state (copies)."""
+        st = self.st
+        i = st.imu_var.idx
+        im = st.imu
+        return (im.R_ItoG.copy(), im.p_IinG.copy(), im.v_IinG.copy(), im.bg.copy(),
+                im.ba.copy(), st.P[i:i + 15, i:i + 15].copy())

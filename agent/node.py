@@ -1,0 +1,725 @@
+"""One agent as a Zenoh process: source -> AgentPipeline -> publish; peers -> fusion sink.
+
+Zenoh wiring only, no estimation math. Threads:
+
+* main thread: reads the source (paced at real time x ``speed``, or as fast as
+  possible), drives the estimator through :class:`agent.pipeline.AgentPipeline` (the
+  same stepping as ``zenvio run``, so trajectories are identical), publishes state
+  summaries, keyframes and non-overlapping history windows at configured rates;
+* worker thread: everything that arrives — the zenoh callbacks only enqueue (no zenoh
+  calls inside callbacks, ZENOH.md) — decoded here, handed to the :class:`PeerSink`,
+  membership updated from liveliness, history / feature-history queries answered.
+
+Malformed payloads are refused, counted per (sender key, reason), logged once.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from protocol import codec, keys
+from protocol.codec import ProtocolError
+from protocol.traffic import BandwidthMeter, encoding_for
+from protocol.zenoh_config import ZenohOptions, build_config
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class NodeOptions:
+    """fleet / agent_id: key chunks; speed: source pacing (1 = real time, None = as fast
+    as possible); *_hz: publication rates in sensor time (0 = never); window_s: length of
+    each non-overlapping history window; wait_peers: other agents to wait for (via
+    liveliness) before the source starts, at most wait_timeout_s; linger_s: stay up after
+    the source ends so that peers get the last messages and queries are answered."""
+
+    fleet: str = "default"
+    agent_id: str = "0"
+    variant: str = "indp"
+    speed: float | None = 1.0
+    state_hz: float = 2.0
+    keyframe_hz: float = 2.0
+    window_s: float = 1.0
+    wait_peers: int = 0
+    wait_timeout_s: float = 20.0
+    linger_s: float = 0.5
+    max_history_windows: int = 10000
+    software_version: str = "0.1.0"
+    publish_sensors: bool = False
+    sensors_from_zenoh: bool = False
+    idle_timeout_s: float = 2.0
+
+    def __post_init__(self):
+        keys.validate_name(self.fleet, "fleet")
+        keys.validate_name(self.agent_id, "agent id")
+        if self.speed is not None and not self.speed > 0:
+            raise ValueError(f"speed {self.speed!r}: must be > 0 (or None for as fast as possible)")
+        for name in ("state_hz", "keyframe_hz", "window_s", "wait_timeout_s", "linger_s", "idle_timeout_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} {getattr(self, name)!r}: must be >= 0")
+
+
+class PeerSink(Protocol):
+    """What the fusion layer receives from other agents (and the hub)."""
+
+    def on_state(self, msg: codec.StateSummary) -> None: ...
+    def on_keyframe(self, msg: codec.Keyframe) -> None: ...
+    def on_window(self, msg: codec.HistoryWindow) -> None: ...
+    def on_info(self, msg: codec.AgentInfo) -> None: ...
+    def on_merge(self, msg: codec.MergeResult) -> None: ...
+    def on_membership(self, role: str, member_id: str, joined: bool) -> None: ...
+
+
+class PeerInbox:
+    """Default sink: keeps the latest message per (agent, type) and counts, thread-safe.
+    The cooperative fusion layer replaces it (or reads from it)."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.latest: dict[tuple[str, str], object] = {}
+        self.counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+
+    def _put(self, kind: str, msg) -> None:
+        with self.lock:
+            self.latest[(msg.agent_id if hasattr(msg, "agent_id") else msg.hub_id, kind)] = msg
+            self.counts[getattr(msg, "agent_id", getattr(msg, "hub_id", "?"))][kind] += 1
+
+    def on_state(self, msg): self._put("StateSummary", msg)
+    def on_keyframe(self, msg): self._put("Keyframe", msg)
+    def on_window(self, msg): self._put("HistoryWindow", msg)
+    def on_info(self, msg): self._put("AgentInfo", msg)
+    def on_merge(self, msg): self._put("MergeResult", msg)
+    def on_membership(self, role, member_id, joined): pass
+
+    def snapshot_counts(self) -> dict:
+        with self.lock:
+            return {a: dict(c) for a, c in self.counts.items()}
+
+
+class RejectLog:
+    """Counts refused payloads per (sender key, reason); logs the first of each."""
+
+    def __init__(self, logger: logging.Logger = log):
+        self.counts: dict[str, int] = defaultdict(int)
+        self._log = logger
+        self._lock = threading.Lock()
+
+    def refuse(self, key: str, err: Exception) -> None:
+        reason = getattr(err, "reason", type(err).__name__)
+        tag = f"{key}|{reason}"
+        with self._lock:
+            self.counts[tag] += 1
+            first = self.counts[tag] == 1
+        if first:
+            self._log.warning("refused payload on %s (%s): %s; further ones are only counted", key, reason, err)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class EventLog:
+    """JSON lines for a parent process (zenvio fleet) or a test: join/leave/progress/done."""
+
+    def __init__(self, path: str | Path | None):
+        self._fh = open(path, "a", buffering=1, encoding="utf-8") if path else None
+        self._lock = threading.Lock()
+
+    def emit(self, event: str, **fields) -> None:
+        if self._fh is None:
+            return
+        with self._lock:
+            self._fh.write(json.dumps({"event": event, "wall": time.time(), **fields}) + "\n")
+
+    def close(self) -> None:
+        if self._fh:
+            self._fh.close()
+            self._fh = None
+
+
+_SINK_METHOD = {"StateSummary": "on_state", "Keyframe": "on_keyframe", "HistoryWindow": "on_window",
+                "AgentInfo": "on_info", "MergeResult": "on_merge"}
+
+
+class AgentNode:
+    """The Zenoh side of one agent. Use as a context manager (the session is always closed)."""
+
+    def __init__(self, options: NodeOptions, zenoh_options: ZenohOptions, sink: PeerSink | None = None,
+                 events: EventLog | None = None, info: codec.AgentInfo | None = None):
+        self.options = options
+        self.zenoh_options = zenoh_options
+        self.sink = sink if sink is not None else PeerInbox()
+        self.events = events or EventLog(None)
+        self.meter = BandwidthMeter()
+        self.rejects = RejectLog()
+        self.members: dict[tuple[str, str], float] = {}  # (role, id) -> monotonic join time
+        self.members_lock = threading.Condition()
+        self.info = info or codec.AgentInfo(options.agent_id, "agent", options.software_version,
+                                            ["state", "keyframe", "window", "history"], None, options.variant)
+        self.history: deque[codec.HistoryWindow] = deque(maxlen=options.max_history_windows)
+        self.history_lock = threading.Lock()
+        self._inbox: queue.Queue = queue.Queue(maxsize=10000)
+        self.sensor_inbox: queue.Queue = queue.Queue()  # unbounded: sensor data is never dropped
+        self._stop = threading.Event()
+        self._session = None
+        self._decls: list = []
+        self._worker: threading.Thread | None = None
+        self._publishers: dict[str, object] = {}
+        self._want_info = threading.Event()
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def start(self) -> None:
+        import zenoh
+
+        o = self.options
+        self._session = zenoh.open(build_config(self.zenoh_options))
+        s = self._session
+        remote = zenoh.Locality.REMOTE
+        # Subscribers and the queryable first, the liveliness token last: a peer that sees
+        # our token can rely on our subscribers being declared.
+        self._decls.append(s.declare_subscriber(keys.all_agents_key(o.fleet), self._on_sample, allowed_origin=remote))
+        self._decls.append(s.declare_subscriber(keys.hub_key(o.fleet, "merge"), self._on_sample, allowed_origin=remote))
+        self._decls.append(s.declare_queryable(keys.agent_history_key(o.fleet, o.agent_id), self._on_query, complete=True))
+        for topic, kind in keys.AGENT_TOPICS.items():
+            self._publishers[kind] = s.declare_publisher(
+                keys.agent_key(o.fleet, o.agent_id, topic), encoding=encoding_for(kind),
+                congestion_control=zenoh.CongestionControl.DROP)
+        if o.sensors_from_zenoh:
+            self._decls.append(s.declare_subscriber(keys.sensor_key(o.fleet, o.agent_id, "*"), self._on_sensor))
+        if o.publish_sensors:
+            for channel, kind in keys.SENSOR_CHANNELS.items():
+                # Sensor streams are reliable and blocking: a lost IMU batch would change the estimate.
+                self._publishers[kind] = s.declare_publisher(
+                    keys.sensor_key(o.fleet, o.agent_id, channel), encoding=encoding_for(kind),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+        self._decls.append(s.liveliness().declare_subscriber(keys.alive_all_key(o.fleet), self._on_liveliness, history=True))
+        self._token = s.liveliness().declare_token(keys.alive_key(o.fleet, "agent", o.agent_id))
+        self._worker = threading.Thread(target=self._work, name=f"zenvio-node-{o.agent_id}", daemon=True)
+        self._worker.start()
+        self._want_info.set()
+        self.events.emit("ready", id=o.agent_id)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._worker is not None:
+            self._inbox.put(None)
+            self._worker.join(timeout=5.0)
+        if self._session is not None:
+            try:
+                self._session.close()
+            finally:
+                self._session = None
+        self.events.emit("closed", id=self.options.agent_id)
+
+    # ------------------------------------------------------------------ callbacks: enqueue only
+    def _enqueue(self, item) -> None:
+        try:
+            self._inbox.put_nowait(item)
+        except queue.Full:
+            self.rejects.refuse("inbox", ProtocolError("inbox full, dropped", reason="overload"))
+
+    def _on_sample(self, sample) -> None:
+        self._enqueue(("sample", str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_sensor(self, sample) -> None:
+        self.sensor_inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_liveliness(self, sample) -> None:
+        import zenoh
+
+        self._enqueue(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    def _on_query(self, query) -> None:
+        self._enqueue(("query", query))
+
+    # ------------------------------------------------------------------ worker thread
+    def _work(self) -> None:
+        while True:
+            if self._want_info.is_set():
+                self._want_info.clear()
+                self.publish(self.info)
+            try:
+                item = self._inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if item is None:
+                return
+            try:
+                if item[0] == "sample":
+                    self._handle_sample(item[1], item[2])
+                elif item[0] == "alive":
+                    self._handle_alive(item[1], item[2])
+                elif item[0] == "query":
+                    self._handle_query(item[1])
+            except Exception as exc:  # a node stays alive through bad input
+                self.rejects.refuse(str(item[1]) if len(item) > 1 else "?", exc)
+
+    def _handle_sample(self, key: str, payload: bytes) -> None:
+        kind = keys.message_type_for_key(key)
+        if kind is None:
+            self.rejects.refuse(key, ProtocolError(f"no message type for key {key}", reason="type"))
+            return
+        if keys.parse_key(key).member == self.options.agent_id:
+            return  # our own id from elsewhere (a replay of our earlier run): not a peer
+        self.meter.received(kind, len(payload))
+        try:
+            msg = codec.decode(kind, payload)
+        except ProtocolError as exc:
+            self.rejects.refuse(key, exc)
+            return
+        getattr(self.sink, _SINK_METHOD[kind])(msg)
+
+    def _handle_alive(self, key: str, joined: bool) -> None:
+        try:
+            parsed = keys.parse_key(key)
+        except ValueError as exc:
+            self.rejects.refuse(key, exc)
+            return
+        member = (parsed.topic, parsed.member)
+        if member == ("agent", self.options.agent_id):
+            return
+        with self.members_lock:
+            if joined:
+                self.members[member] = time.monotonic()
+            else:
+                self.members.pop(member, None)
+            self.members_lock.notify_all()
+        self.events.emit("join" if joined else "leave", role=parsed.topic, id=parsed.member)
+        self.sink.on_membership(parsed.topic, parsed.member, joined)
+        if joined:
+            self._want_info.set()  # so the newcomer learns who we are
+
+    def _handle_query(self, query) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            schema = str(query.encoding)
+            if schema.endswith("FeatureHistoryRequest"):
+                req = codec.decode("FeatureHistoryRequest", payload)
+                reply = self.feature_history(req)
+                data = codec.encode(reply)
+                query.reply(query.key_expr, data, encoding=encoding_for("FeatureHistoryResponse"))
+                self.meter.sent("FeatureHistoryResponse", len(data))
+            else:
+                req = codec.decode("HistoryRequest", payload)
+                for window in self.windows_between(req.t_start, req.t_end):
+                    data = codec.encode(window)
+                    query.reply(query.key_expr, data, encoding=encoding_for("HistoryWindow"))
+                    self.meter.sent("HistoryWindow(query)", len(data))
+        except ProtocolError as exc:
+            self.rejects.refuse(str(query.key_expr), exc)
+            query.reply_err(str(exc))
+        finally:
+            query.drop()
+
+    # ------------------------------------------------------------------ history served to peers
+    def windows_between(self, t_start: float, t_end: float) -> list[codec.HistoryWindow]:
+        with self.history_lock:
+            return [w for w in self.history if w.t_end >= t_start and w.t_start <= t_end]
+
+    def feature_history(self, req: codec.FeatureHistoryRequest) -> codec.FeatureHistoryResponse:
+        """Observations of ``req.track_ids`` (all if empty) at times in [t_start, t_end],
+        from the history windows kept (max_history_windows)."""
+        ts, ids, uvs = [], [], []
+        for w in self.windows_between(req.t_start, req.t_end):
+            if len(w.obs_clone) == 0:
+                continue
+            t = w.clone_t[w.obs_clone]
+            mask = (t >= req.t_start) & (t <= req.t_end)
+            if len(req.track_ids):
+                mask &= np.isin(w.obs_track_ids, req.track_ids)
+            ts.append(t[mask]); ids.append(w.obs_track_ids[mask]); uvs.append(w.obs_uv[mask])
+        cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)
+        return codec.FeatureHistoryResponse(self.options.agent_id, req.request_id, cat(ts, (0,)),
+                                            cat(ids, (0,)).astype(np.int64), cat(uvs, (0, 2)))
+
+    # ------------------------------------------------------------------ publishing (main thread)
+    def publish(self, msg) -> int:
+        kind = codec.kind_of(msg)
+        data = codec.encode(msg)
+        pub = self._publishers.get(kind)
+        if pub is None:
+            raise ValueError(f"this node does not publish {kind}")
+        pub.put(data)
+        self.meter.sent(kind, len(data))
+        return len(data)
+
+    def add_history_window(self, window: codec.HistoryWindow, observations=()) -> None:
+        """Keep ``window`` for history / feature-history queries (oldest dropped beyond
+        max_history_windows). ``observations`` is accepted for compatibility and unused:
+        the window holds them."""
+        with self.history_lock:
+            self.history.append(window)
+
+    def wait_for_sensor_subscribers(self, timeout_s: float, stop: threading.Event | None = None) -> bool:
+        """Block until someone subscribes to our sensor streams (a recorder), or timeout."""
+        pub = self._publishers["SensorInit"]
+        deadline = time.monotonic() + timeout_s
+        while not pub.matching_status.matching:
+            if time.monotonic() > deadline or (stop is not None and stop.is_set()):
+                return False
+            time.sleep(0.02)
+        return True
+
+    def agents_alive(self) -> set[str]:
+        with self.members_lock:
+            return {m for (role, m) in self.members if role == "agent"}
+
+    def wait_for_agents(self, n: int, timeout_s: float, stop: threading.Event | None = None) -> bool:
+        """Block until at least ``n`` other agents are alive (liveliness), or timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self.members_lock:
+            while len({m for (r, m) in self.members if r == "agent"}) < n:
+                left = deadline - time.monotonic()
+                if left <= 0 or (stop is not None and stop.is_set()):
+                    return False
+                self.members_lock.wait(min(left, 0.1))
+        return True
+
+    def query_feature_history(self, agent_id: str, req: codec.FeatureHistoryRequest, timeout_s: float = 2.0):
+        """Ask another agent's history queryable (main / user thread only)."""
+        key = keys.agent_history_key(self.options.fleet, agent_id)
+        replies = self._session.get(key, payload=codec.encode(req), encoding=encoding_for("FeatureHistoryRequest"),
+                                    timeout=timeout_s)
+        out = []
+        for r in replies:
+            if r.ok is not None:
+                out.append(codec.decode("FeatureHistoryResponse", r.ok.payload.to_bytes()))
+        return out
+
+    def query_history(self, agent_id: str, req: codec.HistoryRequest, timeout_s: float = 2.0):
+        key = keys.agent_history_key(self.options.fleet, agent_id)
+        replies = self._session.get(key, payload=codec.encode(req), encoding=encoding_for("HistoryRequest"),
+                                    timeout=timeout_s)
+        return [codec.decode("HistoryWindow", r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+
+    def report(self, seconds: float) -> dict:
+        counts = self.sink.snapshot_counts() if hasattr(self.sink, "snapshot_counts") else {}
+        return {"bandwidth": self.meter.report(seconds), "received": counts,
+                "rejected": dict(self.rejects.counts), "rejected_total": self.rejects.total,
+                "agents_alive": sorted(self.agents_alive())}
+
+
+# ====================================================================== source driving
+
+
+class Pacer:
+    """Releases sensor time t at wall time start + (t - t0) / speed (speed None: never waits)."""
+
+    def __init__(self, speed: float | None, stop: threading.Event):
+        self.speed, self.stop = speed, stop
+        self._t0 = self._wall0 = None
+
+    def wait_until(self, t: float) -> bool:
+        if self._t0 is None:
+            self._t0, self._wall0 = t, time.monotonic()
+        if self.speed is None:
+            return not self.stop.is_set()
+        due = self._wall0 + (t - self._t0) / self.speed
+        while True:
+            left = due - time.monotonic()
+            if self.stop.is_set():
+                return False
+            if left <= 0:
+                return True
+            self.stop.wait(min(left, 0.1))
+
+
+def normalized_keypoints(calibration, uv: np.ndarray) -> np.ndarray:
+    """Distorted pixels (M, 2) -> undistorted normalized image coordinates (M, 2)."""
+    import cv2
+
+    if len(uv) == 0:
+        return np.zeros((0, 2))
+    pts = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
+    return cv2.undistortPoints(pts, calibration.camera.K, calibration.camera.dist_coeffs).reshape(-1, 2)
+
+
+class _Rate:
+    """True once per 1/hz of sensor time (hz 0: never)."""
+
+    def __init__(self, hz: float):
+        self.period = 1.0 / hz if hz > 0 else None
+        self.next_t = None
+
+    def due(self, t: float) -> bool:
+        if self.period is None:
+            return False
+        if self.next_t is None or t >= self.next_t - 1e-9:
+            self.next_t = t + self.period if self.next_t is None else max(self.next_t + self.period, t)
+            return True
+        return False
+
+
+def state_summary_from(pipeline, agent_id: str, seq: int) -> codec.StateSummary:
+    """The estimator's current state as a StateSummary (read only, nothing changed).
+
+    Uses ``estimator.state_summary()`` if the estimator provides one (a dict of the
+    StateSummary fields after agent_id/seq); otherwise reads the estimator's state
+    (``estimator.st``: IMU state, clones, SLAM features and the joint covariance ``P``,
+    taking the rows/columns of those variables in StateSummary order, which drops any
+    calibration variables); falls back to the latest pose with its 6x6 covariance.
+    """
+    from scipy.spatial.transform import Rotation
+
+    est = pipeline.estimator
+    if hasattr(est, "state_summary"):
+        return codec.StateSummary(agent_id=agent_id, seq=seq, **dict(est.state_summary()))
+    st = getattr(est, "st", None)
+    if st is not None and hasattr(st, "cols") and getattr(st, "P", None) is not None:
+        clones = list(st.clones.values())
+        slam = list(st.slam.values())
+        order = [st.imu_var] + [c.var for c in clones] + [f.var for f in slam]
+        idx = st.cols(order)
+        im = st.imu
+        quat = lambda R: Rotation.from_matrix(R).as_quat()
+        return codec.StateSummary(
+            agent_id, seq, float(st.t), np.r_[quat(im.R_ItoG), im.p_IinG, im.v_IinG, im.bg, im.ba],
+            np.array([c.t for c in clones], float),
+            np.array([quat(c.R_ItoG) for c in clones]).reshape(-1, 4),
+            np.array([c.p_IinG for c in clones], float).reshape(-1, 3),
+            np.array([f.track_id for f in slam], np.int64),
+            np.array([f.p_FinG for f in slam], float).reshape(-1, 3),
+            st.P[np.ix_(idx, idx)])
+    t, q, p, cov = est.pose()
+    P = np.diag(np.full(15, 1e6))
+    P[:6, :6] = cov
+    return codec.StateSummary(agent_id, seq, float(t), np.r_[q, p, np.zeros(9)], np.zeros(0), np.zeros((0, 4)),
+                              np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), P)
+
+
+class _Outputs:
+    """What an agent publishes after each processed frame: summaries and keyframes at their
+    rates (sensor time), and non-overlapping history windows of window_s."""
+
+    def __init__(self, node: AgentNode, pipeline, calibration):
+        o = node.options
+        self.node, self.pipeline, self.calibration = node, pipeline, calibration
+        self.state_rate, self.kf_rate = _Rate(o.state_hz), _Rate(o.keyframe_hz)
+        self.seq = self.window_id = 0
+        self.win_start: float | None = None
+        self.win_frames: list[int] = []
+        self.win_imu: list = []
+        self.win_obs: list = []
+
+    def after_frame(self, k: int, imu, frame, last: bool) -> None:
+        o, node, pipeline = self.node.options, self.node, self.pipeline
+        if self.win_start is None:
+            self.win_start = float(frame.t) - 1e-9
+        t, q, p, cov = pipeline.last_pose()
+        uv_n = normalized_keypoints(self.calibration, frame.uv)
+        self.win_frames.append(len(pipeline) - 1)
+        self.win_imu.append(imu)
+        self.win_obs.append((float(frame.t), np.asarray(frame.track_ids, np.int64), uv_n))
+        if self.state_rate.due(frame.t):
+            node.publish(state_summary_from(pipeline, o.agent_id, self.seq))
+            self.seq += 1
+        if self.kf_rate.due(frame.t):
+            node.publish(codec.Keyframe(o.agent_id, k, float(t), q, p, cov, np.asarray(frame.track_ids, np.int64),
+                                        uv_n, np.asarray(frame.descriptors, np.uint8)))
+        if o.window_s > 0 and (frame.t - self.win_start >= o.window_s - 1e-9 or last):
+            self.flush_window(float(frame.t))
+
+    def flush_window(self, t_end: float) -> None:
+        if not self.win_frames:
+            return
+        w = _window(self.node.options.agent_id, self.window_id, self.win_start, t_end, self.pipeline,
+                    self.win_frames, self.win_imu, self.win_obs)
+        self.node.add_history_window(w, self.win_obs)
+        self.node.publish(w)
+        self.window_id += 1
+        self.win_start, self.win_frames, self.win_imu, self.win_obs = t_end, [], [], []
+
+
+def run_source(node: AgentNode, sensors, stop: threading.Event, progress=None) -> dict:
+    """Drive one agent's sensors through AgentPipeline, paced, publishing as configured
+    (and, with ``publish_sensors``, its raw sensor stream for recording / replay).
+
+    Returns {"run": AgentRun, "seconds": sensor time covered, "frames_done", "frames_total"}.
+    """
+    from agent.pipeline import AgentPipeline, AgentRun, imu_slices
+
+    o = node.options
+    aid = o.agent_id
+    pipeline = AgentPipeline(o.variant, sensors.calibration, sensors.initial)
+    frames = sensors.frames
+    frame_times = np.array([f.t for f in frames])
+    pacer = Pacer(o.speed, stop)
+    out = _Outputs(node, pipeline, sensors.calibration)
+    if o.publish_sensors:
+        node.publish(codec.SensorInit(aid, sensors.calibration, sensors.initial, sensors.frame_mode))
+    wall0 = time.perf_counter()
+    done = 0
+    for k, (imu, frame) in enumerate(zip(imu_slices(sensors.imu, frame_times), frames)):
+        if not pacer.wait_until(frame.t):
+            break
+        if o.publish_sensors:
+            node.publish(codec.ImuSamples(aid, k, imu))
+            node.publish(codec.CameraObservations(aid, k, frame))
+        pipeline.process_frame(imu, frame)
+        done = k + 1
+        out.after_frame(k, imu, frame, last=k == len(frames) - 1)
+        if progress is not None:
+            progress(k + 1, len(frames))
+    out.flush_window(float(frames[done - 1].t) if done else 0.0)
+    wall_s = time.perf_counter() - wall0
+    covered = float(frame_times[done - 1] - frame_times[0]) if done > 1 else 0.0
+    run = AgentRun(sensors.agent_id, o.variant, pipeline.estimates(), np.asarray(pipeline.frame_time_s),
+                   wall_s, covered, pipeline.counters)
+    return {"run": run, "seconds": covered, "frames_done": done, "frames_total": len(frames)}
+
+
+def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> dict:
+    """Take this agent's sensors from Zenoh (zv/<fleet>/agent/<id>/sensors/*: a live device
+    or ``zenvio replay``), process each frame on arrival with the IMU samples received
+    up to and at its time, publish as configured. Ends ``idle_timeout_s`` after the last
+    sensor message (or on ``stop``); waits at most ``wait_timeout_s`` for the first one.
+    """
+    from agent.pipeline import AgentPipeline, AgentRun
+    from protocol.sensors import ImuData
+
+    o = node.options
+    pipeline = out = calibration = None
+    agent_num = None
+    pend_t, pend_g, pend_a = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    first_t = last_t = None
+    done = 0
+    wall0 = time.perf_counter()
+    last_msg = time.monotonic()
+    while not stop.is_set():
+        timeout = o.wait_timeout_s if pipeline is None else o.idle_timeout_s
+        try:
+            key, payload = node.sensor_inbox.get(timeout=0.05)
+        except queue.Empty:
+            if time.monotonic() - last_msg > timeout:
+                break
+            continue
+        last_msg = time.monotonic()
+        kind = keys.message_type_for_key(key)
+        try:
+            msg = codec.decode(kind, payload) if kind else None
+        except ProtocolError as exc:
+            node.rejects.refuse(key, exc)
+            continue
+        if msg is None:
+            continue
+        node.meter.received(kind, len(payload))
+        if isinstance(msg, codec.SensorInit):
+            if pipeline is None:
+                calibration = msg.calibration
+                pipeline = AgentPipeline(o.variant, msg.calibration, msg.initial)
+                out = _Outputs(node, pipeline, calibration)
+                node.info = codec.AgentInfo(o.agent_id, "agent", o.software_version, node.info.capabilities,
+                                            calibration, o.variant, msg.frame_mode)
+        elif isinstance(msg, codec.ImuSamples):
+            imu = msg.imu
+            pend_t = np.concatenate([pend_t, imu.t])
+            pend_g = np.concatenate([pend_g, imu.gyro])
+            pend_a = np.concatenate([pend_a, imu.accel])
+        elif isinstance(msg, codec.CameraObservations):
+            if pipeline is None:
+                node.rejects.refuse(key, ProtocolError("camera frame before SensorInit", reason="order"))
+                continue
+            frame = msg.frame
+            n = int(np.searchsorted(pend_t, frame.t, side="right"))
+            imu = ImuData(pend_t[:n], pend_g[:n], pend_a[:n])
+            pend_t, pend_g, pend_a = pend_t[n:], pend_g[n:], pend_a[n:]
+            pipeline.process_frame(imu, frame)
+            out.after_frame(int(msg.frame_id), imu, frame, last=False)
+            first_t = frame.t if first_t is None else first_t
+            last_t = frame.t
+            done += 1
+            if progress is not None:
+                progress(done, 0)
+    if out is not None and last_t is not None:
+        out.flush_window(float(last_t))
+    wall_s = time.perf_counter() - wall0
+    covered = float(last_t - first_t) if done > 1 else 0.0
+    if pipeline is None:
+        return {"run": None, "seconds": 0.0, "frames_done": 0, "frames_total": 0}
+    try:
+        agent_num = int(o.agent_id)
+    except ValueError:
+        agent_num = -1
+    run = AgentRun(agent_num, o.variant, pipeline.estimates(), np.asarray(pipeline.frame_time_s), wall_s, covered,
+                   pipeline.counters)
+    return {"run": run, "seconds": covered, "frames_done": done, "frames_total": done}
+
+
+def _window(agent_id, window_id, t_start, t_end, pipeline, frame_idx, imus, observations) -> codec.HistoryWindow:
+    K = len(frame_idx)
+    poses = [pipeline.pose_at(k) for k in frame_idx]
+    cov = np.zeros((6 * K, 6 * K))
+    for i, pose in enumerate(poses):
+        cov[6 * i:6 * i + 6, 6 * i:6 * i + 6] = pose[3]
+    obs_clone = np.concatenate([np.full(len(o[1]), i) for i, o in enumerate(observations)]) if observations else np.zeros(0)
+    cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)
+    return codec.HistoryWindow(
+        agent_id, window_id, t_start, t_end,
+        np.array([pose[0] for pose in poses]), np.array([pose[1] for pose in poses]).reshape(-1, 4),
+        np.array([pose[2] for pose in poses]).reshape(-1, 3), cov,
+        np.zeros(0, np.int64), np.zeros((0, 3)),
+        obs_clone.astype(np.int64), cat([o[1] for o in observations], (0,)).astype(np.int64),
+        cat([o[2] for o in observations], (0, 2)),
+        cat([i.t for i in imus], (0,)), cat([i.gyro for i in imus], (0, 3)), cat([i.accel for i in imus], (0, 3)))
+
+
+def run_synthetic(node: AgentNode, duration_s: float, stop: threading.Event, rate_hz: float = 10.0,
+                  seed: int = 0, progress=None) -> dict:
+    """A trivial source for wiring tests: a random-walk pose published as summaries,
+    keyframes and windows at the node's rates, paced like a sensor stream."""
+    o = node.options
+    rng = np.random.default_rng(seed)
+    pacer = Pacer(o.speed, stop)
+    state_rate, kf_rate = _Rate(o.state_hz), _Rate(o.keyframe_hz)
+    p = np.zeros(3)
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    n = int(duration_s * rate_hz)
+    seq = window_id = 0
+    win_start, win_obs, win_poses = -1e-9, [], []
+    for k in range(n):
+        t = k / rate_hz
+        if not pacer.wait_until(t):
+            break
+        p = p + rng.normal(scale=0.01, size=3)
+        if state_rate.due(t):
+            P = np.eye(15) * 1e-4
+            node.publish(codec.StateSummary(o.agent_id, seq, t, np.r_[q, p, np.zeros(9)], np.zeros(0),
+                                            np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0, np.int64),
+                                            np.zeros((0, 3)), P))
+            seq += 1
+        M = 20
+        uv = rng.normal(size=(M, 2))
+        win_obs.append((t, np.arange(k, k + M, dtype=np.int64), uv))
+        win_poses.append(p.copy())
+        if kf_rate.due(t):
+            node.publish(codec.Keyframe(o.agent_id, k, t, q, p, np.eye(6) * 1e-4, np.arange(k, k + M),
+                                        uv, rng.integers(0, 256, (M, 32), dtype=np.uint8)))
+        if o.window_s > 0 and (t - win_start >= o.window_s - 1e-9 or k == n - 1):
+            K = len(win_obs)
+            w = codec.HistoryWindow(
+                o.agent_id, window_id, win_start, t, np.array([x[0] for x in win_obs]), np.tile(q, (K, 1)),
+                np.array(win_poses), np.eye(6 * K) * 1e-4, np.zeros(0, np.int64), np.zeros((0, 3)),
+                np.repeat(np.arange(K), M), np.concatenate([x[1] for x in win_obs]),
+                np.concatenate([x[2] for x in win_obs]), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+            node.add_history_window(w, win_obs)
+            node.publish(w)
+            window_id, win_start, win_obs, win_poses = window_id + 1, t, [], []
+        if progress is not None:
+            progress(k + 1, n)
+    return {"run": None, "seconds": duration_s, "frames_done": n, "frames_total": n}

@@ -1,0 +1,232 @@
+"""``zenvio agent``: one agent as a long-running Zenoh process (see agent/node.py).
+
+Registered by agent/cli.py (``from agent.node_cli import register as register_agent``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def add_zenoh_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh session mode")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="peer or router to connect to")
+    g.add_argument("--zenoh-config", metavar="FILE.json5", help="a zenoh config file (deploy/zenoh/*.json5)")
+    g.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
+    g.add_argument("--lease", type=float, metavar="S", help="link lease (leave detection of hung peers)")
+
+
+def zenoh_options_from_args(args):
+    from protocol.zenoh_config import ZenohOptions
+
+    return ZenohOptions(mode=args.mode, listen=list(args.listen), connect=list(args.connect),
+                        multicast_scouting=args.multicast, lease_s=args.lease, config_file=args.zenoh_config)
+
+
+def _speed(args) -> float | None:
+    if args.fast:
+        return None
+    if not args.speed > 0:
+        raise ValueError(f"--speed {args.speed}: must be > 0")
+    return args.speed
+
+
+def load_agent_sensors(args):
+    """The AgentSensors for --agent from --input FILE.mcap, or from the live simulator."""
+    if args.input:
+        from protocol.recording import read_sensors
+
+        path = Path(args.input)
+        if not path.is_file():
+            raise FileNotFoundError(f"--input: no such recording: {path}")
+        sensors = read_sensors(path)
+    else:
+        from sim.cli import config_from_args
+        from sim.simulate import simulate
+
+        sensors = simulate(config_from_args(args), int(getattr(args, "seed", 0) or 0)).sensors
+    for s in sensors:
+        if int(s.agent_id) == int(args.agent):
+            return s
+    raise ValueError(f"--agent {args.agent}: the source has agents {[s.agent_id for s in sensors]}")
+
+
+def write_estimates(path, run) -> None:
+    est = run.estimates
+    np.savez(path, t=est.t, q_ItoG=est.q_ItoG, p_IinG=est.p_IinG, covariance=est.covariance,
+             frame_time_s=run.frame_time_s, wall_s=run.wall_s, sim_duration_s=run.sim_duration_s)
+
+
+def main(args) -> int:
+    from agent.node import AgentNode, EventLog, NodeOptions, run_source, run_synthetic, run_zenoh_source
+
+    agent_id = args.id if args.id is not None else str(args.agent)
+    options = NodeOptions(fleet=args.fleet, agent_id=agent_id, variant=args.variant, speed=_speed(args),
+                          state_hz=args.state_hz, keyframe_hz=args.keyframe_hz, window_s=args.window_s,
+                          wait_peers=args.wait_peers, wait_timeout_s=args.wait_timeout, linger_s=args.linger,
+                          publish_sensors=args.publish_sensors, sensors_from_zenoh=args.sensors_from_zenoh,
+                          idle_timeout_s=args.idle_timeout)
+    if args.sensors_from_zenoh and (args.input or args.synthetic is not None):
+        raise ValueError("--sensors-from-zenoh takes the sensors from Zenoh: drop --input / --synthetic")
+    zopts = zenoh_options_from_args(args)
+    sensors = None if (args.synthetic is not None or args.sensors_from_zenoh) else load_agent_sensors(args)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    if args.exit_with_parent is not None:
+        # If the launcher dies without cleaning up (SIGKILL), stop rather than linger as an orphan.
+        import os
+
+        # The launcher passes its pid: our parent may already be gone when we get here.
+        parent = args.exit_with_parent if args.exit_with_parent > 0 else os.getppid()
+
+        def watch():
+            while not stop.wait(0.5):
+                if os.getppid() != parent:
+                    log.warning("agent %s: parent process %d gone; stopping", agent_id, parent)
+                    stop.set()
+
+        threading.Thread(target=watch, daemon=True).start()
+    events = EventLog(args.events)
+    info = None
+    if sensors is not None:
+        from protocol.codec import AgentInfo
+
+        info = AgentInfo(agent_id, "agent", options.software_version, ["state", "keyframe", "window", "history"],
+                         sensors.calibration, options.variant, sensors.frame_mode)
+    last_progress = [0.0]
+
+    def progress(k, n):
+        now = time.monotonic()
+        if k == n or now - last_progress[0] > 0.5:
+            last_progress[0] = now
+            events.emit("progress", id=agent_id, frame=k, frames=n)
+
+    result = {}
+    wall0 = time.monotonic()
+    with AgentNode(options, zopts, events=events, info=info) as node:
+        if options.wait_peers:
+            ok = node.wait_for_agents(options.wait_peers, options.wait_timeout_s, stop)
+            events.emit("peers", id=agent_id, ok=ok, alive=sorted(node.agents_alive()))
+            if not ok and not stop.is_set():
+                log.warning("agent %s: only %d of %d peers after %.1f s; starting anyway", agent_id,
+                            len(node.agents_alive()), options.wait_peers, options.wait_timeout_s)
+        if options.publish_sensors:
+            ok = node.wait_for_sensor_subscribers(options.wait_timeout_s, stop)
+            events.emit("sensor_subscribers", id=agent_id, ok=ok)
+        events.emit("start", id=agent_id)
+        if options.sensors_from_zenoh:
+            result = run_zenoh_source(node, stop, progress=progress)
+        elif sensors is None:
+            result = run_synthetic(node, args.synthetic, stop, progress=progress)
+        else:
+            result = run_source(node, sensors, stop, progress=progress)
+        events.emit("source_done", id=agent_id, frames=result["frames_done"], frames_total=result["frames_total"])
+        # Stay up a little (or until signalled with --stay) so that peers get our last
+        # messages and our history queryable keeps answering.
+        end = time.monotonic() + options.linger_s
+        while not stop.is_set() and (args.stay or time.monotonic() < end):
+            stop.wait(0.05)
+        seconds = result["seconds"] if result["seconds"] > 0 else time.monotonic() - wall0
+        node_report = node.report(seconds)
+    report = {"id": agent_id, "variant": options.variant, "fleet": options.fleet,
+              "frames_done": result["frames_done"], "frames_total": result["frames_total"],
+              "interrupted": stop.is_set() and result["frames_done"] < result["frames_total"], **node_report}
+    run = result.get("run")
+    if run is not None:
+        report.update(wall_s=run.wall_s, sim_duration_s=run.sim_duration_s,
+                      frame_time_s_median=float(np.median(run.frame_time_s)) if len(run.frame_time_s) else None)
+        if args.estimates:
+            write_estimates(args.estimates, run)
+            report["estimates"] = str(args.estimates)
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    events.emit("done", id=agent_id)
+    events.close()
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "agent", help="one agent as a long-running Zenoh process",
+        description="Read one agent's sensors (a `zenvio sim` MCAP or the live simulator), run the estimator, "
+        "publish state summaries, keyframes and history windows over Zenoh, receive the other agents', "
+        "and answer history queries.")
+    src = p.add_argument_group("source")
+    src.add_argument("--input", metavar="FILE.mcap", help="a recording from `zenvio sim`")
+    src.add_argument("--agent", type=int, default=0, help="which agent of the source (its agent_id)")
+    src.add_argument("--synthetic", type=float, metavar="SECONDS",
+                     help="no estimator: publish a synthetic random-walk stream (wiring tests)")
+    try:
+        from sim.cli import add_source_args
+
+        add_source_args(p)
+    except ModuleNotFoundError:
+        pass
+    src.add_argument("--sensors-from-zenoh", action="store_true",
+                     help="take the sensors from zv/<fleet>/agent/<id>/sensors/* (a live device or `zenvio replay`)")
+    src.add_argument("--idle-timeout", type=float, default=2.0,
+                     help="with --sensors-from-zenoh: end this long after the last sensor message, s")
+    p.add_argument("--publish-sensors", action="store_true",
+                   help="also publish the raw sensor stream (waits for a subscriber, e.g. `zenvio record`)")
+    p.add_argument("--fleet", default="default", help="fleet name (a key chunk)")
+    p.add_argument("--id", help="agent id on the wire (default: --agent)")
+    p.add_argument("--variant", default="indp-slam", help="estimator variant")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="source pacing, x real time (default 1)")
+    pace.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.add_argument("--state-hz", type=float, default=2.0, help="StateSummary rate, Hz of sensor time")
+    p.add_argument("--keyframe-hz", type=float, default=2.0, help="Keyframe rate, Hz of sensor time")
+    p.add_argument("--window-s", type=float, default=1.0, help="history window length, s (0 = none)")
+    p.add_argument("--wait-peers", type=int, default=0, help="wait for N other agents before starting")
+    p.add_argument("--wait-timeout", type=float, default=20.0, help="how long to wait for them, s")
+    p.add_argument("--linger", type=float, default=0.5, help="stay up this long after the source ends, s")
+    p.add_argument("--stay", action="store_true", help="stay up after the source ends until SIGINT/SIGTERM")
+    p.add_argument("--exit-with-parent", type=int, nargs="?", const=-1, default=None, metavar="PID",
+                   help="stop when the launching process (PID, default the parent) dies")
+    p.add_argument("--report", metavar="FILE.json", help="per-agent report (bandwidth, counts)")
+    p.add_argument("--estimates", metavar="FILE.npz", help="write the estimated trajectory here")
+    p.add_argument("--events", metavar="FILE.jsonl", help="JSON-lines events (join/leave/progress) for a parent")
+    add_zenoh_args(p)
+    p.set_defaults(func=main)
+
+
+def standalone(argv=None) -> int:
+    """``python -m agent.node_cli ARGS`` = ``zenvio agent ARGS`` (used by zenvio fleet and
+    tests, so they do not depend on how agent/cli.py registers subcommands)."""
+    import sys
+
+    parser = argparse.ArgumentParser(prog="zenvio")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    sub = parser.add_subparsers(dest="command")
+    register(sub)
+    args = parser.parse_args(["agent", *(sys.argv[1:] if argv is None else argv)])
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"zenvio agent: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(standalone())

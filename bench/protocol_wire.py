@@ -1,0 +1,214 @@
+"""Wire protocol benchmark: sizes, uplink, latency against raw Zenoh, codec time.
+
+    .venv/bin/python -m bench.protocol_wire [--rounds N] [--scenario ar_table --duration 10]
+                                            [--out bench/results/protocol_wire.md]
+
+Prints, in one run: message size per type for the default configuration (AR-like: 11
+clones, 3 SLAM features, 25 tracked features, 400 Hz IMU, 10 Hz camera); the per-agent
+uplink at the node's default rates (state 2 Hz, keyframe 2 Hz, 1 s windows; goal
+<= 100 kB/s), computed from those sizes and measured in a real ``zenvio fleet`` run; the round-trip latency of a StateSummary (encode, put, decode in the other
+process, echo, decode) against a raw Zenoh ping of the same bytes between the same two
+processes (goal <= 1.5x), interleaved so both see the same machine load; encode / decode
+time per message type.
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+import timeit
+from pathlib import Path
+
+import numpy as np
+
+from protocol import codec
+
+STATE_HZ, KEYFRAME_HZ, WINDOW_S = 2.0, 2.0, 1.0  # agent/node.py NodeOptions defaults
+IMU_HZ, CAM_HZ, K_CLONES, S_SLAM, M_FEATS = 400.0, 10.0, 11, 3, 25
+
+
+def _quat(rng, n):
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def default_messages(seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    dim = 15 + 6 * K_CLONES + 3 * S_SLAM
+    A = rng.normal(size=(dim, dim)) * 0.01
+    state = codec.StateSummary("0", 1, 12.3, np.r_[_quat(rng, 1)[0], rng.normal(size=12)],
+                               np.linspace(11.2, 12.3, K_CLONES), _quat(rng, K_CLONES), rng.normal(size=(K_CLONES, 3)),
+                               rng.integers(0, 10**6, S_SLAM), rng.normal(size=(S_SLAM, 3)), A @ A.T + 1e-6 * np.eye(dim))
+    B = rng.normal(size=(6, 6)) * 0.01
+    kf = codec.Keyframe("0", 123, 12.3, _quat(rng, 1)[0], rng.normal(size=3), B @ B.T, rng.integers(0, 10**6, M_FEATS),
+                        rng.normal(size=(M_FEATS, 2)), rng.integers(0, 256, (M_FEATS, 32), dtype=np.uint8))
+    K = int(CAM_HZ * WINDOW_S)
+    L = int(IMU_HZ * WINDOW_S)
+    N = K * M_FEATS
+    C = np.kron(np.eye(K), B @ B.T)
+    win = codec.HistoryWindow("0", 7, 11.3, 12.3, np.linspace(11.4, 12.3, K), _quat(rng, K), rng.normal(size=(K, 3)), C,
+                              rng.integers(0, 10**6, S_SLAM), rng.normal(size=(S_SLAM, 3)), np.repeat(np.arange(K), M_FEATS),
+                              rng.integers(0, 10**6, N), rng.normal(size=(N, 2)), np.linspace(11.3, 12.3, L),
+                              rng.normal(size=(L, 3)), rng.normal(size=(L, 3)))
+    merge = codec.MergeResult("hub", 1, 12.3, "0", [codec.AgentTransform(str(i), _quat(rng, 1)[0], rng.normal(size=3), B @ B.T)
+                                                    for i in range(4)], 12, 600, 150, 0.8, {"rmsd_m": 0.05})
+    info = codec.AgentInfo("0", "agent", "0.1.0", ["state", "keyframe", "window", "history"], None, "indp-slam", "own")
+    freq = codec.FeatureHistoryRequest("1", 3, rng.integers(0, 10**6, 20), 10.0, 12.0)
+    fres = codec.FeatureHistoryResponse("0", 3, np.repeat(np.linspace(10, 12, 20), 20), rng.integers(0, 10**6, 400),
+                                        rng.normal(size=(400, 2)))
+    hreq = codec.HistoryRequest("1", 4, 0.0, 10.0)
+    return {m.__class__.__name__: m for m in (info, state, kf, win, merge, freq, fres, hreq)}
+
+
+# --------------------------------------------------------------------------- echo process
+
+
+def echo_main(port: int) -> int:
+    """Peer that echoes `bench/ping/{raw,codec}` to `bench/pong/...`; codec mode decodes first."""
+    import zenoh
+
+    from protocol.zenoh_config import ZenohOptions, build_config, loopback_endpoint
+
+    with zenoh.open(build_config(ZenohOptions(listen=[loopback_endpoint(port)]))) as s:
+        sub = s.declare_subscriber("bench/ping/*", zenoh.handlers.FifoChannel(64))
+        pubs = {m: s.declare_publisher(f"bench/pong/{m}", express=True) for m in ("raw", "codec", "stop")}
+        token = s.liveliness().declare_token("bench/alive/echo")  # noqa: F841
+        for sample in sub:
+            mode = str(sample.key_expr).rsplit("/", 1)[1]
+            data = sample.payload.to_bytes()
+            if mode == "stop":
+                break
+            if mode == "codec":
+                codec.decode("StateSummary", data)
+            pubs[mode].put(data)
+    return 0
+
+
+def latency(rounds: int, payload_msg) -> dict:
+    import zenoh
+
+    from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+
+    port = free_tcp_port()
+    child = subprocess.Popen([sys.executable, "-m", "bench.protocol_wire", "--echo", str(port)])
+    try:
+        time.sleep(0.5)
+        with zenoh.open(build_config(ZenohOptions(connect=[loopback_endpoint(port)]))) as s:
+            alive = s.liveliness().declare_subscriber("bench/alive/*", zenoh.handlers.FifoChannel(4), history=True)
+            alive.recv()
+            sub = s.declare_subscriber("bench/pong/*", zenoh.handlers.FifoChannel(64))
+            pubs = {m: s.declare_publisher(f"bench/ping/{m}", express=True) for m in ("raw", "codec", "stop")}
+            raw_bytes = codec.encode(payload_msg)
+            while not pubs["raw"].matching_status.matching:
+                time.sleep(0.01)
+            time.sleep(0.2)
+            out = {"raw": [], "codec": []}
+            for i in range(rounds + 20):
+                for mode in ("raw", "codec") if i % 2 == 0 else ("codec", "raw"):
+                    t0 = time.perf_counter()
+                    data = codec.encode(payload_msg) if mode == "codec" else raw_bytes
+                    pubs[mode].put(data)
+                    sub.recv()  # the echo decoded it (codec) before sending it back
+                    dt = time.perf_counter() - t0
+                    if i >= 20:  # warm-up
+                        out[mode].append(dt)
+            pubs["stop"].put(b"")
+    finally:
+        try:
+            child.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            child.kill()
+    return {m: np.asarray(v) for m, v in out.items()} | {"bytes": len(raw_bytes)}
+
+
+def measured_uplink(scenario: str, duration: float) -> dict | None:
+    """Simulate ``scenario``, run it with ``zenvio fleet --fast``, read the per-agent bandwidth."""
+    import json
+    import tempfile
+
+    if not scenario:
+        return None
+    from sim.recording import write_recording
+    from sim.scenario import load_scenario
+    from sim.simulate import simulate
+
+    with tempfile.TemporaryDirectory() as d:
+        rec, rep = Path(d) / "sim.mcap", Path(d) / "report.json"
+        write_recording(rec, simulate(load_scenario(scenario, duration_s=duration), 0))
+        subprocess.run([sys.executable, "-m", "zenvio.fleet", "--input", str(rec), "--variant", "indp-slam", "--fast",
+                        "-q", "--report", str(rep), "--workdir", str(Path(d) / "work")], check=True,
+                       capture_output=True)
+        report = json.loads(rep.read_text())
+    rows = [{"id": a["id"], "total": a["bandwidth"]["sent_Bps"],
+             "by_type": {k: v["sent_Bps"] for k, v in a["bandwidth"]["by_type"].items()}} for a in report["agents"]]
+    types = sorted({k for r in rows for k in r["by_type"]})
+    return {"agents": len(rows), "rows": rows, "types": types}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rounds", type=int, default=400)
+    p.add_argument("--out", default="bench/results/protocol_wire.md")
+    p.add_argument("--echo", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--scenario", default="ar_table", help="scenario of the measured fleet run ('' = skip)")
+    p.add_argument("--duration", type=float, default=10.0, help="its duration, s")
+    args = p.parse_args(argv)
+    if args.echo:
+        return echo_main(args.echo)
+    from threadpoolctl import threadpool_limits
+
+    lines = [f"Command: `.venv/bin/python -m bench.protocol_wire --rounds {args.rounds} --scenario {args.scenario} "
+             f"--duration {args.duration:g}`", ""]
+    with threadpool_limits(1):
+        msgs = default_messages()
+        lines += ["| message | bytes | encode µs | decode µs |", "|---|---:|---:|---:|"]
+        sizes = {}
+        for kind, msg in msgs.items():
+            data = codec.encode(msg)
+            sizes[kind] = len(data)
+            n = 200 if len(data) < 50_000 else 50
+            enc = min(timeit.repeat(lambda: codec.encode(msg), number=n, repeat=3)) / n
+            dec = min(timeit.repeat(lambda: codec.decode(kind, data), number=n, repeat=3)) / n
+            lines.append(f"| {kind} | {len(data)} | {enc * 1e6:.1f} | {dec * 1e6:.1f} |")
+        uplink = {"StateSummary": sizes["StateSummary"] * STATE_HZ, "Keyframe": sizes["Keyframe"] * KEYFRAME_HZ,
+                  "HistoryWindow": sizes["HistoryWindow"] / WINDOW_S}
+        total = sum(uplink.values())
+        lines += ["", f"Per-agent uplink at the default rates (state {STATE_HZ} Hz, keyframe {KEYFRAME_HZ} Hz, "
+                  f"{WINDOW_S} s windows; {IMU_HZ:.0f} Hz IMU, {CAM_HZ:.0f} Hz camera, {M_FEATS} features): "
+                  + ", ".join(f"{k} {v / 1e3:.1f} kB/s" for k, v in uplink.items())
+                  + f" — total **{total / 1e3:.1f} kB/s** (goal ≤ 100 kB/s: {'met' if total <= 100e3 else 'NOT met'})."]
+        measured = measured_uplink(args.scenario, args.duration)
+        if measured:
+            lines += ["", f"Measured in a real `zenvio fleet` run ({args.scenario}, {args.duration:.0f} s, "
+                      f"{measured['agents']} agents, indp-slam, default rates), uplink per agent per second of sensor time:",
+                      "", "| agent | total kB/s | " + " | ".join(measured["types"]) + " |",
+                      "|---|---:|" + "---:|" * len(measured["types"])]
+            for row in measured["rows"]:
+                lines.append(f"| {row['id']} | {row['total'] / 1e3:.1f} | "
+                             + " | ".join(f"{row['by_type'].get(k, 0) / 1e3:.1f}" for k in measured["types"]) + " |")
+        lat = latency(args.rounds, msgs["StateSummary"])
+        med = {m: float(np.median(lat[m])) for m in ("raw", "codec")}
+        p90 = {m: float(np.percentile(lat[m], 90)) for m in ("raw", "codec")}
+        # One way: raw ≈ RT_raw / 2; publish-to-decoded ≈ RT_codec - RT_raw / 2 (the way back
+        # is the same raw echo in both paths).
+        one_raw = med["raw"] / 2
+        one_codec = med["codec"] - one_raw
+        ratio = one_codec / one_raw
+        lines += ["", f"Round trip between two processes (peer, TCP loopback), {lat['bytes']} B, {args.rounds} rounds "
+                  "interleaved:", "", "| path | median µs | p90 µs |", "|---|---:|---:|",
+                  f"| raw Zenoh ping (same bytes) | {med['raw'] * 1e6:.0f} | {p90['raw'] * 1e6:.0f} |",
+                  f"| StateSummary encode → put → decoded in the echo → raw echo back | {med['codec'] * 1e6:.0f} | {p90['codec'] * 1e6:.0f} |",
+                  "", f"One way (raw ≈ RT/2 = {one_raw * 1e6:.0f} µs; publish-to-decoded ≈ RT_codec − RT_raw/2 = "
+                  f"{one_codec * 1e6:.0f} µs): StateSummary / raw ratio **{ratio:.2f}x** (goal ≤ 1.5x: "
+                  f"{'met' if ratio <= 1.5 else 'NOT met'})."]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("# Wire protocol benchmark\n\n" + text, encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

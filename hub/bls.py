@@ -1,0 +1,160 @@
+"""Batch least squares: one agent's map (CM paper §V-A, eqs 22-24) and the merged BLS
+baseline over all agents with the transforms (eq 33), both by Gauss-Newton with a sparse
+Cholesky (CHOLMOD supernodal) of the whole Hessian.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from hub.problem import (
+    FEAT_DIM, KF_DIM, AgentMap, CommonFeatures, Transforms, linearize_merged, linearize_single,
+    retract_tau_inplace,
+)
+from hub.sparse_chol import SparseCholesky
+
+
+@dataclass(frozen=True)
+class GaussNewtonOptions:
+    """max_iterations; tol_per_dim: converged when ||dx|| < dim * tol_per_dim (§V-A: 1e-5);
+    backend: "cholmod" | "qdldl" | None (default available)."""
+
+    max_iterations: int = 20
+    tol_per_dim: float = 1e-5
+    backend: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise ValueError("GaussNewtonOptions.max_iterations: expected >= 1")
+        if not self.tol_per_dim > 0:
+            raise ValueError("GaussNewtonOptions.tol_per_dim: expected > 0")
+
+
+@dataclass
+class SolveInfo:
+    """iterations, converged, cost per iteration (whitened ½||r||²... here ||r||²),
+    time per iteration s, per-block seconds summed over iterations."""
+
+    iterations: int = 0
+    converged: bool = False
+    cost: list = field(default_factory=list)
+    iter_s: list = field(default_factory=list)
+    blocks_s: dict = field(default_factory=dict)
+    K_bytes: int = 0  # CM: memory of the K_j blocks (last iteration)
+
+    def add_block(self, name: str, dt: float) -> None:
+        self.blocks_s[name] = self.blocks_s.get(name, 0.0) + dt
+
+    @property
+    def time_per_iter_s(self) -> float:
+        return float(np.mean(self.iter_s)) if self.iter_s else 0.0
+
+
+def solve_single_map(
+    m: AgentMap, options: GaussNewtonOptions | None = None,
+) -> tuple[AgentMap, SparseCholesky, SolveInfo]:
+    """Gauss-Newton on one agent's cost (22). Returns (estimate, factor G_j, info).
+
+    The factor is that of the last iteration's Hessian (CM reuses it, §V-C4).
+    """
+    opts = options or GaussNewtonOptions()
+    m = m.copy()
+    info = SolveInfo()
+    fac = None
+    for _ in range(opts.max_iterations):
+        t0 = time.perf_counter()
+        J, r = linearize_single(m)
+        H = (J.T @ J).tocsc()
+        g = -(J.T @ r)
+        t1 = time.perf_counter()
+        fac = SparseCholesky(H, opts.backend)
+        t2 = time.perf_counter()
+        dx = fac.solve(g)  # eq 24: two triangular solves
+        m.retract_inplace(dx)
+        info.add_block("linearize", t1 - t0)
+        info.add_block("G", t2 - t1)
+        info.iter_s.append(time.perf_counter() - t0)
+        info.cost.append(float(r @ r))
+        info.iterations += 1
+        if np.linalg.norm(dx) < len(dx) * opts.tol_per_dim:
+            info.converged = True
+            break
+    return m, fac, info
+
+
+def merged_state_vector_step(maps, lay, tau, dx) -> None:
+    """Apply a merged-BLS step dx to maps (in place) and tau (in place)."""
+    for j, m in enumerate(maps):
+        d = np.zeros(m.dim)
+        k0 = lay.kf_col[j]
+        d[: KF_DIM * m.n_kf] = dx[k0: k0 + KF_DIM * m.n_kf]
+        fc = lay.feat_col[j]
+        keep = fc >= 0
+        df = np.zeros((m.n_feat, FEAT_DIM))
+        df[keep] = dx[fc[keep][:, None] + np.arange(FEAT_DIM)]
+        d[KF_DIM * m.n_kf:] = df.ravel()
+        m.retract_inplace(d)
+    col = [c for c in lay.tau_col if c >= 0]
+    if col:
+        retract_tau_inplace(tau, np.concatenate([dx[c: c + 4] for c in col]))
+
+
+def sync_duplicates_inplace(maps: list[AgentMap], common: CommonFeatures, tau: Transforms) -> None:
+    """Set each merged duplicate to its representative's point (for reporting only)."""
+    for a, fa, b, fb in zip(common.agent_a, common.feat_a, common.agent_b, common.feat_b):
+        pW = tau.to_root(a, maps[a].features_in_G()[fa])
+        c, s = np.cos(tau.yaw[b]), np.sin(tau.yaw[b])
+        Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        pGb = Rz.T @ (pW - tau.t[b])
+        mb = maps[b]
+        k = mb.feat_anchor[fb]
+        pI = mb.R_ItoG[k].T @ (pGb - mb.p_IinG[k])
+        pC = mb.R_CtoI.T @ (pI - mb.p_CinI)
+        mb.feat_param[fb] = [pC[0] / pC[2], pC[1] / pC[2], 1.0 / pC[2]]
+
+
+def solve_merged_bls(
+    maps: list[AgentMap], common: CommonFeatures, tau: Transforms,
+    options: GaussNewtonOptions | None = None, progress=None,
+) -> tuple[list[AgentMap], Transforms, SolveInfo, SparseCholesky, object]:
+    """The BLS baseline (eq 33): supernodal Cholesky of the whole merged Hessian.
+
+    Returns (maps, tau, info, last factor, layout). Duplicates' parameters are not
+    variables; on return they are set to their representative's point.
+    """
+    opts = options or GaussNewtonOptions()
+    maps = [m.copy() for m in maps]
+    tau = tau.copy()
+    info = SolveInfo()
+    fac = lay = None
+    for it in range(opts.max_iterations):
+        t0 = time.perf_counter()
+        J, r, lay = linearize_merged(maps, common, tau)
+        H = (J.T @ J).tocsc()
+        g = -(J.T @ r)
+        t1 = time.perf_counter()
+        fac = SparseCholesky(H, opts.backend)
+        t2 = time.perf_counter()
+        dx = fac.solve(g)
+        merged_state_vector_step(maps, lay, tau, dx)
+        info.add_block("linearize", t1 - t0)
+        info.add_block("factor", t2 - t1)
+        info.iter_s.append(time.perf_counter() - t0)
+        info.cost.append(float(r @ r))
+        info.iterations += 1
+        if progress:
+            progress(f"bls iteration {it + 1}: cost {r @ r:.6g}, |dx| {np.linalg.norm(dx):.3g}")
+        if np.linalg.norm(dx) < len(dx) * opts.tol_per_dim:
+            info.converged = True
+            break
+    sync_duplicates_inplace(maps, common, tau)
+    return maps, tau, info, fac, lay
+
+
+def merged_hessian(maps, common, tau):
+    """(H, layout) of the merged problem at the given state (for covariance checks)."""
+    J, r, lay = linearize_merged(maps, common, tau)
+    return sp.csc_matrix(J.T @ J), lay

@@ -1,0 +1,101 @@
+"""Resource model of the CM solve (CM paper §V-C4) and the memory/time budget choice.
+
+Per Gauss-Newton iteration, with m the constraint dimension:
+    time(m)  = t_fixed + a1 m + a2 m² + a3 m³   (G_j and linearization: constant; K_j:
+               linear; KᵀK: quadratic; T11: cubic)
+    peak(m)  = P_fixed + b1 m + 8 m²            (the G_j factorization peak is constant; K
+               grows with its columns; the dense KᵀK, factored in place into T11)
+P_fixed, t_fixed, a1, a2, b1 come from one probe solve at a coarse grid in a fresh
+process; a3 from a dense Cholesky timed on this machine. The chooser picks the finest
+sparsification whose predicted peak (and time, if given) fits.
+"""
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+_SIZE = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*([kmgt]?i?b?)?\s*$", re.IGNORECASE)
+_UNITS = {"": 1, "b": 1, "k": 1e3, "kb": 1e3, "m": 1e6, "mb": 1e6, "g": 1e9, "gb": 1e9,
+          "t": 1e12, "tb": 1e12, "ki": 2**10, "kib": 2**10, "mi": 2**20, "mib": 2**20,
+          "gi": 2**30, "gib": 2**30, "ti": 2**40, "tib": 2**40}
+
+
+def parse_size(text: str) -> int:
+    """'512MB', '1.5GiB', '800M', '1000000' -> bytes. Raises ValueError naming the value."""
+    mt = _SIZE.match(str(text))
+    unit = (mt.group(2) or "").lower() if mt else None
+    if not mt or unit not in _UNITS:
+        raise ValueError(f"--memory-budget: expected a size like 512MB or 1.5GiB, got {text!r}")
+    return int(float(mt.group(1)) * _UNITS[unit])
+
+
+def dense_cholesky_coefficient(n: int = 800, repeats: int = 3) -> float:
+    """Seconds per m³ of a dense Cholesky (T11) on this machine, single-threaded BLAS."""
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(n, n))
+    A = X @ X.T + n * np.eye(n)
+    best = np.inf
+    for _ in range(repeats):
+        B = np.asfortranarray(A)
+        t0 = time.perf_counter()
+        sla.cholesky(B, lower=True, overwrite_a=True, check_finite=False)
+        best = min(best, time.perf_counter() - t0)
+    return best / n**3
+
+
+@dataclass
+class CostModel:
+    """Calibrated model; m = constraint dimension."""
+
+    t_fixed: float
+    a1: float
+    a2: float
+    a3: float
+    P_fixed: float
+    b1: float
+
+    @staticmethod
+    def calibrate(probe: dict, m0: int, a3: float) -> "CostModel":
+        """From a probe solve's report row (fresh process) at constraint dimension m0."""
+        b = probe["blocks_s"]
+        m0 = max(1, m0)
+        t_fixed = probe["time_per_iter_s"] - b.get("K", 0) - b.get("KtK", 0) - b.get("T11", 0)
+        a1 = b.get("K", 0.0) / m0
+        a2 = b.get("KtK", 0.0) / m0**2
+        k_bytes = probe.get("K_bytes", 0)
+        b1 = k_bytes / m0
+        P_fixed = probe["peak_rss_bytes"] - b1 * m0 - 8.0 * m0**2
+        return CostModel(t_fixed, a1, a2, a3, P_fixed, b1)
+
+    def time_per_iter(self, m: int) -> float:
+        return self.t_fixed + self.a1 * m + self.a2 * m**2 + self.a3 * m**3
+
+    def peak_bytes(self, m: int) -> float:
+        return self.P_fixed + self.b1 * m + 8.0 * m**2
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def choose(candidates: list[dict], model: CostModel, memory_budget: float | None,
+           time_budget: float | None = None) -> tuple[dict, list[dict]]:
+    """candidates: [{"grid", "constraint_dim"}] finest first, ending with "init" (always
+    fits: no solve). Returns (chosen, annotated candidates)."""
+    out = []
+    chosen = None
+    for c in candidates:
+        m = c["constraint_dim"]
+        if c["grid"] == "init":
+            pm, pt = 0.0, 0.0
+        else:
+            pm, pt = model.peak_bytes(m), model.time_per_iter(m)
+        fits = (memory_budget is None or pm <= memory_budget) and (time_budget is None or pt <= time_budget)
+        row = dict(c, predicted_peak_bytes=float(pm), predicted_time_per_iter_s=float(pt), fits=bool(fits))
+        out.append(row)
+        if chosen is None and fits:
+            chosen = row
+    return chosen, out

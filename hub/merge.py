@@ -1,0 +1,217 @@
+"""The hub's batch merge: single-map BLS per agent, 4-dof initialization + MST, then CM
+(exact or sparse) and optionally the BLS baseline, each solve measured in a fresh
+process (peak RSS above that process's baseline after loading the problem).
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pickle
+import resource
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from geometry.align4dof import Align4DofOptions
+from hub.bls import GaussNewtonOptions, solve_merged_bls, solve_single_map
+from hub.cm import solve_cm
+from hub.common import component_problem, initialize_transforms
+from hub.problem import AgentMap, CommonFeatures, Transforms
+from hub.sparsify import SparsifyOptions, sparsify
+
+
+@dataclass(frozen=True)
+class MergeOptions:
+    """Typed merge configuration (composed: Gauss-Newton, 4-dof RANSAC, sparsification)."""
+
+    gn: GaussNewtonOptions = field(default_factory=GaussNewtonOptions)
+    align: Align4DofOptions = field(default_factory=Align4DofOptions)
+    sparsify: SparsifyOptions = field(default_factory=SparsifyOptions)
+    seed: int = 0
+    cm_keep_factors: bool = False  # False: one G_j alive at a time (memory-lean, re-factors)
+
+
+def grid_label(grid) -> str | float:
+    """Report label: "init" | "exact" | metres."""
+    return grid if isinstance(grid, str) else float(grid)
+
+
+def parse_grid(text: str):
+    """--grid value: init | exact | auto | METRES (> 0)."""
+    if text in ("init", "exact", "auto"):
+        return text
+    try:
+        g = float(text)
+    except ValueError:
+        raise ValueError(f"--grid: expected init|exact|auto|METRES, got {text!r}") from None
+    if not g > 0:
+        raise ValueError(f"--grid: grid size must be > 0 m, got {text!r}")
+    return g
+
+
+def positions_in_root(maps: list[AgentMap], tau: Transforms) -> np.ndarray:
+    """(sum K_j, 3) keyframe positions of the component, in the root's frame."""
+    return np.concatenate([tau.to_root(j, m.p_IinG) for j, m in enumerate(maps)])
+
+
+def rmsd(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
+
+
+# ------------------------------------------------------------------ fresh-process solves
+
+def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> None:
+    import psutil
+    from threadpoolctl import threadpool_limits
+
+    with open(path, "rb") as fh:
+        maps, common, tau = pickle.load(fh)
+    base = psutil.Process().memory_info().rss
+    with threadpool_limits(1):
+        t0 = time.perf_counter()
+        if method == "cm":
+            out_maps, out_tau, info, F = solve_cm(maps, common, tau, None, gn, keep_factors=keep)
+            k_bytes = info.K_bytes
+            del F
+        else:
+            out_maps, out_tau, info, _, _ = solve_merged_bls(maps, common, tau, gn)
+            k_bytes = 0
+        total = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+    conn.send({
+        "positions": positions_in_root(out_maps, out_tau), "iterations": info.iterations,
+        "converged": info.converged, "time_per_iter_s": info.time_per_iter_s,
+        "blocks_s": {k: v / max(1, info.iterations) for k, v in info.blocks_s.items()},
+        "peak_rss_bytes": int(max(0, peak - base)), "total_s": total, "K_bytes": k_bytes,
+        "yaw": out_tau.yaw, "t": out_tau.t,
+    })
+    conn.close()
+
+
+def solve_in_fresh_process(maps, common, tau, method: str, gn: GaussNewtonOptions,
+                           keep_factors: bool = False) -> dict:
+    """Run one CM ("cm") or BLS ("bls") solve in a spawned process; returns its stats."""
+    ctx = mp.get_context("spawn")
+    fd, path = tempfile.mkstemp(suffix=".pkl", prefix="zv_merge_")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            pickle.dump((maps, common, tau), fh, protocol=pickle.HIGHEST_PROTOCOL)
+        parent, child = ctx.Pipe(duplex=False)
+        env_before = os.environ.get("OMP_NUM_THREADS")
+        os.environ["OMP_NUM_THREADS"] = "1"
+        try:
+            p = ctx.Process(target=_child, args=(path, method, gn, keep_factors, child))
+            p.start()
+        finally:
+            if env_before is None:
+                os.environ.pop("OMP_NUM_THREADS", None)
+            else:
+                os.environ["OMP_NUM_THREADS"] = env_before
+        child.close()
+        out = parent.recv()
+        p.join()
+        if p.exitcode != 0:
+            raise RuntimeError(f"merge solve process exited with {p.exitcode}")
+        return out
+    finally:
+        os.unlink(path)
+
+
+# ------------------------------------------------------------------ the merge
+
+@dataclass
+class PreparedMerge:
+    """Single maps, their factors, and the initialization (per component)."""
+
+    single: list
+    factors: list
+    init: object
+    single_info: list
+
+
+def prepare(maps: list[AgentMap], common: CommonFeatures, options: MergeOptions, progress=None) -> PreparedMerge:
+    """Single-map BLS per agent (one after another) and the 4-dof initialization + MST."""
+    single, factors, infos = [], [], []
+    for j, m in enumerate(maps):
+        est, fac, info = solve_single_map(m, options.gn)
+        single.append(est)
+        factors.append(fac)
+        infos.append(info)
+        if progress:
+            progress(f"single-map BLS agent {j}: {info.iterations} iterations")
+    init = initialize_transforms(single, common, np.random.default_rng(options.seed), options.align)
+    return PreparedMerge(single, factors, init, infos)
+
+
+def component_constraints(prep: PreparedMerge, ci: int, grid, options: MergeOptions):
+    """(maps, kept common, tau, sparsify info) of component ci for one grid choice."""
+    comp = prep.init.components[ci]
+    cmaps, ccommon = component_problem(prep.single, prep.init.common, comp)
+    tau = prep.init.tau[ci]
+    if grid == "init":
+        return cmaps, CommonFeatures.empty(), tau, {"features": 0}
+    g = None if grid == "exact" else float(grid)
+    kept, info = sparsify(cmaps, ccommon, tau, g, np.random.default_rng(options.seed), options.sparsify)
+    return cmaps, kept, tau, info
+
+
+def run_solves(
+    prep: PreparedMerge, grids: list, methods: tuple = ("cm",), options: MergeOptions | None = None,
+    fresh_process: bool = True, truth_positions: list | None = None, progress=None,
+) -> list[dict]:
+    """Solve every component for each grid and method; report rows (DESIGN.md keys).
+
+    truth_positions: optional per-component (sum K, 3) true keyframe positions in the
+    root frame (bench/tests only) for rmsd_vs_truth_m.
+    """
+    opts = options or MergeOptions()
+    rows = []
+    for ci, comp in enumerate(prep.init.components):
+        if len(comp) < 2:
+            continue
+        exact_pos = None
+        ordered = sorted(grids, key=lambda g: 0 if g == "exact" else 1)
+        for grid in ordered:
+            cmaps, kept, tau, sinfo = component_constraints(prep, ci, grid, opts)
+            for method in methods:
+                if grid == "init":
+                    if method != "cm":
+                        continue
+                    pos = positions_in_root(cmaps, tau)
+                    stats = {"iterations": 0, "time_per_iter_s": 0.0, "blocks_s": {},
+                             "peak_rss_bytes": 0, "positions": pos, "converged": True}
+                elif fresh_process:
+                    stats = solve_in_fresh_process(cmaps, kept, tau, method, opts.gn, opts.cm_keep_factors)
+                else:
+                    if method == "cm":
+                        om, ot, info, _ = solve_cm(cmaps, kept, tau, [prep.factors[a] for a in comp], opts.gn,
+                                                   keep_factors=opts.cm_keep_factors)
+                    else:
+                        om, ot, info, _, _ = solve_merged_bls(cmaps, kept, tau, opts.gn)
+                    stats = {"iterations": info.iterations, "time_per_iter_s": info.time_per_iter_s,
+                             "blocks_s": {k: v / info.iterations for k, v in info.blocks_s.items()},
+                             "peak_rss_bytes": None, "positions": positions_in_root(om, ot),
+                             "converged": info.converged}
+                if grid == "exact" and method == "cm":
+                    exact_pos = stats["positions"]
+                row = {
+                    "component": ci, "agents": [int(a) for a in comp], "method": method,
+                    "grid": grid_label(grid), "constraint_dim": 3 * len(kept),
+                    "common_features": int(sinfo.get("features", 0)),
+                    "iterations": stats["iterations"], "converged": stats["converged"],
+                    "time_per_iter_s": stats["time_per_iter_s"],
+                    "blocks_s": {k: stats["blocks_s"].get(k, 0.0) for k in ("G", "K", "KtK", "T11")}
+                    | {k: v for k, v in stats["blocks_s"].items() if k not in ("G", "K", "KtK", "T11")},
+                    "peak_rss_bytes": stats["peak_rss_bytes"],
+                    "K_bytes": stats.get("K_bytes", 0),
+                    "rmsd_vs_exact_m": rmsd(stats["positions"], exact_pos) if exact_pos is not None else None,
+                    "rmsd_vs_truth_m": (rmsd(stats["positions"], truth_positions[ci])
+                                        if truth_positions is not None else None),
+                }
+                rows.append(row)
+                if progress:
+                    progress(f"{method} grid={row['grid']}: m={row['constraint_dim']}, "
+                             f"{row['iterations']} it, {row['time_per_iter_s']:.3g} s/it")
+    return rows

@@ -1,0 +1,232 @@
+"""Sensor recordings in MCAP (protobuf schemas from ``protocol/proto/sensors.proto``).
+
+``write_sensors(writer, sensors)`` writes agents' sensor channels to an open
+``mcap_protobuf.writer.Writer``; ``read_sensors(path)`` reads them back into
+``AgentSensors`` — only the sensor channels, never ground truth. Channel table:
+``sim/RECORDING.md``. Times: float seconds in process, int64 ns on the wire.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from protocol import sensors_pb2 as pb
+from protocol.sensors import (AgentSensors, Calibration, CameraFrame, CameraModel, ImuData,
+                              ImuNoise, InitialState)
+
+SCHEMA_VERSION = 1
+IMU_BATCH_S = 0.1  # IMU samples per message: ~0.1 s
+
+
+def topic(agent_id: int, name: str) -> str:
+    """Channel name of an agent: /agent/<id>/<name>."""
+    return f"/agent/{int(agent_id)}/{name}"
+
+
+SENSOR_CHANNELS = ("calibration", "init", "imu", "camera")
+_AGENT_TOPIC = re.compile(r"^/agent/(\d+)/(calibration|init|imu|camera)$")
+
+
+def to_ns(t) -> np.ndarray:
+    """Float seconds -> int64 ns (rounded)."""
+    return np.round(np.asarray(t, dtype=float) * 1e9).astype(np.int64)
+
+
+def from_ns(t_ns) -> np.ndarray:
+    return np.asarray(t_ns, dtype=np.int64) / 1e9
+
+
+def _b(a, dtype) -> bytes:
+    return np.ascontiguousarray(a, dtype=np.dtype(dtype).newbyteorder("<")).tobytes()
+
+
+def _arr(b: bytes, dtype, cols: int | None = None) -> np.ndarray:
+    a = np.frombuffer(b, dtype=np.dtype(dtype).newbyteorder("<")).astype(dtype)
+    return a.reshape(-1, cols) if cols else a
+
+
+def _log_time(t_ns: int) -> int:
+    return max(int(t_ns), 0)  # MCAP log times are unsigned
+
+
+# ----------------------------------------------------------------------------- encode
+
+
+def encode_calibration(agent_id: int, c: Calibration, frame_mode: str) -> pb.Calibration:
+    cam = c.camera
+    return pb.Calibration(
+        schema_version=SCHEMA_VERSION, agent_id=agent_id,
+        camera=pb.CameraModel(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx,
+                              cy=cam.cy, distortion=list(cam.distortion), model="pinhole-radtan"),
+        R_CtoI=np.asarray(c.R_CtoI, float).ravel().tolist(), p_CinI=np.asarray(c.p_CinI, float).tolist(),
+        imu_noise=pb.ImuNoise(gyro_white=c.imu_noise.gyro_white, gyro_walk=c.imu_noise.gyro_walk,
+                              accel_white=c.imu_noise.accel_white, accel_walk=c.imu_noise.accel_walk),
+        pixel_sigma=c.pixel_sigma, imu_rate_hz=c.imu_rate_hz, camera_rate_hz=c.camera_rate_hz,
+        time_offset_s=c.time_offset_s, gravity_mps2=c.gravity_mps2, frame_mode=frame_mode)
+
+
+def encode_initial(agent_id: int, s: InitialState, frame_mode: str) -> pb.InitialState:
+    P = np.asarray(s.covariance, float)
+    L = np.linalg.cholesky(0.5 * (P + P.T))
+    return pb.InitialState(
+        schema_version=SCHEMA_VERSION, agent_id=agent_id, t_ns=int(to_ns(s.t)),
+        q_ItoG=list(map(float, s.q_ItoG)), p_IinG=list(map(float, s.p_IinG)),
+        v_IinG=list(map(float, s.v_IinG)), bg=list(map(float, s.bg)), ba=list(map(float, s.ba)),
+        covariance_chol=_b(L, np.float64), frame_mode=frame_mode)
+
+
+def encode_frame(agent_id: int, f: CameraFrame) -> pb.CameraFrame:
+    return pb.CameraFrame(
+        schema_version=SCHEMA_VERSION, agent_id=agent_id, t_ns=int(to_ns(f.t)),
+        count=len(f.track_ids), track_ids=_b(f.track_ids, np.int64), uv=_b(f.uv, np.float64),
+        descriptors=_b(f.descriptors, np.uint8))
+
+
+def imu_batches(agent_id: int, imu: ImuData) -> Iterable[pb.ImuBatch]:
+    """ImuBatch messages of ~IMU_BATCH_S each."""
+    n = len(imu.t)
+    if n == 0:
+        return
+    rate = 1.0 / float(np.median(np.diff(imu.t))) if n > 1 else 1.0
+    step = max(1, int(round(rate * IMU_BATCH_S)))
+    t_ns = to_ns(imu.t)
+    for a in range(0, n, step):
+        b = min(n, a + step)
+        yield pb.ImuBatch(schema_version=SCHEMA_VERSION, agent_id=agent_id, count=b - a,
+                          t_ns=_b(t_ns[a:b], np.int64), gyro=_b(imu.gyro[a:b], np.float64),
+                          accel=_b(imu.accel[a:b], np.float64))
+
+
+def write_sensors(writer, sensors: list[AgentSensors]) -> int:
+    """Write every agent's sensor channels to an mcap_protobuf Writer; returns messages written.
+
+    Log times: calibration/init at the first IMU time, IMU batches at their last
+    sample, frames at their time (so a time-ordered replay has each frame's IMU first).
+    """
+    count = 0
+    for s in sensors:
+        aid = int(s.agent_id)
+        t0 = int(to_ns(s.imu.t[0])) if len(s.imu.t) else int(to_ns(s.initial.t))
+        writer.write_message(topic(aid, "calibration"), encode_calibration(aid, s.calibration, s.frame_mode),
+                             log_time=_log_time(t0), publish_time=_log_time(t0))
+        writer.write_message(topic(aid, "init"), encode_initial(aid, s.initial, s.frame_mode),
+                             log_time=_log_time(t0), publish_time=_log_time(t0))
+        count += 2
+        for seq, msg in enumerate(imu_batches(aid, s.imu)):
+            t_last = int(np.frombuffer(msg.t_ns, "<i8")[-1])
+            writer.write_message(topic(aid, "imu"), msg, log_time=_log_time(t_last),
+                                 publish_time=_log_time(t_last), sequence=seq)
+            count += 1
+        for seq, f in enumerate(s.frames):
+            msg = encode_frame(aid, f)
+            writer.write_message(topic(aid, "camera"), msg, log_time=_log_time(msg.t_ns),
+                                 publish_time=_log_time(msg.t_ns), sequence=seq)
+            count += 1
+    return count
+
+
+# ----------------------------------------------------------------------------- decode
+
+
+def _check_version(msg, where: str) -> None:
+    if msg.schema_version != SCHEMA_VERSION:
+        raise ValueError(f"{where}: schema_version {msg.schema_version}, this zenvio reads {SCHEMA_VERSION}")
+
+
+def decode_calibration(m: pb.Calibration) -> Calibration:
+    c = m.camera
+    n = m.imu_noise
+    return Calibration(
+        camera=CameraModel(int(c.width), int(c.height), c.fx, c.fy, c.cx, c.cy, tuple(c.distortion)),
+        R_CtoI=np.array(m.R_CtoI, float).reshape(3, 3), p_CinI=np.array(m.p_CinI, float),
+        imu_noise=ImuNoise(n.gyro_white, n.gyro_walk, n.accel_white, n.accel_walk),
+        pixel_sigma=m.pixel_sigma, imu_rate_hz=m.imu_rate_hz, camera_rate_hz=m.camera_rate_hz,
+        time_offset_s=m.time_offset_s, gravity_mps2=m.gravity_mps2)
+
+
+def decode_initial(m: pb.InitialState) -> InitialState:
+    L = _arr(m.covariance_chol, np.float64).reshape(15, 15)
+    return InitialState(float(from_ns(m.t_ns)), np.array(m.q_ItoG, float), np.array(m.p_IinG, float),
+                        np.array(m.v_IinG, float), np.array(m.bg, float), np.array(m.ba, float), L @ L.T)
+
+
+def decode_frame(m: pb.CameraFrame) -> CameraFrame:
+    return CameraFrame(float(from_ns(m.t_ns)), _arr(m.track_ids, np.int64), _arr(m.uv, np.float64, 2),
+                       _arr(m.descriptors, np.uint8, 32))
+
+
+def iter_decoded(path: str | Path, topics: list[str] | None = None):
+    """(topic, log_time_ns, message) for the recording's protobuf messages."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"recording not found: {path}")
+    with path.open("rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        try:
+            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics):
+                yield channel.topic, message.log_time, decoded
+        except Exception as exc:  # corrupt/truncated files: name the file
+            if isinstance(exc, (ValueError, FileNotFoundError)):
+                raise
+            raise ValueError(f"{path}: not a readable MCAP recording ({exc})") from None
+
+
+def list_topics(path: str | Path) -> list[str]:
+    """Sorted channel topics of a recording (from its summary)."""
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"recording not found: {path}")
+    try:
+        with path.open("rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable MCAP recording ({exc})") from None
+    return sorted({ch.topic for ch in summary.channels.values()} if summary else set())
+
+
+def read_sensors(path: str | Path) -> list[AgentSensors]:
+    """Read every agent's sensor channels (calibration, init, imu, camera), sorted by id.
+
+    Ground-truth channels are never read. Raises ValueError naming the file when a
+    channel is missing or a message has an unknown schema version.
+    """
+    path = Path(path)
+    topics = list_topics(path)
+    wanted = [t for t in topics if _AGENT_TOPIC.match(t)]
+    parts: dict[int, dict] = {}
+    for tp, _lt, msg in iter_decoded(path, wanted):
+        aid, kind = _AGENT_TOPIC.match(tp).groups()
+        _check_version(msg, f"{path}: {tp}")
+        d = parts.setdefault(int(aid), {"imu": [], "camera": []})
+        if kind in ("imu", "camera"):
+            d[kind].append(msg)
+        else:
+            d[kind] = msg
+    out = []
+    for aid in sorted(parts):
+        d = parts[aid]
+        for kind in ("calibration", "init"):
+            if kind not in d:
+                raise ValueError(f"{path}: agent {aid} has no {topic(aid, kind)} message")
+        imu_msgs = sorted(d["imu"], key=lambda m: int(np.frombuffer(m.t_ns[:8], "<i8")[0]) if m.count else 0)
+        if imu_msgs:
+            t = np.concatenate([_arr(m.t_ns, np.int64) for m in imu_msgs])
+            gyro = np.concatenate([_arr(m.gyro, np.float64, 3) for m in imu_msgs])
+            accel = np.concatenate([_arr(m.accel, np.float64, 3) for m in imu_msgs])
+        else:
+            t, gyro, accel = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+        frames = [decode_frame(m) for m in sorted(d["camera"], key=lambda m: m.t_ns)]
+        out.append(AgentSensors(aid, decode_calibration(d["calibration"]), decode_initial(d["init"]),
+                                ImuData(from_ns(t), gyro, accel), frames,
+                                d["calibration"].frame_mode or "shared"))
+    if not out:
+        raise ValueError(f"{path}: no agent sensor channels (/agent/<id>/imu, ...) in this recording")
+    return out

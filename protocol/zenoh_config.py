@@ -1,0 +1,85 @@
+"""Build a ``zenoh.Config`` from a few typed options (peer on loopback, client, router).
+
+Multicast scouting is off unless asked for (ZENOH.md: it fails silently in containers
+and lets parallel test runs meet). ``zenoh`` is imported lazily so that the codec side of
+``protocol`` needs only numpy + protobuf.
+"""
+from __future__ import annotations
+
+import json
+import socket
+from dataclasses import dataclass, field
+from pathlib import Path
+
+MODES = ("peer", "client", "router")
+
+
+@dataclass
+class ZenohOptions:
+    """mode: peer | client | router; listen / connect: endpoints like "tcp/127.0.0.1:7447";
+    config_file: a JSON5 zenoh config loaded first (the options then override it);
+    lease_s: link lease (how fast a hung peer is declared gone)."""
+
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+    gossip: bool = True
+    lease_s: float | None = None
+    config_file: str | None = None
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"zenoh mode {self.mode!r}: expected one of {', '.join(MODES)}")
+        for ep in [*self.listen, *self.connect]:
+            if "/" not in ep:
+                raise ValueError(f"zenoh endpoint {ep!r}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447")
+        if self.lease_s is not None and not self.lease_s > 0:
+            raise ValueError(f"zenoh lease_s {self.lease_s!r}: must be > 0")
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free right now on ``host`` (tests give each process its own)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def loopback_endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{int(port)}"
+
+
+def build_config(options: ZenohOptions):
+    """A zenoh.Config for ``options``."""
+    import zenoh
+
+    if options.config_file:
+        path = Path(options.config_file)
+        if not path.is_file():
+            raise FileNotFoundError(f"zenoh config file not found: {path}")
+        conf = zenoh.Config.from_file(str(path))
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(options.mode))
+    if options.listen:
+        conf.insert_json5("listen", json.dumps({"endpoints": list(options.listen)}))
+    if options.connect:
+        conf.insert_json5("connect", json.dumps({"endpoints": list(options.connect)}))
+    # Insert whole objects: inserting a sub-key under a null parent fails (ZENOH.md).
+    conf.insert_json5(
+        "scouting",
+        json.dumps({"multicast": {"enabled": bool(options.multicast_scouting)},
+                    "gossip": {"enabled": bool(options.gossip)}}),
+    )
+    if options.lease_s is not None:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(int(options.lease_s * 1000)))
+    return conf
+
+
+def peer_loopback(listen_port: int, connect_ports: list[int] = ()) -> ZenohOptions:
+    """Peer listening on 127.0.0.1:listen_port (0 = any free port) and connecting to others."""
+    return ZenohOptions(
+        mode="peer",
+        listen=[loopback_endpoint(listen_port)],
+        connect=[loopback_endpoint(p) for p in connect_ports if p != listen_port],
+    )

@@ -1,0 +1,88 @@
+"""Exact CM (Theorem 2) against the merged BLS baseline (Theorem 1), CM covariance
+(Appendix C) against the inverse BLS Hessian, single-map BLS accuracy."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.merge_synth import make_problem, truth_tau
+from hub.bls import GaussNewtonOptions, merged_hessian, solve_merged_bls, solve_single_map
+from hub.cm import cm_covariance, solve_cm
+from hub.common import component_problem, initialize_transforms
+from hub.problem import KF_DIM, tau_columns
+from hub.sparse_chol import SparseCholesky
+
+TIGHT = GaussNewtonOptions(tol_per_dim=1e-11, max_iterations=30)
+
+
+@pytest.fixture(scope="module")
+def merged():
+    maps, common, truth, true_maps = make_problem(1, n_agents=3, n_kf=16, n_landmarks=260)
+    sm, G0 = [], []
+    for m in maps:
+        est, fac, info = solve_single_map(m, TIGHT)
+        assert info.converged
+        sm.append(est)
+        G0.append(fac)
+    init = initialize_transforms(sm, common, np.random.default_rng(7))
+    assert len(init.components) == 1
+    comp = init.components[0]
+    cmaps, ccommon = component_problem(sm, init.common, comp)
+    cm = solve_cm(cmaps, ccommon, init.tau[0], [G0[a] for a in comp], TIGHT)
+    bls = solve_merged_bls(cmaps, ccommon, init.tau[0], TIGHT)
+    return dict(truth=truth, true_maps=true_maps, comp=comp, maps=cmaps, common=ccommon,
+                init=init, cm=cm, bls=bls, single=sm)
+
+
+def test_single_map_bls_is_accurate(merged):
+    for est, true in zip(merged["single"], merged["true_maps"]):
+        err = np.linalg.norm(est.p_IinG - true.p_IinG, axis=1)
+        assert np.sqrt(np.mean(err**2)) < 0.05  # initial noise was 2 cm/axis + drift
+
+
+def test_exact_cm_equals_bls(merged):
+    cmaps, ctau, cinfo, _ = merged["cm"]
+    bmaps, btau, binfo, _, _ = merged["bls"]
+    assert cinfo.converged and binfo.converged
+    scale = max(np.abs(m.p_IinG).max() for m in bmaps)
+    for a, b in zip(cmaps, bmaps):
+        assert np.abs(a.p_IinG - b.p_IinG).max() < 1e-6 * scale
+        assert np.abs(a.v_IinG - b.v_IinG).max() < 1e-6 * max(1, np.abs(b.v_IinG).max())
+        rel = np.abs(a.feat_param - b.feat_param).max() / np.abs(b.feat_param).max()
+        assert rel < 1e-6
+    assert np.abs(ctau.yaw - btau.yaw).max() < 1e-6
+    assert np.abs(ctau.t - btau.t).max() < 1e-6 * scale
+    # constraints satisfied at the CM solution
+    assert cinfo.cost[-1] < 1e-12
+
+
+def test_merge_recovers_true_transforms(merged):
+    truth, comp = merged["truth"], merged["comp"]
+    yaw, t, _ = truth_tau(truth)
+    _, ctau, _, _ = merged["cm"]
+    for i, a in enumerate(comp):
+        assert abs(np.angle(np.exp(1j * (ctau.yaw[i] - yaw[a])))) < np.deg2rad(0.5)
+        assert np.linalg.norm(ctau.t[i] - t[a]) < 0.1
+
+
+def test_cm_covariance_equals_inverse_bls_hessian_block(merged):
+    cmaps, ctau, _, F = merged["cm"]
+    # the BLS Hessian at the CM solution (duplicates already consistent there)
+    H, lay = merged_hessian(cmaps, merged["common"], ctau)
+    fac = SparseCholesky(H)
+    sel_cm, sel_bls = [], []
+    tcol = tau_columns(ctau)
+    for j in range(len(cmaps)):
+        idx = np.r_[0:6, KF_DIM * (cmaps[j].n_kf - 1) + np.arange(6)]  # first/last pose
+        sel_cm.append((j, idx))
+        sel_bls.append(lay.kf_col[j] + idx)
+    tau_idx = np.concatenate([tcol[j] + np.arange(4) for j in np.flatnonzero(ctau.has)])
+    sel_cm.append(("tau", tau_idx))
+    sel_bls.append(np.concatenate([lay.tau_col[j] + np.arange(4) for j in np.flatnonzero(ctau.has)]))
+    P_cm = cm_covariance(F, [m.dim for m in cmaps], sel_cm)
+    cols = np.concatenate(sel_bls)
+    E = np.zeros((H.shape[0], len(cols)))
+    E[cols, np.arange(len(cols))] = 1.0
+    P_bls = fac.solve(E)[cols]
+    assert np.all(np.linalg.eigvalsh(0.5 * (P_cm + P_cm.T)) > 0)
+    np.testing.assert_allclose(P_cm, P_bls, rtol=1e-5, atol=1e-9 * np.abs(P_bls).max())

@@ -1,0 +1,219 @@
+"""Codec: property-based round trips for every message; malformed payloads are refused."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from protocol import codec
+from protocol.codec import ProtocolError
+from protocol.sensors import Calibration, CameraFrame, CameraModel, ImuData, ImuNoise, InitialState
+
+SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _rng(seed):
+    return np.random.default_rng(seed)
+
+
+def _quat(rng, n=None):
+    q = rng.normal(size=(4,) if n is None else (n, 4))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _psd(rng, n, rank=None):
+    A = rng.normal(size=(n, rank or n)) * rng.uniform(1e-3, 10.0)
+    return A @ A.T
+
+
+names = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789-_", min_size=1, max_size=12)
+times = st.floats(min_value=0.0, max_value=1e5, allow_nan=False)
+
+
+def _calibration(rng):
+    return Calibration(
+        camera=CameraModel(640, 480, *rng.uniform(200, 600, 2), *rng.uniform(200, 400, 2),
+                           distortion=tuple(rng.normal(scale=0.01, size=4))),
+        R_CtoI=np.linalg.qr(rng.normal(size=(3, 3)))[0], p_CinI=rng.normal(size=3),
+        imu_noise=ImuNoise(*rng.uniform(1e-5, 1e-2, 4)), pixel_sigma=float(rng.uniform(0.5, 2)),
+    )
+
+
+@st.composite
+def messages(draw):
+    """One random message of a random type, built from a seeded generator."""
+    kind = draw(st.sampled_from(codec.MESSAGE_TYPES))
+    rng = _rng(draw(st.integers(0, 2**31)))
+    aid = draw(names)
+    t = draw(times)
+    K, S, M = draw(st.integers(0, 6)), draw(st.integers(0, 4)), draw(st.integers(0, 30))
+    if kind == "AgentInfo":
+        return codec.AgentInfo(aid, draw(st.sampled_from(["agent", "hub"])), "0.1.0",
+                               draw(st.lists(names, max_size=4)),
+                               _calibration(rng) if draw(st.booleans()) else None, "indp", "own")
+    if kind == "StateSummary":
+        dim = 15 + 6 * K + 3 * S
+        return codec.StateSummary(aid, draw(st.integers(0, 2**40)), t,
+                                  np.concatenate([_quat(rng), rng.normal(size=12)]),
+                                  np.sort(rng.uniform(0, 100, K)), _quat(rng, K), rng.normal(size=(K, 3)),
+                                  rng.integers(0, 10**9, S), rng.normal(size=(S, 3)),
+                                  _psd(rng, dim, draw(st.sampled_from([None, max(1, dim // 2)]))))
+    if kind == "Keyframe":
+        return codec.Keyframe(aid, draw(st.integers(0, 2**40)), t, _quat(rng), rng.normal(size=3), _psd(rng, 6),
+                              rng.integers(0, 10**9, M), rng.normal(size=(M, 2)),
+                              rng.integers(0, 256, (M, 32), dtype=np.uint8))
+    if kind == "HistoryWindow":
+        N, L = M, draw(st.integers(0, 50))
+        return codec.HistoryWindow(aid, draw(st.integers(0, 1000)), t, t + 1.0, np.sort(rng.uniform(t, t + 1, K)),
+                                   _quat(rng, K), rng.normal(size=(K, 3)), _psd(rng, 6 * K),
+                                   rng.integers(0, 10**6, S), rng.normal(size=(S, 3)),
+                                   rng.integers(0, max(K, 1), N) if K else np.zeros(0, np.int64),
+                                   rng.integers(0, 10**6, N if K else 0), rng.normal(size=(N if K else 0, 2)),
+                                   np.sort(rng.uniform(t, t + 1, L)), rng.normal(size=(L, 3)), rng.normal(size=(L, 3)))
+    if kind == "MergeResult":
+        trs = [codec.AgentTransform(f"a{i}", _quat(rng), rng.normal(size=3), _psd(rng, 6, 4)) for i in range(K)]
+        return codec.MergeResult("hub", 3, t, "a0", trs, 7, 120, 33, 0.25, {"rmsd_m": float(rng.uniform())})
+    if kind == "FeatureHistoryRequest":
+        return codec.FeatureHistoryRequest(aid, 5, rng.integers(0, 10**9, M), t, t + 2.0)
+    if kind == "FeatureHistoryResponse":
+        return codec.FeatureHistoryResponse(aid, 5, np.sort(rng.uniform(t, t + 1, M)), rng.integers(0, 99, M),
+                                            rng.normal(size=(M, 2)), draw(st.sampled_from(["", "no such track"])))
+    if kind == "SensorInit":
+        init = InitialState(t, _quat(rng), rng.normal(size=3), rng.normal(size=3), rng.normal(size=3),
+                            rng.normal(size=3), _psd(rng, 15))
+        return codec.SensorInit(aid, _calibration(rng), init, draw(st.sampled_from(["shared", "own"])))
+    if kind == "ImuSamples":
+        L = draw(st.integers(0, 80))
+        return codec.ImuSamples(aid, draw(st.integers(0, 2**40)),
+                                ImuData(np.sort(rng.uniform(t, t + 1, L)), rng.normal(size=(L, 3)), rng.normal(size=(L, 3))))
+    if kind == "CameraObservations":
+        return codec.CameraObservations(aid, draw(st.integers(0, 2**40)), CameraFrame(
+            t, rng.integers(0, 10**9, M), rng.uniform(0, 640, (M, 2)), rng.integers(0, 256, (M, 32), dtype=np.uint8)))
+    return codec.HistoryRequest(aid, 9, t, t + 3.0, draw(st.sampled_from(["", aid])))
+
+
+def assert_same(a, b, path="msg"):
+    """Structural equality: times to 1 ns, covariances to float32 precision, rest exact."""
+    if hasattr(a, "__dataclass_fields__"):
+        assert type(a) is type(b), path
+        for name in a.__dataclass_fields__:
+            assert_same(getattr(a, name), getattr(b, name), f"{path}.{name}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{path}[{i}]")
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            assert_same(a[k], b[k], f"{path}[{k}]")
+    elif isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.size == b.size, path
+        if a.size == 0:
+            return
+        a, b = a.reshape(b.shape), b
+        if "cov" in path and "initial" not in path:
+            scale = np.sqrt(np.outer(np.diag(a), np.diag(a))) + 1e-300
+            assert np.max(np.abs(a - b) / scale) < 1e-5, path
+        elif path.endswith("_t") or path.endswith(".obs_t") or path.endswith("imu_t") or path.endswith("imu.t"):
+            np.testing.assert_allclose(b, a, atol=1e-9 * max(1.0, np.abs(a).max()) + 1e-9, rtol=0, err_msg=path)
+        else:
+            np.testing.assert_array_equal(b, a, err_msg=path)
+    elif isinstance(a, float) and path.endswith(".t") and "Sensor" not in path:
+        assert abs(a - b) <= 1e-9 * max(1.0, abs(a)) + 1e-9, path
+    elif isinstance(a, float):
+        assert abs(a - b) <= 1e-9 * max(1.0, abs(a)) + 1e-9, path
+    else:
+        assert a == b, path
+
+
+@SETTINGS
+@given(messages())
+def test_round_trip_every_message(msg):
+    data = codec.encode(msg)
+    back = codec.decode(type(msg).__name__, data)
+    assert_same(msg, back)
+
+
+def test_sensor_stream_values_survive_exactly_when_times_are_whole_ns():
+    """Sensor data re-published from a recording (times k ns / 1e9) round-trips bit for bit,
+    so an agent fed over Zenoh computes exactly what it computes from the file."""
+    rng = _rng(3)
+    t = np.sort(rng.integers(0, 10**11, 50)) / 1e9
+    imu = ImuData(t, rng.normal(size=(50, 3)), rng.normal(size=(50, 3)))
+    back = codec.decode("ImuSamples", codec.encode(codec.ImuSamples("a", 1, imu))).imu
+    assert np.array_equal(back.t, imu.t) and np.array_equal(back.gyro, imu.gyro)
+    init = InitialState(t[0], _quat(rng), *rng.normal(size=(4, 3)), _psd(rng, 15))
+    got = codec.decode("SensorInit", codec.encode(codec.SensorInit("a", _calibration(rng), init))).initial
+    assert got.t == init.t and np.array_equal(got.covariance, init.covariance)
+
+
+@SETTINGS
+@given(messages(), st.data())
+def test_truncated_payloads_are_refused(msg, data):
+    payload = codec.encode(msg)
+    cut = data.draw(st.integers(0, len(payload) - 1))
+    with pytest.raises(ProtocolError):
+        codec.decode(type(msg).__name__, payload[:cut])
+
+
+@SETTINGS
+@given(messages(), st.data())
+def test_corrupted_payloads_are_refused(msg, data):
+    payload = bytearray(codec.encode(msg))
+    i = data.draw(st.integers(0, len(payload) - 1))
+    payload[i] ^= data.draw(st.integers(1, 255))
+    with pytest.raises(ProtocolError):
+        codec.decode(type(msg).__name__, bytes(payload))
+
+
+@SETTINGS
+@given(st.binary(max_size=2000), st.sampled_from(codec.MESSAGE_TYPES))
+def test_garbage_is_refused(blob, kind):
+    with pytest.raises(ProtocolError):
+        codec.decode(kind, blob)
+
+
+def test_wrong_version_and_oversize_are_refused_with_reason():
+    msg = codec.HistoryRequest("a", 1, 0.0, 1.0)
+    m = codec._enc_HistoryRequest(msg)
+    m.schema_version = 2
+    body = m.SerializeToString()
+    import struct
+    import zlib
+    payload = body + codec._CRC_TAG + struct.pack("<I", zlib.crc32(body))
+    with pytest.raises(ProtocolError, match="schema_version 2") as err:
+        codec.decode("HistoryRequest", payload)
+    assert err.value.reason == "version"
+    big = codec.encode(codec.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
+                                      np.arange(5000), np.zeros((5000, 2)), np.zeros((5000, 32), np.uint8)))
+    with pytest.raises(ProtocolError) as err:
+        codec.decode("Keyframe", big, max_bytes=len(big) - 1)
+    assert err.value.reason == "size"
+    # A well-formed message of another type is refused too (mismatched arrays).
+    with pytest.raises(ProtocolError):
+        codec.decode("StateSummary", big, max_bytes=10**7)
+
+
+def test_decoded_covariance_is_psd_even_for_singular_and_zero_variance_input():
+    rng = _rng(0)
+    A = rng.normal(size=(21, 5))
+    P = A @ A.T  # rank 5
+    P[3, :] = P[:, 3] = 0.0  # one exactly known state
+    msg = codec.StateSummary("a", 0, 1.0, np.r_[0, 0, 0, 1.0, np.zeros(12)], np.array([0.9]),
+                             np.array([[0, 0, 0, 1.0]]), np.zeros((1, 3)), np.zeros(0, np.int64),
+                             np.zeros((0, 3)), P)
+    back = codec.decode("StateSummary", codec.encode(msg))
+    assert np.linalg.eigvalsh(back.covariance).min() >= -1e-12 * np.abs(P).max()
+    np.testing.assert_allclose(back.covariance, P, atol=1e-5 * np.abs(P).max())
+    with pytest.raises(ProtocolError, match="semi-definite"):
+        bad = msg.__class__(**{**msg.__dict__, "covariance": np.diag(np.r_[np.ones(20), 1.0]) - 0.5})
+        codec.encode(bad)
+
+
+def test_non_finite_arrays_are_refused():
+    kf = codec.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
+                        np.arange(2), np.array([[0.1, np.nan], [0, 0]]), np.zeros((2, 32), np.uint8))
+    with pytest.raises(ProtocolError, match="non-finite"):
+        codec.decode("Keyframe", codec.encode(kf))

@@ -1,0 +1,387 @@
+"""``zenvio fleet``: the fleet of ``zenvio run``, one OS process per agent, over Zenoh.
+
+Agents are spawned (never forked: zenoh sessions do not survive fork) in their own
+process groups, as peers on loopback endpoints with multicast scouting off; agent k
+listens on its own free port and connects to the ones before it (gossip does the rest).
+Each waits, through liveliness, for all the others before its source starts, so no
+early message is lost. The parent shows progress from the agents' event files, collects
+their reports and trajectories, and evaluates them against the recording's ground truth
+through ``eval`` (the fleet itself never reads truth). Children are terminated at the end
+and on SIGINT / SIGTERM (SIGTERM to each process group, SIGKILL after a grace period).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+GRACE_S = 10.0
+
+
+@dataclass
+class FleetOptions:
+    variant: str = "indp-slam"
+    fleet: str = "fleet"
+    speed: float | None = None  # None: as fast as possible
+    state_hz: float = 2.0
+    keyframe_hz: float = 2.0
+    window_s: float = 1.0
+    hub: bool = False
+    record: str | None = None
+    workdir: str | None = None
+    quiet: bool = False
+    synthetic_s: float | None = None  # wiring runs: synthetic sources, no estimator, no evaluation
+    extra_agent_args: list[str] = field(default_factory=list)
+
+
+class Fleet:
+    """Spawned agent processes and their files; ``shutdown()`` leaves no orphans."""
+
+    def __init__(self, recording: Path, agent_ids: list[int], options: FleetOptions, workdir: Path):
+        from protocol.keys import validate_name
+        from protocol.zenoh_config import free_tcp_port
+
+        validate_name(options.fleet, "fleet")
+        self.recording, self.agent_ids, self.options, self.workdir = recording, agent_ids, options, workdir
+        self.ports = [free_tcp_port() for _ in agent_ids]
+        self.procs: dict[int, subprocess.Popen] = {}
+        self.extra_connect: list[int] = []
+        self._lock = threading.Lock()
+
+    def files(self, aid: int) -> dict[str, Path]:
+        d = self.workdir
+        return {k: d / f"agent_{aid}.{ext}" for k, ext in
+                (("events", "jsonl"), ("report", "json"), ("estimates", "npz"), ("log", "log"))}
+
+    def command(self, i: int, aid: int) -> list[str]:
+        from protocol.zenoh_config import loopback_endpoint
+
+        o, f = self.options, self.files(aid)
+        source = (["--synthetic", str(o.synthetic_s)] if o.synthetic_s is not None
+                  else ["--input", str(self.recording)])
+        cmd = [sys.executable, "-m", "agent.node_cli", *source, "--agent", str(aid),
+               "--fleet", o.fleet, "--variant", o.variant, "--listen", loopback_endpoint(self.ports[i]),
+               "--wait-peers", str(len(self.agent_ids) - 1), "--state-hz", str(o.state_hz),
+               "--keyframe-hz", str(o.keyframe_hz), "--window-s", str(o.window_s),
+               "--events", str(f["events"]), "--report", str(f["report"]), "--estimates", str(f["estimates"]),
+               "--linger", "1.0", "--exit-with-parent", str(os.getpid())]
+        cmd += ["--fast"] if o.speed is None else ["--speed", str(o.speed)]
+        for p in [*self.ports[:i], *self.extra_connect]:
+            cmd += ["--connect", loopback_endpoint(p)]
+        return cmd + list(o.extra_agent_args)
+
+    def start(self) -> None:
+        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        for i, aid in enumerate(self.agent_ids):
+            f = self.files(aid)
+            for k in ("events", "report", "estimates"):
+                f[k].unlink(missing_ok=True)
+            with self._lock:
+                # Own session = own process group: one killpg reaches the agent and anything it starts.
+                self.procs[aid] = subprocess.Popen(
+                    self.command(i, aid), cwd=root, env=env, stdin=subprocess.DEVNULL,
+                    stdout=subprocess.DEVNULL, stderr=open(f["log"], "wb"), start_new_session=True)
+
+    def progress(self) -> dict[int, tuple[int, int]]:
+        out = {}
+        for aid in self.agent_ids:
+            path = self.files(aid)["events"]
+            k = n = 0
+            if path.exists():
+                for line in path.read_text(encoding="utf-8").splitlines():
+                    try:
+                        e = json.loads(line)
+                    except ValueError:
+                        continue
+                    if e.get("event") == "progress":
+                        k, n = e["frame"], e["frames"]
+            out[aid] = (k, n)
+        return out
+
+    def running(self) -> bool:
+        with self._lock:
+            return any(p.poll() is None for p in self.procs.values())
+
+    def shutdown(self, grace_s: float = GRACE_S) -> None:
+        """SIGTERM every process group still alive, SIGKILL whatever survives the grace."""
+        with self._lock:
+            procs = list(self.procs.values())
+        for p in procs:
+            if p.poll() is None:
+                _killpg(p.pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for p in procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for p in procs:
+            # Also reap the group if the leader exited but left children behind.
+            _killpg(p.pid, signal.SIGKILL)
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def _killpg(pgid: int, sig) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def agent_ids_of(recording: Path) -> list[int]:
+    from protocol.recording import read_sensors
+
+    return [int(s.agent_id) for s in read_sensors(recording)]
+
+
+def evaluate(recording: Path, variant: str, results: dict[int, dict]) -> dict:
+    """The fleet report: eval judges each agent's trajectory against the recording's truth.
+
+    results: {agent id: {"estimates": PoseEstimates, "frame_time_s", "sim_duration_s",
+    "wall_s", "bandwidth"}}.
+    """
+    import eval.report as er
+
+    if hasattr(er, "evaluate_recording"):
+        return er.evaluate_recording(recording, variant, results)
+    # Ground truth may be read only by eval / sim code (DESIGN.md); until eval offers a
+    # recording-level entry point the fleet report carries no accuracy metrics.
+    import logging
+
+    logging.getLogger(__name__).warning(
+        "eval.report.evaluate_recording is missing: fleet report without accuracy metrics")
+    rows = []
+    for aid, r in sorted(results.items()):
+        ft = np.asarray(r["frame_time_s"]) * 1e3
+        rows.append({"id": aid, "bandwidth": r["bandwidth"], "wall_s": r["wall_s"],
+                     "realtime_factor": r["sim_duration_s"] / r["wall_s"] if r["wall_s"] > 0 else float("nan"),
+                     "frame_time_ms": {"median": float(np.median(ft)) if len(ft) else float("nan"),
+                                       "p95": float(np.percentile(ft, 95)) if len(ft) else float("nan")}})
+    return er.run_report(variant, {0: rows})
+
+
+def load_estimates(path: Path):
+    from protocol.sensors import PoseEstimates
+
+    with np.load(path) as z:
+        est = PoseEstimates(z["t"], z["q_ItoG"], z["p_IinG"], z["covariance"])
+        return est, z["frame_time_s"], float(z["wall_s"]), float(z["sim_duration_s"])
+
+
+def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | None = None) -> dict:
+    """Run every agent of ``recording`` as its own process; returns {"report", "exit_codes", ...}."""
+    stop = stop or threading.Event()
+    workdir = Path(options.workdir) if options.workdir else Path(tempfile.mkdtemp(prefix="zenvio-fleet-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    if isinstance(recording, int):  # synthetic wiring run with this many agents
+        ids, recording = list(range(recording)), None
+    else:
+        recording = Path(recording)
+        if not recording.is_file():
+            raise FileNotFoundError(f"--input: no such recording: {recording}")
+        ids = agent_ids_of(recording)
+    fleet = Fleet(recording, ids, options, workdir)
+    recorder = None
+    if options.record:
+        recorder = _Recorder(options.fleet, Path(options.record))
+        fleet.extra_connect.append(recorder.port)
+        recorder.start()
+    t0 = time.monotonic()
+    try:
+        fleet.start()
+        last = 0.0
+        while fleet.running() and not stop.is_set():
+            stop.wait(0.1)
+            if not options.quiet and time.monotonic() - last > 1.0:
+                last = time.monotonic()
+                prog = fleet.progress()
+                text = "  ".join(f"agent {a}: {k}/{n}" for a, (k, n) in prog.items())
+                print(f"\r[fleet {time.monotonic() - t0:6.1f} s] {text}", end="", file=sys.stderr, flush=True)
+        if not options.quiet:
+            print(file=sys.stderr)
+    finally:
+        fleet.shutdown()
+        if recorder is not None:
+            recorder.stop()
+    codes = {aid: p.returncode for aid, p in fleet.procs.items()}
+    results, agent_reports = {}, {}
+    for aid in ids:
+        f = fleet.files(aid)
+        if not f["report"].exists():
+            continue
+        rep = json.loads(f["report"].read_text(encoding="utf-8"))
+        agent_reports[aid] = rep
+        if not f["estimates"].exists():
+            continue
+        est, ft, wall_s, dur = load_estimates(f["estimates"])
+        results[aid] = {"estimates": est, "frame_time_s": ft, "sim_duration_s": dur, "wall_s": wall_s,
+                        "bandwidth": rep["bandwidth"]}
+    report = evaluate(recording, options.variant, results) if results and not stop.is_set() else {
+        "variant": options.variant, "agents": [], "average": {}}
+    report["mode"] = "fleet"
+    report["fleet"] = {"name": options.fleet, "workdir": str(workdir), "exit_codes": {str(k): v for k, v in codes.items()},
+                       "interrupted": stop.is_set(), "wall_s": time.monotonic() - t0,
+                       "record": options.record}
+    if not report.get("agents"):
+        from eval.report import mean_dicts
+
+        report["agents"] = [{"id": aid, "bandwidth": rep["bandwidth"]} for aid, rep in sorted(agent_reports.items())]
+        report["average"] = mean_dicts([{"bandwidth": r["bandwidth"]} for r in report["agents"]])
+    for row in report.get("agents", []):
+        rep = agent_reports.get(int(row["id"]), {})
+        row["received"] = rep.get("received", {})
+        row["rejected_total"] = rep.get("rejected_total", 0)
+        row["frames_done"] = rep.get("frames_done")
+    return {"report": report, "exit_codes": codes, "workdir": workdir, "pids": [p.pid for p in fleet.procs.values()]}
+
+
+class _Recorder:
+    """`zenvio record zv/<fleet>/**` in a thread of the fleet process, with its own session."""
+
+    def __init__(self, fleet_name: str, out: Path):
+        from protocol.zenoh_config import free_tcp_port
+
+        self.fleet_name, self.out = fleet_name, out
+        self.port = free_tcp_port()
+        self._stop, self._ready = threading.Event(), threading.Event()
+        self._thread = None
+        self.stats = None
+        self._session = None
+
+    def start(self) -> None:
+        import zenoh
+
+        from protocol.keys import fleet_all_key
+        from protocol.traffic import record
+        from protocol.zenoh_config import ZenohOptions, build_config, loopback_endpoint
+
+        self._session = zenoh.open(build_config(ZenohOptions(listen=[loopback_endpoint(self.port)])))
+
+        def work():
+            self.stats = record(self._session, [fleet_all_key(self.fleet_name)], self.out, self._stop, ready=self._ready)
+
+        self._thread = threading.Thread(target=work, daemon=True)
+        self._thread.start()
+        self._ready.wait(5)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(10)
+        self._session.close()
+
+
+def _source_recording(args, workdir: Path):
+    if args.synthetic_agents:
+        return int(args.synthetic_agents)
+    if args.input:
+        return Path(args.input)
+    from sim.cli import config_from_args
+    from sim.recording import write_recording
+    from sim.simulate import simulate
+
+    path = workdir / "recording.mcap"
+    write_recording(path, simulate(config_from_args(args), int(getattr(args, "seed", 0) or 0)))
+    return path
+
+
+def main(args) -> int:
+    from eval.report import write_json
+
+    if args.hub:
+        raise ValueError("--hub: the hub process is not available in this build yet")
+    workdir = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="zenvio-fleet-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    options = FleetOptions(variant=args.variant, fleet=args.fleet, speed=None if args.fast else args.speed,
+                           state_hz=args.state_hz, keyframe_hz=args.keyframe_hz, window_s=args.window_s,
+                           record=args.record, workdir=str(workdir), quiet=args.quiet,
+                           synthetic_s=args.synthetic if args.synthetic_agents else None)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        recording = _source_recording(args, workdir)
+        out = run_fleet(recording, options, stop)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    write_json(args.report, out["report"])
+    if stop.is_set():
+        print("zenvio fleet: interrupted; agents stopped", file=sys.stderr)
+        return 130
+    bad = {a: c for a, c in out["exit_codes"].items() if c != 0}
+    avg = out["report"].get("average", {})
+    print(f"{args.variant} (fleet of {len(out['exit_codes'])}): ATE {avg.get('ate_pos_m', float('nan')):.3f} m, "
+          f"uplink {avg.get('bandwidth', {}).get('sent_Bps', float('nan')) / 1e3:.1f} kB/s per agent -> {args.report}")
+    if bad:
+        print(f"zenvio fleet: agents exited with errors {bad}; logs in {out['workdir']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "fleet", help="the fleet, one OS process per agent, over Zenoh",
+        description="Run every agent of a simulated or recorded source as its own process (peers on loopback, "
+        "multicast scouting off), show progress, and write one report.")
+    p.add_argument("--input", metavar="FILE.mcap", help="a recording from `zenvio sim` (instead of simulating)")
+    try:
+        from sim.cli import add_source_args
+
+        add_source_args(p)
+    except ModuleNotFoundError:
+        pass
+    p.add_argument("--variant", default="indp-slam", help="estimator variant (default indp-slam)")
+    p.add_argument("--hub", action="store_true", help="also run the hub process")
+    p.add_argument("--record", metavar="FILE.mcap", help="record the fleet's Zenoh traffic here")
+    p.add_argument("--report", required=True, metavar="FILE.json", help="where to write the report")
+    p.add_argument("--fleet", default="fleet", help="fleet name on the wire")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=None, help="pace sources at X times real time")
+    pace.add_argument("--fast", action="store_true", help="as fast as possible (the default)")
+    p.add_argument("--state-hz", type=float, default=2.0)
+    p.add_argument("--keyframe-hz", type=float, default=2.0)
+    p.add_argument("--window-s", type=float, default=1.0)
+    p.add_argument("--workdir", metavar="DIR", help="keep agents' logs, reports and trajectories here")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--synthetic-agents", type=int, metavar="N",
+                   help="wiring run: N agents with synthetic sources (no estimator, no evaluation)")
+    p.add_argument("--synthetic", type=float, default=10.0, metavar="S", help="length of the synthetic sources, s")
+    p.set_defaults(func=main)
+
+
+def standalone(argv=None) -> int:
+    """``python -m zenvio.fleet ARGS`` = ``zenvio fleet ARGS``."""
+    import argparse
+    import logging
+
+    parser = argparse.ArgumentParser(prog="zenvio")
+    sub = parser.add_subparsers(dest="command")
+    register(sub)
+    args = parser.parse_args(["fleet", *(sys.argv[1:] if argv is None else argv)])
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"zenvio fleet: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(standalone())
