@@ -34,6 +34,7 @@ def time_run(sensors, variant, opts):
     j = 0
     prop, upd = [], []
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for fr in sensors.frames:
         k = int(np.searchsorted(imu.t, fr.t, side="right"))
         est.feed_imu_batch(imu.t[j:k], imu.gyro[j:k], imu.accel[j:k])
@@ -43,8 +44,9 @@ def time_run(sensors, variant, opts):
         prop.append(r.propagate_s)
         upd.append(r.update_s)
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     sim_t = sensors.frames[-1].t - sensors.frames[0].t
-    return np.array(prop) * 1e3, np.array(upd) * 1e3, sim_t / wall
+    return np.array(prop) * 1e3, np.array(upd) * 1e3, sim_t / wall, sim_t / cpu
 
 
 def main(argv=None) -> int:
@@ -60,19 +62,21 @@ def main(argv=None) -> int:
             s = sim.sensors[0]
             nfeat = np.mean([len(f.track_ids) for f in s.frames])
             for variant in ("imu-only", "indp", "indp-slam"):
-                p, u, rtf = time_run(s, variant, EstimatorOptions(max_slam=nslam))
+                p, u, rtf, rtf_cpu = time_run(s, variant, EstimatorOptions(max_slam=nslam))
                 tot = p + u
                 row = (label, variant, f"{nfeat:.0f}", f"{np.median(p):.2f}", f"{np.median(u):.2f}",
-                       f"{np.median(tot):.2f}", f"{np.percentile(tot, 95):.2f}", f"{rtf:.1f}")
+                       f"{np.median(tot):.2f}", f"{np.percentile(tot, 95):.2f}", f"{rtf:.1f}", f"{rtf_cpu:.1f}")
                 rows.append(row)
                 print(" | ".join(row), flush=True)
     hdr = ("case", "variant", "feats/frame", "propagate ms (median)", "update ms (median)",
-           "total ms (median)", "total ms (p95)", "real-time factor")
+           "total ms (median)", "total ms (p95)", "real-time factor (wall)",
+           "real-time factor (CPU time)")
     lines = ["# Estimator speed (one core, single-threaded BLAS)", "",
              f"Command: `.venv/bin/python -m bench.estimator_speed --duration {args.duration:g} --seed {args.seed}`",
              "", "Real-time factor = simulated seconds / estimator wall seconds (IMU feed + frames + pose).",
              "Goal: >= 15x at the Table I configuration; the paper's C++ takes ~3 ms per frame (Table IV).",
-             "Measured on the shared 2-core development machine (other jobs running).", "",
+             "Measured on the shared 2-core development machine with other jobs running (load > 2 per",
+             "core), so wall-clock figures are pessimistic; the CPU-time factor excludes waiting for the CPU.", "",
              "| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -63,7 +63,15 @@ def make_problem(
         ang = 2 * np.pi * np.arange(n_agents) / n_agents
         centers = center_dist * np.column_stack([np.cos(ang), np.sin(ang)])
     ext = radius + spread + 4 + center_dist
-    lm = rng.uniform([-ext, -ext, -1.5], [ext, ext, 3.0], size=(n_landmarks, 3))
+    if building:  # landmarks in a band around each path ("corridor walls")
+        per = n_landmarks // n_agents
+        ang = rng.uniform(0, 2 * np.pi, (n_agents, per))
+        off = rng.choice([-1, 1], (n_agents, per)) * rng.uniform(1.2, 1.2 + spread, (n_agents, per))
+        rad = radius + off
+        lm = np.column_stack([(centers[:, :1] + rad * np.cos(ang)).ravel(),
+                              (centers[:, 1:] + rad * np.sin(ang)).ravel(), np.zeros(per * n_agents)])
+    else:
+        lm = rng.uniform([-ext, -ext, -1.5], [ext, ext, 3.0], size=(n_landmarks, 3))
     lm_floor = np.zeros(len(lm), int)
     if building:
         lm_floor = (rng.random(len(lm)) < 0.5).astype(int)

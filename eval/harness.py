@@ -156,6 +156,11 @@ def simulate_record_and_evaluate(config, seed: int, variants: list[str], out: Pa
         reports[variant] = report_for(variant, [seed_run])
         write_json(out / f"report_{variant}.json", reports[variant])
         write_plots(out / "plots", seed_run, tag=f"_{variant}")
+    # The rerun recording shows the last (main) variant against truth, with the world.
+    from eval.rerun_log import write_run_rrd
+
+    rrd = write_run_rrd(out / "run.rrd", [r.estimates for r in seed_run.runs], seed_run.truths, result.landmarks)
+    print(f"      rerun recording -> {rrd} (open with: rerun {rrd})", file=sys.stderr)
     print("[3/3] summary", file=sys.stderr)
     return reports
 

@@ -302,7 +302,7 @@ class RunVisualizer:
         rr = _rr()
         color = self.agent_color(agent_id)
         self._send_path(agent_path(agent_id, "estimate"), t, p, color, _PATH_RADIUS)
-        self._send_body(agent_path(agent_id, "estimate", "body"), t[1:], p[1:], q[1:])
+        self._send_body(agent_path(agent_id, "estimate", "body"), t, p, q)
         if cov is not None:
             cov = np.asarray(cov, dtype=float)
             if cov.shape != (len(t), 6, 6):

@@ -215,3 +215,56 @@ def run_solves(
                     progress(f"{method} grid={row['grid']}: m={row['constraint_dim']}, "
                              f"{row['iterations']} it, {row['time_per_iter_s']:.3g} s/it")
     return rows
+
+
+# ------------------------------------------------------------------ budget-aware choice
+
+DEFAULT_CANDIDATES = ("exact", 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+
+
+def choose_grid(
+    prep: PreparedMerge, ci: int, memory_budget: float | None, time_budget: float | None = None,
+    options: MergeOptions | None = None, candidates=DEFAULT_CANDIDATES, probe: dict | None = None,
+    progress=None,
+) -> dict:
+    """Pick the finest sparsification of component ci whose predicted peak memory (and
+    time per iteration) fits (§V-C4 cost model, hub.budget).
+
+    One probe solve at the coarsest candidate, in a fresh process, calibrates the model
+    (pass ``probe`` to reuse one). Returns the report's "budget" entry; "chosen" is a grid.
+    """
+    from hub.budget import CostModel, choose, dense_cholesky_coefficient
+
+    opts = options or MergeOptions()
+    cands = []
+    seen = set()
+    for g in candidates:
+        _, kept, _, sinfo = component_constraints(prep, ci, g, opts)
+        m = 3 * len(kept)
+        if m in seen or m == 0:
+            continue  # grids that keep the same constraints are the same solve
+        seen.add(m)
+        cands.append({"grid": grid_label(g), "constraint_dim": m, "common_features": sinfo["features"]})
+    cands.append({"grid": "init", "constraint_dim": 0, "common_features": 0})
+    if probe is None:
+        g_probe = cands[-2]["grid"] if len(cands) > 1 else None
+        if g_probe is None:
+            return {"chosen": "init", "candidates": cands}
+        cmaps, kept, tau, _ = component_constraints(prep, ci, g_probe, opts)
+        if progress:
+            progress(f"budget probe: grid {g_probe}, m = {3 * len(kept)}")
+        probe = solve_in_fresh_process(cmaps, kept, tau, "cm", opts.gn, opts.cm_keep_factors)
+        probe["constraint_dim"] = 3 * len(kept)
+        probe["grid"] = grid_label(g_probe)
+    model = CostModel.calibrate(probe, probe["constraint_dim"], dense_cholesky_coefficient())
+    chosen, rows = choose(cands, model, memory_budget, time_budget)
+    return {
+        "memory_budget_bytes": memory_budget, "time_budget_s": time_budget,
+        "model": model.as_dict(),
+        "probe": {"grid": probe["grid"], "constraint_dim": probe["constraint_dim"],
+                  "peak_rss_bytes": probe["peak_rss_bytes"], "time_per_iter_s": probe["time_per_iter_s"]},
+        "candidates": rows, "chosen": chosen["grid"],
+        "predicted_peak_bytes": chosen["predicted_peak_bytes"],
+        "predicted_time_per_iter_s": chosen["predicted_time_per_iter_s"],
+        "_probe_stats": probe,
+    }

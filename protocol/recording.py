@@ -128,6 +128,20 @@ def write_sensors(writer, sensors: list[AgentSensors]) -> int:
     return count
 
 
+def write_sensors_file(path: str | Path, sensors: list[AgentSensors]) -> int:
+    """A sensors-only recording (no ground truth) at ``path``; returns messages written."""
+    from mcap_protobuf.writer import Writer
+
+    path = Path(path)
+    if not path.parent.exists():
+        raise FileNotFoundError(f"output directory does not exist: {path.parent}")
+    with path.open("wb") as fh:
+        writer = Writer(fh)
+        n = write_sensors(writer, sensors)
+        writer.finish()
+    return n
+
+
 # ----------------------------------------------------------------------------- decode
 
 

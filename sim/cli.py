@@ -66,6 +66,11 @@ def _run(args: argparse.Namespace) -> int:
     from sim.recording import write_recording
     from sim.simulate import simulate
 
+    from pathlib import Path
+
+    out_dir = Path(args.out).resolve().parent
+    if not out_dir.is_dir():  # fail before a long simulation, not after
+        raise FileNotFoundError(f"--out: directory does not exist: {out_dir}")
     cfg = config_from_args(args)
     t0 = time.perf_counter()
 
@@ -88,7 +93,9 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("sim", help="simulate a multi-agent scenario into an MCAP recording",
-                              description=__doc__)
+                              description="Simulate every agent's IMU and camera (tracks, pixels, "
+                                          "descriptors) and ground truth into one MCAP file "
+                                          "(channels: sim/RECORDING.md).")
     add_source_args(p)
     p.add_argument("--out", required=True, metavar="FILE.mcap", help="recording to write")
     p.set_defaults(func=_run)

@@ -63,7 +63,7 @@ def main(args: argparse.Namespace) -> int:
     combined["wall_s"] = time.perf_counter() - t0
     write_json(out / "report.json", combined)
     print(summary_table(reports))
-    print(f"\nreport folder: {out} (report.json, report_<variant>.json, plots/, recording.mcap)")
+    print(f"\nreport folder: {out} (report.json, report_<variant>.json, plots/, recording.mcap, run.rrd)")
     return 0
 
 

@@ -86,10 +86,27 @@ def quat_to_rot(q_xyzw: np.ndarray) -> np.ndarray:
 
 
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> Hamilton xyzw (scipy), w >= 0."""
-    from scipy.spatial.transform import Rotation
+    """Rotation matrix (3,3) -> Hamilton xyzw (scipy convention), w >= 0.
 
-    q = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()
+    Shepperd's method (largest-pivot branch), a plain-numpy replacement for
+    scipy's from_matrix on the per-frame hot path; the test compares with scipy.
+    """
+    R = np.asarray(R, dtype=float)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    d = (R[0, 0], R[1, 1], R[2, 2], tr)
+    k = int(np.argmax(d))
+    q = np.empty(4)
+    if k == 3:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q[:] = ((R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s)
+    else:
+        i, j, m = k, (k + 1) % 3, (k + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[m, m])
+        q[i] = 0.25 * s
+        q[j] = (R[j, i] + R[i, j]) / s
+        q[m] = (R[m, i] + R[i, m]) / s
+        q[3] = (R[m, j] - R[j, m]) / s
+    q /= np.linalg.norm(q)
     return q if q[3] >= 0 else -q
 
 

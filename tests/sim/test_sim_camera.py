@@ -79,8 +79,8 @@ def test_agents_share_landmarks_around_the_table(clean):
 
 def test_descriptor_flips_grow_with_viewpoint_change():
     from sim.camera import observe_descriptors
-    from sim.world import build_ar_table, World
-    from sim.scenario import DescriptorConfig, WorldConfig
+    from sim.scenario import DescriptorConfig
+    from sim.world import World
 
     rng = np.random.default_rng(0)
     d = DescriptorConfig()
@@ -133,3 +133,29 @@ def test_lookalike_groups_and_outliers():
     np.fill_diagonal(dist, 256)
     assert (dist.min(axis=1) <= 2 * cfg.descriptors.lookalike_bits).sum() >= 10
     assert np.median(dist.min(axis=1)) > 80
+
+
+def test_descriptors_match_across_agents_but_not_trivially(clean):
+    def first_desc(k):
+        d = {}
+        for ids, f in zip(clean.obs_landmark_ids[k], clean.sensors[k].frames):
+            for lm, de in zip(ids, f.descriptors):
+                d.setdefault(int(lm), de)
+        return d
+
+    a, b = first_desc(0), first_desc(1)
+    common = sorted(set(a) & set(b))
+    assert len(common) > 30
+    keys = np.array(list(b))
+    B = np.array([b[int(k)] for k in keys])
+    same, other = [], []
+    for lm in common:
+        dist = np.unpackbits(B ^ a[lm], axis=1).sum(axis=1)
+        same.append(dist[keys == lm][0])
+        other.append(dist[keys != lm].min())
+    same, other = np.array(same), np.array(other)
+    # A nearest-neighbour matcher gets most cross-agent matches right, not all.
+    correct = np.mean(same < other)
+    assert correct > 0.8, correct
+    assert np.median(same) < 0.7 * np.median(other)
+    assert np.median(same) > 20  # viewpoint change costs bits, as with real ORB

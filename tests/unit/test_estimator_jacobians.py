@@ -43,6 +43,12 @@ def test_so3_closed_forms_match_quadrature():
     assert np.allclose(exp_so3(phi), Rotation.from_rotvec(phi).as_matrix(), atol=1e-12)
     small = np.array([1e-9, 2e-9, -1e-9])
     assert np.allclose(jl_so3(small), np.eye(3), atol=1e-8)
+    from agent.estimator.so3 import rot_to_quat
+
+    for rv in np.random.default_rng(7).normal(0, 1.5, (200, 3)):
+        q_ref = Rotation.from_rotvec(rv).as_quat()
+        q_ref = q_ref if q_ref[3] >= 0 else -q_ref
+        assert np.allclose(rot_to_quat(Rotation.from_rotvec(rv).as_matrix()), q_ref, atol=1e-12)
     M = exp_so3(np.random.default_rng(1).normal(0, 0.3, (13, 3)))
     C = prefix_product(M)
     ref = np.eye(3)

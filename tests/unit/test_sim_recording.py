@@ -93,3 +93,16 @@ def test_bad_recording_raises_clear_error(tmp_path):
         read_sensors(bad)
     with pytest.raises(FileNotFoundError):
         read_sensors(tmp_path / "missing.mcap")
+
+
+def test_sensors_only_file_has_no_truth(recorded, tmp_path):
+    from protocol.recording import write_sensors_file
+
+    res, _ = recorded
+    path = tmp_path / "sensors.mcap"
+    write_sensors_file(path, res.sensors)
+    assert not any("truth" in t for t in list_topics(path))
+    back = read_sensors(path)
+    np.testing.assert_array_equal(back[1].imu.gyro, res.sensors[1].imu.gyro)
+    with pytest.raises(ValueError, match="no /world/truth/landmarks"):
+        read_truth(path)

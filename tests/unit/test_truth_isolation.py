@@ -14,9 +14,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 GUARDED = ("agent", "hub", "protocol", "places", "geometry", "zenvio")
-FORBIDDEN_NAMES = {"AgentTruth", "Landmarks", "read_truth", "write_recording"}
-FORBIDDEN_ATTRS = {"truth", "landmarks", "landmark_ids", "landmark_id"}
-FORBIDDEN_MODULES = {"sim.types", "sim.recording"}
+FORBIDDEN_NAMES = {"AgentTruth", "Landmarks", "read_truth", "read_associations"}
+FORBIDDEN_ATTRS = {"truth", "landmarks", "landmark_ids", "landmark_id", "read_truth", "read_associations"}
+FORBIDDEN_MODULES = {"sim.types"}
+# Writing a simulated recording (truth included) is allowed: the writer never hands the
+# truth back. Reading it is not.
 
 
 def _violations(path: Path) -> list[str]:
@@ -26,6 +28,8 @@ def _violations(path: Path) -> list[str]:
         where = f"{path.relative_to(REPO)}:{getattr(node, 'lineno', '?')}"
         if isinstance(node, ast.ImportFrom) and node.module in FORBIDDEN_MODULES:
             found.append(f"{where} imports {node.module}")
+        elif isinstance(node, ast.ImportFrom):
+            found += [f"{where} imports {a.name}" for a in node.names if a.name in FORBIDDEN_NAMES]
         elif isinstance(node, ast.Import):
             found += [f"{where} imports {a.name}" for a in node.names if a.name in FORBIDDEN_MODULES]
         elif isinstance(node, ast.Name) and node.id in FORBIDDEN_NAMES:
