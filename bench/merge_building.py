@@ -79,9 +79,9 @@ def table(rep: dict) -> str:
         return "–" if r is None else f(r)
 
     def lbl(g):
-        return {"init": "Initialization", "exact": "Exact"}.get(g, f"{g:g} m grid") if isinstance(g, str) or True else g
+        return {"init": "Initialization", "exact": "Exact"}[g] if isinstance(g, str) else f"{g:g} m grid"
 
-    lines = ["| | " + " | ".join(lbl(g) if isinstance(g, str) else f"{g:g} m grid" for g in grids) + " |",
+    lines = ["| | " + " | ".join(lbl(g) for g in grids) + " |",
              "|---" * (len(grids) + 1) + "|"]
 
     def add(name, method, f):
@@ -134,6 +134,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     with threadpool_limits(1):
         rep = run(args)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).with_suffix(".json").write_text(json.dumps(rep, indent=1, default=float))
     md = table(rep)
     print(md)
     if args.out:
@@ -147,7 +150,6 @@ def main(argv=None) -> int:
                 f"Features per agent {pr['features']}, observations {pr['observations']}; "
                 f"generate {pr['generate_s']:.0f} s, single maps + initialization {pr['prepare_s']:.0f} s.\n\n")
         out.write_text(head + md + "\n")
-        out.with_suffix(".json").write_text(json.dumps(rep, indent=1, default=float))
     return 0
 
 

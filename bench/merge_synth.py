@@ -160,7 +160,7 @@ def make_problem(
         pC = (pI - p_CinI) @ R_CtoI
         param = np.column_stack([pC[:, 0] / pC[:, 2], pC[:, 1] / pC[:, 2], 1 / pC[:, 2]])
         pre = preintegrate(t[: n_imu], meas_g, meas_a, t[kfi], np.zeros((n_kf - 1, 3)),
-                           np.zeros((n_kf - 1, 3)), noise)
+                           np.zeros((n_kf - 1, 3)), noise, midpoint=False)
         prior_cov = np.diag([1e-4] * 3 + [1e-3] * 3 + [1e-2] * 3 + [1e-2] * 3 + [1e-1] * 3) ** 2
         tm = AgentMap(
             agent_id=j, t_kf=t[kfi], R_ItoG=R_own, p_IinG=p_own, v_IinG=v_own,
@@ -208,3 +208,23 @@ def truth_tau(truth: SynthTruth):
     Rz0 = _rz(truth.yaw_w[0])
     t = (truth.t_w - truth.t_w[0]) @ Rz0
     return yaw, t, n
+
+
+if __name__ == "__main__":
+    import argparse
+
+    from hub.merge import save_problem
+
+    ap = argparse.ArgumentParser(description="write a synthetic merge problem directory")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--agents", type=int, default=3)
+    ap.add_argument("--kf", type=int, default=30)
+    ap.add_argument("--landmarks", type=int, default=400)
+    ap.add_argument("--layout", default="ring", choices=["ring", "building"])
+    a = ap.parse_args()
+    kw = dict(radius=15.0, center_dist=20.0) if a.layout == "building" else {}
+    maps_, common_, _, _ = make_problem(a.seed, n_agents=a.agents, n_kf=a.kf, n_landmarks=a.landmarks,
+                                        layout=a.layout, **kw)
+    save_problem(a.out, maps_, common_)
+    print(f"wrote {a.out}: {len(maps_)} agents, {len(common_)} matches")

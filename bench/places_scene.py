@@ -140,7 +140,8 @@ def pair_truth(query: View, kf: View, pairs: np.ndarray) -> np.ndarray:
     return np.array([q[a] >= 0 and q[a] == k[b] for a, b in pairs.tolist()], dtype=bool)
 
 
-def rejection_trials(n_trials: int, options, seed: int = 5000, n_places: int = 8) -> dict:
+def rejection_trials(n_trials: int, options, seed: int = 5000, n_places: int = 8,
+                     max_features: int = 120) -> dict:
     """Seeded false-accept trials against look-alikes and injected keyframes.
 
     Every trial builds a database (places.KeyframeDatabase(options)) holding one view
@@ -148,7 +149,8 @@ def rejection_trials(n_trials: int, options, seed: int = 5000, n_places: int = 8
     with the query place's descriptors and shuffled keypoints, and a 'look-alike place'
     (the query place's descriptors on another place's keypoints), both from agent 2.
     In odd trials the query place's true keyframe is left out. Any accepted match other
-    than agent 1's keyframe of the query place is a false accept. Returns counts:
+    than agent 1's keyframe of the query place is a false accept. max_features caps the
+    features per view. Returns counts:
     accepted, wrong, absent_trials, absent_accepts, present, hits, pairs, wrong_pairs.
     """
     from places import Keyframe, KeyframeDatabase  # bench helper; places is the subject
@@ -164,16 +166,16 @@ def rejection_trials(n_trials: int, options, seed: int = 5000, n_places: int = 8
         views = {}
         for p in range(n_places):
             if p != place or include_true:
-                views[p] = make_view(rng, world, p)
+                views[p] = make_view(rng, world, p, max_features=max_features)
                 db.add(Keyframe(1, p, float(p), views[p].xy_n, views[p].descriptors,
                                 views[p].track_ids))
-        fake = shuffled_geometry(rng, make_view(rng, world, place))
+        fake = shuffled_geometry(rng, make_view(rng, world, place, max_features=max_features))
         db.add(Keyframe(2, 100, 0.0, fake.xy_n, fake.descriptors, fake.track_ids))
-        same = make_view(rng, world, place)
-        other = make_view(rng, world, (place + 3) % n_places)
+        same = make_view(rng, world, place, max_features=max_features)
+        other = make_view(rng, world, (place + 3) % n_places, max_features=max_features)
         m = min(len(same.track_ids), len(other.track_ids))
         db.add(Keyframe(2, 101, 0.0, other.xy_n[:m], same.descriptors[:m], same.track_ids[:m]))
-        q = make_view(rng, world, place)
+        q = make_view(rng, world, place, max_features=max_features)
         matches = db.query(q.xy_n, q.descriptors, q.track_ids)
         c["absent_trials"] += not include_true
         c["absent_accepts"] += (not include_true) and bool(matches)

@@ -47,23 +47,26 @@ def _run(sizes: list[int], n_queries: int, flips: list[float], seed: int) -> lis
         for flip in flips:
             queries = [(int(p), make_view(rng, world, int(p), flip_prob=flip)) for p in places]
             row = {"size": size, "flip": flip, "descriptors": sum(len(v.track_ids) for v in stored)}
-            for kind in KINDS:
-                db, add_s = dbs[kind]
-                index = db._index[1]  # the voting search alone, on the same queries
-                times, search_times, hits = [], [], 0
-                for p, q in queries:
+            times = {k: [] for k in KINDS}
+            search_times = {k: [] for k in KINDS}
+            hits = dict.fromkeys(KINDS, 0)
+            for p, q in queries:  # kinds interleaved per query: same machine load for all
+                for kind in KINDS:
+                    db, _ = dbs[kind]
+                    index = db._index[1]  # the voting search alone, on the same query
                     t0 = time.perf_counter()
                     index.search(q.descriptors, db.options.vote_k)
-                    search_times.append(time.perf_counter() - t0)
+                    search_times[kind].append(time.perf_counter() - t0)
                     t0 = time.perf_counter()
                     matches = db.query(q.xy_n, q.descriptors, q.track_ids)
-                    times.append(time.perf_counter() - t0)
-                    hits += bool(matches) and matches[0].frame_id == p
+                    times[kind].append(time.perf_counter() - t0)
+                    hits[kind] += bool(matches) and matches[0].frame_id == p
+            for kind in KINDS:
                 row[kind] = {
-                    "query_ms": 1e3 * float(np.median(times)),
-                    "search_ms": 1e3 * float(np.median(search_times)),
-                    "add_ms_per_kf": 1e3 * add_s / size,
-                    "recall": hits / len(queries),
+                    "query_ms": 1e3 * float(np.median(times[kind])),
+                    "search_ms": 1e3 * float(np.median(search_times[kind])),
+                    "add_ms_per_kf": 1e3 * dbs[kind][1] / size,
+                    "recall": hits[kind] / len(queries),
                 }
             rows.append(row)
             _print_row(row)
@@ -113,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         f"candidates={o.candidates}.",
         "Query = voting search + one-to-one matching + essential-matrix USAC of the candidates;",
         "search = the voting k-NN search alone. Recall = right keyframe ranked first.",
+        f"max_hamming={o.max_hamming}, min_votes={o.min_votes}. The index kinds run interleaved",
+        "per query; the machine was shared with other jobs, so compare within a row.",
         "",
         _header(),
         "|" + "---|" * (3 + 3 * len(KINDS) + len(KINDS) - 1),

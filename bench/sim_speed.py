@@ -14,6 +14,7 @@ timed assertions.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -65,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
         "# Simulator speed",
         "",
         f"Command: `{cmd.strip()}` ({args.agents} agents x {args.duration:g} s, best of {args.repeats}, "
-        "single-threaded BLAS, 2-core machine shared with other jobs).",
+        f"single-threaded BLAS; 1-min load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+        "at the end: wall times grow with load, so compare rows of one run).",
         "",
         "Real-time factor = scenario seconds / wall seconds for all agents together "
         "(agent-seconds / wall seconds beside it).",

@@ -11,7 +11,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from hub.problem import (
-    FEAT_DIM, KF_DIM, AgentMap, CommonFeatures, Transforms, linearize_merged, linearize_single,
+    FEAT_DIM, KF_DIM, residual_single, AgentMap, CommonFeatures, Transforms, linearize_merged, linearize_single,
     retract_tau_inplace,
 )
 from hub.sparse_chol import SparseCholesky
@@ -73,7 +73,17 @@ def solve_single_map(
         fac = SparseCholesky(H, opts.backend)
         t2 = time.perf_counter()
         dx = fac.solve(g)  # eq 24: two triangular solves
-        m.retract_inplace(dx)
+        cost0 = float(r @ r)
+        # step halving when the full Gauss-Newton step increases the cost (far from the
+        # optimum); near convergence the full step is always taken
+        for _half in range(6):
+            trial = m.copy()
+            trial.retract_inplace(dx)
+            r_t = residual_single(trial)
+            if float(r_t @ r_t) <= cost0:
+                break
+            dx = 0.5 * dx
+        m = trial
         info.add_block("linearize", t1 - t0)
         info.add_block("G", t2 - t1)
         info.iter_s.append(time.perf_counter() - t0)

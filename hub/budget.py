@@ -59,16 +59,25 @@ class CostModel:
     b1: float
 
     @staticmethod
-    def calibrate(probe: dict, m0: int, a3: float) -> "CostModel":
-        """From a probe solve's report row (fresh process) at constraint dimension m0."""
-        b = probe["blocks_s"]
-        m0 = max(1, m0)
-        t_fixed = probe["time_per_iter_s"] - b.get("K", 0) - b.get("KtK", 0) - b.get("T11", 0)
+    def calibrate(probes: list[dict], a3: float) -> "CostModel":
+        """From probe solves (fresh processes; dicts with "constraint_dim", "blocks_s",
+        "time_per_iter_s", "peak_rss_bytes", "K_bytes"), coarsest first.
+
+        Time: t_fixed, a1, a2 from the largest probe's blocks. Memory: b1 = 3 x the K
+        bytes per constraint of the largest probe, the 8 m² term is fixed by the
+        algorithm, P_fixed the largest residual over the probes (conservative).
+        """
+        big = max(probes, key=lambda p: p["constraint_dim"])
+        b = big["blocks_s"]
+        m0 = max(1, big["constraint_dim"])
+        t_fixed = big["time_per_iter_s"] - b.get("K", 0) - b.get("KtK", 0) - b.get("T11", 0)
         a1 = b.get("K", 0.0) / m0
         a2 = b.get("KtK", 0.0) / m0**2
-        k_bytes = probe.get("K_bytes", 0)
-        b1 = k_bytes / m0
-        P_fixed = probe["peak_rss_bytes"] - b1 * m0 - 8.0 * m0**2
+        # memory: K_j is held once and copied once to CSR for the KᵀK row chunks, and a
+        # third copy exists while it is built -> 3 K bytes; K bytes grow ~linearly in m
+        b1 = 3.0 * big.get("K_bytes", 0) / m0
+        P_fixed = max(p["peak_rss_bytes"] - b1 * p["constraint_dim"] - 8.0 * p["constraint_dim"] ** 2
+                      for p in probes)
         return CostModel(t_fixed, a1, a2, a3, P_fixed, b1)
 
     def time_per_iter(self, m: int) -> float:
@@ -82,9 +91,10 @@ class CostModel:
 
 
 def choose(candidates: list[dict], model: CostModel, memory_budget: float | None,
-           time_budget: float | None = None) -> tuple[dict, list[dict]]:
+           time_budget: float | None = None, margin: float = 0.1) -> tuple[dict, list[dict]]:
     """candidates: [{"grid", "constraint_dim"}] finest first, ending with "init" (always
-    fits: no solve). Returns (chosen, annotated candidates)."""
+    fits: no solve). A candidate fits when predicted x (1 + margin) is within the budget.
+    Returns (chosen, annotated candidates)."""
     out = []
     chosen = None
     for c in candidates:
@@ -93,7 +103,8 @@ def choose(candidates: list[dict], model: CostModel, memory_budget: float | None
             pm, pt = 0.0, 0.0
         else:
             pm, pt = model.peak_bytes(m), model.time_per_iter(m)
-        fits = (memory_budget is None or pm <= memory_budget) and (time_budget is None or pt <= time_budget)
+        fits = ((memory_budget is None or pm * (1 + margin) <= memory_budget)
+                and (time_budget is None or pt * (1 + margin) <= time_budget))
         row = dict(c, predicted_peak_bytes=float(pm), predicted_time_per_iter_s=float(pt), fits=bool(fits))
         out.append(row)
         if chosen is None and fits:

@@ -37,7 +37,7 @@ class CMFactors:
     T22: np.ndarray
 
 
-_CHUNK_BYTES = 32 * 2**20  # dense row chunk of K for the KᵀK accumulation
+_CHUNK_BYTES = 4 * 2**20  # dense row chunk of K for the KᵀK accumulation
 
 
 def _dense(x):
@@ -46,7 +46,12 @@ def _dense(x):
 
 def _K_block(G: SparseCholesky, A_j: sp.spmatrix):
     """K_j = G_j⁻¹ A_jᵀ (39): sparse; stored dense when fill makes it mostly nonzero."""
-    K = sp.csc_matrix(G.solve_G(sp.csc_matrix(A_j.T)))
+    B = sp.csc_matrix(A_j.T)
+    cols = np.flatnonzero(np.diff(B.indptr))  # constraints of other agents: zero columns
+    Ks = sp.csc_matrix(G.solve_G(B[:, cols])) if len(cols) else sp.csc_matrix((B.shape[0], 0))
+    indptr = np.zeros(B.shape[1] + 1, dtype=Ks.indptr.dtype)
+    indptr[cols + 1] = np.diff(Ks.indptr)
+    K = sp.csc_matrix((Ks.data, Ks.indices, np.cumsum(indptr)), shape=B.shape)
     if K.nnz > 0.4 * K.shape[0] * K.shape[1]:
         return np.asfortranarray(K.toarray())
     return K

@@ -57,12 +57,15 @@ def preintegrate(
     bg: np.ndarray,
     ba: np.ndarray,
     noise: ImuNoise,
+    midpoint: bool = True,
 ) -> Preintegrated:
     """Preintegrate IMU samples over each interval [t_kf[m], t_kf[m+1]].
 
     t (N,) s, gyro (N,3) rad/s, accel (N,3) m/s², t_kf (K,) keyframe times, bg/ba (K-1,3)
-    linearization biases per interval. Sample k holds over [t_k, t_{k+1}) (zero-order
-    hold), clipped to each interval. Returns K-1 factors.
+    linearization biases per interval. Over [t_k, t_{k+1}) (clipped to each interval) the
+    rates are the mean of samples k and k+1 (midpoint: second-order accurate for IMU
+    samples of a continuous motion), or sample k alone (midpoint=False, zero-order hold,
+    exact for piecewise-constant synthetic signals). Returns K-1 factors.
     """
     t = np.asarray(t, float)
     t_kf = np.asarray(t_kf, float)
@@ -97,8 +100,9 @@ def preintegrate(
             h = s1 - s0
             if h <= 0:
                 continue
-            w = gyro[k] - bg[m]
-            a = accel[k] - ba[m]
+            k2 = k + 1 if (midpoint and k + 1 < len(t)) else k
+            w = 0.5 * (gyro[k] + gyro[k2]) - bg[m]
+            a = 0.5 * (accel[k] + accel[k2]) - ba[m]
             dRk = exp_so3(w * h)
             Jr = right_jacobian(w * h)
             Ra_x = R @ skew(a)

@@ -230,8 +230,8 @@ def choose_grid(
     """Pick the finest sparsification of component ci whose predicted peak memory (and
     time per iteration) fits (§V-C4 cost model, hub.budget).
 
-    One probe solve at the coarsest candidate, in a fresh process, calibrates the model
-    (pass ``probe`` to reuse one). Returns the report's "budget" entry; "chosen" is a grid.
+    Two probe solves (the coarsest candidate and one near a quarter of the finest m), each
+    in a fresh process, calibrate the model (pass ``probe``, a list, to reuse them). Returns the report's "budget" entry; "chosen" is a grid.
     """
     from hub.budget import CostModel, choose, dense_cholesky_coefficient
 
@@ -247,24 +247,71 @@ def choose_grid(
         cands.append({"grid": grid_label(g), "constraint_dim": m, "common_features": sinfo["features"]})
     cands.append({"grid": "init", "constraint_dim": 0, "common_features": 0})
     if probe is None:
-        g_probe = cands[-2]["grid"] if len(cands) > 1 else None
-        if g_probe is None:
+        # two probes: the coarsest candidate and one near a quarter of the finest m
+        solvable = cands[:-1]
+        if not solvable:
             return {"chosen": "init", "candidates": cands}
-        cmaps, kept, tau, _ = component_constraints(prep, ci, g_probe, opts)
-        if progress:
-            progress(f"budget probe: grid {g_probe}, m = {3 * len(kept)}")
-        probe = solve_in_fresh_process(cmaps, kept, tau, "cm", opts.gn, opts.cm_keep_factors)
-        probe["constraint_dim"] = 3 * len(kept)
-        probe["grid"] = grid_label(g_probe)
-    model = CostModel.calibrate(probe, probe["constraint_dim"], dense_cholesky_coefficient())
+        picks = [solvable[-1]]
+        target = solvable[0]["constraint_dim"] / 4
+        mid = min(solvable[:-1], key=lambda c: abs(c["constraint_dim"] - target), default=None)
+        if mid is not None:
+            picks.append(mid)
+        probe = []
+        for c in picks:
+            cmaps, kept, tau, _ = component_constraints(prep, ci, c["grid"], opts)
+            if progress:
+                progress(f"budget probe: grid {c['grid']}, m = {3 * len(kept)}")
+            st = solve_in_fresh_process(cmaps, kept, tau, "cm", opts.gn, opts.cm_keep_factors)
+            st["constraint_dim"] = 3 * len(kept)
+            st["grid"] = c["grid"]
+            probe.append(st)
+    model = CostModel.calibrate(probe, dense_cholesky_coefficient())
     chosen, rows = choose(cands, model, memory_budget, time_budget)
     return {
         "memory_budget_bytes": memory_budget, "time_budget_s": time_budget,
         "model": model.as_dict(),
-        "probe": {"grid": probe["grid"], "constraint_dim": probe["constraint_dim"],
-                  "peak_rss_bytes": probe["peak_rss_bytes"], "time_per_iter_s": probe["time_per_iter_s"]},
+        "probes": [{"grid": p["grid"], "constraint_dim": p["constraint_dim"], "peak_rss_bytes": p["peak_rss_bytes"],
+                    "time_per_iter_s": p["time_per_iter_s"]} for p in probe],
         "candidates": rows, "chosen": chosen["grid"],
         "predicted_peak_bytes": chosen["predicted_peak_bytes"],
         "predicted_time_per_iter_s": chosen["predicted_time_per_iter_s"],
         "_probe_stats": probe,
     }
+
+
+# ------------------------------------------------------------------ problem files
+
+PROBLEM_FILE = "problem.pkl"
+
+
+def save_problem(directory, maps: list[AgentMap], common: CommonFeatures) -> None:
+    """Write a merge problem (initial single maps + candidate matches) to DIR/problem.pkl."""
+    from pathlib import Path
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / PROBLEM_FILE, "wb") as fh:
+        pickle.dump({"version": 1, "maps": maps, "common": common}, fh, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def load_problem(path) -> tuple[list[AgentMap], CommonFeatures]:
+    """Read DIR (or DIR/problem.pkl) written by ``save_problem``; clear errors otherwise.
+
+    The file is a pickle: load only problems you wrote yourself.
+    """
+    from pathlib import Path
+
+    p = Path(path)
+    if p.suffix == ".mcap":
+        raise ValueError(f"{p}: merging straight from an MCAP recording needs the agents' keyframe "
+                         "estimates, which this build cannot read yet; give a problem directory "
+                         "(e.g. `python -m bench.merge_synth --out DIR`)")
+    if p.is_dir():
+        p = p / PROBLEM_FILE
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no merge problem here (expected a directory with {PROBLEM_FILE})")
+    with open(p, "rb") as fh:
+        data = pickle.load(fh)
+    if not isinstance(data, dict) or data.get("version") != 1 or "maps" not in data:
+        raise ValueError(f"{p}: not a zenvio merge problem (field 'version' must be 1)")
+    return data["maps"], data["common"]

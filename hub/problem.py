@@ -405,6 +405,11 @@ def linearize_single(m: AgentMap, obs_mask: np.ndarray | None = None) -> tuple[s
     return tri.matrix(lay.n), np.concatenate(res)
 
 
+def residual_single(m: AgentMap) -> np.ndarray:
+    """Whitened residual of the agent's own cost (Jacobians computed and discarded)."""
+    return linearize_single(m)[1]
+
+
 def linearize_merged(
     maps: list[AgentMap], common: CommonFeatures, tau: Transforms,
 ) -> tuple[sp.csr_matrix, np.ndarray, Layout]:

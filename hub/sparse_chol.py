@@ -1,6 +1,7 @@
 """One small interface over sparse Cholesky: CHOLMOD (supernodal) or qdldl (pip-only).
 
-With a fill-reducing permutation P, P H Pᵀ = L Lᵀ, so G = Pᵀ L is the Cholesky factor
+With Jacobi scaling S and a fill-reducing permutation P, P S H S Pᵀ = L Lᵀ, so
+G = S⁻¹ Pᵀ L satisfies G Gᵀ = H: it is the Cholesky factor
 of the CM paper (G Gᵀ = H, eq 24) up to the permutation; ``solve_G`` applies G⁻¹ and
 ``solve_Gt`` applies G⁻ᵀ, the two triangular solves of (24) and of Theorem 2.
 """
@@ -40,6 +41,15 @@ class SparseCholesky:
             raise ValueError(f"sparse_chol backend: expected one of {BACKENDS}, got {self.backend!r}")
         H = sp.csc_matrix(H)
         self.n = H.shape[0]
+        # Symmetric Jacobi scaling S H S (S = diag(H)^-1/2): the same factor up to S
+        # (G = S⁻¹ Pᵀ L), but IMU, prior and far-feature columns differ by ~1e12 in scale,
+        # which otherwise trips CHOLMOD's positive-definiteness test.
+        d = H.diagonal()
+        if np.any(d <= 0):
+            raise NotPositiveDefinite(f"Hessian has {int(np.sum(d <= 0))} non-positive diagonal entries")
+        self._s = 1.0 / np.sqrt(d)
+        S = sp.diags(self._s)
+        H = sp.csc_matrix(S @ H @ S)
         if self.backend == "cholmod":
             if _cholmod is None:
                 raise ValueError("sparse_chol backend 'cholmod' needs scikit-sparse")
@@ -65,7 +75,13 @@ class SparseCholesky:
     def solve(self, b):
         return self.solve_Gt(self.solve_G(b))
 
+    def _scale(self, b):
+        if sp.issparse(b):
+            return sp.csc_matrix(sp.diags(self._s) @ b)
+        return (self._s[:, None] * b) if np.ndim(b) == 2 else self._s * b
+
     def solve_G(self, b):
+        b = self._scale(b)
         if self.backend == "cholmod":
             return self._f.solve_L(self._f.apply_P(b), use_LDLt_decomposition=False)
         bp = b[self._P]
@@ -75,8 +91,8 @@ class SparseCholesky:
 
     def solve_Gt(self, y):
         if self.backend == "cholmod":
-            return self._f.apply_Pt(self._f.solve_Lt(y, use_LDLt_decomposition=False))
+            return self._scale(self._f.apply_Pt(self._f.solve_Lt(y, use_LDLt_decomposition=False)))
         if sp.issparse(y):
             y = y.toarray()
         x = spla.spsolve_triangular(sp.csr_matrix(self._L.T), y, lower=False)
-        return x[self._Pinv]
+        return self._scale(x[self._Pinv])

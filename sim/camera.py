@@ -74,22 +74,25 @@ class CameraSim:
         image (border_px), front-facing surfaces, and (if occlusion) not behind an
         occluder. occlusion=False leaves that test to the caller (``unblocked``)."""
         c = self.cfg
-        wp = self.world.p_FinW
+        # Potentially visible set (building storeys): exact, only skips hidden landmarks.
+        subset = self.world.potentially_visible(p_CinG)
+        wp = self.world.p_FinW if subset is None else self.world.p_FinW[subset]
         d_G = wp - p_CinG
         p_C = d_G @ R_CtoG  # (R_CtoG^T d)^T
         z = p_C[:, 2]
         dist2 = np.einsum("ij,ij->i", d_G, d_G)
         ok = (z > c.min_depth_m) & (dist2 < c.max_range_m**2)
-        idx = np.flatnonzero(ok)
+        sub_idx = np.flatnonzero(ok)
+        idx = sub_idx if subset is None else subset[sub_idx]
         if len(idx) == 0:
             return idx, np.zeros((0, 2)), np.zeros((0, 3))
-        pc = p_C[idx]
+        pc = p_C[sub_idx]
         xy = pc[:, :2] / pc[:, 2:3]
         ok = np.sum(xy * xy, axis=1) < self.r2_max
         # Back-face culling of surface landmarks (viewing angle < ~84 deg).
         surf = self.world.surface[idx]
-        facing = -np.einsum("ij,ij->i", d_G[idx], self.world.ref_dir[idx])
-        ok &= ~surf | (facing > 0.1 * np.sqrt(dist2[idx]))
+        facing = -np.einsum("ij,ij->i", d_G[sub_idx], self.world.ref_dir[idx])
+        ok &= ~surf | (facing > 0.1 * np.sqrt(dist2[sub_idx]))
         idx, pc, xy = idx[ok], pc[ok], xy[ok]
         uv = distort_normalized(self.cam, xy)
         b = c.border_px
@@ -99,6 +102,40 @@ class CameraSim:
             ok = self.unblocked(p_CinG, idx)
             idx, pc, uv = idx[ok], pc[ok], uv[ok]
         return idx, uv, pc
+
+
+    def visible_batch(self, R_CtoG: np.ndarray, p_CinG: np.ndarray, chunk: int = 32):
+        """``visible(..., occlusion=False)`` for many poses (F, 3, 3), (F, 3) at once
+        (vectorized over frames x landmarks); returns a list of (idx, uv) per frame."""
+        c = self.cfg
+        wp = self.world.p_FinW
+        out = []
+        for a in range(0, len(p_CinG), chunk):
+            R, p = R_CtoG[a:a + chunk], p_CinG[a:a + chunk]
+            F = len(p)
+            # One GEMM for all frames: p_C = R^T (w - p) = w R - p R, (F, L, 3).
+            wR = (wp @ np.concatenate(list(R), axis=1)).reshape(len(wp), F, 3).transpose(1, 0, 2)
+            p_C = wR - np.einsum("fj,fjk->fk", p, R)[:, None, :]
+            z = p_C[..., 2]
+            ok = z > c.min_depth_m
+            fi, li = np.nonzero(ok)
+            d = wp[li] - p[fi]
+            dist2 = np.einsum("ij,ij->i", d, d)
+            pc = p_C[fi, li]
+            xy = pc[:, :2] / pc[:, 2:3]
+            keep = (dist2 < c.max_range_m**2) & (np.sum(xy * xy, axis=1) < self.r2_max)
+            surf = self.world.surface[li]
+            facing = -np.einsum("ij,ij->i", d, self.world.ref_dir[li])
+            keep &= ~surf | (facing > 0.1 * np.sqrt(dist2))
+            fi, li, xy = fi[keep], li[keep], xy[keep]
+            uv = distort_normalized(self.cam, xy)
+            b = c.border_px
+            keep = ((uv[:, 0] >= b) & (uv[:, 0] <= c.width - 1 - b) & (uv[:, 1] >= b)
+                    & (uv[:, 1] <= c.height - 1 - b))
+            fi, li, uv = fi[keep], li[keep], uv[keep]
+            bounds = np.searchsorted(fi, np.arange(len(p) + 1))  # fi is sorted (row-major)
+            out += [(li[bounds[f]:bounds[f + 1]], uv[bounds[f]:bounds[f + 1]]) for f in range(len(p))]
+        return out
 
 
 class TrackModel:
@@ -129,31 +166,35 @@ class TrackModel:
         died = self.rng.random(len(self.lm)) < self.p_die
         keep = still & ~died
         lm, tid = self.lm[keep], self.tid[keep]
-        if unblocked is not None and len(lm):
-            ok = unblocked(lm)
-            lm, tid = lm[ok], tid[ok]
+        cand = visible[~np.isin(visible, self.lm)]  # not tracked, not just died
+        if len(cand) > 1:
+            # Like a corner detector: the most salient landmarks win (saliency is a
+            # fixed world property, so agents pick the same ones), with per-frame noise.
+            score = self.world.saliency[cand] + self.rng.normal(0.0, 0.15, len(cand))
+            cand = cand[np.argsort(-score)]
+        if unblocked is not None:
+            # One occlusion call for the kept tracks and the best candidates, then
+            # best-first chunks (growing fast: many may be behind walls) until full.
+            first = cand[: 2 * self.cap]
+            ok = unblocked(np.concatenate([lm, first]))
+            lm, tid = lm[ok[: len(lm)]], tid[ok[: len(lm)]]
+            n_kept_before = len(ok) - len(first)
+            chosen = [first[ok[n_kept_before:]]]
+            got, start, size = len(chosen[0]), len(first), 8 * self.cap
+            room = self.cap - min(len(lm), self.cap)
+            while start < len(cand) and got < room:
+                chunk = cand[start:start + size]
+                okc = chunk[unblocked(chunk)]
+                chosen.append(okc)
+                got += len(okc)
+                start += len(chunk)
+                size *= 4
+            cand = np.concatenate(chosen)
         if len(lm) > self.cap:
             order = np.argsort(tid)[: self.cap]
             lm, tid = lm[order], tid[order]
         room = self.cap - len(lm)
         if room > 0:
-            cand = visible[~np.isin(visible, self.lm)]  # not tracked, not just died
-            if len(cand) > room:
-                # Like a corner detector: the most salient landmarks win (saliency is a
-                # fixed world property, so agents pick the same ones), with per-frame noise.
-                score = self.world.saliency[cand] + self.rng.normal(0.0, 0.15, len(cand))
-                cand = cand[np.argsort(-score)]
-            if unblocked is not None:
-                # Best-first, in chunks, until the cap is filled with unoccluded ones.
-                chosen, start, got, size = [], 0, 0, 2 * room
-                while start < len(cand) and got < room:
-                    chunk = cand[start:start + size]
-                    ok = chunk[unblocked(chunk)]
-                    chosen.append(ok)
-                    got += len(ok)
-                    start += len(chunk)
-                    size *= 4  # most candidates may be behind walls: grow fast
-                cand = np.concatenate(chosen) if chosen else cand[:0]
             cand = cand[:room]
             new_tid = self.next_id + np.arange(len(cand), dtype=np.int64)
             self.next_id += len(cand)

@@ -307,6 +307,10 @@ def simulate(config: ScenarioConfig, seed: int,
         R_CtoG_f = R_ItoG_f @ R_CtoI
         p_CinG_f = p_all[m.frame_idx] + R_ItoG_f @ p_CinI
         frames, ids_k, out_k = [], [], []
+        batch = None
+        if cfg.world.landmarks != "openvins" and world.storey is None:
+            # Static world: all frames' visibility at once.
+            batch = sim.visible_batch(R_CtoG_f, p_CinG_f)
         quarter = max(1, len(m.frame_idx) // 4)
         for j, fi in enumerate(m.frame_idx):
             if progress and j and j % quarter == 0 and len(m.frame_idx) > 2000:
@@ -320,7 +324,10 @@ def simulate(config: ScenarioConfig, seed: int,
                 lm, tid = tracks.step(idx)
             else:
                 # Occlusion tested lazily on what would be observed (same result, faster).
-                idx, uv, _ = sim.visible(R_CtoG_f[j], p_CinG_f[j], occlusion=False)
+                if batch is not None:
+                    idx, uv = batch[j]
+                else:
+                    idx, uv, _ = sim.visible(R_CtoG_f[j], p_CinG_f[j], occlusion=False)
                 pc = p_CinG_f[j]
                 lm, tid = tracks.step(idx, lambda ii, pc=pc: sim.unblocked(pc, ii))
             uv_obs = uv[np.searchsorted(idx, lm)].copy()

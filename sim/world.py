@@ -73,9 +73,26 @@ class World:
     occluders: Occluders | None = None
     bounds_lo: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
     bounds_hi: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
+    # Building storeys (optional): storey index per landmark, storey height, and the x
+    # where the open stair hall starts. Slabs cover x < hall_x completely, so from a
+    # camera at x < hall_x only its own storey and the hall can be visible.
+    storey: np.ndarray | None = None
+    storey_height_m: float = 0.0
+    hall_x_m: float = np.inf
+    _pvs: dict = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         return len(self.p_FinW)
+
+    def potentially_visible(self, p_CinG: np.ndarray) -> np.ndarray | None:
+        """Indices of landmarks not certainly hidden by slabs from p_CinG (None: all)."""
+        if self.storey is None or p_CinG[0] >= self.hall_x_m:
+            return None
+        s = int(np.floor(p_CinG[2] / self.storey_height_m))
+        if s not in self._pvs:
+            hall = self.p_FinW[:, 0] >= self.hall_x_m - 0.05
+            self._pvs[s] = np.flatnonzero((self.storey == s) | hall)
+        return self._pvs[s]
 
     @property
     def ids(self) -> np.ndarray:
@@ -320,7 +337,11 @@ def build_building(rng: np.random.Generator, w: WorldConfig, d: DescriptorConfig
             b.surf.append(np.ones(k, bool))
     lo = np.array([0.0, -ymax, 0.0])
     hi = np.array([L + hall, ymax, w.floors * H])
-    return b.build(d, lo, hi), lay
+    world = b.build(d, lo, hi)
+    world.storey = np.floor(world.p_FinW[:, 2] / H).astype(np.int64)
+    world.storey_height_m = H
+    world.hall_x_m = L
+    return world, lay
 
 
 def building_route(rng: np.random.Generator, lay: BuildingLayout, agent: int, n_agents: int,
@@ -333,6 +354,14 @@ def building_route(rng: np.random.Generator, lay: BuildingLayout, agent: int, n_
     mine = slots[agent * per:(agent + 1) * per] if agent < n_agents - 1 else slots[agent * per:]
     if not mine:
         mine = [slots[agent % len(slots)]]
+    # A share spanning floors alternates between them (rooms nearest the stairs first),
+    # so the stairs are used early rather than after every room of a floor.
+    by_floor = {}
+    for slot in sorted(mine, key=lambda x: (x[0], -x[2])):
+        by_floor.setdefault(slot[0], []).append(slot)
+    if len(by_floor) > 1:
+        queues = list(by_floor.values())
+        mine = [q[i] for i in range(max(map(len, queues))) for q in queues if i < len(q)]
     pts: list[np.ndarray] = []
     cur_floor = mine[0][0]
 

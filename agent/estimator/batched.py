@@ -90,6 +90,9 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
     p_FinG = (RA @ p_FinA[..., None])[..., 0] + p_CinG[:, 0]
     pc_all = (R_GtoC @ (p_FinG[:, None] - p_CinG)[..., None])[..., 0]
     valid &= ~np.any(mask & (pc_all[..., 2] < opts.triangulation_min_depth_m), axis=1)
+    # Parallax: depth over the longest baseline from the anchor camera.
+    baseline = np.max(np.where(mask, np.linalg.norm(p_AinC, axis=2), 0.0), axis=1)
+    valid &= np.linalg.norm(p_FinA, axis=1) < opts.max_baseline_ratio * baseline
     return p_FinG, valid, e2
 
 

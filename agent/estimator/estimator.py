@@ -178,6 +178,8 @@ class Estimator:
                 return res
         st = self.st
         t_cam = float(frame.t) + st.time_offset
+        if st.clones and t_cam <= next(reversed(st.clones)):
+            raise ValueError(f"camera frame at t={frame.t:.6f} s is not after the previous frame")
         self._propagate_to(t_cam)
         t1 = time.perf_counter()
         res.propagate_s = t1 - t0

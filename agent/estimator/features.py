@@ -60,7 +60,7 @@ def jacobians(R_ItoG, p_IinG, p_FinG, R_CtoI, p_CinI):
 
 
 def triangulate(R_ItoG, p_IinG, xn, W, R_CtoI, p_CinI, iters=8, min_depth=0.1,
-                max_depth=60.0):
+                max_depth=60.0, max_baseline_ratio=np.inf):
     """Anchored inverse-depth Gauss-Newton triangulation of one feature.
 
     Poses of the observing IMU clones R_ItoG (M,3,3), p_IinG (M,3); observations xn (M,2)
@@ -118,5 +118,8 @@ def triangulate(R_ItoG, p_IinG, xn, W, R_CtoI, p_CinI, iters=8, min_depth=0.1,
     # Every observing camera must see it in front.
     _, p_FinC, _ = predict(R_ItoG, p_IinG, p_FinG, R_CtoI, p_CinI)
     if np.any(p_FinC[:, 2] < min_depth):
+        return None
+    # Parallax: depth over the longest baseline from the anchor camera.
+    if np.linalg.norm(p_FinA) >= max_baseline_ratio * np.max(np.linalg.norm(p_AinC, axis=1)):
         return None
     return p_FinG

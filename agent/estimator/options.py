@@ -23,7 +23,10 @@ class EstimatorOptions:
     online camera-IMU calibration (off by default); init_mode: "given" | "static";
     static_window_s / static_gyro_thresh: static-initialization window and motion
     threshold (rad/s); triangulation_min_depth_m / max_depth_m: accepted depths;
-    max_triangulation_iters: Gauss-Newton iterations; sigma_* : priors of calibration
+    max_triangulation_iters: Gauss-Newton iterations; max_baseline_ratio: reject a
+    triangulated feature whose depth exceeds this many times the longest camera baseline
+    of its track (low parallax: the linearization is poor and the update overconfident,
+    OpenVINS' max_baseline check); sigma_* : priors of calibration
     states when calibrated online.
     """
 
@@ -42,6 +45,7 @@ class EstimatorOptions:
     triangulation_min_depth_m: float = 0.1
     triangulation_max_depth_m: float = 60.0
     max_triangulation_iters: int = 8
+    max_baseline_ratio: float = float("inf")
     sigma_extrinsic_rot_rad: float = 0.005
     sigma_extrinsic_pos_m: float = 0.01
     sigma_time_offset_s: float = 0.005

@@ -107,7 +107,8 @@ def robust_triangulate(st: State, tr: Track, opts, stats):
         xn = np.asarray(tr.xn)
         W = np.asarray(tr.W)
         pf = triangulate(R, p, xn, W, st.R_CtoI, st.p_CinI, opts.max_triangulation_iters,
-                         opts.triangulation_min_depth_m, opts.triangulation_max_depth_m)
+                         opts.triangulation_min_depth_m, opts.triangulation_max_depth_m,
+                         opts.max_baseline_ratio)
         if pf is None:
             return None, tr
         _, _, z = predict(R, p, pf, st.R_CtoI, st.p_CinI)

@@ -182,3 +182,18 @@ def feature_constraint(p_fa: np.ndarray, p_fb: np.ndarray):
     """
     r = -(np.asarray(p_fa, float) - np.asarray(p_fb, float))
     return r, np.eye(3), -np.eye(3)
+
+
+def naive_ekf_update(P_ii, H_i, others: list[OtherRobot], r, R):
+    """The naive fusion CI replaces: an EKF on x_i that treats the other robots' estimates
+    as independent of x_i (cross-covariances taken as zero, no CI weights).
+
+    Inconsistent once robots have exchanged information (their errors are correlated);
+    kept only to show that (tests, bench). Same shapes and returns as ci_ekf_update.
+    """
+    S = innovation_covariance(P_ii, H_i, others, R, np.ones(1 + len(others)))
+    PHt = P_ii @ H_i.T
+    cho = scipy.linalg.cho_factor(S)
+    K = scipy.linalg.cho_solve(cho, PHt.T).T
+    P_post = P_ii - K @ PHt.T
+    return K @ r, 0.5 * (P_post + P_post.T)

@@ -159,3 +159,22 @@ def test_descriptors_match_across_agents_but_not_trivially(clean):
     assert correct > 0.8, correct
     assert np.median(same) < 0.7 * np.median(other)
     assert np.median(same) > 20  # viewpoint change costs bits, as with real ORB
+
+
+def test_batched_visibility_equals_per_frame(clean):
+    from sim.camera import CameraSim
+    from sim.simulate import build_scene
+
+    world, motions = build_scene(clean.config, clean.config.layout_seed)
+    sim = CameraSim(clean.config.camera, world)
+    m = motions[0]
+    t = m.t_imu[m.frame_idx][:100]
+    R_ItoG = m.traj.rotation(t).as_matrix()
+    R = R_ItoG @ np.asarray(clean.config.camera.R_CtoI)
+    p = m.traj.position(t) + R_ItoG @ np.asarray(clean.config.camera.p_CinI)
+    batch = sim.visible_batch(R, p, chunk=16)
+    for j in range(len(t)):
+        idx, uv, _ = sim.visible(R[j], p[j], occlusion=False)
+        np.testing.assert_array_equal(batch[j][0], idx)
+        np.testing.assert_allclose(batch[j][1], uv, rtol=0, atol=1e-9)
+        assert len(idx) > 50

@@ -77,9 +77,10 @@ def test_building_walls_occlude_and_agents_split_the_building():
             pts = res.landmarks.p_FinW[res.obs_landmark_ids[k][j]]
             if p[0] > w.corridor_length_m - 0.5:
                 continue  # near the open stair hall
-            # Slabs: nothing from another storey.
-            assert np.all((pts[:, 2] >= floor * w.floor_height_m - 0.02)
-                          & (pts[:, 2] <= (floor + 1) * w.floor_height_m + 0.02))
+            # Slabs: nothing from another storey, except through the stair-hall opening.
+            off = pts[:, 0] < w.corridor_length_m
+            assert np.all((pts[off, 2] >= floor * w.floor_height_m - 0.02)
+                          & (pts[off, 2] <= (floor + 1) * w.floor_height_m + 0.02))
             if abs(p[1]) > half + 0.3:  # inside a room: full walls hide the other rooms
                 side = np.sign(p[1])
                 room = int(p[0] // rw)
@@ -145,3 +146,30 @@ def test_cli_writes_recording(tmp_path, capsys):
     assert "wrote" in capsys.readouterr().err
     rc = main(["sim", "--scenario", "ar_table", "--imu", "x_imu0.csv", "--out", str(out)])
     assert rc == 2 and "--imu" in capsys.readouterr().err
+
+
+def test_building_storey_prefilter_is_exact():
+    from sim.camera import CameraSim
+    from sim.simulate import build_scene
+
+    cfg = load_scenario("building", duration_s=200.0)
+    world, motions = build_scene(cfg, 0)
+    sim = CameraSim(cfg.camera, world)
+    R_CtoI, p_CinI = np.asarray(cfg.camera.R_CtoI), np.asarray(cfg.camera.p_CinI)
+    n_frames, n_pruned = 0, 0
+    for m in motions:
+        t = m.t_imu[m.frame_idx][::25]
+        R_ItoG = m.traj.rotation(t).as_matrix()
+        for Ri, pi in zip(R_ItoG, m.traj.position(t)):
+            R, p = Ri @ R_CtoI, pi + Ri @ p_CinI
+            fast = sim.visible(R, p)[0]
+            storey, world.storey = world.storey, None
+            full = sim.visible(R, p)[0]
+            world.storey = storey
+            np.testing.assert_array_equal(fast, full)
+            n_frames += 1
+            n_pruned += world.potentially_visible(p) is not None
+    assert n_frames > 50 and n_pruned > 0.5 * n_frames
+    # Some sampled poses are on the stairs or upper storey.
+    zs = np.concatenate([m.traj.position(m.t_imu[::400])[:, 2] for m in motions])
+    assert zs.max() > cfg.world.floor_height_m

@@ -33,7 +33,8 @@ def test_preintegration_is_exact_for_zoh_motion():
     rng = np.random.default_rng(0)
     t, gyro, accel, bg, ba, R, p, v = _zoh_motion(rng)
     kf = np.array([0, 60, 140, 200])
-    pre = preintegrate(t, gyro, accel, t[kf], np.tile(bg, (3, 1)), np.tile(ba, (3, 1)), ImuNoise())
+    pre = preintegrate(t, gyro, accel, t[kf], np.tile(bg, (3, 1)), np.tile(ba, (3, 1)), ImuNoise(),
+                       midpoint=False)
     i, j = kf[:-1], kf[1:]
     r, _, _ = imu_residual(pre, R[i], p[i], v[i], np.tile(bg, (3, 1)), np.tile(ba, (3, 1)),
                            R[j], p[j], v[j], np.tile(bg, (3, 1)), np.tile(ba, (3, 1)), G)

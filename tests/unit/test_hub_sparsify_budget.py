@@ -76,16 +76,16 @@ def test_budget_picks_the_finest_sparsification_that_fits():
              {"grid": 4.0, "constraint_dim": 1500}, {"grid": 8.0, "constraint_dim": 600},
              {"grid": "init", "constraint_dim": 0}]
     picked = []
-    for budget in (10e6, 70e6, 150e6, 200e6, 1e9):
+    for budget in (10e6, 80e6, 150e6, 250e6, 1e9):
         chosen, rows = choose(cands, model, budget)
-        assert chosen["predicted_peak_bytes"] <= budget
+        assert chosen["predicted_peak_bytes"] * 1.1 <= budget
         i = [r["grid"] for r in rows].index(chosen["grid"])
         assert all(not r["fits"] for r in rows[:i])  # nothing finer fits
         picked.append(chosen["grid"])
     assert picked[0] == "init" and picked[-1] == "exact" and len(set(picked)) >= 4
     # a time budget can only make the choice coarser
     chosen, _ = choose(cands, model, 1e9, time_budget=2.0)
-    assert chosen["predicted_time_per_iter_s"] <= 2.0 and chosen["grid"] != "exact"
+    assert chosen["predicted_time_per_iter_s"] * 1.1 <= 2.0 and chosen["grid"] != "exact"
 
 
 def test_parse_size():

@@ -175,3 +175,30 @@ def test_verification_rejects_random_geometry_and_keeps_true_geometry(scene):
     bad = verify_two_view(q.xy_n[qi2], fake.xy_n[kj2])
     assert true.n_inliers / len(qi) > 0.8
     assert bad.n_inliers / len(qi2) < 0.3
+
+
+def test_fundamental_model_also_verifies_but_gives_no_pose(scene):
+    _, stored, queries, _ = scene
+    db = KeyframeDatabase(PlacesOptions(verify="fundamental"))
+    for p in range(6):
+        db.add(_kf(1, p, float(p), stored[p]))
+    q = queries[4]
+    (best, *_) = db.query(q.xy_n, q.descriptors, q.track_ids)
+    assert best.frame_id == 4 and best.R_QtoK is None
+    assert pair_truth(q, stored[4], best.pairs).mean() >= 0.95
+
+
+def test_same_spot_revisit_without_baseline_is_accepted(scene):
+    """Pure rotation (no parallax): E = [t]x R fits for any t, so the true matches
+    must still be inliers (two devices held at the same spot is common in AR)."""
+    world = scene[0]
+    rng = np.random.default_rng(21)
+    db = KeyframeDatabase()
+    for p in range(6):
+        db.add(_kf(1, p, float(p), make_view(rng, world, p, baseline_m=0.0)))
+    found = 0
+    for p in range(6):
+        q = make_view(rng, world, p, baseline_m=0.0)
+        m = db.query(q.xy_n, q.descriptors, q.track_ids)
+        found += bool(m) and m[0].frame_id == p
+    assert found == 6

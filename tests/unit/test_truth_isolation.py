@@ -15,7 +15,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 GUARDED = ("agent", "hub", "protocol", "places", "geometry", "zenvio")
 FORBIDDEN_NAMES = {"AgentTruth", "Landmarks", "read_truth", "read_associations"}
-FORBIDDEN_ATTRS = {"truth", "landmarks", "landmark_ids", "landmark_id", "read_truth", "read_associations"}
+FORBIDDEN_ATTRS = {
+    "truth", "landmarks", "landmark_ids", "landmark_id", "read_truth", "read_associations",
+    "obs_landmark_ids", "obs_outlier",
+}
 FORBIDDEN_MODULES = {"sim.types"}
 # Writing a simulated recording (truth included) is allowed: the writer never hands the
 # truth back. Reading it is not.

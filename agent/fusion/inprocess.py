@@ -1,0 +1,123 @@
+"""The cooperative fleet in one process, in lockstep by camera time (``zenvio run``).
+
+Every agent's frames are processed in (time, agent order) order; after each frame the
+agent shares what the Zenoh node would publish (agent.fusion.exchange.AgentShare), and
+the others receive it ``delay_frames`` camera periods later (0: before their own frame
+at the same time, if they come later in the order). Same input, same run.
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+
+from agent.fusion.cooperative import CooperativeAgent
+from agent.fusion.exchange import AgentShare
+from agent.fusion.options import FusionOptions
+from agent.pipeline import AgentRun, imu_slices
+from protocol.sensors import AgentSensors
+
+COOPERATIVE_VARIANTS: tuple[str, ...] = ("dc-cmsckf",)
+
+
+class CooperativeFleet:
+    """Agents of one fleet and the in-process exchange between them.
+
+    variant: one of COOPERATIVE_VARIANTS, or "indp-slam" to run the same machinery with
+    no common update (the side-by-side baseline). tamper: optional
+    callable(share, recipient_id) -> AgentShare | None applied to every delivery (tests
+    inject wrong keyframes or drop messages with it).
+    """
+
+    def __init__(self, variant: str, sensors: list[AgentSensors], options: FusionOptions | None = None,
+                 estimator_options=None,
+                 tamper: Callable[[AgentShare, int], AgentShare | None] | None = None):
+        if variant not in COOPERATIVE_VARIANTS + ("indp-slam",):
+            raise ValueError(f"unknown cooperative variant {variant!r}; valid: {', '.join(COOPERATIVE_VARIANTS)}")
+        ids = [s.agent_id for s in sensors]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"agent ids must be unique, got {ids}")
+        modes = {s.frame_mode for s in sensors}
+        if modes != {"shared"}:
+            raise ValueError(f"{variant} needs frames = 'shared' (agents in one world frame); got {sorted(modes)}")
+        self.variant = variant
+        self.sensors = sensors
+        self.options = options or FusionOptions()
+        self.tamper = tamper
+        calibrations = {s.agent_id: s.calibration for s in sensors}
+        self.agents = [CooperativeAgent(s.agent_id, s.calibration, s.initial, calibrations, self.options,
+                                        estimator_options, common=variant != "indp-slam") for s in sensors]
+
+    def run(self, progress: Callable[[int, int], None] | None = None) -> list[AgentRun]:
+        """Process every frame of every agent; AgentRuns in the order of ``sensors``."""
+        n = len(self.sensors)
+        events = []
+        for k, s in enumerate(self.sensors):
+            for j, f in enumerate(s.frames):
+                events.append((float(f.t), k, j))
+        events.sort()
+        slices = [imu_slices(s.imu, np.array([f.t for f in s.frames])) for s in self.sensors]
+        periods = [1.0 / s.calibration.camera_rate_hz for s in self.sensors]
+        pending: list[list[tuple[float, int, AgentShare]]] = [[] for _ in range(n)]
+        order = 0
+        wall0 = time.perf_counter()
+        for done, (t, k, j) in enumerate(events, start=1):
+            agent = self.agents[k]
+            due = [p for p in pending[k] if p[0] <= t + 1e-9]
+            if due:
+                pending[k] = [p for p in pending[k] if p[0] > t + 1e-9]
+                for _, _, share in sorted(due, key=lambda p: (p[0], p[1])):
+                    agent.receive(share)
+            agent.process_frame(next(slices[k]), self.sensors[k].frames[j])
+            if self.variant != "indp-slam" and agent.est.st is not None:
+                share = agent.share()
+                deliver_t = t + self.options.delay_frames * periods[k] - 1e-6
+                for r in range(n):
+                    if r == k:
+                        continue
+                    s = share if self.tamper is None else self.tamper(share, self.agents[r].agent_id)
+                    if s is not None:
+                        order += 1
+                        pending[r].append((deliver_t, order, s))
+            if progress is not None:
+                progress(done, len(events))
+        wall = time.perf_counter() - wall0
+        runs = []
+        for s, agent in zip(self.sensors, self.agents):
+            ft = np.asarray(agent.frame_time_s)
+            duration = float(s.frames[-1].t - s.frames[0].t) if len(s.frames) > 1 else 0.0
+            counters = {k: float(v) for k, v in agent.counters.items()}
+            runs.append(AgentRun(agent_id=s.agent_id, variant=self.variant, estimates=agent.estimates(),
+                                 frame_time_s=ft, wall_s=float(ft.sum()) if len(ft) else wall,
+                                 sim_duration_s=duration, counters=counters))
+        return runs
+
+
+def run_fleet_inprocess(variant: str, sensors: list[AgentSensors], options=None,
+                        progress=None) -> list[AgentRun]:
+    """Run a cooperative variant over the whole fleet, deterministically (same order as sensors).
+
+    options: FusionOptions, or a dict {"fusion": FusionOptions | dict, "estimator":
+    EstimatorOptions} (what a scenario's TOML tables give), or None for the defaults.
+    """
+    fusion, estimator = _split_options(options)
+    return CooperativeFleet(variant, sensors, fusion, estimator).run(progress)
+
+
+def _split_options(options):
+    from agent.estimator import EstimatorOptions
+
+    if options is None:
+        return None, None
+    if isinstance(options, FusionOptions):
+        return options, None
+    if isinstance(options, EstimatorOptions):
+        return None, options
+    if isinstance(options, dict):
+        fusion = options.get("fusion")
+        if isinstance(fusion, dict):
+            fusion = FusionOptions.from_dict(fusion)
+        return fusion, options.get("estimator")
+    raise ValueError(f"run_fleet_inprocess: options must be FusionOptions, EstimatorOptions or a dict, "
+                     f"got {type(options).__name__}")

@@ -1,0 +1,70 @@
+"""Typed options of cooperative fusion (CI-VIO §IV-C/D, §V), loadable from a TOML table."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+from places import PlacesOptions
+
+WEIGHTS = ("fixed", "trace", "det", "naive")
+
+
+def _default_places() -> PlacesOptions:
+    # Only the window matters for common VIO features (tracks live a few seconds), so
+    # keyframes older than that are useless: keep the database small.
+    return PlacesOptions(max_age_s=3.0)
+
+
+@dataclass
+class FusionOptions:
+    """w_other: fixed CI weight of each other robot (paper §V: 0.001); weights: "fixed", the
+    optimal "trace" / "det" criterion ([24]), or "naive" (plain EKF ignoring the unknown
+    cross-correlations: inconsistent, for comparison only); delay_frames: frames between an agent
+    sharing and the others using it (the in-process model of the network, >= 0);
+    keyframe_every / query_every: share a keyframe / query the database every N frames;
+    keyframe_max_age_s: only keyframes this recent are queried; min_other_obs: a common
+    feature needs this many observations in the other robot's window (>= 2: the split
+    projection needs the other's observations to constrain the feature); gate_prob:
+    chi-square probability of the joint-row gate (computed with the plain, un-intersected
+    covariances, so a wrong association fails it); places: keyframe-database options.
+    """
+
+    w_other: float = 0.001
+    weights: str = "fixed"
+    delay_frames: int = 1
+    keyframe_every: int = 1
+    query_every: int = 2
+    keyframe_max_age_s: float = 3.0
+    min_other_obs: int = 2
+    gate_prob: float = 0.99
+    places: PlacesOptions = field(default_factory=_default_places)
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.w_other < 0.5:
+            raise ValueError(f"fusion option w_other must be in (0, 0.5), got {self.w_other}")
+        if self.weights not in WEIGHTS:
+            raise ValueError(f"fusion option weights must be one of {WEIGHTS}, got {self.weights!r}")
+        if self.delay_frames < 0:
+            raise ValueError(f"fusion option delay_frames must be >= 0, got {self.delay_frames}")
+        for name in ("keyframe_every", "query_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"fusion option {name} must be >= 1, got {getattr(self, name)}")
+        if self.min_other_obs < 2:
+            raise ValueError(f"fusion option min_other_obs must be >= 2, got {self.min_other_obs}")
+        if not 0.0 < self.gate_prob < 1.0:
+            raise ValueError(f"fusion option gate_prob must be in (0, 1), got {self.gate_prob}")
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "fusion") -> "FusionOptions":
+        """Build from a TOML table; an unknown key raises naming it."""
+        known = {f.name for f in fields(cls)}
+        kwargs = {}
+        for key, value in data.items():
+            if key not in known:
+                raise ValueError(f"[{where}] unknown option {key!r}; valid: {', '.join(sorted(known))}")
+            if key == "places":
+                value = PlacesOptions.from_dict(value, f"{where}.places")
+            kwargs[key] = value
+        try:
+            return cls(**kwargs)
+        except TypeError as exc:
+            raise ValueError(f"[{where}] {exc}") from None

@@ -1,0 +1,127 @@
+"""dc-cmsckf (CI-VIO §IV-D, §V) on the simulated AR-table session, judged with truth.
+
+Seeds 0-1, 20 s, 3 agents, frames = "shared". The scenario tracks a frontend-like 150
+features per frame (as tests/sim/test_places_ar_table.py explains, ~25 leave too few
+shared landmarks for any two-view verification). Seed 1 additionally receives injected
+mismatched keyframes (right descriptors and geometry, permuted track ids: verification
+accepts them, so only the joint gate can reject the wrong links they create).
+
+The truth (landmark ids of the observations) is read only here, to score the links the
+agents actually fused.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agent.fusion.inprocess import CooperativeFleet
+from agent.fusion.options import FusionOptions
+from agent.pipeline import run_agent
+from eval.metrics import ate, nees
+from sim.scenario import load_scenario
+from sim.simulate import simulate
+
+SEEDS = (0, 1)
+DURATION_S = 20.0
+FEATURES = 150
+TAMPERED_SEED = 1
+
+
+def _track_landmarks(res):
+    """Per agent: local track id -> landmark id (truth; test-only)."""
+    out = []
+    for k, s in enumerate(res.sensors):
+        d = {}
+        for j, f in enumerate(s.frames):
+            for tid, lm in zip(f.track_ids.tolist(), res.obs_landmark_ids[k][j].tolist()):
+                d.setdefault(tid, lm)
+        out.append(d)
+    return out
+
+
+def _tamper(rng):
+    """Every 10th keyframe of each sender reaches the others with permuted track ids."""
+
+    def tamper(share, recipient):
+        kf = share.keyframe
+        if kf is None or share.seq % 10 != 5:
+            return share
+        bad = dataclasses.replace(kf, track_ids=rng.permutation(kf.track_ids))
+        return dataclasses.replace(share, keyframe=bad)
+
+    return tamper
+
+
+@pytest.fixture(scope="module")
+def runs():
+    out = {}
+    for seed in SEEDS:
+        res = simulate(load_scenario("ar_table", duration_s=DURATION_S, camera__max_features=FEATURES), seed)
+        tamper = _tamper(np.random.default_rng(seed)) if seed == TAMPERED_SEED else None
+        fleet = CooperativeFleet("dc-cmsckf", res.sensors, FusionOptions(), tamper=tamper)
+        coop = fleet.run()
+        indp = [run_agent("indp", s) for s in res.sensors]
+        out[seed] = (res, fleet, coop, indp)
+    return out
+
+
+def _ate(run_list, res):
+    return np.array([ate(r.estimates, res.truth[k])["ate_pos_m"] for k, r in enumerate(run_list)])
+
+
+def test_dc_cmsckf_is_more_accurate_than_indp(runs):
+    coop = np.mean([_ate(c, res).mean() for res, _, c, _ in runs.values()])
+    indp = np.mean([_ate(i, res).mean() for res, _, _, i in runs.values()])
+    print(f"ATE pos: dc-cmsckf {coop:.4f} m, indp {indp:.4f} m")
+    assert coop < indp
+
+
+def test_dc_cmsckf_is_consistent(runs):
+    """Average raw 3-dof NEES at most 3 (the distributed variants are conservative)."""
+    rows = []
+    for res, _, coop, _ in runs.values():
+        for k, r in enumerate(coop):
+            n = nees(r.estimates, res.truth[k])
+            rows.append((n["nees_pos"], n["nees_ori"]))
+    rows = np.array(rows)
+    print("NEES (pos, ori) per agent:", np.round(rows, 2).tolist())
+    assert np.all(np.isfinite(rows))
+    assert rows[:, 0].mean() <= 3.0
+    assert rows[:, 1].mean() <= 3.0
+
+
+def test_fused_inter_agent_links_are_right(runs):
+    """False-accept rate of the fused inter-agent feature links <= 1 %, and the injected
+    mismatched keyframes' links are created but rejected by the joint gate."""
+    fused = wrong = 0
+    gated_wrong = gated_wrong_rejected = 0
+    for seed, (res, fleet, _, _) in runs.items():
+        lm = _track_landmarks(res)
+        for k, agent in enumerate(fleet.agents):
+            for mine, a, theirs in agent.used_pairs:
+                fused += 1
+                wrong += lm[k][mine] != lm[a][theirs]
+            for mine, links, c2, dof in agent.gate_log:
+                if any(lm[k][mine] != lm[a][t] for a, t in links.items()):
+                    gated_wrong += 1
+                    gated_wrong_rejected += not c2 <= agent._gate_threshold(dof)
+    print(f"fused links {fused}, wrong {wrong}; wrong candidates {gated_wrong}, "
+          f"rejected {gated_wrong_rejected}")
+    assert fused >= 500  # common features are found on the shared table
+    assert wrong / fused <= 0.01
+    assert gated_wrong >= 10  # the injected keyframes did create wrong links ...
+    assert gated_wrong_rejected / gated_wrong >= 0.95  # ... which the gate threw out
+
+
+def test_fleet_is_deterministic(runs):
+    """Same input, same run: a second pass over seed 0's first seconds matches exactly."""
+    res, fleet, coop, _ = runs[0]
+    short = [dataclasses.replace(s, frames=s.frames[:60]) for s in res.sensors]
+    again = CooperativeFleet("dc-cmsckf", short, FusionOptions()).run()
+    again2 = CooperativeFleet("dc-cmsckf", short, FusionOptions()).run()
+    for a, b in zip(again, again2):
+        np.testing.assert_array_equal(a.estimates.p_IinG, b.estimates.p_IinG)
+        np.testing.assert_array_equal(a.estimates.covariance, b.estimates.covariance)
+    assert sum(r.counters.get("common_features", 0) for r in again) > 0

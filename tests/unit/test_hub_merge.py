@@ -1,0 +1,86 @@
+"""Merge driver: separate components, degenerate common geometry, sparse vs exact,
+the problem-file CLI path."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bench.merge_synth import make_problem
+from hub.merge import MergeOptions, load_problem, prepare, run_solves, save_problem
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return make_problem(3, n_agents=3, n_kf=16, n_landmarks=300)
+
+
+def test_agent_without_common_features_is_a_separate_component(problem):
+    maps, common, _, _ = problem
+    keep = (common.agent_a != 2) & (common.agent_b != 2)
+    prep = prepare(maps, common.subset(keep), MergeOptions())
+    rep = prep.init.report
+    assert rep["separate_agents"] == [2]
+    assert sorted(map(sorted, rep["components"])) == [[0, 1], [2]]
+    rows = run_solves(prep, ["exact"], ("cm",), fresh_process=False)
+    assert len(rows) == 1 and rows[0]["agents"] == [0, 1] and rows[0]["converged"]
+
+
+def test_degenerate_common_geometry_is_reported(problem):
+    maps, common, _, _ = problem
+    # agents 0-1 share a single feature: too few points for a 4-dof alignment
+    sel01 = np.flatnonzero((common.agent_a == 0) & (common.agent_b == 1))[:1]
+    others = np.flatnonzero(~((common.agent_a == 0) & (common.agent_b == 1)) & (common.agent_b != 2)
+                            & (common.agent_a != 2))
+    c = common.subset(np.r_[sel01, others])
+    prep = prepare(maps, c, MergeOptions())
+    rep = prep.init.report
+    assert {"agents": [0, 1], "matches": 1, "reason": "too_few_points"} in rep["degenerate_pairs"]
+    assert rep["separate_agents"] == [0, 1, 2]
+
+
+def test_sparse_cm_is_close_to_exact_and_problem_roundtrip(problem, tmp_path):
+    maps, common, _, _ = problem
+    prep = prepare(maps, common, MergeOptions())
+    rows = run_solves(prep, ["exact", 4.0, "init"], ("cm",), fresh_process=False)
+    by = {r["grid"]: r for r in rows}
+    assert by["exact"]["rmsd_vs_exact_m"] == 0.0
+    assert by[4.0]["constraint_dim"] < by["exact"]["constraint_dim"]
+    # sparse CM lies between the initialization and the exact solution
+    assert by[4.0]["rmsd_vs_exact_m"] < by["init"]["rmsd_vs_exact_m"]
+    assert by[4.0]["rmsd_vs_exact_m"] < 0.05
+    save_problem(tmp_path, maps, common)
+    m2, c2 = load_problem(tmp_path)
+    assert len(m2) == len(maps) and len(c2) == len(common)
+    with pytest.raises(ValueError, match="MCAP"):
+        load_problem(tmp_path / "run.mcap")
+    with pytest.raises(FileNotFoundError):
+        load_problem(tmp_path / "nothing")
+
+
+def test_merge_cli_writes_report(problem, tmp_path):
+    from hub import merge_cli
+    import argparse
+
+    maps, common, _, _ = problem
+    save_problem(tmp_path / "p", maps, common)
+    parser = argparse.ArgumentParser()
+    merge_cli.register(parser.add_subparsers())
+    out = tmp_path / "r.json"
+    args = parser.parse_args(["merge", str(tmp_path / "p"), "--grid", "4", "--vs-exact", "--bls",
+                              "--in-process", "--quiet", "--report", str(out)])
+    assert args.func(args) == 0
+    rep = json.loads(out.read_text())
+    methods = {(s["method"], s["grid"]) for s in rep["solves"]}
+    assert methods == {("cm", "exact"), ("bls", "exact"), ("cm", 4.0), ("bls", 4.0)}
+    for s in rep["solves"]:
+        for key in ("constraint_dim", "common_features", "iterations", "time_per_iter_s", "blocks_s",
+                    "peak_rss_bytes", "rmsd_vs_exact_m", "rmsd_vs_truth_m"):
+            assert key in s
+        assert set(s["blocks_s"]) >= {"G", "K", "KtK", "T11"}
+    bls4 = [s for s in rep["solves"] if s["method"] == "bls" and s["grid"] == 4.0][0]
+    assert bls4["rmsd_vs_exact_m"] < 0.05
+    with pytest.raises(ValueError, match="--grid"):
+        bad = parser.parse_args(["merge", str(tmp_path / "p"), "--grid", "-2", "--report", str(out)])
+        bad.func(bad)
