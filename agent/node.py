@@ -175,6 +175,7 @@ class AgentNode:
         self._worker: threading.Thread | None = None
         self._publishers: dict[str, object] = {}
         self._want_info = threading.Event()
+        self.last_merge: codec.MergeResult | None = None  # the hub's latest (hub/node.py)
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self):
@@ -283,6 +284,8 @@ class AgentNode:
         except ProtocolError as exc:
             self.rejects.refuse(key, exc)
             return
+        if kind == "MergeResult" and (self.last_merge is None or msg.seq >= self.last_merge.seq):
+            self.last_merge = msg
         getattr(self.sink, _SINK_METHOD[kind])(msg)
 
     def _handle_alive(self, key: str, joined: bool) -> None:
@@ -404,15 +407,31 @@ class AgentNode:
 
     def query_history(self, agent_id: str, req: codec.HistoryRequest, timeout_s: float = 2.0):
         key = keys.agent_history_key(self.options.fleet, agent_id)
+        import zenoh
+
+        # every reply comes on the same key: the default consolidation would keep only the last
         replies = self._session.get(key, payload=codec.encode(req), encoding=encoding_for("HistoryRequest"),
-                                    timeout=timeout_s)
+                                    consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
         return [codec.decode("HistoryWindow", r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
 
     def report(self, seconds: float) -> dict:
         counts = self.sink.snapshot_counts() if hasattr(self.sink, "snapshot_counts") else {}
         return {"bandwidth": self.meter.report(seconds), "received": counts,
                 "rejected": dict(self.rejects.counts), "rejected_total": self.rejects.total,
-                "agents_alive": sorted(self.agents_alive())}
+                "agents_alive": sorted(self.agents_alive()), "merge": self.merge_report()}
+
+    def merge_report(self) -> dict | None:
+        """This agent's transform into the common (root) frame from the hub's latest
+        MergeResult: {"hub", "seq", "root", "merged", "q_AtoRoot", "p_AinRoot", "std"}."""
+        m = self.last_merge
+        if m is None:
+            return None
+        out = {"hub": m.hub_id, "seq": m.seq, "root": m.root_agent, "merged": False}
+        for tr in m.transforms:
+            if tr.agent_id == self.options.agent_id:
+                out.update(merged=True, q_AtoRoot=tr.q_AtoRoot.tolist(), p_AinRoot=tr.p_AinRoot.tolist(),
+                           std=np.sqrt(np.clip(np.diag(tr.covariance), 0, None)).tolist())
+        return out
 
 
 # ====================================================================== source driving

@@ -155,6 +155,13 @@ def main(argv=None) -> int:
                     print(f"{case} {variant} seed {seed}: "
                           + ", ".join(f"{a['ate_pos_m']:.3f} m/{a['ate_rot_deg']:.2f}°" for a in got[variant]["agents"])
                           + f" ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+            write_tables(args, results)
+    lines = write_tables(args, results)
+    print("\n".join(lines))
+    return 0
+
+
+def write_tables(args, results) -> list[str]:
     titles = {"ar": "ar_table (AR-like, 3 agents, 60 s; paper Table II)",
               "room": "room around EuRoC MH_03/04/05 (simulated IMU; paper Table III analogue)",
               "realimu": "room around MH_03/04/05 with the real EuRoC IMU recordings (200 Hz, 20 Hz camera)",
@@ -174,8 +181,7 @@ def main(argv=None) -> int:
             lines += ["OpenVINS (C++) reference on udel_gore, default monocular sim: 0.38° / 0.102 m, "
                       "NEES 1.24 / 1.11, 17 ms per frame (5.9x real time).", ""]
     Path(args.out).write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    return 0
+    return lines
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ def main(argv=None) -> int:
     p.add_argument("--kf", type=int, default=200)
     p.add_argument("--landmarks", type=int, default=12000)
     p.add_argument("--center-dist", type=float, default=8.0)
+    p.add_argument("--margin", type=float, default=0.03, help="safety margin on predictions")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
@@ -51,11 +52,18 @@ def main(argv=None) -> int:
             cm, kept, tau, _ = component_constraints(prep, 0, c["grid"], opts)
             measured[c["grid"]] = solve_in_fresh_process(cm, kept, tau, "cm", opts.gn, opts.cm_keep_factors)
             log(f"measured grid {c['grid']}: {measured[c['grid']]['peak_rss_bytes'] / 1e6:.0f} MB")
+        # budgets from tight to generous: below every candidate, then half-way between
+        # consecutive distinct memory levels (predictions > 10 % apart), then generous
         preds = sorted(c["predicted_peak_bytes"] for c in cands if c["grid"] != "init")
-        budgets = sorted(set([0.5 * preds[0]] + [1.12 * x for x in preds] + [3.0 * preds[-1]]))
+        levels = [preds[0]]
+        for x in preds[1:]:
+            if x > 1.10 * levels[-1]:
+                levels.append(x)
+        budgets = ([0.5 * preds[0]] + [0.5 * (a + b) for a, b in zip(levels[:-1], levels[1:])]
+                   + [1.5 * preds[-1]])
         rows = []
         for B in budgets:
-            b = choose_grid(prep, 0, B, options=opts, probe=plan["_probe_stats"])
+            b = choose_grid(prep, 0, B, options=opts, probe=plan["_probe_stats"], margin=args.margin)
             grids = [c["grid"] for c in b["candidates"]]
             i = grids.index(b["chosen"])
             meas = measured[b["chosen"]]["peak_rss_bytes"]

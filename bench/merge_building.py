@@ -42,22 +42,39 @@ def truth_in_root(truth, comp):
 
 
 def run(args) -> dict:
+    log = lambda s: print(s, file=sys.stderr)  # noqa: E731
     t0 = time.perf_counter()
-    maps, common, truth, _ = make_problem(
-        args.seed, n_agents=args.agents, n_kf=args.kf, n_landmarks=args.landmarks,
-        radius=args.radius, layout="building", center_dist=args.center_dist)
+    extra = {}
+    if args.source == "sim":
+        from bench.merge_sim import maps_from_sim, truth_positions_in_root
+        from sim.scenario import load_scenario
+        from sim.simulate import simulate
+
+        cfg = load_scenario("building", duration_s=args.duration, frames="own", agents__count=args.agents)
+        result = simulate(cfg, args.seed, progress=log)
+        maps, common, extra = maps_from_sim(result, seed=args.seed, progress=log)
+        paths = [float(np.sum(np.linalg.norm(np.diff(t.p_IinG, axis=0), axis=1))) for t in result.truth]
+    else:
+        maps, common, truth, _ = make_problem(
+            args.seed, n_agents=args.agents, n_kf=args.kf, n_landmarks=args.landmarks,
+            radius=args.radius, layout="building", center_dist=args.center_dist)
+        paths = [float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))) for p in truth.p]
     t_gen = time.perf_counter() - t0
     opts = MergeOptions(cm_keep_factors=args.keep_factors)
     t0 = time.perf_counter()
-    prep = prepare(maps, common, opts, progress=lambda s: print(s, file=sys.stderr))
+    prep = prepare(maps, common, opts, progress=log)
     t_prep = time.perf_counter() - t0
-    tp = [truth_in_root(truth, c) for c in prep.init.components]
+    if args.source == "sim":
+        tp = [truth_positions_in_root(result, prep.single, c) for c in prep.init.components]
+    else:
+        tp = [truth_in_root(truth, c) for c in prep.init.components]
     grids = ["exact"] + [float(g) for g in args.grids] + ["init"]
     rows = run_solves(prep, grids, tuple(args.methods), opts, fresh_process=True, truth_positions=tp,
                       progress=lambda s: print(s, file=sys.stderr))
     return {
-        "problem": {"agents": args.agents, "keyframes_per_agent": args.kf,
-                    "path_length_m": [float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))) for p in truth.p],
+        "problem": {"source": args.source, "agents": args.agents,
+                    "keyframes_per_agent": [m.n_kf for m in maps], "ingest": extra,
+                    "path_length_m": paths,
                     "features": [m.n_feat for m in maps], "observations": [len(m.obs_feat) for m in maps],
                     "matches": len(common), "generate_s": t_gen, "prepare_s": t_prep},
         "initialization": prep.init.report, "solves": rows,
@@ -122,6 +139,9 @@ def table(rep: dict) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--source", choices=["synth", "sim"], default="synth",
+                   help="bench.merge_synth building layout, or sim.simulate's `building` world")
+    p.add_argument("--duration", type=float, default=120.0, help="--source sim: seconds simulated")
     p.add_argument("--agents", type=int, default=4)
     p.add_argument("--kf", type=int, default=400)
     p.add_argument("--landmarks", type=int, default=16000)
@@ -144,7 +164,7 @@ def main(argv=None) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         cmd = ".venv/bin/python -m bench.merge_building " + " ".join(argv if argv is not None else sys.argv[1:])
         pr = rep["problem"]
-        head = (f"# Merge benchmark ({pr['agents']} agents, {pr['keyframes_per_agent']} keyframes each, "
+        head = (f"# Merge benchmark ({pr['source']}: {pr['agents']} agents, keyframes {pr['keyframes_per_agent']}, "
                 f"paths {', '.join(f'{x:.0f}' for x in pr['path_length_m'])} m, {pr['matches']} true matches)\n\n"
                 f"Command: `OMP_NUM_THREADS=1 {cmd}`\n\n"
                 f"Features per agent {pr['features']}, observations {pr['observations']}; "

@@ -35,7 +35,8 @@ class GaussNewtonOptions:
 
 @dataclass
 class SolveInfo:
-    """iterations, converged, cost per iteration (whitened ½||r||²... here ||r||²),
+    """iterations, converged, cost per iteration (squared whitened residual; CM: squared
+    constraint violation),
     time per iteration s, per-block seconds summed over iterations."""
 
     iterations: int = 0

@@ -176,6 +176,7 @@ def solve_cm(
                 Gs.append(G)
             else:
                 Hs.append(H)
+                last_G = G  # the last agent's factor is still alive for phase 2
             del G, H, g
             t_lin += b - a
             t_G += c1 - b
@@ -189,7 +190,12 @@ def solve_cm(
         dx = []
         for j in range(len(maps)):
             a = time.perf_counter()
-            G = Gs[j] if keep_factors else SparseCholesky(Hs[j], opts.backend)
+            if keep_factors:
+                G = Gs[j]
+            elif j == len(maps) - 1:
+                G, last_G = last_G, None
+            else:
+                G = SparseCholesky(Hs[j], opts.backend)
             b = time.perf_counter()
             dx.append(np.asarray(G.solve_Gt(y1s[j] - Ks[j] @ lam)).ravel())
             if not keep_factors:

@@ -62,12 +62,39 @@ def rmsd(a: np.ndarray, b: np.ndarray) -> float:
 
 # ------------------------------------------------------------------ fresh-process solves
 
+def _reset_peak_rss() -> bool:
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return _peak_rss() is not None
+    except OSError:
+        return False
+
+
+def _peak_rss() -> int | None:
+    """VmHWM of this process in bytes (Linux), else None."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
 def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> None:
     import psutil
     from threadpoolctl import threadpool_limits
 
     with open(path, "rb") as fh:
         maps, common, tau = pickle.load(fh)
+    import gc
+
+    gc.collect()
+    # Linux: writing 5 to clear_refs resets the peak RSS (VmHWM) to the current RSS, so
+    # transient allocations while loading do not count; elsewhere fall back to ru_maxrss.
+    hwm_reset = _reset_peak_rss()
     base = psutil.Process().memory_info().rss
     with threadpool_limits(1):
         t0 = time.perf_counter()
@@ -79,7 +106,7 @@ def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> 
             out_maps, out_tau, info, _, _ = solve_merged_bls(maps, common, tau, gn)
             k_bytes = 0
         total = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+    peak = _peak_rss() if hwm_reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     conn.send({
         "positions": positions_in_root(out_maps, out_tau), "iterations": info.iterations,
         "converged": info.converged, "time_per_iter_s": info.time_per_iter_s,
@@ -224,8 +251,8 @@ DEFAULT_CANDIDATES = ("exact", 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 
 def choose_grid(
     prep: PreparedMerge, ci: int, memory_budget: float | None, time_budget: float | None = None,
-    options: MergeOptions | None = None, candidates=DEFAULT_CANDIDATES, probe: dict | None = None,
-    progress=None,
+    options: MergeOptions | None = None, candidates=DEFAULT_CANDIDATES, probe: list | None = None,
+    progress=None, margin: float = 0.05,
 ) -> dict:
     """Pick the finest sparsification of component ci whose predicted peak memory (and
     time per iteration) fits (§V-C4 cost model, hub.budget).
@@ -266,9 +293,9 @@ def choose_grid(
             st["grid"] = c["grid"]
             probe.append(st)
     model = CostModel.calibrate(probe, dense_cholesky_coefficient())
-    chosen, rows = choose(cands, model, memory_budget, time_budget)
+    chosen, rows = choose(cands, model, memory_budget, time_budget, margin)
     return {
-        "memory_budget_bytes": memory_budget, "time_budget_s": time_budget,
+        "memory_budget_bytes": memory_budget, "time_budget_s": time_budget, "margin": margin,
         "model": model.as_dict(),
         "probes": [{"grid": p["grid"], "constraint_dim": p["constraint_dim"], "peak_rss_bytes": p["peak_rss_bytes"],
                     "time_per_iter_s": p["time_per_iter_s"]} for p in probe],

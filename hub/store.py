@@ -171,3 +171,38 @@ class HistoryStore:
         for kind, agent, n in rows:
             out[kind][agent] = n
         return out
+
+    # -- added for the hub service (hub/node.py): spans for gap detection, small metadata
+    def spans(self, kind: str, agent_id: int) -> list[tuple[int, int, int]]:
+        """(record_id, t0_ns, t1_ns) of one agent's records of ``kind``, by record id."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT record_id, t0_ns, t1_ns FROM records WHERE kind=? AND agent_id=? ORDER BY record_id",
+                (kind, int(agent_id)),
+            ).fetchall()
+        return [(int(r), int(a), int(b)) for r, a, b in rows]
+
+    def agents(self) -> list[int]:
+        """Agent ids with any stored record, ascending."""
+        with self._lock:
+            rows = self._db.execute("SELECT DISTINCT agent_id FROM records ORDER BY agent_id").fetchall()
+        return [int(r[0]) for r in rows]
+
+    def set_meta(self, key: str, value: str) -> None:
+        """Durable small metadata (never 'schema_version', which the store owns)."""
+        if key == "schema_version":
+            raise ValueError("meta key 'schema_version' is reserved")
+        with self._lock:
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (str(key), str(value)))
+
+    def get_meta(self, key: str, default: str | None = None) -> str | None:
+        with self._lock:
+            row = self._db.execute("SELECT value FROM meta WHERE key=?", (str(key),)).fetchone()
+        return default if row is None else row[0]
+
+    def meta_items(self, prefix: str) -> dict[str, str]:
+        """{key: value} of the metadata whose key starts with ``prefix``."""
+        with self._lock:
+            rows = self._db.execute("SELECT key, value FROM meta WHERE substr(key, 1, ?) = ?",
+                                    (len(prefix), prefix)).fetchall()
+        return {k: v for k, v in rows}

@@ -40,6 +40,8 @@ class FleetOptions:
     workdir: str | None = None
     quiet: bool = False
     synthetic_s: float | None = None  # wiring runs: synthetic sources, no estimator, no evaluation
+    hub_consolidation_s: float = 2.0  # with hub: consolidation period of the hub process
+    extra_hub_args: list[str] = field(default_factory=list)
     extra_agent_args: list[str] = field(default_factory=list)
 
 
@@ -55,6 +57,8 @@ class Fleet:
         self.ports = [free_tcp_port() for _ in agent_ids]
         self.procs: dict[int, subprocess.Popen] = {}
         self.extra_connect: list[int] = []
+        self.hub_proc: subprocess.Popen | None = None
+        self.hub_port = free_tcp_port() if options.hub else None
         self._lock = threading.Lock()
 
     def files(self, aid: int) -> dict[str, Path]:
@@ -79,10 +83,45 @@ class Fleet:
             cmd += ["--connect", loopback_endpoint(p)]
         return cmd + list(o.extra_agent_args)
 
+    def hub_files(self) -> dict[str, Path]:
+        d = self.workdir
+        return {"data": d / "hub", "events": d / "hub.jsonl", "report": d / "hub.json", "log": d / "hub.log",
+                "merge": d / "hub" / "merge_latest.json"}
+
+    def hub_command(self) -> list[str]:
+        from protocol.zenoh_config import loopback_endpoint
+
+        o, f = self.options, self.hub_files()
+        return [sys.executable, "-m", "hub.cli", "--fleet", o.fleet, "--data-dir", str(f["data"]),
+                "--listen", loopback_endpoint(self.hub_port), "--events", str(f["events"]),
+                "--report", str(f["report"]), "--consolidation-period", str(o.hub_consolidation_s),
+                "--exit-with-parent", str(os.getpid()), *o.extra_hub_args]
+
+    def _start_hub(self, env: dict, root: str, timeout_s: float = 30.0) -> None:
+        """The hub first (agents connect to it), waited for until it is ready."""
+        f = self.hub_files()
+        for k in ("events", "report"):
+            f[k].unlink(missing_ok=True)
+        with self._lock:
+            self.hub_proc = subprocess.Popen(self.hub_command(), cwd=root, env=env, stdin=subprocess.DEVNULL,
+                                             stdout=subprocess.DEVNULL, stderr=open(f["log"], "wb"),
+                                             start_new_session=True)
+        self.extra_connect.append(self.hub_port)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if f["events"].exists() and '"ready"' in f["events"].read_text(encoding="utf-8"):
+                return
+            if self.hub_proc.poll() is not None:
+                raise RuntimeError(f"the hub exited with {self.hub_proc.returncode}; log in {f['log']}")
+            time.sleep(0.05)
+        raise RuntimeError(f"the hub was not ready after {timeout_s:.0f} s; log in {f['log']}")
+
     def start(self) -> None:
         env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        if self.options.hub:
+            self._start_hub(env, root)
         for i, aid in enumerate(self.agent_ids):
             f = self.files(aid)
             for k in ("events", "report", "estimates"):
@@ -116,7 +155,7 @@ class Fleet:
     def shutdown(self, grace_s: float = GRACE_S) -> None:
         """SIGTERM every process group still alive, SIGKILL whatever survives the grace."""
         with self._lock:
-            procs = list(self.procs.values())
+            procs = list(self.procs.values()) + ([self.hub_proc] if self.hub_proc is not None else [])
         for p in procs:
             if p.poll() is None:
                 _killpg(p.pid, signal.SIGTERM)
@@ -218,6 +257,7 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
         if recorder is not None:
             recorder.stop()
     codes = {aid: p.returncode for aid, p in fleet.procs.items()}
+    hub_summary = _hub_summary(fleet) if options.hub else None
     results, agent_reports = {}, {}
     for aid in ids:
         f = fleet.files(aid)
@@ -246,7 +286,47 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
         row["received"] = rep.get("received", {})
         row["rejected_total"] = rep.get("rejected_total", 0)
         row["frames_done"] = rep.get("frames_done")
+    if hub_summary is not None:
+        report["hub"] = hub_summary
+        _merge_into_rows(report.get("agents", []), hub_summary, results)
     return {"report": report, "exit_codes": codes, "workdir": workdir, "pids": [p.pid for p in fleet.procs.values()]}
+
+
+def _hub_summary(fleet: Fleet) -> dict:
+    """What the hub process left: its status report and the last MergeResult it published."""
+    f = fleet.hub_files()
+    out = {"exit_code": fleet.hub_proc.returncode if fleet.hub_proc is not None else None,
+           "data_dir": str(f["data"])}
+    if f["report"].exists():
+        st = json.loads(f["report"].read_text(encoding="utf-8"))
+        out.update(windows_stored=st["stored"]["window"], keyframes_stored=st["stored"]["keyframe"],
+                   recovered_total=st["recovered_total"], merges=st["merges"], rejected_total=st["rejected_total"],
+                   query_latency_s=st["query_latency_s"], rss_bytes=st["rss_bytes"])
+    if f["merge"].exists():
+        out["merge"] = json.loads(f["merge"].read_text(encoding="utf-8"))
+    return out
+
+
+def _merge_into_rows(rows: list, hub: dict, results: dict) -> None:
+    """Per agent: its transform into the merge's root frame and, with its trajectory, its
+    final position in that common frame (the hub's Initialization-level merge)."""
+    from scipy.spatial.transform import Rotation
+
+    merge = hub.get("merge")
+    if not merge:
+        return
+    for row in rows:
+        tr = merge["transforms"].get(str(row["id"]))
+        if tr is None:
+            row["merge"] = {"root": merge["root"], "merged": False}
+            continue
+        R = Rotation.from_quat(tr["q_AtoRoot"])
+        row["merge"] = {"root": merge["root"], "merged": True, "seq": merge["seq"], **tr}
+        res = results.get(int(row["id"]))
+        if res is not None and len(res["estimates"].t):
+            est = res["estimates"]
+            row["merge"]["final_p_IinRoot"] = (R.apply(est.p_IinG[-1]) + np.asarray(tr["p_AinRoot"])).tolist()
+            row["merge"]["final_q_ItoRoot"] = (R * Rotation.from_quat(est.q_ItoG[-1])).as_quat().tolist()
 
 
 class _Recorder:
@@ -301,14 +381,13 @@ def _source_recording(args, workdir: Path):
 def main(args) -> int:
     from eval.report import write_json
 
-    if args.hub:
-        raise ValueError("--hub: the hub process is not available in this build yet")
     workdir = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="zenvio-fleet-"))
     workdir.mkdir(parents=True, exist_ok=True)
     options = FleetOptions(variant=args.variant, fleet=args.fleet, speed=None if args.fast else args.speed,
                            state_hz=args.state_hz, keyframe_hz=args.keyframe_hz, window_s=args.window_s,
                            record=args.record, workdir=str(workdir), quiet=args.quiet,
-                           synthetic_s=args.synthetic if args.synthetic_agents else None)
+                           synthetic_s=args.synthetic if args.synthetic_agents else None, hub=args.hub,
+                           hub_consolidation_s=args.hub_consolidation)
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -329,8 +408,17 @@ def main(args) -> int:
     avg = out["report"].get("average", {})
     print(f"{args.variant} (fleet of {len(out['exit_codes'])}): ATE {avg.get('ate_pos_m', float('nan')):.3f} m, "
           f"uplink {avg.get('bandwidth', {}).get('sent_Bps', float('nan')) / 1e3:.1f} kB/s per agent -> {args.report}")
+    hub = out["report"].get("hub")
+    if hub is not None:
+        merge = hub.get("merge") or {}
+        print(f"hub: {sum(hub.get('windows_stored', {}).values())} windows stored, recovered "
+              f"{hub.get('recovered_total', 0)}, {hub.get('merges', 0)} merges; last merge root "
+              f"{merge.get('root')} with {sorted(merge.get('transforms', {}))}", file=sys.stderr)
     if bad:
         print(f"zenvio fleet: agents exited with errors {bad}; logs in {out['workdir']}", file=sys.stderr)
+        return 1
+    if hub is not None and hub.get("exit_code") not in (0, None):
+        print(f"zenvio fleet: the hub exited with {hub['exit_code']}; log in {out['workdir']}/hub.log", file=sys.stderr)
         return 1
     return 0
 
@@ -348,7 +436,9 @@ def register(subparsers) -> None:
     except ModuleNotFoundError:
         pass
     p.add_argument("--variant", default="indp-slam", help="estimator variant (default indp-slam)")
-    p.add_argument("--hub", action="store_true", help="also run the hub process")
+    p.add_argument("--hub", action="store_true", help="also run the hub process (`zenvio hub`)")
+    p.add_argument("--hub-consolidation", type=float, default=2.0, metavar="S",
+                   help="with --hub: the hub's consolidation period, s")
     p.add_argument("--record", metavar="FILE.mcap", help="record the fleet's Zenoh traffic here")
     p.add_argument("--report", required=True, metavar="FILE.json", help="where to write the report")
     p.add_argument("--fleet", default="fleet", help="fleet name on the wire")

@@ -19,7 +19,7 @@ from agent.estimator.options import EstimatorOptions
 from agent.estimator.propagator import imu_segment, integrate
 from agent.estimator.so3 import quat_to_rot, rot_to_quat
 from agent.estimator.static_init import static_initialize
-from agent.estimator.updaters import Track, slam_initialize_inplace
+from agent.estimator.updaters import Track, chi2_threshold, slam_initialize_inplace
 from protocol.sensors import Calibration, CameraFrame, InitialState
 
 
@@ -30,7 +30,8 @@ class FrameResult:
     propagate_s / update_s: wall time (s); msckf_used: MSCKF features in the update;
     slam_in_state: SLAM features after the frame; rejected_chi2: features gated out;
     slam_initialized / slam_marginalized: counts this frame; outlier_observations: single observations
-    dropped by the per-observation gate before triangulation; initialized: the filter is
+    dropped by the per-observation gate before triangulation; zupt: a zero-velocity
+    update was applied; initialized: the filter is
     running (False while waiting for a static interval).
     """
 
@@ -44,6 +45,7 @@ class FrameResult:
     slam_marginalized: int = 0
     triangulation_failed: int = 0
     outlier_observations: int = 0
+    zupt: bool = False
     initialized: bool = True
 
     @property
@@ -216,6 +218,9 @@ class Estimator:
             tr.xn.append(xn[k])
             tr.W.append(W[k])
 
+        if o.zupt:
+            self._zero_velocity_update(res, stats)
+
         # MSCKF candidates: lost tracks, and tracks reaching the clone about to leave.
         lost = {tid: tr for tid, tr in self.tracks.items() if tid not in seen}
         marg_time = None
@@ -277,6 +282,33 @@ class Estimator:
         res.rejected_chi2 = stats["rejected_chi2"]
         res.triangulation_failed = stats["triangulation_failed"]
         res.outlier_observations = stats.get("outlier_obs", 0)
+
+    # ------------------------------------------------------------------ zero velocity
+    def _zero_velocity_update(self, res, stats) -> None:
+        """v = 0 update when the image says the device is still (OpenVINS-style ZUPT).
+
+        Disparity: per track seen in the newest frame and zupt_window frames before it,
+        |z_n(now) - z_n(then)| * f in pixels; static if the median is below the threshold
+        (pixel noise alone gives ~1.7 px for 1 px sigma).  Gated by chi2 (3 dof).
+        """
+        o, st = self.opts, self.st
+        K = o.zupt_window
+        d = [np.linalg.norm(tr.xn[-1] - tr.xn[-1 - K]) for tr in self.tracks.values()
+             if len(tr.times) > K]
+        if len(d) < 10:
+            return
+        f = 0.5 * (self.calib.camera.fx + self.calib.camera.fy)
+        if np.median(d) * f / self.calib.pixel_sigma > o.zupt_max_disparity_px:
+            return
+        i = st.imu_var.idx
+        H = np.zeros((3, 15))
+        H[:, 6:9] = np.eye(3)
+        r = -st.imu.v_IinG / o.zupt_sigma_mps
+        Hw = H / o.zupt_sigma_mps
+        if sh.chi2_value(st, [st.imu_var], Hw, r) > chi2_threshold(3, o.chi2_multiplier):
+            return
+        sh.ekf_update_inplace(st, [st.imu_var], Hw, r)
+        res.zupt = True
 
     # ------------------------------------------------------------------ static init
     def _try_static_init(self, t: float) -> bool:

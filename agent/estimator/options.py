@@ -26,7 +26,10 @@ class EstimatorOptions:
     max_triangulation_iters: Gauss-Newton iterations; max_baseline_ratio: reject a
     triangulated feature whose depth exceeds this many times the longest camera baseline
     of its track (low parallax: the linearization is poor and the update overconfident,
-    OpenVINS' max_baseline check); sigma_* : priors of calibration
+    OpenVINS' max_baseline check; with it the room/EuRoC NEES drops from ~6 to ~2-4);
+    zupt: zero-velocity update when the median feature disparity over the last
+    zupt_window frames is below zupt_max_disparity_px (static device: MSCKF features
+    then have no parallax and the window drifts), velocity noise zupt_sigma_mps; sigma_* : priors of calibration
     states when calibrated online.
     """
 
@@ -45,7 +48,11 @@ class EstimatorOptions:
     triangulation_min_depth_m: float = 0.1
     triangulation_max_depth_m: float = 60.0
     max_triangulation_iters: int = 8
-    max_baseline_ratio: float = float("inf")
+    max_baseline_ratio: float = 30.0
+    zupt: bool = True
+    zupt_max_disparity_px: float = 2.0
+    zupt_window: int = 5
+    zupt_sigma_mps: float = 0.03
     sigma_extrinsic_rot_rad: float = 0.005
     sigma_extrinsic_pos_m: float = 0.01
     sigma_time_offset_s: float = 0.005

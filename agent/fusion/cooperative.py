@@ -25,7 +25,7 @@ the state module's functions that own the covariance.
 from __future__ import annotations
 
 import time
-from collections import Counter
+from collections import Counter, deque
 
 import numpy as np
 from scipy.stats import chi2
@@ -33,8 +33,8 @@ from scipy.stats import chi2
 from agent.estimator import state as sh
 from agent.estimator.camera import undistort, whitening
 from agent.estimator.so3 import quat_to_rot
-from agent.fusion.ci import (OtherRobot, ci_ekf_update, fixed_weights, naive_ekf_update, optimal_weights,
-                             split_projection)
+from agent.fusion.ci import (OtherRobot, ci_ekf_update, feature_constraint, fixed_weights, naive_ekf_update,
+                             optimal_weights, split_projection)
 from agent.fusion.common import View, robust_triangulate_views, view_system
 from agent.fusion.exchange import AgentShare, make_share
 from agent.fusion.options import FusionOptions
@@ -48,20 +48,29 @@ class CooperativeAgent:
     """One device of the fleet (see module docstring).
 
     calibrations: agent id -> Calibration of every agent (what AgentInfo carries), for the
-    others' extrinsics and pixel whitening. ``common=False`` gives indp-slam through the
-    same code (the baseline measured side by side).
+    others' extrinsics and pixel whitening. variant: "dc-cmsckf" (common VIO features),
+    "dc-cmsckf-cslam" (+ this robot's SLAM features updated with the others'
+    measurements), "dc-full-window" (+ the SLAM-feature constraint when both hold it as
+    a SLAM feature), or "indp-slam" (no common update: the baseline through the same code).
     """
 
     def __init__(self, agent_id: int, calibration: Calibration, initial: InitialState,
                  calibrations: dict[int, Calibration], options: FusionOptions | None = None,
-                 estimator_options=None, common: bool = True):
+                 estimator_options=None, variant: str = "dc-cmsckf"):
         from agent.variants import make_estimator
 
         self.agent_id = int(agent_id)
         self.calib = calibration
         self.calibrations = calibrations
         self.opts = options or FusionOptions()
-        self.common = common
+        if variant not in ("indp-slam", "dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window"):
+            raise ValueError(f"unknown cooperative variant {variant!r}")
+        self.variant = variant
+        self.common = variant != "indp-slam"
+        self.slam_common = variant in ("dc-cmsckf-cslam", "dc-full-window")
+        self.slam_constraint = variant == "dc-full-window"
+        self._used_obs: set[tuple[int, int, float]] = set()   # (agent, track, clone t) fused
+        self._used_slam: set[tuple[int, int, int]] = set()    # (agent, track, share seq) constrained
         self.est = make_estimator("indp-slam", calibration, initial, estimator_options)
         self.db = KeyframeDatabase(self.opts.places)
         self.latest: dict[int, AgentShare] = {}
@@ -70,13 +79,14 @@ class CooperativeAgent:
         self._used: set[tuple[int, int]] = set()          # others' tracks already fused
         self._window_obs: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._last_frame: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self.used_pairs: list[tuple[int, int, int]] = []  # (my track, agent, their track)
+        # Diagnostics (bounded): fused links (my track, agent, their track) and gated features.
+        self.used_pairs: deque = deque(maxlen=1_000_000)
         self.counters: Counter = Counter()
         self.seq = -1
         self._t, self._q, self._p, self._cov, self.frame_time_s = [], [], [], [], []
         self._gate = {}
         self._obs_gate = float(chi2.ppf(0.999, 2))
-        self.gate_log: list = []   # (my track, {agent: their track}, chi2, dof) of every gated feature
+        self.gate_log: deque = deque(maxlen=1_000_000)   # (my track, {agent: their}, chi2, dof)
 
     # ------------------------------------------------------------------ exchange
     def receive(self, share: AgentShare) -> None:
@@ -130,16 +140,29 @@ class CooperativeAgent:
                 for tid in [t for t in self.assoc if t not in alive]:
                     for a, b in self.assoc.pop(tid).items():
                         self._rev.pop((a, b), None)
-        t, q, p, cov = est.pose()
-        self._t.append(float(t))
-        self._q.append(np.asarray(q, float))
-        self._p.append(np.asarray(p, float))
-        self._cov.append(np.asarray(cov, float))
+        if st is not None:  # (a statically initializing estimator has no pose yet)
+            t, q, p, cov = est.pose()
+            self._t.append(float(t))
+            self._q.append(np.asarray(q, float))
+            self._p.append(np.asarray(p, float))
+            self._cov.append(np.asarray(cov, float))
+        if self.seq % 100 == 99:
+            self._prune_used()
         dt = time.perf_counter() - t0
         self.frame_time_s.append(dt)
         self.counters["common_features"] += info["common_features"]
         info["compute_s"] = dt
         return info
+
+    def _prune_used(self) -> None:
+        """Forget fused-observation records the others' windows no longer hold (a track
+        that left a window never returns: tracks are continuous)."""
+        for a, share in self.latest.items():
+            alive = set(share.window.obs_track_ids.tolist())
+            t0 = float(share.window.clone_t[0]) if len(share.window.clone_t) else np.inf
+            self._used = {(b, t) for b, t in self._used if b != a or t in alive}
+            self._used_obs = {(b, t, tt) for b, t, tt in self._used_obs if b != a or tt >= t0}
+            self._used_slam = {(b, t, q) for b, t, q in self._used_slam if b != a or q >= share.seq}
 
     # ------------------------------------------------------------------ association
     def _associate(self, t: float, ids, xy, desc) -> None:
@@ -173,12 +196,20 @@ class CooperativeAgent:
             self._gate[dof] = float(chi2.ppf(self.opts.gate_prob, dof))
         return self._gate[dof]
 
-    def _other_view(self, a: int, their_tid: int):
+    def _other_view(self, a: int, their_tid: int, new_only: bool = False):
+        """The other robot's observations of one of its tracks in its shared window
+        (new_only: those not fused before, at least one; else at least min_other_obs)."""
         share = self.latest.get(a)
-        if share is None or (a, their_tid) in self._used:
+        if share is None:
             return None
         idx, xy = share.window_track(their_tid)
-        if len(idx) < self.opts.min_other_obs:
+        if new_only:
+            t = share.window.clone_t[idx]
+            fresh = np.array([(a, their_tid, tt) not in self._used_obs for tt in t.tolist()], bool)
+            idx, xy = idx[fresh], xy[fresh]
+            if len(idx) < 1:
+                return None
+        elif len(idx) < self.opts.min_other_obs:
             return None
         w = share.window
         cal = self.calibrations[a]
@@ -188,12 +219,38 @@ class CooperativeAgent:
                     np.asarray(cal.p_CinI, float), idx)
 
     def _common_update(self, before: dict, consumed: list[int]) -> int:
+        """All common-feature updates of this frame; returns the number of features fused."""
+        blocks, pairs = self._vio_blocks(before, consumed)
+        slam_blocks, slam_pairs = self._slam_blocks(constraints=False) if self.slam_common else ([], [])
+        used = 0
+        if blocks or slam_blocks:
+            self._ci_update_inplace(blocks + slam_blocks, self.opts.w_other)
+            used += len(pairs) + len(slam_pairs)
+            for tid, theirs in pairs:
+                for a, their in theirs.items():
+                    self._used.add((a, their))
+                    self.used_pairs.append((tid, a, their))
+            self.counters["common_slam_measurement_updates"] += len(slam_pairs)
+            self.used_pairs.extend(slam_pairs)
+        # Linearized after the update above (the constraint residual uses the new estimates).
+        constraint_blocks, constraint_pairs = self._slam_blocks(constraints=True) if self.slam_constraint else ([], [])
+        if constraint_blocks:
+            # Eqs 27-29 with their own CI weight and synthetic noise (paper §V: 0.005, 2 cm).
+            self._ci_update_inplace(constraint_blocks, self.opts.w_other_constraint)
+            used += len(constraint_pairs)
+            self.counters["common_slam_constraints"] += len(constraint_pairs)
+            self.used_pairs.extend(constraint_pairs)
+        return used
+
+    def _vio_blocks(self, before: dict, consumed: list[int]):
+        """§IV-D rows of the common VIO features consumed this frame (joint rows of eq 24)."""
         st = self.est.st
         clones = st.clone_list()
         k_of = {c.t: k for k, c in enumerate(clones)}
         K = len(clones)
-        rows_i, rows_r, rows_o = [], [], []   # rows_o: list of {agent: H_o (p, 6 K_o)}
-        pairs = []
+        clone_cols = st.cols([c.var for c in clones])
+        P_cc = st.P[np.ix_(clone_cols, clone_cols)]
+        blocks, pairs = [], []
         eo = self.est.opts
         for tid in consumed:
             links = self.assoc.get(tid)
@@ -209,6 +266,8 @@ class CooperativeAgent:
                         st.R_CtoI, st.p_CinI, idx)
             others = {}
             for a, their in sorted(links.items()):
+                if (a, their) in self._used:
+                    continue
                 v = self._other_view(a, their)
                 if v is not None:
                     others[a] = (their, v)
@@ -233,61 +292,124 @@ class CooperativeAgent:
             split = split_projection(H_i, Hf_i, r_i, sys_o)
             # Gate with the plain covariances (w = 1): a wrong association leaves a residual
             # the two robots' pose uncertainty cannot explain.
-            cols = st.cols([c.var for c in clones])
-            P_cc = st.P[np.ix_(cols, cols)]
             S = split.joint_H_i @ P_cc @ split.joint_H_i.T + np.eye(len(split.joint_r))
             for (a, _), H_o in zip(others.items(), split.joint_H_others):
                 S += H_o @ self.latest[a].window.clone_covariance @ H_o.T
-            try:
-                c2 = float(split.joint_r @ np.linalg.solve(S, split.joint_r))
-            except np.linalg.LinAlgError:
-                c2 = np.inf
+            c2 = _chi2(split.joint_r, S)
             self.gate_log.append((tid, {a: their for a, (their, _) in others.items()}, c2, len(split.joint_r)))
             if not c2 <= self._gate_threshold(len(split.joint_r)):
                 self.counters["common_rejected_chi2"] += 1
                 continue
-            rows_i.append(split.joint_H_i)
-            rows_r.append(split.joint_r)
-            rows_o.append({a: H for a, H in zip(others, split.joint_H_others)})
+            H_full = np.zeros((len(split.joint_r), st.n))
+            H_full[:, clone_cols] = split.joint_H_i
+            H_others = {}
+            for a, H_o in zip(others, split.joint_H_others):
+                D = self.latest[a].summary.dim
+                H_d = np.zeros((len(split.joint_r), D))
+                H_d[:, 15:15 + H_o.shape[1]] = H_o  # summary order: IMU (15), clones, SLAM
+                H_others[a] = H_d
+            blocks.append((H_full, split.joint_r, H_others))
             pairs.append((tid, {a: their for a, (their, _) in others.items()}))
-        if not rows_i:
-            return 0
-        # One CI-EKF update over all common features of this frame (eqs 20-22).
-        H_c = np.concatenate(rows_i)
-        r = np.concatenate(rows_r)
+        return blocks, pairs
+
+    def _slam_blocks(self, constraints: bool):
+        """§IV-E for this robot's SLAM features linked to another robot's track.
+
+        dc-cmsckf-cslam: the other's new observations of it (eq 18 with H_x_i on the
+        feature: no nullspace projection, the feature is in x_i). dc-full-window: when the
+        other robot holds it as a SLAM feature too, the constraint p_fa - p_fb = 0 instead
+        (eqs 27-29), whitened by the synthetic noise. constraints: build only the constraint
+        rows (else only the measurement rows). Returns (blocks, pairs).
+        """
+        st = self.est.st
+        meas, meas_pairs, cons, cons_pairs = [], [], [], []
+        for tid, f in st.slam.items():
+            links = self.assoc.get(tid)
+            if not links:
+                continue
+            j = st.cols([f.var])
+            P_ff = st.P[np.ix_(j, j)]
+            for a, their in sorted(links.items()):
+                share = self.latest.get(a)
+                if share is None:
+                    continue
+                summ = share.summary
+                D = summ.dim
+                K = len(summ.clone_t)
+                slam_pos = np.flatnonzero(summ.slam_ids == their)
+                if self.slam_constraint and len(slam_pos):
+                    if not constraints or (a, their, share.seq) in self._used_slam:
+                        continue
+                    self._used_slam.add((a, their, share.seq))
+                    s0 = 15 + 6 * K + 3 * int(slam_pos[0])
+                    r, H_fa, H_fb = feature_constraint(f.p_FinG, summ.slam_p_FinG[slam_pos[0]])
+                    sig = self.opts.constraint_sigma_m
+                    P_fb = summ.covariance[s0:s0 + 3, s0:s0 + 3]
+                    S = H_fa @ P_ff @ H_fa.T + H_fb @ P_fb @ H_fb.T + sig ** 2 * np.eye(3)
+                    c2 = _chi2(r, S)
+                    if not c2 <= self._gate_threshold(3):
+                        self.counters["common_rejected_chi2"] += 1
+                        continue
+                    H_full = np.zeros((3, st.n))
+                    H_full[:, j] = H_fa / sig
+                    H_d = np.zeros((3, D))
+                    H_d[:, s0:s0 + 3] = H_fb / sig
+                    cons.append((H_full, r / sig, {a: H_d}))
+                    cons_pairs.append((tid, a, their))
+                    continue
+                if constraints:
+                    continue
+                v = self._other_view(a, their, new_only=True)
+                if v is None:
+                    continue
+                H_o, H_f, r, depth = view_system(v, f.p_FinG)
+                if np.any(depth <= 0):
+                    continue
+                H_d = np.zeros((len(r), D))
+                H_d[:, 15:15 + H_o.shape[1]] = H_o
+                S = H_f @ P_ff @ H_f.T + H_d @ summ.covariance @ H_d.T + np.eye(len(r))
+                c2 = _chi2(r, S)
+                for t in share.window.clone_t[np.asarray(v.clone_index)].tolist():
+                    self._used_obs.add((a, their, t))
+                if not c2 <= self._gate_threshold(len(r)):
+                    self.counters["common_rejected_chi2"] += 1
+                    continue
+                H_full = np.zeros((len(r), st.n))
+                H_full[:, j] = H_f
+                meas.append((H_full, r, {a: H_d}))
+                meas_pairs.append((tid, a, their))
+        return (cons, cons_pairs) if constraints else (meas, meas_pairs)
+
+    def _ci_update_inplace(self, blocks, w_other: float) -> None:
+        """One CI-EKF update (eqs 20-22) over stacked rows; blocks: (H_i (p, n), r (p,),
+        {agent: H_o (p, D_agent) over that agent's shared summary state})."""
+        st = self.est.st
+        H_i = np.concatenate([b[0] for b in blocks])
+        r = np.concatenate([b[1] for b in blocks])
         m = len(r)
-        agents = sorted({a for d in rows_o for a in d})
-        offsets = np.cumsum([0] + [len(x) for x in rows_r])
+        offsets = np.cumsum([0] + [len(b[1]) for b in blocks])
         robots = []
-        for a in agents:
-            w = self.latest[a].window
-            H_o = np.zeros((m, 6 * len(w.clone_t)))
-            for f, d in enumerate(rows_o):
-                if a in d:
-                    H_o[offsets[f]:offsets[f + 1]] = d[a]
+        for a in sorted({a for b in blocks for a in b[2]}):
+            summ = self.latest[a].summary
+            H_o = np.zeros((m, summ.dim))
+            for f, b in enumerate(blocks):
+                if a in b[2]:
+                    H_o[offsets[f]:offsets[f + 1]] = b[2][a]
             used_cols = np.flatnonzero(np.any(H_o != 0.0, axis=0))
-            robots.append(OtherRobot(H_o[:, used_cols], w.clone_covariance[np.ix_(used_cols, used_cols)]))
-        cols = st.cols([c.var for c in clones])
-        H_full = np.zeros((m, st.n))
-        H_full[:, cols] = H_c
+            robots.append(OtherRobot(H_o[:, used_cols], summ.covariance[np.ix_(used_cols, used_cols)]))
         R = np.eye(m)
         if self.opts.weights == "naive":
-            dx, P_post = naive_ekf_update(st.P, H_full, robots, r, R)
+            dx, P_post = naive_ekf_update(st.P, H_i, robots, r, R)
         else:
             if self.opts.weights == "fixed":
-                weights = fixed_weights(len(robots), self.opts.w_other)
+                weights = fixed_weights(len(robots), w_other)
             else:
-                weights = optimal_weights(st.P, H_full, robots, R, self.opts.weights)
-            dx, P_post = ci_ekf_update(st.P, H_full, robots, r, R, weights)
+                weights = optimal_weights(st.P, H_i, robots, R, self.opts.weights)
+            dx, P_post = ci_ekf_update(st.P, H_i, robots, r, R, weights)
         st.P = np.ascontiguousarray(P_post)
         sh.check_psd(st.P, "CI-EKF common update")
         sh.apply_correction_inplace(st, dx)
-        for tid, theirs in pairs:
-            for a, their in theirs.items():
-                self._used.add((a, their))
-                self.used_pairs.append((tid, a, their))
         self.counters["ci_updates"] += 1
-        return len(pairs)
 
     # ------------------------------------------------------------------ output
     def estimates(self) -> PoseEstimates:
@@ -295,6 +417,13 @@ class CooperativeAgent:
         if not self._t:
             return PoseEstimates(np.zeros(0), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros((0, 6, 6)))
         return PoseEstimates(np.asarray(self._t), np.stack(self._q), np.stack(self._p), np.stack(self._cov))
+
+
+def _chi2(r: np.ndarray, S: np.ndarray) -> float:
+    try:
+        return float(r @ np.linalg.solve(S, r))
+    except np.linalg.LinAlgError:
+        return np.inf
 
 
 def _pad_cols(H: np.ndarray, n: int) -> np.ndarray:

@@ -18,7 +18,7 @@ from agent.fusion.options import FusionOptions
 from agent.pipeline import AgentRun, imu_slices
 from protocol.sensors import AgentSensors
 
-COOPERATIVE_VARIANTS: tuple[str, ...] = ("dc-cmsckf",)
+COOPERATIVE_VARIANTS: tuple[str, ...] = ("dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window")
 
 
 class CooperativeFleet:
@@ -27,12 +27,16 @@ class CooperativeFleet:
     variant: one of COOPERATIVE_VARIANTS, or "indp-slam" to run the same machinery with
     no common update (the side-by-side baseline). tamper: optional
     callable(share, recipient_id) -> AgentShare | None applied to every delivery (tests
-    inject wrong keyframes or drop messages with it).
+    inject wrong keyframes or drop messages with it). measure_bandwidth: encode every
+    share with protocol.codec (what Zenoh would carry, one copy per recipient) and count
+    the bytes into the runs' counters ``sent_bytes`` / ``received_bytes`` and
+    ``bytes_by_type``.
     """
 
     def __init__(self, variant: str, sensors: list[AgentSensors], options: FusionOptions | None = None,
                  estimator_options=None,
-                 tamper: Callable[[AgentShare, int], AgentShare | None] | None = None):
+                 tamper: Callable[[AgentShare, int], AgentShare | None] | None = None,
+                 measure_bandwidth: bool = False):
         if variant not in COOPERATIVE_VARIANTS + ("indp-slam",):
             raise ValueError(f"unknown cooperative variant {variant!r}; valid: {', '.join(COOPERATIVE_VARIANTS)}")
         ids = [s.agent_id for s in sensors]
@@ -45,9 +49,11 @@ class CooperativeFleet:
         self.sensors = sensors
         self.options = options or FusionOptions()
         self.tamper = tamper
+        self.measure_bandwidth = measure_bandwidth
+        self.bytes_by_type: list[dict[str, int]] = [{} for _ in sensors]   # sent, per agent
         calibrations = {s.agent_id: s.calibration for s in sensors}
         self.agents = [CooperativeAgent(s.agent_id, s.calibration, s.initial, calibrations, self.options,
-                                        estimator_options, common=variant != "indp-slam") for s in sensors]
+                                        estimator_options, variant=variant) for s in sensors]
 
     def run(self, progress: Callable[[int, int], None] | None = None) -> list[AgentRun]:
         """Process every frame of every agent; AgentRuns in the order of ``sensors``."""
@@ -72,6 +78,8 @@ class CooperativeFleet:
             agent.process_frame(next(slices[k]), self.sensors[k].frames[j])
             if self.variant != "indp-slam" and agent.est.st is not None:
                 share = agent.share()
+                if self.measure_bandwidth:
+                    self._count_bytes(k, share, n - 1)
                 deliver_t = t + self.options.delay_frames * periods[k] - 1e-6
                 for r in range(n):
                     if r == k:
@@ -88,21 +96,45 @@ class CooperativeFleet:
             ft = np.asarray(agent.frame_time_s)
             duration = float(s.frames[-1].t - s.frames[0].t) if len(s.frames) > 1 else 0.0
             counters = {k: float(v) for k, v in agent.counters.items()}
+            if self.measure_bandwidth:
+                i = self.sensors.index(s)
+                sent = float(sum(self.bytes_by_type[i].values()))
+                # Every other agent sends one copy to each of its n - 1 peers.
+                received = float(sum(sum(b.values()) for j, b in enumerate(self.bytes_by_type) if j != i)
+                                 / max(n - 1, 1))
+                counters["sent_bytes"], counters["received_bytes"] = sent, received
+                if duration > 0:
+                    counters["sent_Bps"], counters["received_Bps"] = sent / duration, received / duration
+                for kind, b in self.bytes_by_type[i].items():
+                    counters[f"sent_bytes_{kind}"] = float(b)
             runs.append(AgentRun(agent_id=s.agent_id, variant=self.variant, estimates=agent.estimates(),
                                  frame_time_s=ft, wall_s=float(ft.sum()) if len(ft) else wall,
                                  sim_duration_s=duration, counters=counters))
         return runs
 
 
+    def _count_bytes(self, k: int, share: AgentShare, copies: int) -> None:
+        from protocol import codec
+
+        for msg in (share.summary, share.keyframe, share.window):
+            if msg is None:
+                continue
+            kind = codec.kind_of(msg)
+            self.bytes_by_type[k][kind] = self.bytes_by_type[k].get(kind, 0) + copies * len(codec.encode(msg))
+
+
 def run_fleet_inprocess(variant: str, sensors: list[AgentSensors], options=None,
-                        progress=None) -> list[AgentRun]:
+                        progress=None, measure_bandwidth: bool = False) -> list[AgentRun]:
     """Run a cooperative variant over the whole fleet, deterministically (same order as sensors).
 
     options: FusionOptions, or a dict {"fusion": FusionOptions | dict, "estimator":
     EstimatorOptions} (what a scenario's TOML tables give), or None for the defaults.
+    measure_bandwidth: also encode every share with protocol.codec and put the bytes into
+    each run's counters (sent_bytes, received_bytes, sent_Bps, received_Bps,
+    sent_bytes_<message kind>) — what the Zenoh fleet would carry.
     """
     fusion, estimator = _split_options(options)
-    return CooperativeFleet(variant, sensors, fusion, estimator).run(progress)
+    return CooperativeFleet(variant, sensors, fusion, estimator, measure_bandwidth=measure_bandwidth).run(progress)
 
 
 def _split_options(options):

@@ -18,7 +18,9 @@ def _default_places() -> PlacesOptions:
 class FusionOptions:
     """w_other: fixed CI weight of each other robot (paper §V: 0.001); weights: "fixed", the
     optimal "trace" / "det" criterion ([24]), or "naive" (plain EKF ignoring the unknown
-    cross-correlations: inconsistent, for comparison only); delay_frames: frames between an agent
+    cross-correlations: inconsistent, for comparison only); w_other_constraint and
+    constraint_sigma_m: CI weight and synthetic noise (m) of the SLAM-feature constraint
+    update of dc-full-window (paper §V: 0.005, 2 cm); delay_frames: frames between an agent
     sharing and the others using it (the in-process model of the network, >= 0);
     keyframe_every / query_every: share a keyframe / query the database every N frames;
     keyframe_max_age_s: only keyframes this recent are queried; min_other_obs: a common
@@ -29,6 +31,8 @@ class FusionOptions:
     """
 
     w_other: float = 0.001
+    w_other_constraint: float = 0.005
+    constraint_sigma_m: float = 0.02
     weights: str = "fixed"
     delay_frames: int = 1
     keyframe_every: int = 1
@@ -43,6 +47,10 @@ class FusionOptions:
             raise ValueError(f"fusion option w_other must be in (0, 0.5), got {self.w_other}")
         if self.weights not in WEIGHTS:
             raise ValueError(f"fusion option weights must be one of {WEIGHTS}, got {self.weights!r}")
+        if not 0.0 < self.w_other_constraint < 0.5:
+            raise ValueError(f"fusion option w_other_constraint must be in (0, 0.5), got {self.w_other_constraint}")
+        if not self.constraint_sigma_m > 0.0:
+            raise ValueError(f"fusion option constraint_sigma_m must be > 0, got {self.constraint_sigma_m}")
         if self.delay_frames < 0:
             raise ValueError(f"fusion option delay_frames must be >= 0, got {self.delay_frames}")
         for name in ("keyframe_every", "query_every"):

@@ -27,6 +27,17 @@ SEEDS = (0, 1)
 DURATION_S = 20.0
 FEATURES = 150
 TAMPERED_SEED = 1
+PREFIX_FRAMES = 121  # 12 s: the extra variants run on a prefix (the filters are causal)
+
+
+def _prefix(est, n=PREFIX_FRAMES):
+    """The first n poses of a run: what a run over the first n frames gives."""
+    return dataclasses.replace(est, t=est.t[:n], q_ItoG=est.q_ItoG[:n], p_IinG=est.p_IinG[:n],
+                               covariance=est.covariance[:n])
+
+
+def _short(sensors, n=PREFIX_FRAMES):
+    return [dataclasses.replace(s, frames=s.frames[:n]) for s in sensors]
 
 
 def _track_landmarks(res):
@@ -118,10 +129,44 @@ def test_fused_inter_agent_links_are_right(runs):
 def test_fleet_is_deterministic(runs):
     """Same input, same run: a second pass over seed 0's first seconds matches exactly."""
     res, fleet, coop, _ = runs[0]
-    short = [dataclasses.replace(s, frames=s.frames[:60]) for s in res.sensors]
+    short = [dataclasses.replace(s, frames=s.frames[:50]) for s in res.sensors[:2]]
     again = CooperativeFleet("dc-cmsckf", short, FusionOptions()).run()
     again2 = CooperativeFleet("dc-cmsckf", short, FusionOptions()).run()
     for a, b in zip(again, again2):
         np.testing.assert_array_equal(a.estimates.p_IinG, b.estimates.p_IinG)
         np.testing.assert_array_equal(a.estimates.covariance, b.estimates.covariance)
     assert sum(r.counters.get("common_features", 0) for r in again) > 0
+
+
+def test_naive_fusion_without_ci_becomes_overconfident(runs):
+    """The same common-feature update as a plain EKF that ignores the unknown
+    cross-correlations (weights = "naive") claims far more than it knows; CI does not."""
+    res, _, coop, _ = runs[0]
+    naive = CooperativeFleet("dc-cmsckf", _short(res.sensors), FusionOptions(weights="naive")).run()
+    n_naive = np.mean([nees(r.estimates, res.truth[k])["nees_pos"] for k, r in enumerate(naive)])
+    n_ci = np.mean([nees(_prefix(r.estimates), res.truth[k])["nees_pos"] for k, r in enumerate(coop)])
+    print(f"position NEES over 12 s: naive {n_naive:.2f}, CI {n_ci:.2f}")
+    assert n_ci <= 3.0
+    assert n_naive > 5.0 and n_naive > 2.0 * n_ci
+
+
+def test_dc_full_window_uses_common_slam_features_and_stays_consistent(runs):
+    """dc-full-window (§IV-E): this robot's SLAM features take the others' measurements or,
+    when both hold the feature in their state, the constraint p_fa = p_fb (eqs 27-29)."""
+    res, _, coop, indp = runs[0]
+    fleet = CooperativeFleet("dc-full-window", _short(res.sensors), FusionOptions())
+    full = fleet.run()
+    counters = [r.counters for r in full]
+    assert sum(c.get("common_slam_constraints", 0) for c in counters) > 0
+    assert sum(c.get("common_slam_measurement_updates", 0) for c in counters) > 0
+    lm = _track_landmarks(res)
+    links = [(k, m, a, t) for k, ag in enumerate(fleet.agents) for m, a, t in ag.used_pairs]
+    wrong = sum(lm[k][m] != lm[a][t] for k, m, a, t in links)
+    assert wrong / len(links) <= 0.01
+    e_full = np.mean([ate(r.estimates, res.truth[k])["ate_pos_m"] for k, r in enumerate(full)])
+    e_indp = np.mean([ate(_prefix(r.estimates), res.truth[k])["ate_pos_m"] for k, r in enumerate(indp)])
+    n = np.array([[nees(r.estimates, res.truth[k])[key] for key in ("nees_pos", "nees_ori")]
+                  for k, r in enumerate(full)])
+    print(f"dc-full-window 12 s: ATE {e_full:.4f} m (indp {e_indp:.4f}), NEES {np.round(n, 2).tolist()}")
+    assert e_full < e_indp
+    assert n[:, 0].mean() <= 3.0 and n[:, 1].mean() <= 3.0

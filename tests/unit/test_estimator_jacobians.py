@@ -153,3 +153,24 @@ def test_distortion_jacobian_and_undistort_roundtrip(dist):
     # cv2.undistortPoints (tight criteria) inverts the model to far below a pixel.
     back = undistort(cam, distort(cam, xn))
     assert np.abs(back - xn).max() * cam.fx < 1e-6
+
+
+def test_time_offset_clone_jacobian():
+    """d(clone pose)/d t_d = [R_ItoG (w - bg), v] (global rotation error), numerically."""
+    from agent.estimator.state import augment_clone_inplace, make_state
+
+    R0 = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    v0 = np.array([0.4, -0.1, 0.2])
+    bg = np.array([0.01, 0.0, -0.02])
+    gyro = np.array([[0.5, -0.3, 0.8]])
+    accel = np.array([[0.2, 0.1, 9.9]])
+    d = 1e-5
+    R1, p1, v1, _, _ = integrate(R0, np.zeros(3), v0, bg, np.zeros(3), np.array([d]), gyro, accel,
+                                 GRAV, None, want_cov=False)
+    num = np.concatenate([log_so3(R1 @ R0.T), p1]) / d
+    st = make_state(0.0, R0, np.zeros(3), v0, bg, np.zeros(3), np.eye(15) * 1e-4, np.eye(3),
+                    np.zeros(3), 0.0, calib_time_offset=True, sig_td=0.01)
+    omega_G = R0 @ (gyro[0] - bg)
+    c = augment_clone_inplace(st, 0.0, omega_G)
+    J = st.P[c.var.idx:c.var.idx + 6, st.td_var.idx] / st.P[st.td_var.idx, st.td_var.idx]
+    assert np.allclose(J, num, atol=1e-4)

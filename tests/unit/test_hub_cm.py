@@ -86,3 +86,15 @@ def test_cm_covariance_equals_inverse_bls_hessian_block(merged):
     P_bls = fac.solve(E)[cols]
     assert np.all(np.linalg.eigvalsh(0.5 * (P_cm + P_cm.T)) > 0)
     np.testing.assert_allclose(P_cm, P_bls, rtol=1e-5, atol=1e-9 * np.abs(P_bls).max())
+
+
+def test_memory_lean_cm_equals_bls(merged):
+    """keep_factors=False (one G_j alive at a time, re-factored for the back-substitution)."""
+    init = merged["init"]
+    cmaps, ctau, info, F = solve_cm(merged["maps"], merged["common"], init.tau[0], None, TIGHT,
+                                    keep_factors=False)
+    bmaps, btau, _, _, _ = merged["bls"]
+    assert info.converged and F is None
+    for a, b in zip(cmaps, bmaps):
+        assert np.abs(a.p_IinG - b.p_IinG).max() < 1e-6 * max(1.0, np.abs(b.p_IinG).max())
+    assert np.abs(ctau.yaw - btau.yaw).max() < 1e-6

@@ -1,0 +1,160 @@
+"""``zenvio hub``: the hub service as a long-running Zenoh process (see hub/node.py)."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def _zenoh_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh session mode")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="peer or router to connect to")
+    g.add_argument("--zenoh-config", metavar="FILE.json5", help="a zenoh config file (deploy/zenoh/*.json5)")
+    g.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
+    g.add_argument("--lease", type=float, metavar="S", help="link lease (leave detection of hung peers)")
+
+
+def options_from_args(args):
+    from hub.service_options import HubOptions, load_hub_options
+
+    over = {"fleet": args.fleet, "hub_id": args.id, "data_dir": args.data_dir,
+            "consolidation_period_s": args.consolidation_period,
+            "consolidation_windows": args.consolidation_windows,
+            "consolidation_stall_s": args.consolidation_stall, "recovery_interval_s": args.recovery_interval,
+            "memory_budget_mb": args.memory_budget_mb, "max_records_per_agent": args.max_records_per_agent,
+            "max_age_s": args.max_age}
+    if args.config:
+        return load_hub_options(args.config, **over)
+    return HubOptions(**{k: v for k, v in over.items() if v is not None})
+
+
+def main(args) -> int:
+    from hub.node import Events, HubNode
+    from protocol.zenoh_config import ZenohOptions
+
+    options = options_from_args(args)
+    zopts = ZenohOptions(mode=args.mode, listen=list(args.listen), connect=list(args.connect),
+                         multicast_scouting=args.multicast, lease_s=args.lease, config_file=args.zenoh_config)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    if args.exit_with_parent is not None:
+        parent = args.exit_with_parent if args.exit_with_parent > 0 else os.getppid()
+
+        def watch():
+            while not stop.wait(0.5):
+                if os.getppid() != parent:
+                    log.warning("hub: parent process %d gone; stopping", parent)
+                    stop.set()
+
+        threading.Thread(target=watch, daemon=True).start()
+    events = Events(args.events)
+    if args.consolidate_once:
+        return _consolidate_once(options, zopts, events, args.report)
+    t0 = time.monotonic()
+    with HubNode(options, zopts, events) as hub:
+        print(f"zenvio hub {options.hub_id}: fleet {options.fleet!r}, history in {options.db_path}", file=sys.stderr)
+        while not stop.is_set():
+            if args.duration is not None and time.monotonic() - t0 > args.duration:
+                break
+            stop.wait(0.1)
+        status = hub.status()
+        status["bandwidth"] = hub.meter.report(time.monotonic() - t0)
+    recovered = status["recovered_total"]
+    print(f"zenvio hub: {sum(status['stored']['window'].values())} windows stored, recovered {recovered} windows, "
+          f"{status['merges']} merges published", file=sys.stderr)
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(status, indent=1) + "\n", encoding="utf-8")
+    events.emit("done", id=options.hub_id)
+    events.close()
+    return 0
+
+
+def _consolidate_once(options, zopts, events, report) -> int:
+    """Offline: one consolidation over the stored history of --data-dir (no Zenoh)."""
+    from hub.node import HubNode
+
+    if not options.db_path.is_file():
+        raise FileNotFoundError(f"--data-dir: no history at {options.db_path}")
+    node = HubNode(options, zopts, events)
+    try:
+        node.consolidate_once(node.store)
+        summary = node.last_merge
+    finally:
+        node.store.close()
+        events.close()
+    for a, tr in sorted(summary["transforms"].items()):
+        print(f"agent {a} -> root {summary['root']}: p_AinRoot {[round(x, 3) for x in tr['p_AinRoot']]}, "
+              f"q_AtoRoot {[round(x, 4) for x in tr['q_AtoRoot']]}")
+    print(f"merge {summary['seq']} (initialization level): components {summary['components']}, "
+          f"{summary['common_features']} common features, {summary['stats']['run_s']:.2f} s", file=sys.stderr)
+    if report:
+        Path(report).parent.mkdir(parents=True, exist_ok=True)
+        Path(report).write_text(json.dumps(summary, indent=1, default=float) + "\n", encoding="utf-8")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "hub", help="the hub service: durable history, history queries, consolidation",
+        description="Subscribe to every agent's keyframes and windows, store them durably (SQLite, WAL) in "
+        "--data-dir, answer history queries on zv/<fleet>/hub/history, recover the windows published while "
+        "the hub was down from the agents' history queryables, and publish MergeResult periodically.")
+    p.add_argument("--fleet", default=None, help="fleet name (default 'default')")
+    p.add_argument("--id", default=None, help="hub id on the wire (default 'hub')")
+    p.add_argument("--data-dir", default=None, metavar="DIR", help="history directory (default ./zenvio-hub-data)")
+    p.add_argument("--config", metavar="FILE.toml", help="hub options from the [hub] table of a TOML file")
+    p.add_argument("--consolidation-period", type=float, metavar="S", help="consolidate every S seconds")
+    p.add_argument("--consolidation-windows", type=int, metavar="N", help="... or after N new windows (0: off)")
+    p.add_argument("--consolidation-stall", type=float, metavar="S",
+                   help="artificial stall inside every consolidation (tests)")
+    p.add_argument("--recovery-interval", type=float, metavar="S", help="recovery sweep period over live agents")
+    p.add_argument("--memory-budget-mb", type=float, metavar="MB", help="memory budget (keyframe index size)")
+    p.add_argument("--max-records-per-agent", type=int, metavar="N", help="retention: records per agent and kind")
+    p.add_argument("--max-age", type=float, metavar="S", help="retention: drop records older than S")
+    p.add_argument("--consolidate-once", action="store_true",
+                   help="offline: consolidate the history in --data-dir once, print the transforms, exit")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
+    p.add_argument("--events", metavar="FILE.jsonl", help="JSON-lines events (ready/recovered/merge)")
+    p.add_argument("--report", metavar="FILE.json", help="status report written on exit")
+    p.add_argument("--exit-with-parent", type=int, nargs="?", const=-1, default=None, metavar="PID",
+                   help="stop when the launching process (PID, default the parent) dies")
+    _zenoh_args(p)
+    p.set_defaults(func=main)
+
+
+def standalone(argv=None) -> int:
+    """``python -m hub.cli ARGS`` = ``zenvio hub ARGS``."""
+    parser = argparse.ArgumentParser(prog="zenvio")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    sub = parser.add_subparsers(dest="command")
+    register(sub)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbose = [a for a in argv if a in ("-v", "-vv", "--verbose")]
+    args = parser.parse_args([*verbose, "hub", *[a for a in argv if a not in verbose]])
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"zenvio hub: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(standalone())

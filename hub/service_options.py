@@ -1,0 +1,120 @@
+"""Typed options of the hub service (``zenvio hub``), loadable from a TOML ``[hub]`` table.
+
+Bad values raise ``ValueError`` naming the field (``hub.consolidation_period_s: ...``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from protocol import keys
+
+
+@dataclass
+class HubOptions:
+    """fleet / hub_id: key chunks; data_dir: where ``history.sqlite`` lives.
+
+    Retention: max_records_per_agent, max_age_s (per agent and kind; None = unlimited).
+    Consolidation runs every ``consolidation_period_s`` s or after
+    ``consolidation_windows`` new windows (0 = no count trigger), whichever comes first,
+    in a worker thread; ``consolidation_stall_s`` adds an artificial stall inside each
+    run (tests: serving must not wait on it). ``consolidation_max_windows`` bounds the
+    windows per agent a run reads (the newest), ``consolidation_max_keyframes`` the
+    keyframes per agent it queries with.
+    Recovery: on every agent's join and every ``recovery_interval_s`` s, the hub asks
+    the agent's history queryable for the windows it misses (timeout
+    ``recovery_timeout_s``). memory_budget_mb bounds the in-memory keyframe index
+    (keyframes are held on disk in any case); the RSS is reported beside it.
+    """
+
+    fleet: str = "default"
+    hub_id: str = "hub"
+    data_dir: str = "zenvio-hub-data"
+    max_records_per_agent: int | None = 100_000
+    max_age_s: float | None = None
+    consolidation_period_s: float = 5.0
+    consolidation_windows: int = 20
+    consolidation_stall_s: float = 0.0
+    consolidation_max_windows: int = 300
+    consolidation_max_keyframes: int = 400
+    min_common_features: int = 8
+    recovery_interval_s: float = 5.0
+    recovery_timeout_s: float = 5.0
+    memory_budget_mb: float = 512.0
+    keyframe_bytes_estimate: int = 16_000
+    status_interval_s: float = 1.0
+    final_consolidation: bool = True
+    seed: int = 0
+    places: dict = field(default_factory=dict)  # PlacesOptions overrides ([hub.places])
+
+    def __post_init__(self) -> None:
+        keys.validate_name(self.fleet, "hub.fleet")
+        keys.validate_name(self.hub_id, "hub.hub_id")
+        for name in ("consolidation_period_s", "recovery_interval_s", "recovery_timeout_s", "memory_budget_mb",
+                     "status_interval_s"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"hub.{name}: expected a number > 0, got {v!r}")
+        for name in ("consolidation_windows", "consolidation_stall_s"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or v < 0:
+                raise ValueError(f"hub.{name}: expected a number >= 0, got {v!r}")
+        for name in ("consolidation_max_windows", "consolidation_max_keyframes", "min_common_features",
+                     "keyframe_bytes_estimate"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"hub.{name}: expected an integer >= 1, got {v!r}")
+        if self.max_records_per_agent is not None and (not isinstance(self.max_records_per_agent, int)
+                                                       or self.max_records_per_agent < 1):
+            raise ValueError(f"hub.max_records_per_agent: expected an integer >= 1, got {self.max_records_per_agent!r}")
+        if self.max_age_s is not None and not self.max_age_s > 0:
+            raise ValueError(f"hub.max_age_s: expected > 0, got {self.max_age_s!r}")
+        if not isinstance(self.places, dict):
+            raise ValueError("hub.places: expected a table")
+        self.places_options()  # validates the overrides now, naming the field
+
+    @property
+    def db_path(self) -> Path:
+        return Path(self.data_dir) / "history.sqlite"
+
+    def max_index_keyframes(self) -> int:
+        """Keyframes the in-memory index may hold: half the memory budget."""
+        return max(100, int(self.memory_budget_mb * 1e6 * 0.5 / self.keyframe_bytes_estimate))
+
+    def places_options(self):
+        from places import PlacesOptions
+
+        data = dict(self.places)
+        data.setdefault("max_keyframes", self.max_index_keyframes())
+        return PlacesOptions.from_dict(data, "hub.places")
+
+    def store_options(self):
+        from hub.store import StoreOptions
+
+        return StoreOptions(self.max_records_per_agent, self.max_age_s)
+
+    @classmethod
+    def from_dict(cls, data: dict, src: str = "hub") -> "HubOptions":
+        if not isinstance(data, dict):
+            raise ValueError(f"{src}: expected a table")
+        known = {f.name for f in dataclasses.fields(cls)}
+        for k in data:
+            if k not in known:
+                raise ValueError(f"{src}.{k}: unknown key (known: {', '.join(sorted(known))})")
+        return cls(**data)
+
+
+def load_hub_options(path: str | Path, **overrides) -> HubOptions:
+    """HubOptions from the ``[hub]`` table of a TOML file (or the whole file), then overrides."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"hub config not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    table = data.get("hub", data)
+    table = {**table, **{k: v for k, v in overrides.items() if v is not None}}
+    return HubOptions.from_dict(table, f"{path}: hub")

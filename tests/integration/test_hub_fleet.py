@@ -1,0 +1,82 @@
+"""`zenvio fleet --hub`: the hub process runs beside the agents, stores every window they
+publish (counted against what each agent says it sent), merges, and the agents' reports
+carry the hub's MergeResult."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.timeout(90)
+def test_fleet_with_hub_stores_every_window_and_reports_the_merge(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "zenvio.fleet", "--report", str(tmp_path / "report.json"), "--workdir",
+           str(tmp_path / "work"), "--fleet", f"fh{os.getpid()}", "-q", "--synthetic-agents", "2",
+           "--synthetic", "6", "--speed", "2", "--window-s", "0.5", "--hub", "--hub-consolidation", "0.5"]
+    out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, timeout=80)
+    assert out.returncode == 0, out.stderr.decode()[-3000:]
+    assert b"windows stored" in out.stderr
+    report = json.loads((tmp_path / "report.json").read_text())
+    hub = report["hub"]
+    assert hub["exit_code"] == 0 and hub["rejected_total"] == 0
+    for row in report["agents"]:
+        aid = str(row["id"])
+        sent = row["bandwidth"]["by_type"]["HistoryWindow"]["sent_msgs"]
+        assert sent >= 10 and hub["windows_stored"][aid] == sent, (aid, sent, hub["windows_stored"])
+        # the agent's own report carries the hub's latest merge (synthetic sources share
+        # no features: agent 0 is the root, agent 1 stays unmerged)
+        agent_report = json.loads((tmp_path / "work" / f"agent_{aid}.json").read_text())
+        assert agent_report["merge"] is not None and agent_report["merge"]["root"] == "0"
+        assert agent_report["merge"]["merged"] == (aid == "0")
+        assert row["merge"]["root"] == "0"
+    assert hub["merges"] >= 1 and hub["merge"]["transforms"].keys() == {"0"}
+    root_row = next(r for r in report["agents"] if str(r["id"]) == "0")
+    assert root_row["merge"]["merged"] and root_row["merge"]["p_AinRoot"] == [0.0, 0.0, 0.0]
+
+
+@pytest.mark.timeout(120)
+def test_fleet_with_hub_on_simulated_agents_in_own_frames_merges_them(tmp_path):
+    """Real estimators (indp-slam) on the AR-table simulation, each agent in its own
+    frame: the hub's Initialization-level merge finds the transform between the frames,
+    and the fleet report puts each agent's final pose in the root's frame (scored here
+    against the simulation's truth)."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from sim.recording import read_truth, write_recording
+    from sim.scenario import load_scenario
+    from sim.simulate import simulate
+
+    rec = tmp_path / "ar.mcap"
+    cfg = load_scenario("ar_table", duration_s=10.0, frames="own", agents__count=2, camera__max_features=150)
+    write_recording(rec, simulate(cfg, 2))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "zenvio.fleet", "--input", str(rec), "--variant", "indp-slam", "--fast", "--hub",
+           "--report", str(tmp_path / "report.json"), "--workdir", str(tmp_path / "work"), "--fleet",
+           f"fr{os.getpid()}", "-q"]
+    out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, timeout=110)
+    assert out.returncode == 0, out.stderr.decode()[-3000:]
+    report = json.loads((tmp_path / "report.json").read_text())
+    merge = report["hub"]["merge"]
+    assert merge["root"] == "0" and set(merge["transforms"]) == {"0", "1"}, merge["pairs"]
+    truths, _ = read_truth(rec)
+    T = {str(t.agent_id): t for t in truths}
+    T_1to0 = np.linalg.inv(T["0"].T_ownToWorld) @ T["1"].T_ownToWorld
+    tr = merge["transforms"]["1"]
+    rot_err = Rotation.from_matrix(Rotation.from_quat(tr["q_AtoRoot"]).as_matrix() @ T_1to0[:3, :3].T).magnitude()
+    pos_err = np.linalg.norm(np.asarray(tr["p_AinRoot"]) - T_1to0[:3, 3])
+    assert np.degrees(rot_err) < 1.0 and pos_err < 0.15, (np.degrees(rot_err), pos_err)
+    # reported uncertainty is not overconfident by much (first-order, initialization level)
+    assert pos_err < 4 * np.sqrt(max(tr["covariance_diag"][3:])), (pos_err, tr["covariance_diag"])
+    for row in report["agents"]:
+        aid = str(row["id"])
+        truth = T[aid]
+        p_true = (np.linalg.inv(T["0"].T_ownToWorld) @ truth.T_ownToWorld @ np.r_[truth.p_IinG[-1], 1.0])[:3]
+        assert np.linalg.norm(np.asarray(row["merge"]["final_p_IinRoot"]) - p_true) < 0.3

@@ -1,0 +1,117 @@
+"""The hub's history queryable over Zenoh (in-process hub, a client session on loopback):
+by agent, time range, ids, kind, HistoryRequest, by descriptor; and the MergeResult it
+publishes from stored history."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from hub.node import HubNode, query_hub
+from hub.service_options import HubOptions
+from protocol import codec, keys
+from protocol.traffic import encoding_for
+from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from tests.unit.test_hub_service_consolidate import R_CtoI, make_agent, p_CinI, room_landmarks
+
+
+@pytest.mark.timeout(60)
+def test_history_queries_and_merge_from_stored_history(tmp_path):
+    import zenoh
+
+    from protocol.sensors import Calibration, CameraModel, ImuNoise
+
+    rng = np.random.default_rng(3)
+    L, D = room_landmarks(rng)
+    yaw, p = -0.9, np.array([0.5, 1.5, -0.2])
+    w0, k0 = make_agent("0", L, D, rng, duration=10.0)
+    w1, k1 = make_agent("1", L, D, rng, yaw, p, phase=1.5, duration=10.0, track_offset=10_000)
+    held_out = k1[7]  # never stored: the descriptor query
+    fleet = f"hq{threading.get_ident() % 100000}"
+    port = free_tcp_port()
+    opts = HubOptions(fleet=fleet, data_dir=str(tmp_path / "hub"), consolidation_period_s=3600.0,
+                      consolidation_windows=0)
+    hub = HubNode(opts, ZenohOptions(listen=[loopback_endpoint(port)]))
+    hub.start()
+    client = zenoh.open(build_config(ZenohOptions(connect=[loopback_endpoint(port)])))
+    merges = []
+    sub = client.declare_subscriber(keys.hub_key(fleet, "merge"),
+                                    lambda s: merges.append(codec.decode("MergeResult", s.payload.to_bytes())))
+    try:
+        cam = CameraModel(640, 480, 450.0, 450.0, 320.0, 240.0)
+        calib = Calibration(cam, R_CtoI, p_CinI, ImuNoise(1e-3, 1e-4, 1e-2, 1e-3))
+        for aid in ("0", "1"):
+            info = codec.AgentInfo(aid, "agent", "test", [], calib)
+            hub._ingest(keys.agent_key(fleet, aid, "info"), codec.encode(info))
+        for w in w0 + w1:
+            assert hub.store_window(w, codec.encode(w), source="live")
+        for kf in k0 + [k for k in k1 if k is not held_out]:
+            assert hub.store_keyframe(kf, codec.encode(kf))
+        assert not hub.store_window(w0[0], codec.encode(w0[0]), source="live"), "re-delivery stored twice"
+        # an agent whose wire id is not an integer gets a durable store number
+        named = codec.HistoryWindow(**{**w0[0].__dict__, "agent_id": "phone-a"})
+        assert hub.store_window(named, codec.encode(named), source="live")
+        time.sleep(0.5)  # the client's subscription reaches the hub
+
+        rows = query_hub(client, fleet, kind="window", agent="0")
+        assert [a["record_id"] for a, _ in rows] == [w.window_id for w in w0]
+        assert all(isinstance(m, codec.HistoryWindow) and m.agent_id == "0" for _, m in rows)
+        assert np.allclose(rows[3][1].clone_p_IinG, w0[3].clone_p_IinG)
+        # time range: windows overlapping [3.05, 5.05] s
+        rows = query_hub(client, fleet, kind="window", agent="1", t_range=(3.05, 5.05))
+        want = [w.window_id for w in w1 if w.t_end >= 3.05 and w.t_start <= 5.05]
+        assert [a["record_id"] for a, _ in rows] == want and 2 <= len(want) < len(w1)
+        # by ids, keyframes, both agents
+        rows = query_hub(client, fleet, kind="keyframe", ids=[0, 5, 10])
+        assert sorted((a["agent_id"], a["record_id"]) for a, _ in rows) == [
+            ("0", 0), ("0", 5), ("0", 10), ("1", 0), ("1", 5), ("1", 10)]
+        assert query_hub(client, fleet, kind="window", agent="0", limit=2)[1][0]["record_id"] == 1
+        # the agents' own request type works against the hub too
+        replies = client.get(keys.hub_key(fleet, "history"),
+                             payload=codec.encode(codec.HistoryRequest("c", 1, 0.0, 2.0, "0")),
+                             encoding=encoding_for("HistoryRequest"), consolidation=zenoh.ConsolidationMode.NONE,
+                             timeout=5.0)
+        got = sorted(codec.decode("HistoryWindow", r.ok.payload.to_bytes()).window_id for r in replies)
+        assert got == [w.window_id for w in w0 if w.t_end >= 0.0 and w.t_start <= 2.0]
+        # by descriptor: the held-out keyframe of agent 1 finds stored keyframes, with
+        # correct feature pairs (track ids: landmark index, +10000 for agent 1)
+        rows = query_hub(client, fleet, keyframe=held_out, exclude="1")
+        assert rows and all(a["agent_id"] == "0" for a, _ in rows)
+        pairs = np.array(rows[0][0]["pairs"])
+        assert len(pairs) >= 15 and np.mean(pairs[:, 0] - 10_000 == pairs[:, 1]) > 0.95
+        assert isinstance(rows[0][1], codec.Keyframe) and rows[0][1].agent_id == "0"
+        with pytest.raises(ValueError, match="kind"):
+            query_hub(client, fleet, kind="bogus")
+        rows = query_hub(client, fleet, kind="window", agent="phone-a")
+        assert [(a["agent_id"], m.agent_id) for a, m in rows] == [("phone-a", "phone-a")]
+        status = query_hub(client, fleet, kind="status")[0][0]
+        assert status["window_ids"]["0"] == [w.window_id for w in w0]
+        assert status["stored"]["keyframe"]["1"] == len(k1) - 1
+
+        # consolidation from the stored history: the 4-dof transform of agent 1
+        msg = hub.consolidate_once()
+        deadline = time.monotonic() + 5
+        while not merges and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert merges and merges[-1].seq == msg.seq == 1
+        tr = {t.agent_id: t for t in merges[-1].transforms}
+        assert merges[-1].root_agent == "0" and set(tr) == {"0", "1"}
+        est_yaw = Rotation.from_quat(tr["1"].q_AtoRoot).as_euler("zyx")[0]
+        assert abs(np.angle(np.exp(1j * (est_yaw - yaw)))) < 0.02
+        assert np.linalg.norm(tr["1"].p_AinRoot - p) < 0.1
+    finally:
+        sub.undeclare()
+        client.close()
+        hub.close()
+    # the merge counter is durable: a new hub on the same data continues it
+    again = HubNode(opts, ZenohOptions(listen=[loopback_endpoint(free_tcp_port())]))
+    try:
+        assert again.merge_seq == 1
+        assert again.store.ids("window", 1) == {w.window_id for w in w1}
+        num = again.agent_num("phone-a")
+        assert num >= 1_000_000 and again.store.ids("window", num) == {0}
+    finally:
+        again.store.close()

@@ -1,0 +1,184 @@
+"""The hub's consolidation (Initialization-level merge) on synthetic stored history, and
+the small pure pieces of the service (recovery ranges, options)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from geometry.align4dof import yaw_matrix
+from hub.consolidate import AgentHistory, consolidate, merge_result, triangulate_tracks
+from hub.node import EPS_S, T_MAX_S, T_MIN_S, missing_ranges
+from hub.service_options import HubOptions
+from protocol import codec
+
+# camera looks along the IMU x axis: z_C = x_I, x_C = -y_I, y_C = -z_I
+R_CtoI = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+p_CinI = np.array([0.05, 0.0, 0.02])
+
+
+def room_landmarks(rng, n=700, half=5.0, height=3.0):
+    """Points on the four walls of a square room (world frame), with ORB-like descriptors."""
+    s = rng.uniform(-half, half, n)
+    z = rng.uniform(0.0, height, n)
+    wall = rng.integers(0, 4, n)
+    x = np.select([wall == 0, wall == 1, wall == 2], [np.full(n, half), np.full(n, -half), s], s)
+    y = np.select([wall == 0, wall == 1, wall == 2], [s, s, np.full(n, half)], np.full(n, -half))
+    return np.column_stack([x, y, z]), rng.integers(0, 256, (n, 32), dtype=np.uint8)
+
+
+def make_agent(agent_id, landmarks, desc, rng, yaw_AinW=0.0, p_AinW=np.zeros(3), phase=0.0, duration=12.0,
+               rate=10.0, window_s=1.0, kf_every=5, sigma=0.001, track_offset=0):
+    """Windows and keyframes of an agent circling in the room, expressed in its own frame
+    A (x_W = R_z(yaw) x_A + p_AinW). Returns (windows, keyframes)."""
+    R_AtoW = yaw_matrix(yaw_AinW)
+    n = int(duration * rate)
+    windows, keyframes = [], []
+    clones, obs = [], []
+    w_start = -1e-9
+    for k in range(n):
+        t = k / rate
+        ang = phase + 0.5 * t
+        p_IinW = np.array([1.5 * np.cos(ang), 1.5 * np.sin(ang), 1.2 + 0.2 * np.sin(2 * ang)])
+        R_ItoW = Rotation.from_euler("zyx", [ang + 0.3 * np.sin(t), 0.05 * np.sin(3 * t), 0.05]).as_matrix()
+        R_CtoW = R_ItoW @ R_CtoI
+        p_CinW = p_IinW + R_ItoW @ p_CinI
+        pc = (landmarks - p_CinW) @ R_CtoW
+        uv = pc[:, :2] / pc[:, 2:3]
+        vis = (pc[:, 2] > 0.3) & (np.abs(uv).max(axis=1) < 0.6)
+        ids = np.flatnonzero(vis)
+        uv = uv[ids] + rng.normal(scale=sigma, size=(len(ids), 2))
+        d = desc[ids].copy()
+        flips = rng.integers(0, 256, (len(ids), 8))  # a few bit flips per observation
+        for j in range(flips.shape[1]):
+            d[np.arange(len(ids)), flips[:, j] // 8] ^= (1 << (flips[:, j] % 8)).astype(np.uint8)
+        # the agent's own frame
+        R_ItoA = R_AtoW.T @ R_ItoW
+        p_IinA = R_AtoW.T @ (p_IinW - p_AinW)
+        q = Rotation.from_matrix(R_ItoA).as_quat()
+        tracks = ids.astype(np.int64) + track_offset
+        clones.append((t, q, p_IinA))
+        obs.append((tracks, uv))
+        if k % kf_every == 0:
+            keyframes.append(codec.Keyframe(agent_id, k, t, q, p_IinA, np.eye(6) * 1e-4, tracks, uv, d))
+        if t - w_start >= window_s - 1e-9 or k == n - 1:
+            K = len(clones)
+            windows.append(codec.HistoryWindow(
+                agent_id, len(windows), w_start, t, np.array([c[0] for c in clones]),
+                np.array([c[1] for c in clones]), np.array([c[2] for c in clones]), np.eye(6 * K) * 1e-4,
+                np.zeros(0, np.int64), np.zeros((0, 3)),
+                np.concatenate([np.full(len(o[0]), i) for i, o in enumerate(obs)]).astype(np.int64),
+                np.concatenate([o[0] for o in obs]), np.concatenate([o[1] for o in obs]),
+                np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))))
+            clones, obs, w_start = [], [], t
+    return windows, keyframes
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(7)
+    L, D = room_landmarks(rng)
+    return L, D, rng
+
+
+def test_triangulated_tracks_match_the_landmarks_in_the_agents_frame(scene):
+    L, D, rng = scene
+    yaw, p = 0.7, np.array([1.0, -2.0, 0.0])
+    windows, _ = make_agent("1", L, D, rng, yaw, p, duration=6.0, track_offset=5000)
+    tracks = triangulate_tracks(windows, R_CtoI, p_CinI)
+    assert len(tracks) > 100
+    ids = np.array(sorted(tracks))
+    x_A = np.array([tracks[i] for i in ids])
+    x_W = x_A @ yaw_matrix(yaw).T + p
+    err = np.linalg.norm(x_W - L[ids - 5000], axis=1)
+    assert np.median(err) < 0.05, np.median(err)
+    # a wrong extrinsic (identity) breaks the geometry: the gates reject most tracks
+    assert len(triangulate_tracks(windows, np.eye(3), np.zeros(3))) < 0.2 * len(tracks)
+
+
+def test_consolidation_recovers_the_4dof_transform_and_leaves_unseen_agents_out(scene):
+    L, D, rng = scene
+    yaw, p = 0.7, np.array([1.0, -2.0, 0.3])
+    w0, k0 = make_agent("0", L, D, rng, duration=12.0)
+    w1, k1 = make_agent("1", L, D, rng, yaw, p, phase=1.0, duration=12.0, track_offset=10_000)
+    # agent 2 sees a different room: no common features with the others
+    L2, D2 = room_landmarks(np.random.default_rng(99))
+    w2, k2 = make_agent("2", L2 + 50.0, D2, rng, duration=6.0)
+    agents = [AgentHistory("1", 1, w1, k1, R_CtoI, p_CinI), AgentHistory("0", 0, w0, k0, R_CtoI, p_CinI),
+              AgentHistory("2", 2, w2, k2, R_CtoI, p_CinI)]
+    res = consolidate(agents, np.random.default_rng(0))
+    assert res.root == "0"
+    assert sorted(res.transforms) == ["0", "1"]
+    assert res.components[0] == ["0", "1"] or sorted(res.components[0]) == ["0", "1"]
+    assert res.stats["separate_agents"] == 1.0
+    q, t, cov = res.transforms["1"]
+    est_yaw = Rotation.from_quat(q).as_euler("zyx")[0]
+    assert abs(np.angle(np.exp(1j * (est_yaw - yaw)))) < 0.02
+    assert np.linalg.norm(t - p) < 0.1
+    assert np.all(np.linalg.eigvalsh(cov) >= -1e-15) and cov[2, 2] > 0 and cov[3, 3] > 0
+    q0, t0, cov0 = res.transforms["0"]
+    assert np.allclose(q0, [0, 0, 0, 1]) and np.allclose(t0, 0)
+    assert res.common_features >= 8
+    # the wire message round-trips and carries the same numbers
+    msg = codec.decode("MergeResult", codec.encode(merge_result(res, "hub", 3, 1.0)))
+    tr = {x.agent_id: x for x in msg.transforms}
+    assert msg.root_agent == "0" and msg.seq == 3 and set(tr) == {"0", "1"}
+    assert np.allclose(tr["1"].p_AinRoot, t) and msg.stats["level_initialization"] == 1.0
+
+
+def test_chain_through_the_tree_composes_transforms(scene):
+    """0 and 2 share nothing directly; both see 1: 2 reaches the root through 1."""
+    L, D, rng = scene
+    left, right = L[:, 0] < 0.0, L[:, 0] >= 0.0
+    # split the room: agent 0 sees only the x<0 half, agent 2 only the x>=0 half, agent 1 both
+    La, Da = L.copy(), D.copy()
+    La[~left] += 100.0
+    Lb = L.copy()
+    Lb[~right] += 100.0
+    yaw1, p1 = -0.4, np.array([0.5, 0.5, 0.0])
+    yaw2, p2 = 1.2, np.array([-1.0, 2.0, 0.1])
+    w0, k0 = make_agent("0", La, Da, rng, duration=10.0)
+    w1, k1 = make_agent("1", L, D, rng, yaw1, p1, phase=0.5, duration=14.0, track_offset=10_000)
+    w2, k2 = make_agent("2", Lb, D, rng, yaw2, p2, phase=2.0, duration=10.0, track_offset=20_000)
+    res = consolidate([AgentHistory("0", 0, w0, k0, R_CtoI, p_CinI), AgentHistory("1", 1, w1, k1, R_CtoI, p_CinI),
+                       AgentHistory("2", 2, w2, k2, R_CtoI, p_CinI)], np.random.default_rng(1))
+    assert sorted(res.transforms) == ["0", "1", "2"]
+    q2, t2, cov2 = res.transforms["2"]
+    assert abs(np.angle(np.exp(1j * (Rotation.from_quat(q2).as_euler("zyx")[0] - yaw2)))) < 0.03
+    assert np.linalg.norm(t2 - p2) < 0.15
+    direct = [r for r in res.pairs if sorted(r["agents"]) == ["0", "2"]]
+    assert not any(r["ok"] for r in direct), direct
+    # uncertainty grows along the chain
+    assert np.trace(cov2) > np.trace(res.transforms["1"][2]) > 0
+
+
+def test_missing_ranges_cover_gaps_before_between_and_after():
+    s = lambda i, a, b: (i, int(a * 1e9), int(b * 1e9))
+    assert missing_ranges([]) == [(T_MIN_S, T_MAX_S)]
+    spans = [s(2, 2.0, 3.0), s(3, 3.0, 4.0), s(6, 6.0, 7.0)]
+    r = missing_ranges(spans)
+    assert r[0] == (T_MIN_S, pytest.approx(2.0 - EPS_S))
+    assert r[1] == (pytest.approx(4.0 + EPS_S), pytest.approx(6.0 - EPS_S))
+    assert r[2] == (pytest.approx(7.0 + EPS_S), T_MAX_S)
+    # windows dropped by retention are not refetched
+    assert missing_ranges(spans, at_count_limit=True)[0][0] == pytest.approx(4.0 + EPS_S)
+    assert missing_ranges([s(5, 15.0, 16.0), s(6, 16.0, 20.0)], max_age_s=10.0)[0] == (
+        pytest.approx(10.0), pytest.approx(15.0 - EPS_S))
+    assert len(missing_ranges([s(5, 5.0, 6.0), s(6, 6.0, 20.0)], max_age_s=10.0)) == 1  # only after the last
+
+
+def test_hub_options_name_the_bad_field(tmp_path):
+    with pytest.raises(ValueError, match="hub.consolidation_period_s"):
+        HubOptions(consolidation_period_s=0)
+    with pytest.raises(ValueError, match="hub.fleet"):
+        HubOptions(fleet="a/b")
+    with pytest.raises(ValueError, match="hub.places.ratio"):
+        HubOptions(places={"ratio": 3.0})
+    from hub.service_options import load_hub_options
+
+    f = tmp_path / "hub.toml"
+    f.write_text("[hub]\nconsolidation_windows = 5\nbogus = 1\n")
+    with pytest.raises(ValueError, match="bogus"):
+        load_hub_options(f)
+    f.write_text("[hub]\nconsolidation_windows = 5\n")
+    assert load_hub_options(f, data_dir=str(tmp_path)).consolidation_windows == 5
