@@ -176,6 +176,7 @@ class AgentNode:
         self._publishers: dict[str, object] = {}
         self._want_info = threading.Event()
         self.last_merge: codec.MergeResult | None = None  # the hub's latest (hub/node.py)
+        self.last_pose: tuple | None = None  # (t, q_ItoG, p_IinG) of the latest frame
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self):
@@ -431,6 +432,13 @@ class AgentNode:
             if tr.agent_id == self.options.agent_id:
                 out.update(merged=True, q_AtoRoot=tr.q_AtoRoot.tolist(), p_AinRoot=tr.p_AinRoot.tolist(),
                            std=np.sqrt(np.clip(np.diag(tr.covariance), 0, None)).tolist())
+                if self.last_pose is not None:  # the latest pose in the common (root) frame
+                    from scipy.spatial.transform import Rotation
+
+                    t, q, p = self.last_pose
+                    R = Rotation.from_quat(tr.q_AtoRoot)
+                    out.update(t=t, p_IinRoot=(R.apply(p) + tr.p_AinRoot).tolist(),
+                               q_ItoRoot=(R * Rotation.from_quat(q)).as_quat().tolist())
         return out
 
 
@@ -541,6 +549,7 @@ class _Outputs:
         if self.win_start is None:
             self.win_start = float(frame.t) - 1e-9
         t, q, p, cov = pipeline.last_pose()
+        node.last_pose = (float(t), np.asarray(q, float), np.asarray(p, float))
         uv_n = normalized_keypoints(self.calibration, frame.uv)
         self.win_frames.append(len(pipeline) - 1)
         self.win_imu.append(imu)

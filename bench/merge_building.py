@@ -165,7 +165,7 @@ def main(argv=None) -> int:
         cmd = ".venv/bin/python -m bench.merge_building " + " ".join(argv if argv is not None else sys.argv[1:])
         pr = rep["problem"]
         head = (f"# Merge benchmark ({pr['source']}: {pr['agents']} agents, keyframes {pr['keyframes_per_agent']}, "
-                f"paths {', '.join(f'{x:.0f}' for x in pr['path_length_m'])} m, {pr['matches']} true matches)\n\n"
+                f"paths {', '.join(f'{x:.0f}' for x in pr['path_length_m'])} m, {pr['matches']} candidate matches)\n\n"
                 f"Command: `OMP_NUM_THREADS=1 {cmd}`\n\n"
                 f"Features per agent {pr['features']}, observations {pr['observations']}; "
                 f"generate {pr['generate_s']:.0f} s, single maps + initialization {pr['prepare_s']:.0f} s.\n\n")

@@ -64,11 +64,21 @@ def _progress_printer(label: str, stream=sys.stderr):
 
 
 def run_seed(variant: str, sensors: list, truths: list, seed: int, options=None, quiet=False) -> SeedRun:
-    """Run every agent of one source through ``variant``."""
-    runs = []
-    for s in sensors:
-        progress = None if quiet else _progress_printer(f"seed {seed} agent {s.agent_id} [{variant}]")
-        runs.append(run_agent(variant, s, options, progress=progress))
+    """Run every agent of one source through ``variant``.
+
+    Single-agent variants run one agent after another; cooperative ones (agent.fusion)
+    run the fleet in lockstep with a modelled network delay.
+    """
+    from agent.fusion.inprocess import COOPERATIVE_VARIANTS, run_fleet_inprocess
+
+    if variant in COOPERATIVE_VARIANTS:
+        progress = None if quiet else _progress_printer(f"seed {seed} fleet of {len(sensors)} [{variant}]")
+        runs = run_fleet_inprocess(variant, sensors, options, progress=progress)
+    else:
+        runs = []
+        for s in sensors:
+            progress = None if quiet else _progress_printer(f"seed {seed} agent {s.agent_id} [{variant}]")
+            runs.append(run_agent(variant, s, options, progress=progress))
     by_id = {t.agent_id: t for t in truths}
     missing = [s.agent_id for s in sensors if s.agent_id not in by_id]
     if missing:

@@ -196,6 +196,28 @@ def _skew(v):
     return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
+def compose_jacobians(R_p: np.ndarray, t_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(J_p, J_e) (6, 6) of T_c = T_p ∘ T_e (R_c = R_p R_e, t_c = R_p t_e + t_p) for
+    [dtheta, dp] errors with the left perturbation R = Exp(dtheta) R_hat, t = t_hat + dp:
+    dtheta_c = dtheta_p + R_p dtheta_e; dp_c = dp_p + R_p dt_e - [R_p t_e]x dtheta_p."""
+    Jp = np.eye(6)
+    Jp[3:, :3] = -_skew(R_p @ t_e)
+    Je = np.zeros((6, 6))
+    Je[:3, :3] = R_p
+    Je[3:, 3:] = R_p
+    return Jp, Je
+
+
+def inverse_jacobian(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(6, 6) Jacobian of T^-1 = (R^T, -R^T t) w.r.t. T's [dtheta, dp] (left perturbation):
+    dtheta' = -R^T dtheta; dp' = -R^T [t]x dtheta - R^T dp."""
+    J = np.zeros((6, 6))
+    J[:3, :3] = -R.T
+    J[3:, :3] = -R.T @ _skew(t)
+    J[3:, 3:] = -R.T
+    return J
+
+
 def consolidate(agents: list[AgentHistory], rng: np.random.Generator, options: ConsolidateOptions | None = None,
                 places_options=None) -> Consolidation:
     """Initialization-level merge of the agents' stored history (see module doc)."""
@@ -265,21 +287,12 @@ def consolidate(agents: list[AgentHistory], rng: np.random.Generator, options: C
             tree_common += int(W[p, c])
             th = -th0
             t = -yaw_matrix(th) @ t0_
-            # inverse of a 4-dof transform: dtheta' = -R^T dtheta ... to first order the
-            # covariance of the inverse is J ce J^T with J = -[[R^T, 0], [[t]x, R^T]] (left).
-            Rt = yaw_matrix(th)
-            J = -np.block([[Rt, np.zeros((3, 3))], [-_skew(t) @ Rt, Rt]])
+            J = inverse_jacobian(yaw_matrix(th0), t0_)
             ce = J @ ce @ J.T
         Rp = yaw_matrix(yaw[p])
         yaw[c] = yaw[p] + th
         trans[c] = Rp @ t + trans[p]
-        # left perturbation: dtheta_c = dtheta_p + R_p dtheta_e;
-        # dp_c = dp_p + R_p dt_e - [R_p t]x dtheta_p
-        Jp = np.eye(6)
-        Jp[3:, :3] = -_skew(Rp @ t)
-        Je = np.zeros((6, 6))
-        Je[:3, :3] = Rp
-        Je[3:, 3:] = Rp
+        Jp, Je = compose_jacobians(Rp, t)
         covs[c] = Jp @ covs[p] @ Jp.T + Je @ ce @ Je.T
     transforms = {}
     for k in order:

@@ -52,6 +52,8 @@ log = logging.getLogger(__name__)
 T_MIN_S, T_MAX_S = -1e6, 1e9  # "all time" for history requests (int64 ns on the wire)
 EPS_S = 1e-6  # windows are (t_start, t_end]: excluding a stored neighbour's end point
 NAME_BASE = 1_000_000  # store numbers of agents whose wire id is not a plain integer
+SNAPSHOT_BUDGET_SHARE = 0.25  # of the memory budget, for one consolidation's snapshot
+SNAPSHOT_EXPANSION = 3.0  # decoded / stored bytes (dense covariances, float64 arrays)
 
 
 def _single_threaded_libraries() -> None:
@@ -173,6 +175,7 @@ class HubNode:
         self.recovered: dict[str, int] = defaultdict(int)
         self.received: dict[str, int] = defaultdict(int)
         self.stored_new: dict[str, int] = defaultdict(int)
+        self.conflicts: dict[str, int] = defaultdict(int)
         self.queries = 0
         self.query_latency_s: list[float] = []
         self.merges = 0
@@ -189,6 +192,7 @@ class HubNode:
         self._t_start = time.monotonic()
         self.merge_running = threading.Event()
         self._warned_calibration: set[str] = set()
+        self.snapshot_limit = (options.consolidation_max_windows, options.consolidation_max_keyframes)
         self._load_names()
 
     # ------------------------------------------------------------------ ids
@@ -363,7 +367,18 @@ class HubNode:
         """Durably store one window (idempotent); schedules recovery on a gap in its ids."""
         name = w.agent_id
         num = self.agent_num(name)
-        inserted = self.store.put("window", num, int(w.window_id), _ns(w.t_start), _ns(w.t_end), payload)
+        span = (_ns(w.t_start), _ns(w.t_end))
+        inserted = self.store.put("window", num, int(w.window_id), *span, payload)
+        if not inserted and self.store.span("window", num, w.window_id) != span:
+            # same id, other times: a restarted agent numbering from 0 again. The stored
+            # window is kept (ids are the identity); the new one is counted and refused.
+            with self._lock:
+                self.conflicts[name] += 1
+                first = self.conflicts[name] == 1
+            if first:
+                log.warning("hub: agent %s reuses window id %d with other times (restarted?); such windows are "
+                            "not stored, only counted", name, w.window_id)
+            return False
         gap = False
         with self._lock:
             prev = self._max_window.get(name)
@@ -589,17 +604,32 @@ class HubNode:
         finally:
             reader.close()
 
+    def snapshot_limits(self, reader: HistoryStore, n_agents: int) -> tuple[int, int]:
+        """(windows, keyframes) per agent a consolidation may hold: the configured caps,
+        lowered so that the decoded snapshot (about SNAPSHOT_EXPANSION x the stored
+        bytes) stays within SNAPSHOT_BUDGET_SHARE of the memory budget."""
+        o = self.options
+        budget = o.memory_budget_mb * 1e6 * SNAPSHOT_BUDGET_SHARE / max(1, n_agents)
+        limits = []
+        for kind, cap in (("window", o.consolidation_max_windows), ("keyframe", o.consolidation_max_keyframes)):
+            size = reader.mean_payload_bytes(kind) * SNAPSHOT_EXPANSION
+            # half of each agent's share for windows, half for keyframes
+            limits.append(int(max(1, min(cap, 0.5 * budget // size))) if size > 0 else cap)
+        return limits[0], limits[1]
+
     def snapshot(self, reader: HistoryStore) -> list[AgentHistory]:
         """The newest stored windows and keyframes of every agent (bounded per agent)."""
-        o = self.options
         out = []
-        for num in reader.agents():
+        nums = reader.agents()
+        max_w, max_k = self.snapshot_limits(reader, len(nums))
+        self.snapshot_limit = (max_w, max_k)
+        for num in nums:
             name = self.agent_name(num)
             newest = lambda kind, n: [r for r, _, _ in sorted(reader.spans(kind, num), key=lambda s: s[1])][-n:]
             windows = [codec.decode("HistoryWindow", r.payload)
-                       for r in reader.query("window", num, record_ids=newest("window", o.consolidation_max_windows))]
+                       for r in reader.query("window", num, record_ids=newest("window", max_w))]
             kfs = [codec.decode("Keyframe", r.payload)
-                   for r in reader.query("keyframe", num, record_ids=newest("keyframe", o.consolidation_max_keyframes))]
+                   for r in reader.query("keyframe", num, record_ids=newest("keyframe", max_k))]
             with self._lock:
                 info = self._infos.get(name)
             h = AgentHistory(name, num, windows, kfs)
@@ -634,6 +664,8 @@ class HubNode:
             self.merge_seq += 1
             msg = merge_result(result, o.hub_id, self.merge_seq, time.time())
             msg.stats["wall_s"] = time.perf_counter() - t0
+            msg.stats["snapshot_windows_per_agent"] = float(self.snapshot_limit[0])
+            msg.stats["snapshot_keyframes_per_agent"] = float(self.snapshot_limit[1])
             data = codec.encode(msg)
             if self._merge_pub is not None:
                 self._merge_pub.put(data)
@@ -672,6 +704,7 @@ class HubNode:
                 "window_ids": {},
                 "received": dict(self.received), "stored_new": dict(self.stored_new),
                 "recovered": dict(self.recovered), "recovered_total": sum(self.recovered.values()),
+                "conflicts": dict(self.conflicts),
                 "alive_agents": sorted(self._alive),
                 "queries": self.queries,
                 "query_latency_s": {"median": lat[len(lat) // 2] if lat else None, "max": lat[-1] if lat else None},

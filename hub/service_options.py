@@ -26,7 +26,10 @@ class HubOptions:
     Recovery: on every agent's join and every ``recovery_interval_s`` s, the hub asks
     the agent's history queryable for the windows it misses (timeout
     ``recovery_timeout_s``). memory_budget_mb bounds the in-memory keyframe index
-    (keyframes are held on disk in any case); the RSS is reported beside it.
+    (half of it, at ``keyframe_bytes_estimate`` per keyframe) and each consolidation's
+    snapshot (a quarter, from the mean stored sizes: fewer of the newest windows and
+    keyframes per agent when it would not fit); history itself is on disk; the RSS is
+    reported beside the budget.
     """
 
     fleet: str = "default"

@@ -206,3 +206,16 @@ class HistoryStore:
             rows = self._db.execute("SELECT key, value FROM meta WHERE substr(key, 1, ?) = ?",
                                     (len(prefix), prefix)).fetchall()
         return {k: v for k, v in rows}
+
+    def mean_payload_bytes(self, kind: str) -> float:
+        """Mean stored payload size of ``kind`` (0 when there is none): memory planning."""
+        with self._lock:
+            row = self._db.execute("SELECT AVG(LENGTH(payload)) FROM records WHERE kind=?", (kind,)).fetchone()
+        return float(row[0] or 0.0)
+
+    def span(self, kind: str, agent_id: int, record_id: int) -> tuple[int, int] | None:
+        """(t0_ns, t1_ns) of one stored record, None if it is not held."""
+        with self._lock:
+            row = self._db.execute("SELECT t0_ns, t1_ns FROM records WHERE kind=? AND agent_id=? AND record_id=?",
+                                   (kind, int(agent_id), int(record_id))).fetchone()
+        return None if row is None else (int(row[0]), int(row[1]))

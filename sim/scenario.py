@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-BUILTIN_SCENARIOS = ("ar_table", "building", "room")
+BUILTIN_SCENARIOS = ("ar_table", "ar_session", "building", "room")
 
 # EuRoC cam0 (shared/data/README.md): the default camera everywhere.
 EUROC_R_CtoI = [

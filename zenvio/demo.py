@@ -11,12 +11,14 @@ import sys
 import time
 from pathlib import Path
 
-DEFAULT_VARIANTS = ("imu-only", "indp", "indp-slam")
+DEFAULT_VARIANTS = ("imu-only", "indp-slam", "dc-full-window")
 
 
 def available_variants(wanted: list[str]) -> list[str]:
+    from agent.fusion.inprocess import COOPERATIVE_VARIANTS
     from agent.variants import VARIANTS
 
+    VARIANTS = tuple(VARIANTS) + tuple(COOPERATIVE_VARIANTS)
     unknown = [v for v in wanted if v not in VARIANTS]
     if unknown:
         raise ValueError(f"--variants: unknown {unknown}; known: {', '.join(VARIANTS)}")
@@ -75,7 +77,7 @@ def register(subparsers) -> None:
         "and write a report folder (JSON, PNG plots, MCAP recording).",
     )
     p.add_argument("--out", default="reports/demo", metavar="DIR", help="report folder (default reports/demo)")
-    p.add_argument("--scenario", default="ar_table", help="built-in scenario name or TOML path (default ar_table)")
+    p.add_argument("--scenario", default="ar_session", help="built-in scenario name or TOML path (default ar_session)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=None, metavar="S", help="override the scenario duration")
     p.add_argument(

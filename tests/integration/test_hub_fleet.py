@@ -59,6 +59,7 @@ def test_fleet_with_hub_on_simulated_agents_in_own_frames_merges_them(tmp_path):
     write_recording(rec, simulate(cfg, 2))
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "zenvio.fleet", "--input", str(rec), "--variant", "indp-slam", "--fast", "--hub",
+           "--hub-consolidation", "0.5",
            "--report", str(tmp_path / "report.json"), "--workdir", str(tmp_path / "work"), "--fleet",
            f"fr{os.getpid()}", "-q"]
     out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, timeout=110)
@@ -80,3 +81,7 @@ def test_fleet_with_hub_on_simulated_agents_in_own_frames_merges_them(tmp_path):
         truth = T[aid]
         p_true = (np.linalg.inv(T["0"].T_ownToWorld) @ truth.T_ownToWorld @ np.r_[truth.p_IinG[-1], 1.0])[:3]
         assert np.linalg.norm(np.asarray(row["merge"]["final_p_IinRoot"]) - p_true) < 0.3
+        # the agent itself received the hub's MergeResult: its pose in the common frame
+        own = json.loads((tmp_path / "work" / f"agent_{aid}.json").read_text())["merge"]
+        assert own is not None and own["merged"] and own["root"] == "0", own
+        assert np.linalg.norm(np.asarray(own["p_IinRoot"]) - p_true) < 0.3

@@ -51,6 +51,9 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
         for kf in k0 + [k for k in k1 if k is not held_out]:
             assert hub.store_keyframe(kf, codec.encode(kf))
         assert not hub.store_window(w0[0], codec.encode(w0[0]), source="live"), "re-delivery stored twice"
+        clash = codec.HistoryWindow(**{**w0[2].__dict__, "t_start": 100.0, "t_end": 101.0})
+        assert not hub.store_window(clash, codec.encode(clash), source="live")
+        assert hub.conflicts == {"0": 1}
         # an agent whose wire id is not an integer gets a durable store number
         named = codec.HistoryWindow(**{**w0[0].__dict__, "agent_id": "phone-a"})
         assert hub.store_window(named, codec.encode(named), source="live")

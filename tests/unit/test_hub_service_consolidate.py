@@ -182,3 +182,59 @@ def test_hub_options_name_the_bad_field(tmp_path):
         load_hub_options(f)
     f.write_text("[hub]\nconsolidation_windows = 5\n")
     assert load_hub_options(f, data_dir=str(tmp_path)).consolidation_windows == 5
+
+
+def _perturb(R, t, d):
+    return Rotation.from_rotvec(d[:3]).as_matrix() @ R, t + d[3:]
+
+
+def _err(R, t, R0, t0):
+    return np.r_[Rotation.from_matrix(R @ R0.T).as_rotvec(), t - t0]
+
+
+def test_transform_covariance_jacobians_match_finite_differences():
+    from hub.consolidate import compose_jacobians, inverse_jacobian
+
+    rng = np.random.default_rng(5)
+    R_p, R_e = Rotation.random(2, random_state=3).as_matrix()
+    t_p, t_e = rng.normal(size=3), rng.normal(size=3)
+    Jp, Je = compose_jacobians(R_p, t_e)
+    comp = lambda Rp, tp, Re, te: (Rp @ Re, Rp @ te + tp)
+    R0, t0 = comp(R_p, t_p, R_e, t_e)
+    h = 1e-6
+    num_p, num_e, num_i = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6))
+    Ri0, ti0 = R_e.T, -R_e.T @ t_e
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        num_p[:, k] = _err(*comp(*_perturb(R_p, t_p, d), R_e, t_e), R0, t0) / h
+        num_e[:, k] = _err(*comp(R_p, t_p, *_perturb(R_e, t_e, d)), R0, t0) / h
+        Rq, tq = _perturb(R_e, t_e, d)
+        num_i[:, k] = _err(Rq.T, -Rq.T @ tq, Ri0, ti0) / h
+    assert np.allclose(Jp, num_p, atol=1e-5)
+    assert np.allclose(Je, num_e, atol=1e-5)
+    assert np.allclose(inverse_jacobian(R_e, t_e), num_i, atol=1e-5)
+
+
+def test_consolidation_snapshot_shrinks_to_fit_the_memory_budget(tmp_path, scene):
+    from hub.node import SNAPSHOT_BUDGET_SHARE, SNAPSHOT_EXPANSION, HubNode
+    from protocol.zenoh_config import ZenohOptions
+
+    L, D, rng = scene
+    w0, k0 = make_agent("0", L, D, rng, duration=8.0, window_s=0.5)
+    encoded = [codec.encode(w) for w in w0]
+    mean = np.mean([len(e) for e in encoded])
+    budget_mb = 20 * mean * SNAPSHOT_EXPANSION / SNAPSHOT_BUDGET_SHARE / 1e6  # room for ~10 windows
+    hub = HubNode(HubOptions(data_dir=str(tmp_path), memory_budget_mb=budget_mb), ZenohOptions())
+    try:
+        for w, e in zip(w0, encoded):
+            hub.store_window(w, e, source="live")
+        snap = hub.snapshot(hub.store)
+        n = len(snap[0].windows)
+        assert 5 <= n <= 10 < len(w0)
+        assert [w.window_id for w in snap[0].windows] == [w.window_id for w in w0[-n:]]  # the newest
+        roomy = HubNode(HubOptions(data_dir=str(tmp_path), memory_budget_mb=512.0), ZenohOptions())
+        assert len(roomy.snapshot(roomy.store)[0].windows) == len(w0)
+        roomy.store.close()
+    finally:
+        hub.store.close()
