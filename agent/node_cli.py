@@ -7,31 +7,15 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from protocol.zenoh_config import add_zenoh_args, zenoh_options_from_args
+from zenvio.lifecycle import add_exit_with_parent_arg, stop_event
+
 log = logging.getLogger(__name__)
-
-
-def add_zenoh_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("zenoh")
-    g.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh session mode")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="peer or router to connect to")
-    g.add_argument("--zenoh-config", metavar="FILE.json5", help="a zenoh config file (deploy/zenoh/*.json5)")
-    g.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
-    g.add_argument("--lease", type=float, metavar="S", help="link lease (leave detection of hung peers)")
-
-
-def zenoh_options_from_args(args):
-    from protocol.zenoh_config import ZenohOptions
-
-    return ZenohOptions(mode=args.mode, listen=list(args.listen), connect=list(args.connect),
-                        multicast_scouting=args.multicast, lease_s=args.lease, config_file=args.zenoh_config)
 
 
 def _speed(args) -> float | None:
@@ -81,27 +65,7 @@ def main(args) -> int:
         raise ValueError("--sensors-from-zenoh takes the sensors from Zenoh: drop --input / --synthetic")
     zopts = zenoh_options_from_args(args)
     sensors = None if (args.synthetic is not None or args.sensors_from_zenoh) else load_agent_sensors(args)
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    if args.exit_with_parent is not None:
-        # If the launcher dies without cleaning up (SIGKILL), stop rather than linger as an orphan.
-        import os
-
-        # The launcher passes its pid: our parent may already be gone when we get here.
-        parent = args.exit_with_parent if args.exit_with_parent > 0 else os.getppid()
-
-        def watch():
-            while not stop.wait(0.5):
-                if os.getppid() != parent:
-                    log.warning("agent %s: parent process %d gone; stopping", agent_id, parent)
-                    stop.set()
-
-        threading.Thread(target=watch, daemon=True).start()
+    stop = stop_event(args.exit_with_parent, f"agent {agent_id}")
     events = EventLog(args.events)
     info = None
     if sensors is not None:
@@ -198,8 +162,7 @@ def register(subparsers) -> None:
     p.add_argument("--wait-timeout", type=float, default=20.0, help="how long to wait for them, s")
     p.add_argument("--linger", type=float, default=0.5, help="stay up this long after the source ends, s")
     p.add_argument("--stay", action="store_true", help="stay up after the source ends until SIGINT/SIGTERM")
-    p.add_argument("--exit-with-parent", type=int, nargs="?", const=-1, default=None, metavar="PID",
-                   help="stop when the launching process (PID, default the parent) dies")
+    add_exit_with_parent_arg(p)
     p.add_argument("--report", metavar="FILE.json", help="per-agent report (bandwidth, counts)")
     p.add_argument("--estimates", metavar="FILE.npz", help="write the estimated trajectory here")
     p.add_argument("--events", metavar="FILE.jsonl", help="JSON-lines events (join/leave/progress) for a parent")

@@ -4,24 +4,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
+from protocol.zenoh_config import add_zenoh_args, zenoh_options_from_args
+from zenvio.lifecycle import add_exit_with_parent_arg, stop_event
+
 log = logging.getLogger(__name__)
-
-
-def _zenoh_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("zenoh")
-    g.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh session mode")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="peer or router to connect to")
-    g.add_argument("--zenoh-config", metavar="FILE.json5", help="a zenoh config file (deploy/zenoh/*.json5)")
-    g.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
-    g.add_argument("--lease", type=float, metavar="S", help="link lease (leave detection of hung peers)")
 
 
 def options_from_args(args):
@@ -40,28 +30,9 @@ def options_from_args(args):
 
 def main(args) -> int:
     from hub.node import Events, HubNode
-    from protocol.zenoh_config import ZenohOptions
-
     options = options_from_args(args)
-    zopts = ZenohOptions(mode=args.mode, listen=list(args.listen), connect=list(args.connect),
-                         multicast_scouting=args.multicast, lease_s=args.lease, config_file=args.zenoh_config)
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    if args.exit_with_parent is not None:
-        parent = args.exit_with_parent if args.exit_with_parent > 0 else os.getppid()
-
-        def watch():
-            while not stop.wait(0.5):
-                if os.getppid() != parent:
-                    log.warning("hub: parent process %d gone; stopping", parent)
-                    stop.set()
-
-        threading.Thread(target=watch, daemon=True).start()
+    zopts = zenoh_options_from_args(args)
+    stop = stop_event(args.exit_with_parent, "hub")
     events = Events(args.events)
     if args.consolidate_once:
         return _consolidate_once(options, zopts, events, args.report)
@@ -132,9 +103,8 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
     p.add_argument("--events", metavar="FILE.jsonl", help="JSON-lines events (ready/recovered/merge)")
     p.add_argument("--report", metavar="FILE.json", help="status report written on exit")
-    p.add_argument("--exit-with-parent", type=int, nargs="?", const=-1, default=None, metavar="PID",
-                   help="stop when the launching process (PID, default the parent) dies")
-    _zenoh_args(p)
+    add_exit_with_parent_arg(p)
+    add_zenoh_args(p)
     p.set_defaults(func=main)
 
 

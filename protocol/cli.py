@@ -1,33 +1,20 @@
 """``zenvio record`` / ``zenvio replay``: Zenoh traffic to and from MCAP (protocol/traffic.py)."""
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 import time
 
-
-def _zenoh_args(p) -> None:
-    p.add_argument("--mode", default="peer", choices=["peer", "client", "router"])
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--zenoh-config", metavar="FILE.json5")
+from protocol.zenoh_config import add_zenoh_args
+from zenvio.lifecycle import stop_event
 
 
 def _session(args):
     import zenoh
 
-    from protocol.zenoh_config import ZenohOptions, build_config
+    from protocol.zenoh_config import build_config, zenoh_options_from_args
 
-    return zenoh.open(build_config(ZenohOptions(mode=args.mode, listen=list(args.listen), connect=list(args.connect),
-                                                config_file=args.zenoh_config)))
-
-
-def _stop_on_signals() -> threading.Event:
-    stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
-    return stop
+    return zenoh.open(build_config(zenoh_options_from_args(args)))
 
 
 def record_main(args) -> int:
@@ -37,7 +24,7 @@ def record_main(args) -> int:
 
     for k in args.keyexpr:
         zenoh.KeyExpr(k)  # raises ZError for an invalid key expression
-    stop = _stop_on_signals()
+    stop = stop_event(name="zenvio record/replay")
     if args.duration:
         threading.Timer(args.duration, stop.set).start()
     with _session(args) as s:
@@ -52,7 +39,7 @@ def replay_main(args) -> int:
 
     if args.speed is not None and not args.speed > 0:
         raise ValueError(f"--speed {args.speed}: must be > 0")
-    stop = _stop_on_signals()
+    stop = stop_event(name="zenvio record/replay")
     with _session(args) as s:
         time.sleep(args.wait)  # let subscribers be discovered: earlier puts are dropped (ZENOH.md)
         n = replay(s, args.file, speed=None if args.fast else (args.speed or 1.0), stop=stop)
@@ -66,7 +53,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="FILE.mcap")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: SIGINT)")
     p.add_argument("--max-messages", type=int, metavar="N")
-    _zenoh_args(p)
+    add_zenoh_args(p)
     p.set_defaults(func=record_main)
 
     p = subparsers.add_parser("replay", help="publish a recorded MCAP back onto Zenoh")
@@ -75,5 +62,5 @@ def register(subparsers) -> None:
     pace.add_argument("--speed", type=float, help="x recorded timing (default 1)")
     pace.add_argument("--fast", action="store_true", help="as fast as possible")
     p.add_argument("--wait", type=float, default=1.0, help="seconds to wait for subscribers before replaying")
-    _zenoh_args(p)
+    add_zenoh_args(p)
     p.set_defaults(func=replay_main)

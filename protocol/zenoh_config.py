@@ -83,3 +83,20 @@ def peer_loopback(listen_port: int, connect_ports: list[int] = ()) -> ZenohOptio
         listen=[loopback_endpoint(listen_port)],
         connect=[loopback_endpoint(p) for p in connect_ports if p != listen_port],
     )
+
+
+def add_zenoh_args(parser) -> None:
+    """The Zenoh session flags every zenvio process takes (an argparse group)."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh session mode")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="peer or router to connect to")
+    g.add_argument("--zenoh-config", metavar="FILE.json5", help="a zenoh config file (deploy/zenoh/*.json5)")
+    g.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
+    g.add_argument("--lease", type=float, metavar="S", help="link lease (leave detection of hung peers)")
+
+
+def zenoh_options_from_args(args) -> ZenohOptions:
+    """ZenohOptions from the flags of ``add_zenoh_args``."""
+    return ZenohOptions(mode=args.mode, listen=list(args.listen), connect=list(args.connect),
+                        multicast_scouting=args.multicast, lease_s=args.lease, config_file=args.zenoh_config)

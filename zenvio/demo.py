@@ -7,7 +7,6 @@ floor. The report folder holds the JSON, PNG plots and the MCAP recording.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 

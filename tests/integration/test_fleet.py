@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
+from threadpoolctl import threadpool_limits
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -164,7 +165,9 @@ def test_fleet_trajectories_identical_to_run(tmp_path, variant):
                          cwd=REPO, env=env, capture_output=True, timeout=180)
     assert out.returncode == 0, out.stderr.decode()[-3000:]
     for sensors in read_sensors(rec):
-        ref = run_agent(variant, sensors).estimates
+        # Same BLAS threading as the agent processes (OMP_NUM_THREADS=1): bit-identical sums.
+        with threadpool_limits(1):
+            ref = run_agent(variant, sensors).estimates
         with np.load(tmp_path / "work" / f"agent_{sensors.agent_id}.npz") as z:
             assert np.array_equal(z["t"], ref.t)
             assert np.array_equal(z["q_ItoG"], ref.q_ItoG) and np.array_equal(z["p_IinG"], ref.p_IinG)
