@@ -14,14 +14,12 @@ Malformed payloads are refused, counted per (sender key, reason), logged once.
 """
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import threading
 import time
 from collections import defaultdict, deque
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -30,6 +28,7 @@ from protocol import codec, keys
 from protocol.codec import ProtocolError
 from protocol.traffic import BandwidthMeter, encoding_for
 from protocol.zenoh_config import ZenohOptions, build_config
+from zenvio.lifecycle import EventLog, RejectLog
 
 log = logging.getLogger(__name__)
 
@@ -105,47 +104,6 @@ class PeerInbox:
             return {a: dict(c) for a, c in self.counts.items()}
 
 
-class RejectLog:
-    """Counts refused payloads per (sender key, reason); logs the first of each."""
-
-    def __init__(self, logger: logging.Logger = log):
-        self.counts: dict[str, int] = defaultdict(int)
-        self._log = logger
-        self._lock = threading.Lock()
-
-    def refuse(self, key: str, err: Exception) -> None:
-        reason = getattr(err, "reason", type(err).__name__)
-        tag = f"{key}|{reason}"
-        with self._lock:
-            self.counts[tag] += 1
-            first = self.counts[tag] == 1
-        if first:
-            self._log.warning("refused payload on %s (%s): %s; further ones are only counted", key, reason, err)
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts.values())
-
-
-class EventLog:
-    """JSON lines for a parent process (zenvio fleet) or a test: join/leave/progress/done."""
-
-    def __init__(self, path: str | Path | None):
-        self._fh = open(path, "a", buffering=1, encoding="utf-8") if path else None
-        self._lock = threading.Lock()
-
-    def emit(self, event: str, **fields) -> None:
-        if self._fh is None:
-            return
-        with self._lock:
-            self._fh.write(json.dumps({"event": event, "wall": time.time(), **fields}) + "\n")
-
-    def close(self) -> None:
-        if self._fh:
-            self._fh.close()
-            self._fh = None
-
-
 _SINK_METHOD = {"StateSummary": "on_state", "Keyframe": "on_keyframe", "HistoryWindow": "on_window",
                 "AgentInfo": "on_info", "MergeResult": "on_merge"}
 
@@ -160,7 +118,7 @@ class AgentNode:
         self.sink = sink if sink is not None else PeerInbox()
         self.events = events or EventLog(None)
         self.meter = BandwidthMeter()
-        self.rejects = RejectLog()
+        self.rejects = RejectLog(log, f"agent {options.agent_id}")
         self.members: dict[tuple[str, str], float] = {}  # (role, id) -> monotonic join time
         self.members_lock = threading.Condition()
         self.info = info or codec.AgentInfo(options.agent_id, "agent", options.software_version,

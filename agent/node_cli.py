@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.zenoh_config import add_zenoh_args, zenoh_options_from_args
-from zenvio.lifecycle import add_exit_with_parent_arg, stop_event
+from zenvio.lifecycle import EventLog, add_exit_with_parent_arg, stop_event
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ def write_estimates(path, run) -> None:
 
 
 def main(args) -> int:
-    from agent.node import AgentNode, EventLog, NodeOptions, run_source, run_synthetic, run_zenoh_source
+    from agent.node import AgentNode, NodeOptions, run_source, run_synthetic, run_zenoh_source
 
     agent_id = args.id if args.id is not None else str(args.agent)
     options = NodeOptions(fleet=args.fleet, agent_id=agent_id, variant=args.variant, speed=_speed(args),

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from protocol.zenoh_config import add_zenoh_args, zenoh_options_from_args
-from zenvio.lifecycle import add_exit_with_parent_arg, stop_event
+from zenvio.lifecycle import EventLog, add_exit_with_parent_arg, stop_event
 
 log = logging.getLogger(__name__)
 
@@ -29,11 +29,11 @@ def options_from_args(args):
 
 
 def main(args) -> int:
-    from hub.node import Events, HubNode
+    from hub.node import HubNode
     options = options_from_args(args)
     zopts = zenoh_options_from_args(args)
     stop = stop_event(args.exit_with_parent, "hub")
-    events = Events(args.events)
+    events = EventLog(args.events)
     if args.consolidate_once:
         return _consolidate_once(options, zopts, events, args.report)
     t0 = time.monotonic()

@@ -46,6 +46,7 @@ from protocol import codec, keys
 from protocol.codec import ProtocolError
 from protocol.traffic import BandwidthMeter, encoding_for
 from protocol.zenoh_config import ZenohOptions, build_config
+from zenvio.lifecycle import EventLog, RejectLog
 
 log = logging.getLogger(__name__)
 
@@ -83,48 +84,6 @@ def _ns(t: float) -> int:
     return int(round(float(t) * 1e9))
 
 
-class Events:
-    """JSON lines (event, wall time, fields) for a parent process or a test; line-buffered,
-    so what was written survives a SIGKILL."""
-
-    def __init__(self, path):
-        self._fh = open(path, "a", buffering=1, encoding="utf-8") if path else None
-        self._lock = threading.Lock()
-
-    def emit(self, event: str, **fields) -> None:
-        if self._fh is None:
-            return
-        with self._lock:
-            self._fh.write(json.dumps({"event": event, "wall": time.time(), **fields}) + "\n")
-
-    def close(self) -> None:
-        with self._lock:
-            if self._fh:
-                self._fh.close()
-                self._fh = None
-
-
-class Rejects:
-    """Refused payloads per (key, reason); the first of each logged."""
-
-    def __init__(self):
-        self.counts: dict[str, int] = defaultdict(int)
-        self._lock = threading.Lock()
-
-    def refuse(self, key: str, err: Exception) -> None:
-        tag = f"{key}|{getattr(err, 'reason', type(err).__name__)}"
-        with self._lock:
-            self.counts[tag] += 1
-            first = self.counts[tag] == 1
-        if first:
-            log.warning("hub refused %s: %s; further ones are only counted", key, err)
-
-    @property
-    def total(self) -> int:
-        with self._lock:
-            return sum(self.counts.values())
-
-
 def missing_ranges(spans: list[tuple[int, int, int]], at_count_limit: bool = False,
                    max_age_s: float | None = None) -> list[tuple[float, float]]:
     """Time ranges (s) that hold the windows missing from ``spans`` [(id, t0_ns, t1_ns)]
@@ -149,12 +108,12 @@ def missing_ranges(spans: list[tuple[int, int, int]], at_count_limit: bool = Fal
 class HubNode:
     """The hub service. Use as a context manager (the session and the store are closed)."""
 
-    def __init__(self, options: HubOptions, zenoh_options: ZenohOptions, events: Events | None = None):
+    def __init__(self, options: HubOptions, zenoh_options: ZenohOptions, events: EventLog | None = None):
         self.options = options
         self.zenoh_options = zenoh_options
-        self.events = events or Events(None)
+        self.events = events or EventLog(None)
         self.meter = BandwidthMeter()
-        self.rejects = Rejects()
+        self.rejects = RejectLog(log, "hub")
         Path(options.data_dir).mkdir(parents=True, exist_ok=True)
         self.store = HistoryStore(options.db_path, options.store_options())
         from places import KeyframeDatabase
