@@ -4,12 +4,12 @@ Bad values raise ``ValueError`` naming the field (``hub.consolidation_period_s: 
 """
 from __future__ import annotations
 
-import dataclasses
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from protocol import keys
+from zenvio.config import from_mapping
 
 
 @dataclass
@@ -100,13 +100,7 @@ class HubOptions:
 
     @classmethod
     def from_dict(cls, data: dict, src: str = "hub") -> "HubOptions":
-        if not isinstance(data, dict):
-            raise ValueError(f"{src}: expected a table")
-        known = {f.name for f in dataclasses.fields(cls)}
-        for k in data:
-            if k not in known:
-                raise ValueError(f"{src}.{k}: unknown key (known: {', '.join(sorted(known))})")
-        return cls(**data)
+        return from_mapping(cls, data, src)
 
 
 def load_hub_options(path: str | Path, **overrides) -> HubOptions:

@@ -9,6 +9,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from zenvio.config import check_known_keys, coerce
+
 INDEX_KINDS = ("flat", "hash", "multihash")
 VERIFY_MODELS = ("essential", "fundamental")
 
@@ -71,15 +73,10 @@ class PlacesOptions:
     @classmethod
     def from_dict(cls, data: dict, src: str = "places") -> "PlacesOptions":
         """Options from a plain dict (a TOML table); unknown keys and wrong types raise."""
-        if not isinstance(data, dict):
-            raise ValueError(f"{src}: expected a table, got {type(data).__name__}")
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        kwargs = {}
-        for key, value in data.items():
-            if key not in fields:
-                raise ValueError(f"{src}.{key}: unknown key (known: {', '.join(fields)})")
-            default = getattr(cls, key)
-            kwargs[key] = _coerce(value, type(default), f"{src}.{key}")
+        hints = check_known_keys(data, cls, src)
+        kwargs = {key: coerce(value, hints[key], f"{src}.{key}") for key, value in data.items()}
+        fields = [f.name for f in dataclasses.fields(cls)]
+        # Built without __init__ so that validate() names the source file in its message.
         obj = cls.__new__(cls)
         for name in fields:
             setattr(obj, name, kwargs.get(name, getattr(cls, name)))
@@ -89,26 +86,6 @@ class PlacesOptions:
     def replace(self, **changes) -> "PlacesOptions":
         """A copy with some fields changed (validated)."""
         return dataclasses.replace(self, **changes)
-
-
-def _coerce(value, tp: type, where: str):
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{where}: expected a boolean, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ValueError(f"{where}: expected a string, got {value!r}")
-        return value
-    raise TypeError(f"{where}: unsupported option type {tp}")  # programming error
 
 
 def validate(o: PlacesOptions, src: str = "places") -> None:

@@ -16,6 +16,8 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from zenvio.config import coerce
+
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 BUILTIN_SCENARIOS = ("ar_table", "ar_session", "building", "room")
 
@@ -214,33 +216,6 @@ class ScenarioConfig:
 # ----------------------------------------------------------------------------- loading
 
 
-def _coerce(value, tp, where: str):
-    """Check ``value`` against annotation ``tp``; returns the converted value."""
-    origin = typing.get_origin(tp)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{where}: expected a boolean, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ValueError(f"{where}: expected a string, got {value!r}")
-        return value
-    if origin is list:
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{where}: expected a list, got {value!r}")
-        (inner,) = typing.get_args(tp)
-        return [_coerce(v, inner, f"{where}[{i}]") for i, v in enumerate(value)]
-    raise TypeError(f"{where}: unsupported annotation {tp}")  # programming error
-
-
 def _fill(obj, data: dict, prefix: str, src: str) -> None:
     """Set fields of dataclass ``obj`` from ``data``, rejecting unknown keys."""
     hints = typing.get_type_hints(type(obj))
@@ -255,7 +230,7 @@ def _fill(obj, data: dict, prefix: str, src: str) -> None:
                 raise ValueError(f"{where}: expected a table")
             _fill(getattr(obj, key), value, f"{prefix}{key}.", src)
         else:
-            setattr(obj, key, _coerce(value, tp, where))
+            setattr(obj, key, coerce(value, tp, where))
 
 
 def _merge(base: dict, extra: dict) -> dict:

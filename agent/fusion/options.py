@@ -1,9 +1,10 @@
 """Typed options of cooperative fusion (CI-VIO §IV-C/D, §V), loadable from a TOML table."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 from places import PlacesOptions
+from zenvio.config import from_mapping
 
 WEIGHTS = ("fixed", "trace", "det", "naive")
 
@@ -64,15 +65,11 @@ class FusionOptions:
     @classmethod
     def from_dict(cls, data: dict, where: str = "fusion") -> "FusionOptions":
         """Build from a TOML table; an unknown key raises naming it."""
-        known = {f.name for f in fields(cls)}
-        kwargs = {}
-        for key, value in data.items():
-            if key not in known:
-                raise ValueError(f"[{where}] unknown option {key!r}; valid: {', '.join(sorted(known))}")
-            if key == "places":
-                value = PlacesOptions.from_dict(value, f"{where}.places")
-            kwargs[key] = value
-        try:
-            return cls(**kwargs)
-        except TypeError as exc:
-            raise ValueError(f"[{where}] {exc}") from None
+        data = dict(data)
+        places = data.pop("places", None)
+        if places is not None and not isinstance(places, PlacesOptions):
+            # The places table names its own keys and runs its own range checks.
+            places = PlacesOptions.from_dict(places, f"{where}.places")
+        if places is not None:
+            data["places"] = places
+        return from_mapping(cls, data, where)

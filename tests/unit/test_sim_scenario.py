@@ -14,7 +14,10 @@ def test_builtin_scenarios_load_with_paper_defaults(name):
     assert cfg.name == name and cfg.frames == "shared"
     assert cfg.imu.rate_hz == 400.0 and cfg.camera.fps == 10.0 and cfg.camera.pixel_sigma == 1.0
     assert cfg.imu.gyro_white == 1.6968e-04 and cfg.imu.accel_walk == 3.0e-3  # Table I
-    assert cfg.camera.max_features == (25 if name == "ar_table" else 50)
+    # Table I: ~25 features (AR) and ~50 (ETH-like); ar_session models a KLT frontend
+    # tracking 150 corners so that devices share enough of them to verify matches.
+    expected = {"ar_table": 25, "ar_session": 150}.get(name, 50)
+    assert cfg.camera.max_features == expected
 
 
 def test_overrides_nested_and_flat():
