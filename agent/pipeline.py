@@ -55,13 +55,15 @@ class AgentPipeline:
             self.estimator.feed_imu_batch(imu.t, imu.gyro, imu.accel)
         result = self.estimator.feed_frame(frame)
         compute_s = time.perf_counter() - t0
-        t, q, p, cov = self.estimator.pose()
-        self._t.append(float(t))
-        self._q.append(np.asarray(q, dtype=float))
-        self._p.append(np.asarray(p, dtype=float))
-        self._cov.append(np.asarray(cov, dtype=float))
         self.frame_time_s.append(compute_s)
         info = _as_dict(result)
+        # A static initialization has no pose until the device has been still long enough.
+        if info.get("initialized", True):
+            t, q, p, cov = self.estimator.pose()
+            self._t.append(float(t))
+            self._q.append(np.asarray(q, dtype=float))
+            self._p.append(np.asarray(p, dtype=float))
+            self._cov.append(np.asarray(cov, dtype=float))
         for key, value in info.items():
             if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
                 self.counters[key] = self.counters.get(key, 0.0) + float(value)
@@ -69,7 +71,7 @@ class AgentPipeline:
         return info
 
     def __len__(self) -> int:
-        """Number of frames processed."""
+        """Number of poses recorded (frames processed since initialization)."""
         return len(self._t)
 
     def pose_at(self, k: int):

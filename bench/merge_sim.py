@@ -11,7 +11,7 @@ import numpy as np
 
 from hub.bls import GaussNewtonOptions
 from hub.ingest import IngestOptions, KeyframeInit, build_agent_map, keyframe_times, robust_single_map
-from hub.lie import exp_so3
+from geometry.so3 import exp_so3
 from hub.matching import MatchOptions, match_agents
 from scipy.spatial.transform import Rotation
 

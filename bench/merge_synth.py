@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hub.imu_preint import preintegrate
-from hub.lie import exp_so3
+from geometry.so3 import exp_so3
 from hub.problem import AgentMap, CommonFeatures
 from protocol.sensors import ImuNoise
 

@@ -32,6 +32,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 from scipy.spatial.transform import Rotation
 
+from geometry.so3 import skew
 from geometry.align4dof import Align4DofOptions, ransac_align_4dof, yaw_matrix
 from protocol import codec
 
@@ -192,16 +193,12 @@ def common_tracks(agents: list[AgentHistory], places_options=None) -> tuple[dict
                    "place_matches": float(matched)}
 
 
-def _skew(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-
-
 def compose_jacobians(R_p: np.ndarray, t_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(J_p, J_e) (6, 6) of T_c = T_p ∘ T_e (R_c = R_p R_e, t_c = R_p t_e + t_p) for
     [dtheta, dp] errors with the left perturbation R = Exp(dtheta) R_hat, t = t_hat + dp:
     dtheta_c = dtheta_p + R_p dtheta_e; dp_c = dp_p + R_p dt_e - [R_p t_e]x dtheta_p."""
     Jp = np.eye(6)
-    Jp[3:, :3] = -_skew(R_p @ t_e)
+    Jp[3:, :3] = -skew(R_p @ t_e)
     Je = np.zeros((6, 6))
     Je[:3, :3] = R_p
     Je[3:, 3:] = R_p
@@ -213,7 +210,7 @@ def inverse_jacobian(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     dtheta' = -R^T dtheta; dp' = -R^T [t]x dtheta - R^T dp."""
     J = np.zeros((6, 6))
     J[:3, :3] = -R.T
-    J[3:, :3] = -R.T @ _skew(t)
+    J[3:, :3] = -R.T @ skew(t)
     J[3:, 3:] = -R.T
     return J
 
@@ -257,7 +254,7 @@ def consolidate(agents: list[AgentHistory], rng: np.random.Generator, options: C
         # the features' centroid: dp = [R xbar_j]x e_z dyaw.
         var_yaw = al.yaw_sigma_rad ** 2 + pose_var[i][0] + pose_var[j][0]
         var_t = al.rms_m ** 2 / n_in + pose_var[i][1] + pose_var[j][1]
-        lever = _skew(yaw_matrix(al.theta) @ x_j[al.inliers].mean(axis=0))[:, 2]
+        lever = skew(yaw_matrix(al.theta) @ x_j[al.inliers].mean(axis=0))[:, 2]
         cov = np.zeros((6, 6))
         cov[0, 0] = cov[1, 1] = o.roll_pitch_sigma_rad ** 2
         cov[2, 2] = var_yaw

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hub.lie import exp_so3, log_so3, right_jacobian, right_jacobian_inv, skew
+from geometry.so3 import exp_so3, log_so3, right_jacobian, right_jacobian_inv, skew
 from protocol.sensors import ImuNoise
 
 

@@ -17,13 +17,13 @@ drops the duplicate and re-expresses its observations through the transforms (eq
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
 from hub.imu_preint import Preintegrated, imu_residual, whitening
-from hub.lie import exp_so3, log_so3, right_jacobian_inv, skew
+from geometry.so3 import exp_so3, log_so3, right_jacobian_inv, skew
 
 KF_DIM = 15
 FEAT_DIM = 3

@@ -51,7 +51,7 @@ def main(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     variants = available_variants([v.strip() for v in args.variants.split(",") if v.strip()])
     overrides = {}
-    if args.duration is not None:
+    if args.duration:
         overrides["duration_s"] = args.duration
     config = load_scenario(args.scenario, **overrides)
 
@@ -78,7 +78,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="reports/demo", metavar="DIR", help="report folder (default reports/demo)")
     p.add_argument("--scenario", default="ar_session", help="built-in scenario name or TOML path (default ar_session)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="override the scenario duration")
+    p.add_argument("--duration", type=float, default=30.0, metavar="S",
+                   help="seconds of motion per agent (default 30; the scenario's own length with 0)")
     p.add_argument(
         "--variants",
         default=",".join(DEFAULT_VARIANTS),

@@ -12,7 +12,7 @@ from scipy.stats import chi2
 
 from agent.estimator import state as sh
 from agent.estimator.features import project_jacobian
-from agent.estimator.so3 import skew
+from geometry.so3 import skew
 from agent.estimator.updaters import chi2_threshold, compress
 
 _OBS_GATE = float(chi2.ppf(0.999, 2))

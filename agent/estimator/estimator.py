@@ -17,7 +17,7 @@ from agent.estimator.batched import msckf_update_batch_inplace, slam_update_batc
 from agent.estimator.camera import undistort, whitening
 from agent.estimator.options import EstimatorOptions
 from agent.estimator.propagator import imu_segment, integrate
-from agent.estimator.so3 import quat_to_rot, rot_to_quat
+from geometry.so3 import quat_to_rot, rot_to_quat
 from agent.estimator.static_init import static_initialize
 from agent.estimator.updaters import Track, chi2_threshold, slam_initialize_inplace
 from protocol.sensors import Calibration, CameraFrame, InitialState
@@ -300,7 +300,6 @@ class Estimator:
         f = 0.5 * (self.calib.camera.fx + self.calib.camera.fy)
         if np.median(d) * f / self.calib.pixel_sigma > o.zupt_max_disparity_px:
             return
-        i = st.imu_var.idx
         H = np.zeros((3, 15))
         H[:, 6:9] = np.eye(3)
         r = -st.imu.v_IinG / o.zupt_sigma_mps

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.estimator.so3 import skew
+from geometry.so3 import skew
 
 
 def project_jacobian(p_FinC: np.ndarray) -> np.ndarray:

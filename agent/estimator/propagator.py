@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.estimator.so3 import exp_so3, gamma2_so3, jl_so3, prefix_product, skew
+from geometry.so3 import exp_so3, gamma2_so3, jl_so3, prefix_product, skew
 from protocol.sensors import ImuNoise
 
 

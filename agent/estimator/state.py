@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.estimator.so3 import exp_so3
+from geometry.so3 import exp_so3
 
 
 class CovarianceError(RuntimeError):

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.estimator.so3 import exp_so3
 
 
 def gravity_aligned_rotation(accel_mean: np.ndarray) -> np.ndarray:

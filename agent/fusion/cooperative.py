@@ -32,7 +32,7 @@ from scipy.stats import chi2
 
 from agent.estimator import state as sh
 from agent.estimator.camera import undistort, whitening
-from agent.estimator.so3 import quat_to_rot
+from geometry.so3 import quat_to_rot
 from agent.fusion.ci import (OtherRobot, ci_ekf_update, feature_constraint, fixed_weights, naive_ekf_update,
                              optimal_weights, split_projection)
 from agent.fusion.common import View, robust_triangulate_views, view_system

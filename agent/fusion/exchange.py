@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.estimator.so3 import rot_to_quat
+from geometry.so3 import rot_to_quat
 from protocol.codec import HistoryWindow, Keyframe, StateSummary
 
 

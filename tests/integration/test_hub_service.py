@@ -188,6 +188,8 @@ def test_stalled_consolidation_never_blocks_history_queries_or_ingest(tmp_path):
                     "--consolidation-stall", str(stall_s))
     session = zenoh.open(build_config(ZenohOptions(listen=[loopback_endpoint(po)], connect=[loopback_endpoint(pa)])))
     try:
+        # This session reaches the hub through gossip: wait until its queries get there.
+        wait_for(lambda: query_hub(session, fleet, kind="status", timeout_s=1.0), 30, "the hub to answer queries")
         started = wait_for(lambda: [e for e in read_events(tmp_path / "hub.jsonl") if e["event"] == "merge_started"],
                            30, "a consolidation to start")
         t_started = started[0]["wall"]
@@ -196,7 +198,9 @@ def test_stalled_consolidation_never_blocks_history_queries_or_ingest(tmp_path):
             t0 = time.perf_counter()
             rows = query_hub(session, fleet, kind="window", agent="0")
             latencies.append(time.perf_counter() - t0)
-            st = query_hub(session, fleet, kind="status")[0][0]
+            status_rows = query_hub(session, fleet, kind="status")
+            assert status_rows, "the hub did not answer a status query while merging"
+            st = status_rows[0][0]
             stored.append(len(rows))
             running.append(st["merge_running"])
             time.sleep(0.3)

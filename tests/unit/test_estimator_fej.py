@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.estimator import EstimatorOptions
-from agent.estimator.so3 import skew
+from geometry.so3 import skew
 from agent.estimator.updaters import feature_system, Track
 from agent.variants import make_estimator
 from tests.unit.test_estimator_world import make_world

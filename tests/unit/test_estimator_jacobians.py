@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 from agent.estimator.camera import distort, distort_jacobian, undistort
 from agent.estimator.features import jacobians, predict, project_jacobian
 from agent.estimator.propagator import integrate
-from agent.estimator.so3 import exp_so3, gamma2_so3, jl_so3, log_so3, prefix_product
+from geometry.so3 import exp_so3, gamma2_so3, jl_so3, log_so3, prefix_product
 from protocol.sensors import CameraModel, ImuNoise
 
 GRAV = np.array([0.0, 0.0, -9.81])
@@ -43,7 +43,7 @@ def test_so3_closed_forms_match_quadrature():
     assert np.allclose(exp_so3(phi), Rotation.from_rotvec(phi).as_matrix(), atol=1e-12)
     small = np.array([1e-9, 2e-9, -1e-9])
     assert np.allclose(jl_so3(small), np.eye(3), atol=1e-8)
-    from agent.estimator.so3 import rot_to_quat
+    from geometry.so3 import rot_to_quat
 
     for rv in np.random.default_rng(7).normal(0, 1.5, (200, 3)):
         q_ref = Rotation.from_rotvec(rv).as_quat()

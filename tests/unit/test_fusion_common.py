@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from agent.estimator.so3 import exp_so3
+from geometry.so3 import exp_so3
 from agent.fusion.ci import OtherRobot, ci_ekf_update, fixed_weights, naive_ekf_update, split_projection
 from agent.fusion.common import View, robust_triangulate_views, triangulate_views, view_system
 from agent.fusion.options import FusionOptions

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from hub.imu_preint import imu_residual, preintegrate
-from hub.lie import exp_so3
+from geometry.so3 import exp_so3
 from protocol.sensors import ImuNoise
 
 G = 9.81

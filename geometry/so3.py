@@ -1,4 +1,4 @@
-"""SO(3) helpers used by the estimator (vectorized over leading axes where noted).
+"""SO(3) helpers shared by the estimator, fusion and hub (vectorized over leading axes).
 
 Rotation matrices; the orientation error is the project's LEFT/global perturbation
 R_ItoG = Exp(dtheta) @ R_ItoG_hat (protocol/sensors.py).
@@ -122,3 +122,19 @@ def prefix_product(M: np.ndarray) -> np.ndarray:
         C[shift:] = C[:-shift] @ C[shift:]
         shift *= 2
     return C
+
+
+def right_jacobian(phi: np.ndarray) -> np.ndarray:
+    """Right Jacobian, Exp(phi + dphi) ~= Exp(phi) Exp(Jr(phi) dphi); Jr(phi) = Jl(-phi)."""
+    return jl_so3(-np.asarray(phi, dtype=float))
+
+
+def right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) inverse of ``right_jacobian``."""
+    phi = np.asarray(phi, dtype=float)
+    th, th2, ths, small = _coeffs(phi)
+    c = np.where(small, 1.0 / 12.0 + th2 / 720.0,
+                 1.0 / (ths * ths) - (1.0 + np.cos(ths)) / (2.0 * ths * np.sin(ths)))
+    K = skew(phi)
+    eye = np.broadcast_to(np.eye(3), K.shape)
+    return eye + 0.5 * K + c[..., None, None] * (K @ K)
