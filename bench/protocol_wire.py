@@ -10,6 +10,11 @@ uplink at the node's default rates (state 2 Hz, keyframe 2 Hz, 1 s windows; goal
 process, echo, decode) against a raw Zenoh ping of the same bytes between the same two
 processes (goal <= 1.5x), interleaved so both see the same machine load; encode / decode
 time per message type.
+
+Two extra latency rows, interleaved with the same two: the echo also reads the decoded
+``.covariance`` (P is built lazily from its factor, so this is the cost for a receiver
+that needs P), and a floor: raw bytes plus only the sender's Cholesky of P, the one
+O(n^3) step the PSD-by-construction wire format requires.
 """
 from __future__ import annotations
 
@@ -21,6 +26,7 @@ import timeit
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf
 
 from protocol import codec
 
@@ -64,15 +70,21 @@ def default_messages(seed: int = 0) -> dict:
 # --------------------------------------------------------------------------- echo process
 
 
+MODES = ("raw", "codec", "codecP", "chol")
+
+
 def echo_main(port: int) -> int:
-    """Peer that echoes `bench/ping/{raw,codec}` to `bench/pong/...`; codec mode decodes first."""
+    """Peer that echoes `bench/ping/{raw,codec,codecP,chol}` to `bench/pong/...`; codec mode
+    decodes first, codecP decodes and reads the covariance; raw and chol echo as is."""
     import zenoh
+    from threadpoolctl import threadpool_limits
 
     from protocol.zenoh_config import ZenohOptions, build_config, loopback_endpoint
 
+    threadpool_limits(1)  # single-threaded BLAS on both sides, like the parent
     with zenoh.open(build_config(ZenohOptions(listen=[loopback_endpoint(port)]))) as s:
         sub = s.declare_subscriber("bench/ping/*", zenoh.handlers.FifoChannel(64))
-        pubs = {m: s.declare_publisher(f"bench/pong/{m}", express=True) for m in ("raw", "codec", "stop")}
+        pubs = {m: s.declare_publisher(f"bench/pong/{m}", express=True) for m in MODES + ("stop",)}
         token = s.liveliness().declare_token("bench/alive/echo")  # noqa: F841
         for sample in sub:
             mode = str(sample.key_expr).rsplit("/", 1)[1]
@@ -81,6 +93,8 @@ def echo_main(port: int) -> int:
                 break
             if mode == "codec":
                 codec.decode("StateSummary", data)
+            elif mode == "codecP":
+                codec.decode("StateSummary", data).covariance
             pubs[mode].put(data)
     return 0
 
@@ -98,16 +112,23 @@ def latency(rounds: int, payload_msg) -> dict:
             alive = s.liveliness().declare_subscriber("bench/alive/*", zenoh.handlers.FifoChannel(4), history=True)
             alive.recv()
             sub = s.declare_subscriber("bench/pong/*", zenoh.handlers.FifoChannel(64))
-            pubs = {m: s.declare_publisher(f"bench/ping/{m}", express=True) for m in ("raw", "codec", "stop")}
+            pubs = {m: s.declare_publisher(f"bench/ping/{m}", express=True) for m in MODES + ("stop",)}
             raw_bytes = codec.encode(payload_msg)
+            P = payload_msg.covariance
             while not pubs["raw"].matching_status.matching:
                 time.sleep(0.01)
             time.sleep(0.2)
-            out = {"raw": [], "codec": []}
+            out = {m: [] for m in MODES}
             for i in range(rounds + 20):
-                for mode in ("raw", "codec") if i % 2 == 0 else ("codec", "raw"):
+                k = i % len(MODES)  # rotate the order so every mode sees every slot
+                for mode in MODES[k:] + MODES[:k]:
                     t0 = time.perf_counter()
-                    data = codec.encode(payload_msg) if mode == "codec" else raw_bytes
+                    if mode in ("codec", "codecP"):
+                        data = codec.encode(payload_msg)
+                    else:
+                        if mode == "chol":
+                            dpotrf(P.T, lower=0, clean=0)  # the floor: the encoder's factorization only
+                        data = raw_bytes
                     pubs[mode].put(data)
                     sub.recv()  # the echo decoded it (codec) before sending it back
                     dt = time.perf_counter() - t0
@@ -171,6 +192,9 @@ def main(argv=None) -> int:
             enc = min(timeit.repeat(lambda: codec.encode(msg), number=n, repeat=3)) / n
             dec = min(timeit.repeat(lambda: codec.decode(kind, data), number=n, repeat=3)) / n
             lines.append(f"| {kind} | {len(data)} | {enc * 1e6:.1f} | {dec * 1e6:.1f} |")
+            if kind == "StateSummary":
+                decP = min(timeit.repeat(lambda: codec.decode(kind, data).covariance, number=n, repeat=3)) / n
+                lines.append(f"| StateSummary, decode + read `.covariance` | {len(data)} | | {decP * 1e6:.1f} |")
         uplink = {"StateSummary": sizes["StateSummary"] * STATE_HZ, "Keyframe": sizes["Keyframe"] * KEYFRAME_HZ,
                   "HistoryWindow": sizes["HistoryWindow"] / WINDOW_S}
         total = sum(uplink.values())
@@ -188,20 +212,25 @@ def main(argv=None) -> int:
                 lines.append(f"| {row['id']} | {row['total'] / 1e3:.1f} | "
                              + " | ".join(f"{row['by_type'].get(k, 0) / 1e3:.1f}" for k in measured["types"]) + " |")
         lat = latency(args.rounds, msgs["StateSummary"])
-        med = {m: float(np.median(lat[m])) for m in ("raw", "codec")}
-        p90 = {m: float(np.percentile(lat[m], 90)) for m in ("raw", "codec")}
+        med = {m: float(np.median(lat[m])) for m in MODES}
+        p90 = {m: float(np.percentile(lat[m], 90)) for m in MODES}
         # One way: raw ≈ RT_raw / 2; publish-to-decoded ≈ RT_codec - RT_raw / 2 (the way back
         # is the same raw echo in both paths).
         one_raw = med["raw"] / 2
         one_codec = med["codec"] - one_raw
         ratio = one_codec / one_raw
+        ratio_P = (med["codecP"] - one_raw) / one_raw
+        ratio_chol = (med["chol"] - one_raw) / one_raw
         lines += ["", f"Round trip between two processes (peer, TCP loopback), {lat['bytes']} B, {args.rounds} rounds "
                   "interleaved:", "", "| path | median µs | p90 µs |", "|---|---:|---:|",
                   f"| raw Zenoh ping (same bytes) | {med['raw'] * 1e6:.0f} | {p90['raw'] * 1e6:.0f} |",
                   f"| StateSummary encode → put → decoded in the echo → raw echo back | {med['codec'] * 1e6:.0f} | {p90['codec'] * 1e6:.0f} |",
+                  f"| same, and the echo reads `.covariance` (builds P) | {med['codecP'] * 1e6:.0f} | {p90['codecP'] * 1e6:.0f} |",
+                  f"| floor: sender's Cholesky of P only, then raw ping | {med['chol'] * 1e6:.0f} | {p90['chol'] * 1e6:.0f} |",
                   "", f"One way (raw ≈ RT/2 = {one_raw * 1e6:.0f} µs; publish-to-decoded ≈ RT_codec − RT_raw/2 = "
                   f"{one_codec * 1e6:.0f} µs): StateSummary / raw ratio **{ratio:.2f}x** (goal ≤ 1.5x: "
-                  f"{'met' if ratio <= 1.5 else 'NOT met'})."]
+                  f"{'met' if ratio <= 1.5 else 'NOT met'}). Same ratio when the receiver also reads P: "
+                  f"{ratio_P:.2f}x; the floor set by the encoder's Cholesky alone: {ratio_chol:.2f}x."]
     text = "\n".join(lines) + "\n"
     print(text)
     out = Path(args.out)

@@ -206,3 +206,59 @@ def evaluate_recording(recording, variant: str, results: dict[int, dict]) -> dic
         row["id"] = int(agent_id)
         rows.append(row)
     return run_report(variant, {0: rows})
+
+
+def merged_frame_metrics(recording, results: dict[int, dict], merge: dict) -> dict[int, dict]:
+    """Per agent: ATE in the merge's root frame, with no per-agent alignment (DESIGN.md).
+
+    merge: the hub's last merge summary ({"root": id, "transforms": {id: {"q_AtoRoot",
+    "p_AinRoot"}}}); results as in ``evaluate_recording``. The estimate is carried into the
+    root frame by the merge's transform; the truth by the simulator's frame transforms
+    (agent frame -> world -> root agent's frame). Agents the merge did not place get
+    {"merged": False}.
+    """
+    from sim.recording import read_truth
+
+    truths, _ = read_truth(recording)
+    return merged_frame_metrics_from_truth(truths, results, merge, where=str(recording))
+
+
+def merged_frame_metrics_from_truth(truths: list, results: dict[int, dict], merge: dict,
+                                    where: str = "truth") -> dict[int, dict]:
+    """``merged_frame_metrics`` on truths already loaded (list[AgentTruth])."""
+    from scipy.spatial.transform import Rotation
+
+    from eval.metrics import ate
+    from protocol.sensors import PoseEstimates
+    from sim.types import AgentTruth
+
+    by_id = {int(t.agent_id): t for t in truths}
+    root = int(merge["root"])
+    if root not in by_id:
+        raise ValueError(f"{where}: no ground truth for the merge root {root}")
+    T_worldToRoot = np.linalg.inv(np.asarray(by_id[root].T_ownToWorld, dtype=float))
+    out = {}
+    for agent_id, r in sorted(results.items()):
+        tr = merge.get("transforms", {}).get(str(agent_id))
+        truth = by_id.get(int(agent_id))
+        if tr is None or truth is None:
+            out[int(agent_id)] = {"merged": False}
+            continue
+        R_AtoRoot = Rotation.from_quat(tr["q_AtoRoot"])
+        p_AinRoot = np.asarray(tr["p_AinRoot"], dtype=float)
+        est = r["estimates"]
+        est_root = PoseEstimates(
+            est.t,
+            (R_AtoRoot * Rotation.from_quat(est.q_ItoG)).as_quat(),
+            R_AtoRoot.apply(est.p_IinG) + p_AinRoot,
+            est.covariance,
+        )
+        T = T_worldToRoot @ np.asarray(truth.T_ownToWorld, dtype=float)
+        R_T = Rotation.from_matrix(T[:3, :3])
+        truth_root = AgentTruth(
+            truth.agent_id, truth.t, (R_T * Rotation.from_quat(truth.q_ItoG)).as_quat(),
+            R_T.apply(truth.p_IinG) + T[:3, 3], R_T.apply(truth.v_IinG), truth.bg, truth.ba, np.eye(4),
+        )
+        m = ate(est_root, truth_root, align="none")
+        out[int(agent_id)] = {"merged": True, "root": root, "ate_pos_m": m["ate_pos_m"], "ate_rot_deg": m["ate_rot_deg"]}
+    return out

@@ -9,17 +9,22 @@ has to catch.
 
 Covariances travel as standard deviations plus the lower Cholesky factor of the
 correlation matrix (P = D L L^T D), so every decoded covariance is positive
-semi-definite by construction, whatever the bytes said.
+semi-definite by construction, whatever the bytes said. A decoded StateSummary keeps
+that (checked, finite) factor and builds P = D L L^T D on the first read of
+``.covariance`` (then caches it), so a receiver that only needs the means, or drops the
+message, does not pay the O(n^3) product; re-encoding an unread one reuses the factor.
 """
 from __future__ import annotations
 
 import functools
+import math
 import struct
 import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
 from google.protobuf.message import DecodeError
+from scipy.linalg.lapack import dpotrf
 
 from protocol import messages_pb2 as pb
 from protocol.sensors import (DESCRIPTOR_BYTES, CameraFrame, CameraModel, Calibration, ImuData, ImuNoise,
@@ -81,6 +86,52 @@ class StateSummary:
     @property
     def dim(self) -> int:
         return 15 + 6 * len(self.clone_t) + 3 * len(self.slam_ids)
+
+
+class _CovFactor:
+    """A decoded, already validated covariance P = D L L^T D kept as its factor.
+
+    std (n,) float64, tri (n(n+1)/2,) float32 or float64: the lower triangle of L row by
+    row (read-only views of the immutable payload bytes); bits 32 or 64 as on the wire.
+    """
+
+    __slots__ = ("n", "std", "tri", "bits")
+
+    def __init__(self, n: int, std: np.ndarray, tri: np.ndarray, bits: int):
+        self.n, self.std, self.tri, self.bits = n, std, tri, bits
+
+    def matrix(self) -> np.ndarray:
+        """(n, n) float64 P = D L L^T D, PSD by construction (a Gram matrix)."""
+        n = self.n
+        idx, _ = _tri_index(n)
+        L = np.zeros((n, n))
+        L.ravel()[idx] = self.tri
+        std = self.std
+        if self.bits == 32:
+            # Renormalise rows so that diag(L L^T) = 1 exactly despite float32 rounding; stays PSD.
+            norms = np.sqrt(np.einsum("ij,ij->i", L, L))
+            norms[norms == 0] = 1.0
+            std = std / norms
+        A = L * std[:, None]
+        return A @ A.T
+
+
+def _get_state_cov(self: StateSummary) -> np.ndarray:
+    # Stored under the field's own name in __dict__ (the property, a data descriptor, wins
+    # the lookup), so vars(msg) / msg.__dict__ keep exactly the dataclass fields.
+    v = self.__dict__["covariance"]
+    if isinstance(v, _CovFactor):
+        v = self.__dict__["covariance"] = v.matrix()
+    return v
+
+
+def _set_state_cov(self: StateSummary, value) -> None:
+    self.__dict__["covariance"] = value
+
+
+# Installed after @dataclass so that the dataclass sees a plain required field.
+StateSummary.covariance = property(_get_state_cov, _set_state_cov,
+                                   doc="(dim, dim) joint covariance; built from the wire factor on first read")
 
 
 @dataclass
@@ -241,29 +292,40 @@ def _ns_array(t: np.ndarray) -> bytes:
     return np.round(np.asarray(t, dtype=np.float64) * 1e9).astype("<i8").tobytes()
 
 
+# Wire (little-endian) and native dtype per wire code, looked up once, not per field.
+_WIRE_DT = {c: np.dtype(c).newbyteorder("<") for c in ("f8", "f4", "i8", "u1")}
+_NATIVE_DT = {c: np.dtype(c) for c in _WIRE_DT}
+
+
 def _pack(arr, dtype: str, shape_tail: tuple[int, ...], name: str) -> bytes:
     a = np.asarray(arr)
     if a.size == 0:
         return b""
     a = a.reshape((-1,) + shape_tail) if shape_tail else a.reshape(-1)
-    return np.ascontiguousarray(a, dtype=np.dtype(dtype).newbyteorder("<")).tobytes()
+    return np.ascontiguousarray(a, dtype=_WIRE_DT[dtype]).tobytes()
 
 
-def _unpack(data: bytes, dtype: str, shape_tail: tuple[int, ...], name: str, count: int | None = None) -> np.ndarray:
-    """Little-endian bytes -> array (n, *shape_tail) as native dtype; checks length,
-    expected row count and finiteness (floats)."""
-    dt = np.dtype(dtype).newbyteorder("<")
-    row = int(np.prod(shape_tail)) if shape_tail else 1
+def _view(data: bytes, dtype: str, shape_tail: tuple[int, ...], name: str, count: int | None = None) -> np.ndarray:
+    """Little-endian bytes -> read-only array (n, *shape_tail) viewing ``data`` (which
+    must be immutable ``bytes``); checks length, expected row count and finiteness (floats)."""
+    dt = _WIRE_DT[dtype]
+    row = math.prod(shape_tail)
     if len(data) % (dt.itemsize * row):
         raise ProtocolError(f"{name}: {len(data)} bytes is not a whole number of {dtype}{shape_tail} rows")
-    a = np.frombuffer(data, dtype=dt).astype(np.dtype(dtype), copy=True)
+    a = np.frombuffer(data, dtype=dt)
     n = a.size // row
     if count is not None and n != count:
         raise ProtocolError(f"{name}: {n} rows, expected {count}")
-    a = a.reshape((n,) + shape_tail) if shape_tail else a
-    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+    if shape_tail:
+        a = a.reshape((n,) + shape_tail)
+    if dt.kind == "f" and not np.isfinite(a).all():
         raise ProtocolError(f"{name}: non-finite values")
     return a
+
+
+def _unpack(data: bytes, dtype: str, shape_tail: tuple[int, ...], name: str, count: int | None = None) -> np.ndarray:
+    """As :func:`_view`, but a writable native-dtype copy (what message fields hold)."""
+    return _view(data, dtype, shape_tail, name, count).astype(_NATIVE_DT[dtype], copy=True)
 
 
 def _fixed(data: bytes, n: int, name: str) -> np.ndarray:
@@ -271,11 +333,14 @@ def _fixed(data: bytes, n: int, name: str) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=64)
-def _tri_mask(n: int) -> np.ndarray:
-    """(n, n) bool, True on and below the diagonal (row-major order = the wire order)."""
-    m = np.tri(n, dtype=bool)
-    m.setflags(write=False)
-    return m
+def _tri_index(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices (n(n+1)/2,) of the lower triangle of an (n, n) C-order matrix in wire
+    order (row by row), and the row of each; a take() with them beats a boolean mask."""
+    rows, cols = np.tril_indices(n)
+    idx = rows * n + cols
+    idx.setflags(write=False)
+    rows.setflags(write=False)
+    return idx, rows
 
 
 def _chol_psd(corr: np.ndarray) -> np.ndarray:
@@ -290,7 +355,14 @@ def _chol_psd(corr: np.ndarray) -> np.ndarray:
     raise ProtocolError("covariance is not positive semi-definite", reason="field")
 
 
-def _enc_cov(out: pb.Covariance, P: np.ndarray, name: str, bits: int = 64) -> None:
+def _enc_cov(out: pb.Covariance, P, name: str, bits: int = 64) -> None:
+    if isinstance(P, _CovFactor) and P.bits == bits:
+        # A decoded, never-read covariance being re-sent: its factor is already checked.
+        out.dim, out.corr_bits = P.n, bits
+        out.std, out.corr_chol = P.std.tobytes(), P.tri.tobytes()
+        return
+    if isinstance(P, _CovFactor):
+        P = P.matrix()
     P = np.asarray(P, dtype=np.float64)
     if P.ndim != 2 or P.shape[0] != P.shape[1]:
         raise ProtocolError(f"{name}: expected a square matrix, got shape {P.shape}")
@@ -299,56 +371,63 @@ def _enc_cov(out: pb.Covariance, P: np.ndarray, name: str, bits: int = 64) -> No
     out.corr_bits = bits
     if n == 0:
         return
-    if not np.all(np.isfinite(P)):
+    if not np.isfinite(P).all():
         raise ProtocolError(f"{name}: non-finite covariance")
-    P = 0.5 * (P + P.T)
-    var = np.diag(P)
-    if np.any(var < 0):
+    var = P.diagonal()
+    if (var < 0).any():
         raise ProtocolError(f"{name}: negative variance")
     std = np.sqrt(var)
-    L = None
-    if np.all(std > 0):
-        # Fast path: Cholesky of P itself (P = C C^T, C = D L), then L = D^-1 C.
-        try:
-            L = np.linalg.cholesky(P) / std[:, None]
-        except np.linalg.LinAlgError:
-            L = None
-    if L is None:
-        zero = std <= 0.0
-        inv = np.where(zero, 0.0, 1.0 / np.where(zero, 1.0, std))
-        corr = P * inv[:, None] * inv[None, :]
-        # A zero-variance state is uncorrelated with everything (exactly known).
-        corr[zero, :] = 0.0
-        corr[:, zero] = 0.0
-        corr[np.diag_indices(n)] = 1.0
-        L = _chol_psd(corr)
+    if (std > 0).all():
+        # Fast path: Cholesky of P itself (P = C C^T, C = D L), then L = D^-1 C on the
+        # lower triangle only. Like numpy.linalg.cholesky, it reads only P's lower
+        # triangle (P is a covariance: symmetric up to rounding), so no symmetrised copy.
+        # LAPACK is called directly on the Fortran view P.T (dpotrf copies it, P is not
+        # touched): P.T = U^T U with U upper, so C = U^T is (U in Fortran order).T.
+        c, info = dpotrf(P.T, lower=0, clean=0)
+        if info == 0:
+            idx, rows = _tri_index(n)
+            tri = c.T.ravel().take(idx)
+            tri *= (1.0 / std)[rows]
+            out.std = std.astype("<f8").tobytes()
+            out.corr_chol = tri.astype("<f4" if bits == 32 else "<f8").tobytes()
+            return
+    S = 0.5 * (P + P.T)
+    # Slow path (singular P or exactly known states): factor the correlation matrix.
+    zero = std <= 0.0
+    inv = np.where(zero, 0.0, 1.0 / np.where(zero, 1.0, std))
+    corr = S * inv[:, None] * inv[None, :]
+    # A zero-variance state is uncorrelated with everything (exactly known).
+    corr[zero, :] = 0.0
+    corr[:, zero] = 0.0
+    corr[np.diag_indices(n)] = 1.0
+    L = _chol_psd(corr)
     out.std = std.astype("<f8").tobytes()
-    out.corr_chol = L[_tri_mask(n)].astype("<f4" if bits == 32 else "<f8").tobytes()
+    out.corr_chol = L.ravel().take(_tri_index(n)[0]).astype("<f4" if bits == 32 else "<f8").tobytes()
 
 
-def _dec_cov(msg: pb.Covariance, name: str, dim: int | None = None) -> np.ndarray:
+def _dec_cov_factor(msg: pb.Covariance, name: str, dim: int | None = None) -> _CovFactor:
+    """Validate a wire covariance (dimension, corr_bits, lengths, finiteness, std >= 0)
+    and keep it as its factor; every check that can fail happens here, none later."""
     n = int(msg.dim)
     if dim is not None and n != dim:
         raise ProtocolError(f"{name}: dimension {n}, expected {dim}")
     if n > 4096:
         raise ProtocolError(f"{name}: dimension {n} too large", reason="size")
     if n == 0:
-        return np.zeros((0, 0))
-    if msg.corr_bits not in (32, 64):
-        raise ProtocolError(f"{name}: corr_bits {msg.corr_bits} (expected 32 or 64)")
-    std = _unpack(msg.std, "f8", (), f"{name}.std", count=n)
-    if np.any(std < 0):
+        return _CovFactor(0, np.zeros(0), np.zeros(0), 64)
+    bits = msg.corr_bits
+    if bits not in (32, 64):
+        raise ProtocolError(f"{name}: corr_bits {bits} (expected 32 or 64)")
+    std = _view(msg.std, "f8", (), f"{name}.std", count=n)
+    if (std < 0).any():
         raise ProtocolError(f"{name}.std: negative standard deviation")
-    tri = _unpack(msg.corr_chol, "f4" if msg.corr_bits == 32 else "f8", (), f"{name}.corr_chol", count=n * (n + 1) // 2)
-    L = np.zeros((n, n))
-    L[_tri_mask(n)] = tri
-    if msg.corr_bits == 32:
-        # Renormalise rows so that diag(L L^T) = 1 exactly despite float32 rounding; stays PSD.
-        norms = np.sqrt(np.einsum("ij,ij->i", L, L))
-        norms[norms == 0] = 1.0
-        std = std / norms
-    A = L * std[:, None]
-    return A @ A.T
+    tri = _view(msg.corr_chol, "f4" if bits == 32 else "f8", (), f"{name}.corr_chol", count=n * (n + 1) // 2)
+    return _CovFactor(n, std, tri, bits)
+
+
+def _dec_cov(msg: pb.Covariance, name: str, dim: int | None = None) -> np.ndarray:
+    """Validated (n, n) covariance, built at once (the small 6x6 ones)."""
+    return _dec_cov_factor(msg, name, dim).matrix()
 
 
 def _enc_calib(out: pb.SensorModel, c: Calibration) -> None:
@@ -422,13 +501,52 @@ def _enc_StateSummary(x: StateSummary, cov_bits: int = 32) -> pb.StateSummary:
     m.slam_ids = _pack(x.slam_ids, "i8", (), "slam_ids")
     m.slam_p_FinG = _pack(x.slam_p_FinG, "f8", (3,), "slam_p_FinG")
     dim = 15 + 6 * K + 3 * S
-    if np.shape(x.covariance) != (dim, dim):
-        raise ProtocolError(f"StateSummary.covariance: shape {np.shape(x.covariance)}, expected ({dim}, {dim})")
-    _enc_cov(m.covariance, x.covariance, "StateSummary.covariance", bits=cov_bits)
+    cov = x.__dict__["covariance"]  # the factor itself if decoded and never read
+    shape = (cov.n, cov.n) if isinstance(cov, _CovFactor) else np.shape(cov)
+    if shape != (dim, dim):
+        raise ProtocolError(f"StateSummary.covariance: shape {shape}, expected ({dim}, {dim})")
+    _enc_cov(m.covariance, cov, "StateSummary.covariance", bits=cov_bits)
     return m
 
 
 def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
+    """Fast path for a well-formed summary: all float64 fields checked for finiteness in
+    one pass over one buffer. Anything unexpected goes to the field-by-field decoder,
+    which raises the ProtocolError that names the field (or decodes it the same way)."""
+    c = m.covariance
+    t_b, ids_b = m.clone_t_ns, m.slam_ids
+    K, S = len(t_b) >> 3, len(ids_b) >> 3
+    dim = 15 + 6 * K + 3 * S
+    f8 = (m.imu_state, m.clone_q_ItoG, m.clone_p_IinG, m.slam_p_FinG, c.std)
+    sizes = (128, 32 * K, 24 * K, 24 * S, 8 * dim)
+    bits = c.corr_bits
+    tri_b = c.corr_chol
+    if (len(t_b) & 7 or len(ids_b) & 7 or c.dim != dim or bits not in (32, 64)
+            or len(tri_b) != (bits >> 3) * dim * (dim + 1) // 2
+            or any(len(b) != n for b, n in zip(f8, sizes))):
+        return _dec_StateSummary_fields(m)
+    vals = np.frombuffer(b"".join(f8), "<f8")
+    tri = np.frombuffer(tri_b, "<f4" if bits == 32 else "<f8")
+    if not (np.isfinite(vals).all() and np.isfinite(tri).all()):
+        return _dec_StateSummary_fields(m)
+    o1, o2, o3 = 16 + 4 * K, 16 + 7 * K, 16 + 7 * K + 3 * S
+    std = vals[o3:]  # read-only view of our own immutable join: the factor keeps it
+    if (std < 0).any():
+        return _dec_StateSummary_fields(m)
+    mean = vals[:o3].astype(np.float64, copy=True)  # one writable copy; the fields slice it
+    return StateSummary(
+        agent_id=m.agent_id, seq=int(m.seq), t=_s(m.t_ns),
+        imu_state=mean[:16],
+        clone_t=np.frombuffer(t_b, "<i8") * 1e-9,
+        clone_q_ItoG=mean[16:o1].reshape(K, 4),
+        clone_p_IinG=mean[o1:o2].reshape(K, 3),
+        slam_ids=np.frombuffer(ids_b, "<i8").astype(np.int64, copy=True),
+        slam_p_FinG=mean[o2:o3].reshape(S, 3),
+        covariance=_CovFactor(dim, std, tri, bits),
+    )
+
+
+def _dec_StateSummary_fields(m: pb.StateSummary) -> StateSummary:
     clone_t = _unpack(m.clone_t_ns, "i8", (), "clone_t_ns") * 1e-9
     K = len(clone_t)
     slam_ids = _unpack(m.slam_ids, "i8", (), "slam_ids")
@@ -441,7 +559,7 @@ def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
         clone_p_IinG=_unpack(m.clone_p_IinG, "f8", (3,), "clone_p_IinG", count=K),
         slam_ids=slam_ids,
         slam_p_FinG=_unpack(m.slam_p_FinG, "f8", (3,), "slam_p_FinG", count=S),
-        covariance=_dec_cov(m.covariance, "covariance", dim=15 + 6 * K + 3 * S),
+        covariance=_dec_cov_factor(m.covariance, "covariance", dim=15 + 6 * K + 3 * S),
     )
 
 
@@ -680,7 +798,7 @@ def decode(kind: str, payload, *, max_bytes: int | None = None):
         raise ProtocolError(f"{kind}: {len(data)} bytes exceeds the limit of {limit}", reason="size")
     if len(data) < _CRC_LEN or data[-_CRC_LEN:-4] != _CRC_TAG:
         raise ProtocolError(f"{kind}: missing trailing crc32 (truncated or not a zenvio message)", reason="crc")
-    body = data[:-_CRC_LEN]
+    body = memoryview(data)[:-_CRC_LEN]  # no copy of the payload
     if zlib.crc32(body) != struct.unpack("<I", data[-4:])[0]:
         raise ProtocolError(f"{kind}: crc32 mismatch (corrupted or truncated)", reason="crc")
     _, pbcls, _, dec = _TYPES[kind]

@@ -119,6 +119,14 @@ class ImuConfig:
     bias_init_gyro: float = 1.0e-3
     bias_init_accel: float = 1.0e-2
     files: list[str] = field(default_factory=list)
+    # Noise densities handed to the estimator in real-IMU mode (files given), measured on
+    # EuRoC MH_04/05 in flight: strapdown of the real IMU from the ground truth over 0.5-4 s
+    # windows drifts as a velocity random walk of 0.030 m/s^2/sqrt(Hz) (15x the ADIS16448
+    # datasheet's 2e-3: rotor vibration); the gyro matches its datasheet figure.
+    real_gyro_white: float = 1.6968e-04
+    real_gyro_walk: float = 1.9393e-05
+    real_accel_white: float = 3.0e-2
+    real_accel_walk: float = 3.0e-3
 
 
 @dataclass
@@ -189,6 +197,15 @@ class InitConfig:
     sigma_v: float = 1.0e-2
     sigma_bg: float = 1.0e-3
     sigma_ba: float = 1.0e-2
+    # Real-IMU mode, trajectory file without biases (TUM, e.g. MH_03): the gyro bias is
+    # the mean gyro over the IMU samples recorded before the first frame when the device
+    # sits still there (gyro std <= real_static_gyro_std rad/s over >= 0.5 s), with sigma
+    # max(sigma_bg, real_static_sigma_bg); otherwise 0 with real_unknown_sigma_bg. The
+    # accelerometer bias is unknown: 0 with real_unknown_sigma_ba (ADIS16448-class).
+    real_static_gyro_std: float = 0.05
+    real_static_sigma_bg: float = 3.0e-3
+    real_unknown_sigma_bg: float = 0.1
+    real_unknown_sigma_ba: float = 0.2
 
 
 @dataclass
@@ -353,7 +370,8 @@ def validate(cfg: ScenarioConfig, src: str = "scenario") -> None:
     i = cfg.imu
     need(i.rate_hz > 0, "imu.rate_hz", "> 0")
     for key in ("gyro_white", "gyro_walk", "accel_white", "accel_walk", "bias_init_gyro",
-                "bias_init_accel"):
+                "bias_init_accel", "real_gyro_white", "real_gyro_walk", "real_accel_white",
+                "real_accel_walk"):
         need(getattr(i, key) >= 0, f"imu.{key}", ">= 0")
     need(i.gravity_mps2 > 0, "imu.gravity_mps2", "> 0")
     need(len(i.files) in (0, a.count), "imu.files", f"empty or one file per agent ({a.count})")
@@ -389,5 +407,6 @@ def validate(cfg: ScenarioConfig, src: str = "scenario") -> None:
     need(0 <= d.lookalike_bits <= 256, "descriptors.lookalike_bits", "in [0, 256]")
     need(0 <= d.outlier_rate < 1, "descriptors.outlier_rate", "in [0, 1)")
     n = cfg.init
-    for key in ("sigma_theta", "sigma_p", "sigma_v", "sigma_bg", "sigma_ba"):
+    for key in ("sigma_theta", "sigma_p", "sigma_v", "sigma_bg", "sigma_ba", "real_static_gyro_std",
+                "real_static_sigma_bg", "real_unknown_sigma_bg", "real_unknown_sigma_ba"):
         need(getattr(n, key) > 0, f"init.{key}", "> 0")

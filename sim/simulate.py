@@ -64,9 +64,11 @@ class _Motion:
     real_accel: np.ndarray | None = None
     file_bg: np.ndarray | None = None
     file_ba: np.ndarray | None = None
+    preroll_gyro: np.ndarray | None = None  # real IMU samples before the first frame (M, 3)
 
 
 EDGE_MARGIN_S = 1.0  # skipped at both ends of a file trajectory's spline
+PREROLL_S = 2.0  # real IMU before the first frame used for a static gyro-bias estimate
 
 
 def _rng(seed: int, *stream: int) -> np.random.Generator:
@@ -92,12 +94,14 @@ def _file_motions(cfg: ScenarioConfig, R_CtoI, p_CinI) -> list[_Motion]:
     # The first frame time (ns) of each agent: the trajectory start, or the first IMU
     # sample at or after it (frames lie on the IMU's own clock/grid).
     # Spline ends are less accurate (end conditions, smoothing): skip EDGE_MARGIN_S.
-    margin_ns = int(EDGE_MARGIN_S * 1e9)
+    # Real IMU: the camera follows the recorded ground truth itself (interpolated, no
+    # spline ends to skip), so frames start at the first IMU sample inside the track.
+    margin_ns = int(EDGE_MARGIN_S * 1e9) if imus is None else 0
     first_ns = []
     for k, track in enumerate(tracks):
         if track.t_ns[-1] - track.t_ns[0] <= 2 * margin_ns + 1e9:
             raise ValueError(f"{track.path}: trajectory too short ({(track.t_ns[-1] - track.t_ns[0]) * 1e-9:.2f} s), "
-                             f"need > {2 * EDGE_MARGIN_S + 1:.0f} s")
+                             f"need > {2 * margin_ns * 1e-9 + 1:.0f} s")
         if imus is None:
             first_ns.append(int(track.t_ns[0]) + margin_ns)
         else:
@@ -114,9 +118,14 @@ def _file_motions(cfg: ScenarioConfig, R_CtoI, p_CinI) -> list[_Motion]:
     motions = []
     for k, track in enumerate(tracks):
         offset = common if tcfg.keep_clocks else first_ns[k]
-        traj = tr.fit_track(track, tcfg.knot_spacing_s, offset)
+        if imus is None:
+            traj = tr.fit_track(track, tcfg.knot_spacing_s, offset)
+        else:
+            # The real IMU measured the recorded motion, not a smoothed one (see
+            # SampledTrajectory): camera poses and truth come from the samples themselves.
+            traj = tr.sample_track(track, offset)
         start = (first_ns[k] - offset) * 1e-9
-        end = min(traj.t_end - EDGE_MARGIN_S, start + cfg.duration_s)
+        end = min(traj.t_end - (EDGE_MARGIN_S if imus is None else 0.0), start + cfg.duration_s)
         if imus is None:
             t, fidx = _grid(cfg, start, end)
             motions.append(_Motion(traj, t, fidx, cfg.imu.rate_hz))
@@ -136,12 +145,30 @@ def _file_motions(cfg: ScenarioConfig, R_CtoI, p_CinI) -> list[_Motion]:
             t = (imu.t_ns[sel] - offset) / 1e9
             m = _Motion(traj, t, np.arange(0, n, step), imu.rate_hz,
                         imu.gyro[sel].copy(), imu.accel[sel].copy())
+            pre = np.flatnonzero((t_all < start - 1e-12) & (t_all >= start - PREROLL_S))
+            m.preroll_gyro = imu.gyro[pre].copy()
             if track.bg is not None:
                 tt = (track.t_ns - offset) / 1e9
                 m.file_bg = np.column_stack([np.interp(t, tt, track.bg[:, i]) for i in range(3)])
                 m.file_ba = np.column_stack([np.interp(t, tt, track.ba[:, i]) for i in range(3)])
             motions.append(m)
     return motions
+
+
+def _unknown_bias_prior(preroll_gyro: np.ndarray | None, n) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(bg0, ba0, sigma_bg, sigma_ba) for a real IMU whose biases the file does not give.
+
+    If the device sat still over the pre-roll (>= 0.5 s of IMU before the first frame,
+    per-axis gyro std <= n.real_static_gyro_std), the gyro bias is its mean gyro (the
+    static initialisation of a real device); else 0 with a wide prior. The accelerometer
+    bias is not separable from gravity at rest without the attitude: 0, wide prior.
+    """
+    if (preroll_gyro is not None and len(preroll_gyro) >= 100
+            and np.all(preroll_gyro.std(axis=0) <= n.real_static_gyro_std)):
+        bg0, s_bg = preroll_gyro.mean(axis=0), max(n.sigma_bg, n.real_static_sigma_bg)
+    else:
+        bg0, s_bg = np.zeros(3), n.real_unknown_sigma_bg
+    return bg0, np.zeros(3), s_bg, n.real_unknown_sigma_ba
 
 
 def _start_times(cfg: ScenarioConfig) -> list[float]:
@@ -354,13 +381,22 @@ def simulate(config: ScenarioConfig, seed: int,
         sig = np.repeat([n.sigma_theta, n.sigma_p, n.sigma_v, n.sigma_bg, n.sigma_ba], 3)
         P0 = np.diag(sig**2)
         q0, p0, v0, bg0, ba0 = q_all[0].copy(), p_all[0].copy(), v_all[0].copy(), bg[0].copy(), ba[0].copy()
+        if m.real_gyro is not None and m.file_bg is None:
+            # Real IMU, biases unknown (pose-only ground truth): an honest prior, not a
+            # true value we do not have.
+            bg0, ba0, s_bg, s_ba = _unknown_bias_prior(m.preroll_gyro, n)
+            sig[9:12], sig[12:15] = s_bg, s_ba
+            P0 = np.diag(sig**2)
         if n.perturb:
             d = _rng(seed, 4, k).normal(0.0, sig)
             q0 = (Rotation.from_rotvec(d[0:3]) * Rotation.from_quat(q0)).as_quat()
             p0, v0, bg0, ba0 = p0 + d[3:6], v0 + d[6:9], bg0 + d[9:12], ba0 + d[12:15]
         init = InitialState(float(m.t_imu[0]), q0, p0, v0, bg0, ba0, P0)
+        ic = cfg.imu
+        noise_k = noise if m.real_gyro is None else ImuNoise(ic.real_gyro_white, ic.real_gyro_walk,
+                                                              ic.real_accel_white, ic.real_accel_walk)
         calib = Calibration(
-            camera=sim.cam, R_CtoI=R_CtoI.copy(), p_CinI=p_CinI.copy(), imu_noise=noise,
+            camera=sim.cam, R_CtoI=R_CtoI.copy(), p_CinI=p_CinI.copy(), imu_noise=noise_k,
             pixel_sigma=c.pixel_sigma, imu_rate_hz=float(m.imu_rate_hz),
             camera_rate_hz=float(m.imu_rate_hz / (m.frame_idx[1] - m.frame_idx[0]) if len(m.frame_idx) > 1 else c.fps),
             gravity_mps2=cfg.imu.gravity_mps2,

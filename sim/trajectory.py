@@ -179,6 +179,95 @@ def fit_track(track: PoseTrack, knot_spacing_s: float, t_offset_ns: int) -> Spli
     return SplineTrajectory(tk, pk, Rotation.from_quat(qk))
 
 
+class SampledTrajectory:
+    """A recorded trajectory interpolated, not smoothed: it passes through every sample.
+
+    For real-IMU replay the camera must see the motion the real IMU measured, i.e. the
+    recorded ground truth itself (a smoothing spline departs from it by up to ~2-3 deg
+    and ~7 cm on EuRoC MH_03-05, far above the IMU noise). Position: a cubic
+    interpolating spline through the samples; velocity: the file's v (linearly
+    interpolated) when present, else that spline's derivative; orientation: Slerp
+    between samples (angular rate piecewise constant). Same interface as
+    SplineTrajectory; times t (N,) s on the simulation clock.
+    """
+
+    def __init__(self, t: np.ndarray, p: np.ndarray, q_xyzw: np.ndarray, v: np.ndarray | None = None):
+        from scipy.interpolate import CubicSpline
+        from scipy.spatial.transform import Slerp
+
+        t = np.asarray(t, dtype=float)
+        self.t_start, self.t_end = float(t[0]), float(t[-1])
+        self._t = t
+        self._pos = CubicSpline(t, np.asarray(p, float), axis=0)
+        self._v = None if v is None else np.asarray(v, float)
+        R = Rotation.from_quat(q_xyzw)
+        self._slerp = Slerp(t, R)
+        # Body-frame rate of each interval: Log(R_k^T R_k+1) / dt.
+        self._w = (R[:-1].inv() * R[1:]).as_rotvec() / np.diff(t)[:, None]
+
+    def position(self, t) -> np.ndarray:
+        return self._pos(t)
+
+    def velocity(self, t) -> np.ndarray:
+        if self._v is None:
+            return self._pos(t, 1)
+        t = np.atleast_1d(np.asarray(t, float))
+        return np.column_stack([np.interp(t, self._t, self._v[:, i]) for i in range(3)])
+
+    def acceleration(self, t) -> np.ndarray:
+        return self._pos(t, 2)
+
+    def rotation(self, t) -> Rotation:
+        return self._slerp(np.clip(t, self.t_start, self.t_end))
+
+    def angular_rate(self, t) -> np.ndarray:
+        i = np.clip(np.searchsorted(self._t, np.atleast_1d(t), side="right") - 1, 0, len(self._w) - 1)
+        return self._w[i]
+
+
+STEP_THRESHOLD_M = 1.0e-3
+
+
+def remove_position_steps(p: np.ndarray, threshold_m: float = STEP_THRESHOLD_M) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth with its one-sample position steps removed, and the steps (S, 3).
+
+    EuRoC's 200 Hz ground truth has ~25-50 steps of 5 mm-13 cm between two samples per
+    sequence (tens of m/s, not motion: the IMU measured none of them). A step at sample
+    i is the increment p_i - p_i-1 minus the mean of its neighbouring increments; where
+    its norm exceeds threshold_m (smooth motion gives < 1e-5 m at 200 Hz) it is
+    subtracted from every later sample, so the track stays continuous.
+    """
+    p = np.array(p, dtype=float)
+    steps = []
+    if len(p) < 4:
+        return p, np.zeros((0, 3))
+    for _ in range(3):  # a step next to another needs a second pass
+        inc = np.diff(p, axis=0)
+        s = inc[1:-1] - 0.5 * (inc[:-2] + inc[2:])
+        big = np.flatnonzero(np.linalg.norm(s, axis=1) > threshold_m)
+        if not len(big):
+            break
+        # Of two adjacent candidates keep the larger (a step also disturbs its neighbours' test).
+        keep = [i for i in big if np.linalg.norm(s[i]) >= max(np.linalg.norm(s[j]) for j in (i - 1, i + 1)
+                                                                  if 0 <= j < len(s))]
+        corr = np.zeros_like(p)
+        for i in keep:
+            corr[i + 2:] += s[i]  # increment index i+1 goes from sample i+1 to i+2
+            steps.append(s[i])
+        p -= corr
+    return p, np.array(steps).reshape(-1, 3)
+
+
+def sample_track(track: PoseTrack, t_offset_ns: int,
+                 step_threshold_m: float = STEP_THRESHOLD_M) -> SampledTrajectory:
+    """Interpolating trajectory through a recorded track (position steps removed, see
+    remove_position_steps); times (t_ns - offset) * 1e-9 s."""
+    t = (track.t_ns - t_offset_ns) * 1e-9
+    p, _ = remove_position_steps(track.p, step_threshold_m)
+    return SampledTrajectory(t, p, track.q_xyzw / np.linalg.norm(track.q_xyzw, axis=1, keepdims=True),
+                             track.v)
+
+
 # ----------------------------------------------------------------------------- procedural
 
 

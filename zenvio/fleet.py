@@ -289,6 +289,20 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
     if hub_summary is not None:
         report["hub"] = hub_summary
         _merge_into_rows(report.get("agents", []), hub_summary, results)
+        if hub_summary.get("merge") and results and recording is not None:
+            # Judged against the recording's truth inside eval (DESIGN.md: merged-frame ATE).
+            from eval.report import merged_frame_metrics
+
+            merged = merged_frame_metrics(recording, results, hub_summary["merge"])
+            for row in report.get("agents", []):
+                row["merged_frame"] = merged.get(int(row["id"]), {"merged": False})
+            placed = [m for m in merged.values() if m.get("merged")]
+            if placed:
+                report["average"]["merged_frame"] = {
+                    "agents_merged": len(placed),
+                    "ate_pos_m": float(np.mean([m["ate_pos_m"] for m in placed])),
+                    "ate_rot_deg": float(np.mean([m["ate_rot_deg"] for m in placed])),
+                }
     return {"report": report, "exit_codes": codes, "workdir": workdir, "pids": [p.pid for p in fleet.procs.values()]}
 
 

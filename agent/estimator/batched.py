@@ -11,6 +11,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from agent.estimator import state as sh
+from agent.estimator.camera import whitened_intrinsics_jacobian
 from agent.estimator.features import project_jacobian
 from geometry.so3 import skew
 from agent.estimator.updaters import chi2_threshold, compress
@@ -128,7 +129,10 @@ def triangulate_batch(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts, stats):
 
 
 def _system(st, Rl, pl, Rcur, pcur, CI, XN, W, mask, pf_lin, pf_res, C):
-    """Whitened batched system: H_x (F,2M,6C[+6]), H_f (F,2M,3), r (F,2M)."""
+    """Whitened batched system: H_x (F,2M,6C[+6][+8]), H_f (F,2M,3), r (F,2M).
+
+    Column order: clones, extrinsics (if calibrated), intrinsics (if calibrated).
+    """
     F, M = CI.shape
     R_CtoI, p_CinI = st.R_CtoI, st.p_CinI
     R_ItoC = R_CtoI.T
@@ -162,7 +166,18 @@ def _system(st, Rl, pl, Rcur, pcur, CI, XN, W, mask, pf_lin, pf_res, C):
         WHpRic = WHp @ R_ItoC
         He = np.concatenate([WHpRic @ skew(pIl - p_CinI), -np.broadcast_to(WHpRic, (F, M, 2, 3))], axis=3)
         Hx = np.concatenate([Hx, He], axis=3)
+    if st.intr_var is not None:
+        # Padded observations (mask False) must add zero rows: mask the block.
+        Hz = whitened_intrinsics_jacobian(st.camera, XN.reshape(-1, 2), st.pixel_sigma)
+        Hz = Hz.reshape(F, M, 2, 8) * mask[..., None, None]
+        Hx = np.concatenate([Hx, Hz], axis=3)
+        nx += 8
     return Hx.reshape(F, 2 * M, nx), Hf.reshape(F, 2 * M, 3), r
+
+
+def _calib_vars(st) -> list:
+    """Calibration variables in the column order of _system."""
+    return [v for v in (st.extr_var, st.intr_var) if v is not None]
 
 
 def _clone_arrays(st, use_fej):
@@ -197,7 +212,7 @@ def msckf_update_batch_inplace(st, tracks: dict, opts, stats) -> list:
     Q2T = Q[:, :, 3:].transpose(0, 2, 1)
     Hx = Q2T @ Hx
     r = (Q2T @ r[..., None])[..., 0]
-    order = [c.var for c in cl] + ([st.extr_var] if st.extr_var is not None else [])
+    order = [c.var for c in cl] + _calib_vars(st)
     cols = st.cols(order)
     Pxx = st.P[np.ix_(cols, cols)]
     S = Hx @ Pxx @ Hx.transpose(0, 2, 1)
@@ -241,7 +256,7 @@ def slam_update_batch_inplace(st, obs: dict, opts, stats) -> list:
     d = pf_res - newest.p_IinG
     pC = ((d @ newest.R_ItoG) - st.p_CinI) @ st.R_CtoI
     front = pC[:, 2] > 0
-    base = [newest.var] + ([st.extr_var] if st.extr_var is not None else [])
+    base = [newest.var] + _calib_vars(st)
     bcols = st.cols(base)
     fcols = np.stack([np.arange(f.var.idx, f.var.idx + 3) for f in feats])
     I = np.concatenate([np.broadcast_to(bcols, (F, len(bcols))), fcols], axis=1)

@@ -1,4 +1,4 @@
-"""Camera model helpers: undistortion (OpenCV), radtan distortion and its Jacobian.
+"""Camera model helpers: undistortion (OpenCV), radtan distortion and its Jacobians.
 
 Observations are used in normalized coordinates.  Pixel noise sigma_px maps into
 normalized coordinates through the distortion-and-intrinsics Jacobian J = dz_px/dz_n
@@ -63,3 +63,67 @@ def undistort(cam: CameraModel, uv: np.ndarray) -> np.ndarray:
 def whitening(cam: CameraModel, xn: np.ndarray, sigma_px: float) -> np.ndarray:
     """(M,2,2) W with W^T W = inverse covariance of a normalized observation."""
     return distort_jacobian(cam, xn) / sigma_px
+
+
+# ---------------------------------------------------------------------- intrinsics
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")
+
+
+def intrinsics_vector(cam: CameraModel) -> np.ndarray:
+    """(8,) zeta = (fx, fy, cx, cy, k1, k2, p1, p2) of a radtan camera (px, px, px, px, -)."""
+    return np.array([cam.fx, cam.fy, cam.cx, cam.cy, *cam.distortion], dtype=float)
+
+
+def camera_from_intrinsics(cam: CameraModel, zeta: np.ndarray) -> CameraModel:
+    """A copy of ``cam`` (same image size) with the intrinsics zeta (8,)."""
+    z = [float(v) for v in zeta]
+    return CameraModel(cam.width, cam.height, z[0], z[1], z[2], z[3], tuple(z[4:8]))
+
+
+def distort_jacobian_intrinsics(cam: CameraModel, xn: np.ndarray) -> np.ndarray:
+    """(M,2) normalized -> (M,2,8) d pixel / d zeta of h_dist (CI-VIO eq 12, radtan)."""
+    k1, k2, p1, p2 = cam.distortion
+    x, y = xn[:, 0], xn[:, 1]
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    rad = 1.0 + k1 * r2 + k2 * r4
+    xy2 = 2 * x * y
+    xd = x * rad + p1 * xy2 + p2 * (r2 + 2 * x * x)
+    yd = y * rad + p1 * (r2 + 2 * y * y) + p2 * xy2
+    J = np.zeros((len(xn), 2, 8))
+    J[:, 0, 0] = xd
+    J[:, 1, 1] = yd
+    J[:, 0, 2] = 1.0
+    J[:, 1, 3] = 1.0
+    J[:, 0, 4] = cam.fx * x * r2
+    J[:, 0, 5] = cam.fx * x * r4
+    J[:, 0, 6] = cam.fx * xy2
+    J[:, 0, 7] = cam.fx * (r2 + 2 * x * x)
+    J[:, 1, 4] = cam.fy * y * r2
+    J[:, 1, 5] = cam.fy * y * r4
+    J[:, 1, 6] = cam.fy * (r2 + 2 * y * y)
+    J[:, 1, 7] = cam.fy * xy2
+    return J
+
+
+def undistort_jacobian_intrinsics(cam: CameraModel, xn: np.ndarray) -> np.ndarray:
+    """(M,2) normalized (= undistort(cam, uv)) -> (M,2,8) d undistort(uv; zeta) / d zeta.
+
+    Implicit function theorem on h_dist(zeta, xn) = uv at fixed uv:
+    d xn / d zeta = -J_dist^-1 d h_dist / d zeta.
+    """
+    return -np.linalg.solve(distort_jacobian(cam, xn), distort_jacobian_intrinsics(cam, xn))
+
+
+def whitened_intrinsics_jacobian(cam: CameraModel, xn: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(M,2,8) Jacobian of the whitened normalized residual w.r.t. the intrinsics error.
+
+    The residual is r = W (undistort(uv; zeta_hat) - z_n(x_hat)) with W = J_dist / sigma
+    (whitening), the observation re-undistorted with the current zeta_hat.  With
+    dzeta = zeta - zeta_hat, undistort(uv; zeta) = xn + (d xn / d zeta) dzeta and
+    d xn / d zeta = -J_dist^-1 dh_dist/dzeta (undistort_jacobian_intrinsics), so
+    r = W H_x dx - W (d xn / d zeta) dzeta + n = W H_x dx + (dh_dist/dzeta / sigma) dzeta + n:
+    the J_dist^-1 cancels exactly against W -- the whitened normalized residual carries the
+    same zeta information as a raw-pixel residual (CI-VIO eq 12), at no inverse.
+    """
+    return distort_jacobian_intrinsics(cam, xn) / sigma_px

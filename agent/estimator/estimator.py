@@ -115,7 +115,9 @@ class Estimator:
         self.st = sh.make_state(t, R, p, v, bg, ba, cov, self.calib.R_CtoI, self.calib.p_CinI,
                                 self.calib.time_offset_s, o.calib_extrinsics,
                                 o.calib_time_offset, o.sigma_extrinsic_rot_rad,
-                                o.sigma_extrinsic_pos_m, o.sigma_time_offset_s)
+                                o.sigma_extrinsic_pos_m, o.sigma_time_offset_s,
+                                o.calib_intrinsics, self.calib.camera, o.sigma_intrinsics,
+                                self.calib.pixel_sigma)
 
     @property
     def initialized(self) -> bool:
@@ -197,10 +199,12 @@ class Estimator:
     def _process_observations(self, frame: CameraFrame, t_cam: float, res: FrameResult):
         st, o = self.st, self.opts
         stats = {"rejected_chi2": 0, "triangulation_failed": 0}
-        cam = self.calib.camera
+        intr = st.intr_var is not None
+        cam = st.camera if intr else self.calib.camera
         ids = np.asarray(frame.track_ids, dtype=np.int64)
         if len(ids):
-            xn = undistort(cam, np.asarray(frame.uv, float))
+            uv = np.asarray(frame.uv, float)
+            xn = undistort(cam, uv)
             W = whitening(cam, xn, self.calib.pixel_sigma)
         seen = set()
         slam_obs: dict[int, Track] = {}
@@ -209,14 +213,16 @@ class Estimator:
                 continue
             seen.add(tid)
             if tid in st.slam:
-                slam_obs[tid] = Track([t_cam], [xn[k]], [W[k]])
+                slam_obs[tid] = Track([t_cam], [xn[k]], [W[k]], [uv[k]] if intr else None)
                 continue
             tr = self.tracks.get(tid)
             if tr is None:
-                tr = self.tracks[tid] = Track([], [], [])
+                tr = self.tracks[tid] = Track([], [], [], [] if intr else None)
             tr.times.append(t_cam)
             tr.xn.append(xn[k])
             tr.W.append(W[k])
+            if intr:
+                tr.uv.append(uv[k])
 
         if o.zupt:
             self._zero_velocity_update(res, stats)
@@ -244,6 +250,8 @@ class Estimator:
         if len(msckf) > o.max_msckf_per_update:
             keep = sorted(msckf, key=lambda i: -len(msckf[i].times))[:o.max_msckf_per_update]
             msckf = {i: msckf[i] for i in keep}
+        if intr:
+            self._refresh_tracks_inplace(msckf)
         res.msckf_used = len(msckf_update_batch_inplace(st, msckf, o, stats))
         for tid in lost:
             self.tracks.pop(tid, None)
@@ -252,6 +260,8 @@ class Estimator:
 
         # SLAM update (FEJ), then delayed initialization.
         if slam_obs:
+            if intr:
+                self._refresh_tracks_inplace(slam_obs)
             rejected = set(slam_update_batch_inplace(st, slam_obs, o, stats))
             for tid in slam_obs:
                 f = st.slam[tid]
@@ -262,6 +272,8 @@ class Estimator:
                     # switched track): free its slot rather than let it linger.
                     sh.marginalize_inplace(st, f.var)
                     res.slam_marginalized += 1
+        if intr:
+            self._refresh_tracks_inplace(slam_cand)
         for tid, tr in slam_cand.items():
             if slam_initialize_inplace(st, tid, tr, o, stats):
                 res.slam_initialized += 1
@@ -277,11 +289,39 @@ class Estimator:
                 tr = self.tracks[tid]
                 if tr.times and tr.times[0] == marg_time:
                     del tr.times[0], tr.xn[0], tr.W[0]
+                    if tr.uv is not None:
+                        del tr.uv[0]
                     if not tr.times:
                         del self.tracks[tid]
         res.rejected_chi2 = stats["rejected_chi2"]
         res.triangulation_failed = stats["triangulation_failed"]
         res.outlier_observations = stats.get("outlier_obs", 0)
+
+    def _refresh_tracks_inplace(self, tracks: dict) -> None:
+        """Re-undistort the raw pixels of ``tracks`` with the current intrinsics estimate.
+
+        Online intrinsics (calib_intrinsics): observations stay in normalized
+        coordinates, but every update re-undistorts them with the current zeta_hat, so the
+        residual is consistent with the state and its zeta dependence is carried exactly
+        (camera.whitened_intrinsics_jacobian).  Why not raw-pixel residuals: this keeps
+        triangulation, the batched updaters, gating and ZUPT unchanged (and bit-for-bit
+        identical with the option off); whitened by W = J_dist / sigma the normalized
+        residual equals the pixel residual to first order.  Cost: one cv2.undistortPoints
+        over the observations used per update.
+        """
+        trs = [tr for tr in tracks.values() if tr.uv]
+        if not trs:
+            return
+        cam = self.st.camera
+        uv = np.concatenate([np.asarray(tr.uv) for tr in trs])
+        xn = undistort(cam, uv)
+        W = whitening(cam, xn, self.calib.pixel_sigma)
+        k = 0
+        for tr in trs:
+            m = len(tr.uv)
+            tr.xn = list(xn[k:k + m])
+            tr.W = list(W[k:k + m])
+            k += m
 
     # ------------------------------------------------------------------ zero velocity
     def _zero_velocity_update(self, res, stats) -> None:

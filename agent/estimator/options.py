@@ -30,7 +30,10 @@ class EstimatorOptions:
     zupt: zero-velocity update when the median feature disparity over the last
     zupt_window frames is below zupt_max_disparity_px (static device: MSCKF features
     then have no parallax and the window drifts), velocity noise zupt_sigma_mps; sigma_* : priors of calibration
-    states when calibrated online.
+    states when calibrated online; calib_intrinsics: online camera intrinsics zeta =
+    (fx, fy, cx, cy, k1, k2, p1, p2) (off by default) with prior sigmas
+    sigma_intrinsic_focal_px, sigma_intrinsic_center_px, sigma_intrinsic_radial (k1, k2),
+    sigma_intrinsic_tangential (p1, p2).
     """
 
     num_clones: int = 11
@@ -56,6 +59,11 @@ class EstimatorOptions:
     sigma_extrinsic_rot_rad: float = 0.005
     sigma_extrinsic_pos_m: float = 0.01
     sigma_time_offset_s: float = 0.005
+    calib_intrinsics: bool = False
+    sigma_intrinsic_focal_px: float = 1.0
+    sigma_intrinsic_center_px: float = 1.0
+    sigma_intrinsic_radial: float = 0.005
+    sigma_intrinsic_tangential: float = 0.001
 
     def __post_init__(self) -> None:
         self.validate()
@@ -75,6 +83,10 @@ class EstimatorOptions:
         if self.init_mode not in INIT_MODES:
             raise ValueError(
                 f"estimator option init_mode must be one of {INIT_MODES}, got {self.init_mode!r}")
+        for name in ("sigma_intrinsic_focal_px", "sigma_intrinsic_center_px",
+                     "sigma_intrinsic_radial", "sigma_intrinsic_tangential"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"estimator option {name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.triangulation_min_depth_m < self.triangulation_max_depth_m:
             raise ValueError("estimator options triangulation_min_depth_m/max_depth_m invalid")
 
@@ -118,6 +130,13 @@ class EstimatorOptions:
         for part in section.split("."):
             table = table.get(part, {}) if isinstance(table, dict) else {}
         return cls.from_dict(table, where=f"{path}:{section}")
+
+    @property
+    def sigma_intrinsics(self) -> tuple[float, ...]:
+        """(8,) prior sigmas of zeta = (fx, fy, cx, cy, k1, k2, p1, p2)."""
+        f, c = self.sigma_intrinsic_focal_px, self.sigma_intrinsic_center_px
+        k, p = self.sigma_intrinsic_radial, self.sigma_intrinsic_tangential
+        return (f, f, c, c, k, k, p, p)
 
     def replace(self, **changes: Any) -> "EstimatorOptions":
         return dataclasses.replace(self, **changes)

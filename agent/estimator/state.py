@@ -8,7 +8,9 @@ invertible feature initialization.  P is kept symmetric and a failed PSD check r
 Error convention (protocol/sensors.py): orientation LEFT/global,
 R_ItoG = Exp(dtheta) R_ItoG_hat; IMU block [dtheta, dp, dv, dbg, dba] (15);
 clone [dtheta, dp] (6); SLAM feature global XYZ dp_F (3); extrinsics
-R_CtoI = Exp(dphi) R_CtoI_hat (phi in I), dp_CinI (6); time offset dt_d (1).
+R_CtoI = Exp(dphi) R_CtoI_hat (phi in I), dp_CinI (6); time offset dt_d (1);
+camera intrinsics zeta = (fx, fy, cx, cy, k1, k2, p1, p2) additive (8), kept in
+``State.camera`` (a CameraModel) when calibrated online.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agent.estimator.camera import camera_from_intrinsics, intrinsics_vector
 from geometry.so3 import exp_so3
 
 
@@ -89,6 +92,9 @@ class State:
     imu_var: Var = field(default_factory=lambda: Var("imu", 15))
     extr_var: Var | None = None
     td_var: Var | None = None
+    intr_var: Var | None = None
+    camera: object = None                             # CameraModel estimate (intrinsics on)
+    pixel_sigma: float = 1.0                          # px, whitens the intrinsics Jacobian
     clones: dict = field(default_factory=dict)        # t -> Clone (insertion = time order)
     slam: dict = field(default_factory=dict)          # track_id -> SlamFeature
     variables: list = field(default_factory=list)
@@ -112,12 +118,18 @@ class State:
 
 def make_state(t: float, R_ItoG, p, v, bg, ba, cov15, R_CtoI, p_CinI, time_offset,
                calib_extrinsics=False, calib_time_offset=False, sig_rot=0.005, sig_pos=0.01,
-               sig_td=0.005) -> State:
-    """A state with only the IMU (and optional calibration) variables."""
+               sig_td=0.005, calib_intrinsics=False, camera=None,
+               sig_intrinsics=(1.0, 1.0, 1.0, 1.0, 0.005, 0.005, 0.001, 0.001),
+               pixel_sigma=1.0) -> State:
+    """A state with only the IMU (and optional calibration) variables.
+
+    calib_intrinsics needs ``camera`` (CameraModel, the initial zeta); sig_intrinsics (8,)
+    prior sigmas of (fx, fy, cx, cy [px], k1, k2, p1, p2).
+    """
     imu = ImuState(np.array(R_ItoG, float), np.array(p, float), np.array(v, float),
                    np.array(bg, float), np.array(ba, float))
     st = State(t=t, imu=imu, R_CtoI=np.array(R_CtoI, float), p_CinI=np.array(p_CinI, float),
-               time_offset=float(time_offset))
+               time_offset=float(time_offset), pixel_sigma=float(pixel_sigma))
     st.variables = [st.imu_var]
     diag = []
     if calib_extrinsics:
@@ -128,6 +140,13 @@ def make_state(t: float, R_ItoG, p, v, bg, ba, cov15, R_CtoI, p_CinI, time_offse
         st.td_var = Var("time_offset", 1)
         st.variables.append(st.td_var)
         diag += [sig_td ** 2]
+    if calib_intrinsics:
+        if camera is None:
+            raise ValueError("calib_intrinsics needs the initial camera model")
+        st.intr_var = Var("intrinsics", 8)
+        st.variables.append(st.intr_var)
+        st.camera = camera
+        diag += [float(s) ** 2 for s in sig_intrinsics]
     st.reindex()
     P = np.zeros((st.n, st.n))
     P[:15, :15] = np.asarray(cov15, float)
@@ -177,6 +196,9 @@ def apply_correction_inplace(st: State, dx: np.ndarray) -> None:
         st.p_CinI = st.p_CinI + dx[j + 3:j + 6]
     if st.td_var is not None:
         st.time_offset += float(dx[st.td_var.idx])
+    if st.intr_var is not None:
+        j = st.intr_var.idx
+        st.camera = camera_from_intrinsics(st.camera, intrinsics_vector(st.camera) + dx[j:j + 8])
     if st.clones:
         cl = list(st.clones.values())
         idx = np.array([c.var.idx for c in cl])

@@ -12,6 +12,7 @@ from scipy.linalg import qr
 from scipy.stats import chi2
 
 from agent.estimator import state as sh
+from agent.estimator.camera import whitened_intrinsics_jacobian
 from agent.estimator.features import jacobians, predict, triangulate
 from agent.estimator.state import State, Var
 
@@ -24,11 +25,14 @@ def chi2_threshold(dof: int, multiplier: float) -> float:
 
 @dataclass
 class Track:
-    """Observations of one feature track: clone times, normalized xy, whitening."""
+    """Observations of one feature track: clone times, normalized xy, whitening; raw
+    distorted pixels uv only when intrinsics are calibrated online (re-undistorted with
+    the current intrinsics before each use, Estimator._refresh_tracks_inplace)."""
 
     times: list
     xn: list
     W: list
+    uv: list | None = None
 
 
 def _poses(st: State, times, use_fej: bool):
@@ -60,7 +64,8 @@ def feature_system(st: State, track: Track, p_FinG_lin: np.ndarray, p_FinG_res: 
     H_th, H_p, H_f, H_phi, H_pc = jacobians(R_lin, p_lin, p_FinG_lin, st.R_CtoI, st.p_CinI)
     order: list[Var] = [c.var for c in cl]
     extra = 6 if st.extr_var is not None else 0
-    H_x = np.zeros((2 * M, 6 * M + extra))
+    n_in = 8 if st.intr_var is not None else 0
+    H_x = np.zeros((2 * M, 6 * M + extra + n_in))
     Hth = W @ H_th
     Hp = W @ H_p
     for m in range(M):
@@ -69,7 +74,11 @@ def feature_system(st: State, track: Track, p_FinG_lin: np.ndarray, p_FinG_res: 
     if extra:
         order.append(st.extr_var)
         H_x[:, 6 * M:6 * M + 3] = (W @ H_phi).reshape(-1, 3)
-        H_x[:, 6 * M + 3:] = (W @ H_pc).reshape(-1, 3)
+        H_x[:, 6 * M + 3:6 * M + 6] = (W @ H_pc).reshape(-1, 3)
+    if n_in:
+        order.append(st.intr_var)
+        H_x[:, 6 * M + extra:] = whitened_intrinsics_jacobian(st.camera, xn, st.pixel_sigma
+                                                              ).reshape(-1, 8)
     H_f = (W @ H_f).reshape(-1, 3)
     return order, H_x, H_f, r, p_FinC
 
@@ -129,8 +138,13 @@ def msckf_update_inplace(st: State, tracks: dict, opts, stats) -> list:
         return []
     all_clones = [c.var for c in st.clones.values()]
     col_of = {id(v): 6 * i for i, v in enumerate(all_clones)}
-    extra = 6 if st.extr_var is not None else 0
-    nx = 6 * len(all_clones) + extra
+    calib = [v for v in (st.extr_var, st.intr_var) if v is not None]
+    nx = 6 * len(all_clones) + sum(v.size for v in calib)
+    calib_col = {}
+    c0 = 6 * len(all_clones)
+    for v in calib:
+        calib_col[id(v)] = c0
+        c0 += v.size
     rows_H, rows_r, used = [], [], []
     for tid, tr in tracks.items():
         pf, tr = robust_triangulate(st, tr, opts, stats)
@@ -143,12 +157,11 @@ def msckf_update_inplace(st: State, tracks: dict, opts, stats) -> list:
             stats["rejected_chi2"] += 1
             continue
         Hfull = np.zeros((len(r), nx))
-        for k, v in enumerate(order):
-            if v.kind == "clone":
-                c0 = col_of[id(v)]
-                Hfull[:, c0:c0 + 6] = H_x[:, 6 * k:6 * k + 6]
-            else:
-                Hfull[:, nx - 6:] = H_x[:, 6 * k:6 * k + 6]
+        k = 0
+        for v in order:
+            c0 = col_of[id(v)] if v.kind == "clone" else calib_col[id(v)]
+            Hfull[:, c0:c0 + v.size] = H_x[:, k:k + v.size]
+            k += v.size
         rows_H.append(Hfull)
         rows_r.append(r)
         used.append(tid)
@@ -157,7 +170,7 @@ def msckf_update_inplace(st: State, tracks: dict, opts, stats) -> list:
     H = np.concatenate(rows_H)
     r = np.concatenate(rows_r)
     H, r = compress(H, r)
-    order = all_clones + ([st.extr_var] if extra else [])
+    order = all_clones + calib
     sh.ekf_update_inplace(st, order, H, r)
     return used
 
