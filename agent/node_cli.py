@@ -4,7 +4,6 @@ Registered by agent/cli.py (``from agent.node_cli import register as register_ag
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import time
@@ -171,22 +170,10 @@ def register(subparsers) -> None:
 
 
 def standalone(argv=None) -> int:
-    """``python -m agent.node_cli ARGS`` = ``zenvio agent ARGS`` (used by zenvio fleet and
-    tests, so they do not depend on how agent/cli.py registers subcommands)."""
-    import sys
+    """``python -m agent.node_cli ARGS`` = ``zenvio agent ARGS`` (how launchers and tests start it)."""
+    from zenvio.cli import run_one
 
-    parser = argparse.ArgumentParser(prog="zenvio")
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    sub = parser.add_subparsers(dest="command")
-    register(sub)
-    args = parser.parse_args(["agent", *(sys.argv[1:] if argv is None else argv)])
-    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"zenvio agent: error: {exc}", file=sys.stderr)
-        return 2
+    return run_one(register, "agent", argv)
 
 
 if __name__ == "__main__":

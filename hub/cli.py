@@ -1,7 +1,6 @@
 """``zenvio hub``: the hub service as a long-running Zenoh process (see hub/node.py)."""
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -109,21 +108,10 @@ def register(subparsers) -> None:
 
 
 def standalone(argv=None) -> int:
-    """``python -m hub.cli ARGS`` = ``zenvio hub ARGS``."""
-    parser = argparse.ArgumentParser(prog="zenvio")
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    sub = parser.add_subparsers(dest="command")
-    register(sub)
-    argv = list(sys.argv[1:] if argv is None else argv)
-    verbose = [a for a in argv if a in ("-v", "-vv", "--verbose")]
-    args = parser.parse_args([*verbose, "hub", *[a for a in argv if a not in verbose]])
-    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"zenvio hub: error: {exc}", file=sys.stderr)
-        return 2
+    """``python -m hub.cli ARGS`` = ``zenvio hub ARGS`` (how launchers and tests start it)."""
+    from zenvio.cli import run_one
+
+    return run_one(register, "hub", argv)
 
 
 if __name__ == "__main__":

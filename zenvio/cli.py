@@ -51,9 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=logging.WARNING - 10 * min(args.verbose, 2),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -70,6 +68,25 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"zenvio {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    return _dispatch(parser, parser.parse_args(argv))
+
+
+def run_one(register, name: str, argv: list[str] | None = None) -> int:
+    """``python -m MODULE ARGS`` = ``zenvio NAME ARGS``, loading only that subcommand.
+
+    Child processes (fleet agents, the hub) start this way, so they do not import every
+    subsystem's CLI. ``-v`` flags may stand anywhere.
+    """
+    parser = argparse.ArgumentParser(prog="zenvio")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    register(parser.add_subparsers(dest="command", metavar="COMMAND"))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbose = [a for a in argv if a in ("-v", "-vv", "--verbose")]
+    return _dispatch(parser, parser.parse_args([*verbose, name, *[a for a in argv if a not in verbose]]))
 
 
 if __name__ == "__main__":

@@ -471,20 +471,10 @@ def register(subparsers) -> None:
 
 
 def standalone(argv=None) -> int:
-    """``python -m zenvio.fleet ARGS`` = ``zenvio fleet ARGS``."""
-    import argparse
-    import logging
+    """``python -m zenvio.fleet ARGS`` = ``zenvio fleet ARGS`` (how launchers and tests start it)."""
+    from zenvio.cli import run_one
 
-    parser = argparse.ArgumentParser(prog="zenvio")
-    sub = parser.add_subparsers(dest="command")
-    register(sub)
-    args = parser.parse_args(["fleet", *(sys.argv[1:] if argv is None else argv)])
-    logging.basicConfig(level=logging.WARNING)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"zenvio fleet: error: {exc}", file=sys.stderr)
-        return 2
+    return run_one(register, "fleet", argv)
 
 
 if __name__ == "__main__":
