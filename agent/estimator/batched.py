@@ -11,7 +11,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from agent.estimator import state as sh
-from agent.estimator.camera import whitened_intrinsics_jacobian
+from agent.estimator.camera import pixel_residual_system, whitened_intrinsics_jacobian
 from agent.estimator.features import project_jacobian
 from geometry.so3 import skew
 from agent.estimator.updaters import chi2_threshold, compress
@@ -150,6 +150,14 @@ def _system(st, Rl, pl, Rcur, pcur, CI, XN, W, mask, pf_lin, pf_res, C):
     pCl = (pIl - p_CinI) @ R_CtoI
     pCl[..., 2] = np.where(np.abs(pCl[..., 2]) > 1e-9, pCl[..., 2], 1.0)
     Hp = project_jacobian(pCl.reshape(-1, 3)).reshape(F, M, 2, 3)
+    if st.intr_var is not None:
+        # Online intrinsics: raw-pixel residual and pixel Jacobians at the prediction
+        # (camera.pixel_residual_system: no noise-dependent W, unbiased zeta).
+        zl = pCl[..., :2] / pCl[..., 2:3]
+        r, W = pixel_residual_system(st.camera, XN.reshape(-1, 2), z.reshape(-1, 2),
+                                     zl.reshape(-1, 2), st.pixel_sigma)
+        r = (r.reshape(F, M, 2) * mask[..., None]).reshape(F, 2 * M)
+        W = W.reshape(F, M, 2, 2) * mask[..., None, None]
     WHp = W @ Hp
     WHpR = WHp @ (R_ItoC @ RlT)                                # (F,M,2,3)
     Hf = WHpR
@@ -168,7 +176,8 @@ def _system(st, Rl, pl, Rcur, pcur, CI, XN, W, mask, pf_lin, pf_res, C):
         Hx = np.concatenate([Hx, He], axis=3)
     if st.intr_var is not None:
         # Padded observations (mask False) must add zero rows: mask the block.
-        Hz = whitened_intrinsics_jacobian(st.camera, XN.reshape(-1, 2), st.pixel_sigma)
+        # At the predicted projection of the linearization point (camera.py docstring).
+        Hz = whitened_intrinsics_jacobian(st.camera, zl.reshape(-1, 2), st.pixel_sigma)
         Hz = Hz.reshape(F, M, 2, 8) * mask[..., None, None]
         Hx = np.concatenate([Hx, Hz], axis=3)
         nx += 8

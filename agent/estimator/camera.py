@@ -115,15 +115,35 @@ def undistort_jacobian_intrinsics(cam: CameraModel, xn: np.ndarray) -> np.ndarra
     return -np.linalg.solve(distort_jacobian(cam, xn), distort_jacobian_intrinsics(cam, xn))
 
 
-def whitened_intrinsics_jacobian(cam: CameraModel, xn: np.ndarray, sigma_px: float) -> np.ndarray:
-    """(M,2,8) Jacobian of the whitened normalized residual w.r.t. the intrinsics error.
+def whitened_intrinsics_jacobian(cam: CameraModel, z_n: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(M,2,8) whitened Jacobian dh_dist/dzeta / sigma (CI-VIO eq 12) at z_n (M,2).
 
-    The residual is r = W (undistort(uv; zeta_hat) - z_n(x_hat)) with W = J_dist / sigma
-    (whitening), the observation re-undistorted with the current zeta_hat.  With
-    dzeta = zeta - zeta_hat, undistort(uv; zeta) = xn + (d xn / d zeta) dzeta and
-    d xn / d zeta = -J_dist^-1 dh_dist/dzeta (undistort_jacobian_intrinsics), so
-    r = W H_x dx - W (d xn / d zeta) dzeta + n = W H_x dx + (dh_dist/dzeta / sigma) dzeta + n:
-    the J_dist^-1 cancels exactly against W -- the whitened normalized residual carries the
-    same zeta information as a raw-pixel residual (CI-VIO eq 12), at no inverse.
+    z_n: the PREDICTED normalized projections (from the state), not the observations.
+    Used with the raw-pixel residual of pixel_residual_system.  Equivalently, for the
+    normalized residual W (undistort(uv; zeta_hat) - z_n) with W = J_dist / sigma, the
+    implicit function theorem gives d undistort/d zeta = -J_dist^-1 dh_dist/dzeta
+    (undistort_jacobian_intrinsics) and the J_dist^-1 cancels against W: the same block.
+    Evaluated at the observation instead, dh/dfx = x_d would contain the pixel noise,
+    which correlates H with r (errors-in-variables) and biases f upward by ~sigma^2/f per
+    observation (measured: +30..45 px in 20 s of slow motion, NEES ~100 for 8 dof).
     """
-    return distort_jacobian_intrinsics(cam, xn) / sigma_px
+    return distort_jacobian_intrinsics(cam, z_n) / sigma_px
+
+
+def pixel_residual_system(cam: CameraModel, xn: np.ndarray, z_res: np.ndarray, z_lin: np.ndarray,
+                          sigma_px: float):
+    """Raw-pixel residual and pixel Jacobian used when intrinsics are calibrated online.
+
+    xn (M,2): observations undistorted with ``cam`` (so distort(cam, xn) = the raw pixels
+    uv exactly, cv2 tight criteria); z_res / z_lin (M,2): predicted normalized projections
+    at the current estimate / the linearization point.  Returns r (M,2) = (uv - h_dist(
+    zeta, z_res)) / sigma (CI-VIO eq 12) and W (M,2,2) = J_dist(z_lin) / sigma, to be used
+    like the whitening: H = W dz_n/dx.  Why pixels here: the normalized whitening
+    W = J_dist(xn_observed) depends on the noisy observation; with distortion that noise
+    correlates with the zeta Jacobian and biases the focal length (measured +11 px in a
+    20 s slow run with EuRoC-like distortion at f = 400); in pixels it is unbiased.
+    With the option off the normalized path is used unchanged.
+    """
+    uv = distort(cam, xn)
+    r = (uv - distort(cam, z_res)) / sigma_px
+    return r, distort_jacobian(cam, z_lin) / sigma_px

@@ -300,14 +300,15 @@ class Estimator:
     def _refresh_tracks_inplace(self, tracks: dict) -> None:
         """Re-undistort the raw pixels of ``tracks`` with the current intrinsics estimate.
 
-        Online intrinsics (calib_intrinsics): observations stay in normalized
-        coordinates, but every update re-undistorts them with the current zeta_hat, so the
-        residual is consistent with the state and its zeta dependence is carried exactly
-        (camera.whitened_intrinsics_jacobian).  Why not raw-pixel residuals: this keeps
-        triangulation, the batched updaters, gating and ZUPT unchanged (and bit-for-bit
-        identical with the option off); whitened by W = J_dist / sigma the normalized
-        residual equals the pixel residual to first order.  Cost: one cv2.undistortPoints
-        over the observations used per update.
+        Online intrinsics (calib_intrinsics): tracks keep their raw pixels; before every
+        use the normalized observations (for triangulation, gating, the batched layout)
+        are recomputed with the current zeta_hat, so distort(zeta_hat, xn) returns the
+        raw pixels exactly and the updaters form the residual in RAW PIXELS
+        (camera.pixel_residual_system, Jacobians at the prediction).  Why pixels and not
+        the normalized residual: its whitening J_dist(xn_observed) / sigma depends on the
+        noisy observation, which with distortion biases the focal length (camera.py).
+        Option off: none of this runs; the normalized path is bit-for-bit unchanged.
+        Cost: one cv2.undistortPoints over the observations used per update.
         """
         trs = [tr for tr in tracks.values() if tr.uv]
         if not trs:

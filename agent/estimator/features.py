@@ -2,7 +2,8 @@
 
 Model (eq 14, frames renamed): p_FinI = R_GtoI (p_FinG - p_IinG),
 p_FinC = R_CtoI^T (p_FinI - p_CinI), z_n = [x/z, y/z] (eq 13); the distortion h_dist
-(eq 12) is undone on the observation (camera.undistort) and its Jacobian whitens noise.
+(eq 12) is undone on the observation (camera.undistort) and its Jacobian whitens noise
+(with online intrinsics the residual is in raw pixels instead: camera.pixel_residual_system).
 
 Jacobians with the left/global error (R_ItoG = Exp(dth) R_ItoG_hat):
   d p_FinC / d dth_I  = R_ItoC R_GtoI [p_FinG - p_IinG]x

@@ -12,7 +12,7 @@ from scipy.linalg import qr
 from scipy.stats import chi2
 
 from agent.estimator import state as sh
-from agent.estimator.camera import whitened_intrinsics_jacobian
+from agent.estimator.camera import pixel_residual_system, whitened_intrinsics_jacobian
 from agent.estimator.features import jacobians, predict, triangulate
 from agent.estimator.state import State, Var
 
@@ -62,6 +62,11 @@ def feature_system(st: State, track: Track, p_FinG_lin: np.ndarray, p_FinG_res: 
     _, p_FinC, z = predict(R_cur, p_cur, p_FinG_res, st.R_CtoI, st.p_CinI)
     r = np.einsum("mij,mj->mi", W, xn - z).reshape(-1)
     H_th, H_p, H_f, H_phi, H_pc = jacobians(R_lin, p_lin, p_FinG_lin, st.R_CtoI, st.p_CinI)
+    if st.intr_var is not None:
+        # Online intrinsics: raw-pixel residual, pixel Jacobians at the prediction.
+        z_lin = predict(R_lin, p_lin, p_FinG_lin, st.R_CtoI, st.p_CinI)[2]
+        r, W = pixel_residual_system(st.camera, xn, z, z_lin, st.pixel_sigma)
+        r = r.reshape(-1)
     order: list[Var] = [c.var for c in cl]
     extra = 6 if st.extr_var is not None else 0
     n_in = 8 if st.intr_var is not None else 0
@@ -77,7 +82,7 @@ def feature_system(st: State, track: Track, p_FinG_lin: np.ndarray, p_FinG_res: 
         H_x[:, 6 * M + 3:6 * M + 6] = (W @ H_pc).reshape(-1, 3)
     if n_in:
         order.append(st.intr_var)
-        H_x[:, 6 * M + extra:] = whitened_intrinsics_jacobian(st.camera, xn, st.pixel_sigma
+        H_x[:, 6 * M + extra:] = whitened_intrinsics_jacobian(st.camera, z_lin, st.pixel_sigma
                                                               ).reshape(-1, 8)
     H_f = (W @ H_f).reshape(-1, 3)
     return order, H_x, H_f, r, p_FinC

@@ -3,7 +3,6 @@ Jacobian, batched == reference with the intrinsics columns, and a no-op check.""
 from __future__ import annotations
 
 import copy
-import dataclasses
 
 import numpy as np
 import pytest
@@ -17,6 +16,7 @@ from agent.estimator.camera import (camera_from_intrinsics, distort, distort_jac
                                     whitening)
 from agent.estimator.features import predict
 from agent.estimator.updaters import Track, feature_system, msckf_update_inplace
+from geometry.so3 import exp_so3
 from protocol.sensors import CameraModel
 from tests.unit.test_estimator_world import make_world, run
 
@@ -69,9 +69,10 @@ def _window_state(cam, rng, n_clones=5):
 
 
 def test_feature_system_intrinsics_block_matches_finite_difference():
-    """H_zeta of the whitened residual r = W (undistort(uv; zeta) - z_n(x)) equals -dr/dzeta
-    (re-undistortion at the perturbed zeta, W held), and equals the raw-pixel residual's
-    Jacobian (uv - h_dist(zeta, z_n)) / sigma to first order."""
+    """With intrinsics on, feature_system returns the raw-pixel residual
+    r = (uv - h_dist(zeta, z_n(x))) / sigma; its zeta block and a clone's pose block equal
+    -dr/d(estimate) numerically, and the zeta block also matches the re-undistorted
+    normalized residual W (undistort(uv; zeta) - z_n) to first order."""
     cam = CameraModel(752, 480, 458.654, 457.296, 367.215, 248.375, EUROC)
     rng = np.random.default_rng(8)
     st = _window_state(cam, rng)
@@ -89,18 +90,31 @@ def test_feature_system_intrinsics_block_matches_finite_difference():
     Hz = H_x[:, -8:].reshape(len(cl), 2, 8)
     zeta = intrinsics_vector(cam)
 
+    def r_pix(zt, R=R):
+        zz = predict(R, p, pf, st.R_CtoI, st.p_CinI)[2]
+        return (uv - distort(camera_from_intrinsics(cam, zt), zz)) / st.pixel_sigma
+
+    assert np.allclose(r.reshape(-1, 2), r_pix(zeta), atol=1e-6)
+    assert np.allclose(Hz, -_fd(r_pix, zeta, EPS), rtol=1e-5, atol=1e-6)
+    # Orientation of clone 2 (left/global error): pixel whitening J_dist(z) / sigma.
+    k = 2
+    num = []
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = 1e-6
+        Rp, Rm = R.copy(), R.copy()
+        Rp[k] = exp_so3(e) @ R[k]
+        Rm[k] = exp_so3(-e) @ R[k]
+        num.append((r_pix(zeta, Rp) - r_pix(zeta, Rm))[k] / 2e-6)
+    assert np.allclose(H_x[2 * k:2 * k + 2, 6 * k:6 * k + 3], -np.stack(num, 1), rtol=1e-5,
+                       atol=1e-4)
+
     def r_norm(zt):
         return np.einsum("mij,mj->mi", W, undistort(camera_from_intrinsics(cam, zt), uv) - z)
 
-    assert np.allclose(r.reshape(-1, 2), r_norm(zeta), atol=1e-9)
-    assert np.allclose(Hz, -_fd(r_norm, zeta, EPS), rtol=1e-4, atol=1e-6)
-
-    def r_pix(zt):
-        return (uv - distort(camera_from_intrinsics(cam, zt), z)) / st.pixel_sigma
-
-    # Raw-pixel Jacobian is evaluated at z_n, ours at the observation: O(noise) apart.
-    Hpix = -_fd(r_pix, zeta, EPS)
-    rel = np.linalg.norm(Hz - Hpix, axis=(1, 2)) / np.linalg.norm(Hpix, axis=(1, 2))
+    # Exact derivative of the re-undistorted residual vs ours: O(noise) apart.
+    Hn = -_fd(r_norm, zeta, EPS)
+    rel = np.linalg.norm(Hz - Hn, axis=(1, 2)) / np.linalg.norm(Hn, axis=(1, 2))
     assert rel.max() < 3e-2, rel
     # The EKF correction moves the camera estimate by exactly dx's intrinsics slice.
     dx = np.zeros(st.n)
@@ -151,8 +165,10 @@ def test_batched_msckf_with_intrinsics_matches_reference():
 
 
 def test_intrinsics_on_with_a_pinned_prior_reproduces_option_off():
-    """A ~zero prior on zeta makes online calibration a no-op: same trajectory as off
-    (checks the re-undistortion, column bookkeeping and marginalization of raw pixels)."""
+    """A ~zero prior on zeta makes online calibration a no-op: the trajectory matches the
+    option-off run to within the normalized-vs-pixel residual difference (second order,
+    mm), which checks the re-undistortion, column bookkeeping and the marginalization of
+    the stored raw pixels (a misaligned pixel would cost tens of px)."""
     w = make_world(duration=6.0, seed=2, distortion=EUROC)
     _, poses_off, est_off = run(w, "indp-slam")
     tiny = EstimatorOptions(calib_intrinsics=True, sigma_intrinsic_focal_px=1e-9,
@@ -163,8 +179,10 @@ def test_intrinsics_on_with_a_pinned_prior_reproduces_option_off():
     assert est_on.st.n == est_off.st.n + 8
     p_off = np.stack([p for _, _, p, _ in poses_off])
     p_on = np.stack([p for _, _, p, _ in poses_on])
-    assert np.abs(p_on - p_off).max() < 1e-6
-    assert np.allclose(est_on.pose()[3], est_off.pose()[3], rtol=1e-5, atol=1e-12)
+    assert np.abs(p_on - p_off).max() < 0.01
+    assert np.allclose(est_on.pose()[3], est_off.pose()[3], rtol=0.05, atol=1e-9)
+    assert np.abs(intrinsics_vector(est_on.st.camera)
+                  - intrinsics_vector(w.sensors.calibration.camera)).max() < 1e-6
 
 
 def test_intrinsics_options_validated():
