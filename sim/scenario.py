@@ -86,7 +86,8 @@ class TrajectoryConfig:
     look_jitter_deg: amplitude of the head/hand rotation wobble.
     knot_spacing_s: control-point spacing of the continuous-time spline fitted to file
     trajectories (real poses are noisy at 200 Hz; knots every 0.1–0.2 s keep
-    accelerations physical). keep_clocks: do not rebase file trajectories to t = 0.
+    accelerations physical; unused with imu.files, where the recorded poses themselves are
+    followed). keep_clocks: do not rebase file trajectories to t = 0.
     """
 
     kind: str = "procedural"

@@ -2,7 +2,9 @@
 
 Per agent: a continuous-time spline trajectory (procedural or from a file), IMU samples
 on a uniform grid (synthesized as exact spline derivatives plus Table-I noise, or a
-real recording replayed), camera frames on the IMU grid (every rate/fps-th sample)
+real recording replayed: then the trajectory is the recorded ground truth itself,
+interpolated, see sim.trajectory.SampledTrajectory, the estimator gets the imu.real_*
+noise and, for pose-only files, an honest bias prior, see _unknown_bias_prior), camera frames on the IMU grid (every rate/fps-th sample)
 with tracks, noisy distorted pixels, ORB-like descriptors and outliers.
 
 Time: every agent's first camera frame is at t = 0 + its start time (file

@@ -93,3 +93,69 @@ def test_keep_clocks_models_visits_at_different_times(shared_data):
     n = min(len(kept.truth[1].t), len(rebased.truth[1].t))
     assert n > 1000
     np.testing.assert_allclose(kept.truth[1].p_IinG[:n], rebased.truth[1].p_IinG[:n], atol=2e-3)
+
+
+def _real_sim(d, seq, gt, duration):
+    cfg = load_scenario("room", duration_s=duration, agents={"count": 1},
+                        trajectory={"kind": "file", "files": [str(d / gt)]},
+                        imu={"files": [str(d / f"{seq}_imu0.csv")]})
+    return simulate(cfg, seed=0)
+
+
+def test_real_imu_clock_and_frames_match_the_truth(shared_data):
+    """The camera's truth and the real IMU share clock and body frame (MH_05: static first second)."""
+    res = _real_sim(shared_data / "euroc", "MH_05_difficult", "MH_05_difficult.csv", 20.0)
+    s, tr = res.sensors[0], res.truth[0]
+    # Frame: at rest the accelerometer reads R_GtoI (0, 0, +g) + ba.
+    rest = s.imu.t < 0.8
+    f_I = (s.imu.accel[rest] - tr.ba[rest]).mean(axis=0)
+    up_I = Rotation.from_quat(tr.q_ItoG[0]).inv().apply([0.0, 0.0, 1.0])
+    angle = np.degrees(np.arccos(np.clip(f_I @ up_I / np.linalg.norm(f_I), -1, 1)))
+    assert angle < 0.5, f"gravity in the IMU frame {angle:.2f} deg off the truth's attitude"
+    # Clock: the gyro best matches the truth's body rate at zero shift (to 1 ms).
+    R = Rotation.from_quat(tr.q_ItoG)
+    w_truth = (R[:-1].inv() * R[1:]).as_rotvec() / np.diff(tr.t)[:, None]  # at interval midpoints
+    t_mid = 0.5 * (tr.t[1:] + tr.t[:-1])
+    moving = s.imu.t > 2.0
+    shifts = np.arange(-10, 11) * 1e-3
+    err = []
+    for sh in shifts:
+        w = np.column_stack([np.interp(s.imu.t[moving] + sh, t_mid, w_truth[:, i]) for i in range(3)])
+        err.append(np.sqrt(np.mean((s.imu.gyro[moving] - tr.bg[moving] - w) ** 2)))
+    assert abs(shifts[int(np.argmin(err))]) <= 1e-3, dict(zip(shifts.round(3), np.round(err, 4)))
+
+
+def test_real_imu_truth_is_the_recorded_ground_truth_without_its_steps(shared_data):
+    """Camera truth = the recorded poses (not a smoothed spline), with EuRoC's one-sample
+    position steps (tens of m/s, not measured by the IMU) taken out."""
+    from sim.trajectory import read_pose_file, remove_position_steps
+
+    d = shared_data / "euroc"
+    res = _real_sim(d, "MH_04_difficult", "MH_04_difficult.csv", 50.0)
+    tr = res.truth[0]
+    track = read_pose_file(d / "MH_04_difficult.csv")
+    t_file = (track.t_ns - track.t_ns[0]) * 1e-9
+    on = np.isin(np.round(t_file, 6), np.round(tr.t, 6))  # file samples that are IMU samples
+    assert on.sum() > 5000
+    i_tr = np.searchsorted(np.round(tr.t, 6), np.round(t_file[on], 6))
+    dR = (Rotation.from_quat(tr.q_ItoG[i_tr]).inv() * Rotation.from_quat(track.q_xyzw[on])).magnitude()
+    assert np.degrees(dR.max()) < 1e-3  # the spline of 0.15 s knots was off by up to 2 deg here
+    p_clean, steps = remove_position_steps(track.p)
+    assert len(steps) >= 5 and np.linalg.norm(steps, axis=1).max() > 0.05  # MH_04 has them (13 cm)
+    np.testing.assert_allclose(tr.p_IinG[i_tr], p_clean[on], atol=1e-6)
+    acc2 = np.linalg.norm(np.diff(tr.p_IinG, 2, axis=0), axis=1) / (1 / 200.0) ** 2
+    assert acc2.max() < 60.0, f"truth jumps: {acc2.max():.0f} m/s^2"
+
+
+def test_real_imu_without_file_biases_gets_an_honest_prior(shared_data):
+    """MH_03 (pose-only truth): gyro bias from the static pre-roll, wide accel-bias prior."""
+    d = shared_data / "euroc"
+    res = _real_sim(d, "MH_03_medium", "MH_03_medium.txt", 3.0)
+    init = res.sensors[0].initial
+    sd = np.sqrt(np.diag(init.covariance))
+    # Same ADIS16448 in MH_04/05, whose files give bg ~ (-0.002, 0.021, 0.077) rad/s.
+    from sim.trajectory import read_pose_file
+    bg_ref = read_pose_file(d / "MH_04_difficult.csv").bg[0]
+    assert np.abs(init.bg - bg_ref).max() < 3e-3
+    assert np.all(np.abs(init.bg - bg_ref) < 3 * sd[9:12])
+    assert np.all(sd[12:15] >= 0.15)  # accel bias (~0.14 m/s^2 on this IMU) not known
