@@ -103,9 +103,8 @@ class _CovFactor:
     def matrix(self) -> np.ndarray:
         """(n, n) float64 P = D L L^T D, PSD by construction (a Gram matrix)."""
         n = self.n
-        idx, _ = _tri_index(n)
         L = np.zeros((n, n))
-        L.ravel()[idx] = self.tri
+        L.ravel()[_tri_index(n)] = self.tri
         std = self.std
         if self.bits == 32:
             # Renormalise rows so that diag(L L^T) = 1 exactly despite float32 rounding; stays PSD.
@@ -298,6 +297,9 @@ _NATIVE_DT = {c: np.dtype(c) for c in _WIRE_DT}
 
 
 def _pack(arr, dtype: str, shape_tail: tuple[int, ...], name: str) -> bytes:
+    if type(arr) is np.ndarray and arr.dtype is _WIRE_DT[dtype] and arr.flags.c_contiguous \
+            and not arr.size % math.prod(shape_tail):
+        return arr.tobytes()  # already the wire layout: one call (small arrays are call-bound)
     a = np.asarray(arr)
     if a.size == 0:
         return b""
@@ -333,14 +335,13 @@ def _fixed(data: bytes, n: int, name: str) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=64)
-def _tri_index(n: int) -> tuple[np.ndarray, np.ndarray]:
+def _tri_index(n: int) -> np.ndarray:
     """Flat indices (n(n+1)/2,) of the lower triangle of an (n, n) C-order matrix in wire
-    order (row by row), and the row of each; a take() with them beats a boolean mask."""
+    order (row by row); a take() / put with them beats a boolean mask."""
     rows, cols = np.tril_indices(n)
     idx = rows * n + cols
     idx.setflags(write=False)
-    rows.setflags(write=False)
-    return idx, rows
+    return idx
 
 
 def _chol_psd(corr: np.ndarray) -> np.ndarray:
@@ -374,10 +375,8 @@ def _enc_cov(out: pb.Covariance, P, name: str, bits: int = 64) -> None:
     if not np.isfinite(P).all():
         raise ProtocolError(f"{name}: non-finite covariance")
     var = P.diagonal()
-    if (var < 0).any():
-        raise ProtocolError(f"{name}: negative variance")
-    std = np.sqrt(var)
-    if (std > 0).all():
+    if (var > 0).all():
+        std = np.sqrt(var)
         # Fast path: Cholesky of P itself (P = C C^T, C = D L), then L = D^-1 C on the
         # lower triangle only. Like numpy.linalg.cholesky, it reads only P's lower
         # triangle (P is a covariance: symmetric up to rounding), so no symmetrised copy.
@@ -385,12 +384,14 @@ def _enc_cov(out: pb.Covariance, P, name: str, bits: int = 64) -> None:
         # touched): P.T = U^T U with U upper, so C = U^T is (U in Fortran order).T.
         c, info = dpotrf(P.T, lower=0, clean=0)
         if info == 0:
-            idx, rows = _tri_index(n)
-            tri = c.T.ravel().take(idx)
-            tri *= (1.0 / std)[rows]
-            out.std = std.astype("<f8").tobytes()
-            out.corr_chol = tri.astype("<f4" if bits == 32 else "<f8").tobytes()
+            c *= 1.0 / std  # column j of c (Fortran U) is row j of C: now L = D^-1 C, in place
+            tri = c.T.ravel().take(_tri_index(n))  # the lower triangle of L, row by row
+            out.std = std.astype("<f8", copy=False).tobytes()
+            out.corr_chol = tri.astype("<f4" if bits == 32 else "<f8", copy=False).tobytes()
             return
+    if (var < 0).any():
+        raise ProtocolError(f"{name}: negative variance")
+    std = np.sqrt(var)
     S = 0.5 * (P + P.T)
     # Slow path (singular P or exactly known states): factor the correlation matrix.
     zero = std <= 0.0
@@ -402,7 +403,7 @@ def _enc_cov(out: pb.Covariance, P, name: str, bits: int = 64) -> None:
     corr[np.diag_indices(n)] = 1.0
     L = _chol_psd(corr)
     out.std = std.astype("<f8").tobytes()
-    out.corr_chol = L.ravel().take(_tri_index(n)[0]).astype("<f4" if bits == 32 else "<f8").tobytes()
+    out.corr_chol = L.ravel().take(_tri_index(n)).astype("<f4" if bits == 32 else "<f8").tobytes()
 
 
 def _dec_cov_factor(msg: pb.Covariance, name: str, dim: int | None = None) -> _CovFactor:

@@ -217,3 +217,83 @@ def test_non_finite_arrays_are_refused():
                         np.arange(2), np.array([[0.1, np.nan], [0, 0]]), np.zeros((2, 32), np.uint8))
     with pytest.raises(ProtocolError, match="non-finite"):
         codec.decode("Keyframe", codec.encode(kf))
+
+
+def _state(rng, K=3, S=2):
+    dim = 15 + 6 * K + 3 * S
+    return codec.StateSummary("a", 7, 3.5, np.r_[_quat(rng), rng.normal(size=12)], np.sort(rng.uniform(0, 3, K)),
+                              _quat(rng, K), rng.normal(size=(K, 3)), rng.integers(0, 10**6, S),
+                              rng.normal(size=(S, 3)), _psd(rng, dim))
+
+
+def _reframe(m) -> bytes:
+    """Serialize a (tampered) protobuf message with a valid schema version and CRC."""
+    import struct
+    import zlib
+    m.schema_version = codec.SCHEMA_VERSION
+    body = m.SerializeToString()
+    return body + codec._CRC_TAG + struct.pack("<I", zlib.crc32(body))
+
+
+@pytest.mark.parametrize("K,S", [(0, 0), (3, 2), (11, 3)])
+def test_lazy_state_covariance_behaves_like_a_plain_field(K, S):
+    """P is built from the wire factor on first read, but to a user it is an ordinary
+    attribute: same values as the field-by-field decoder, cached, assignable, and
+    an unread message re-encodes to the very same bytes."""
+    rng = _rng(K + 10 * S)
+    msg = _state(rng, K, S)
+    for bits in (32, 64):
+        data = codec.encode(msg, cov_bits=bits)
+        back = codec.decode("StateSummary", data)
+        assert set(vars(back)) == set(codec.StateSummary.__dataclass_fields__)
+        assert codec.encode(back, cov_bits=bits) == data  # relay without reading P
+        m = codec.pb.StateSummary()
+        m.ParseFromString(data[:-codec._CRC_LEN])
+        ref = codec._dec_StateSummary_fields(m)
+        assert_same(ref, back)
+        P = back.covariance
+        assert P is back.covariance and P.flags.writeable and P.shape == (msg.dim, msg.dim)
+        np.testing.assert_array_equal(P, ref.covariance)
+        assert back.imu_state.flags.writeable and back.clone_q_ItoG.flags.writeable
+        back.covariance = np.eye(msg.dim)
+        assert np.array_equal(codec.decode("StateSummary", codec.encode(back)).covariance, np.eye(msg.dim))
+
+
+@pytest.mark.parametrize("field,tamper,match", [
+    ("covariance.std", lambda m: setattr(m.covariance, "std", m.covariance.std[:-8] + np.array([np.nan]).tobytes()),
+     "non-finite"),
+    ("covariance.std", lambda m: setattr(m.covariance, "std", m.covariance.std[:-8] + np.array([-1.0]).tobytes()),
+     "negative standard deviation"),
+    ("covariance.corr_chol", lambda m: setattr(m.covariance, "corr_chol",
+                                               np.array([np.inf], "<f4").tobytes() + m.covariance.corr_chol[4:]),
+     "non-finite"),
+    ("covariance.corr_chol", lambda m: setattr(m.covariance, "corr_chol", m.covariance.corr_chol[:-4]), "rows"),
+    ("covariance.dim", lambda m: setattr(m.covariance, "dim", m.covariance.dim + 3), "dimension"),
+    ("covariance.corr_bits", lambda m: setattr(m.covariance, "corr_bits", 16), "corr_bits"),
+    ("imu_state", lambda m: setattr(m, "imu_state", np.r_[np.nan, np.zeros(15)].tobytes()), "non-finite"),
+    ("clone_q_ItoG", lambda m: setattr(m, "clone_q_ItoG", m.clone_q_ItoG[:-8]), "clone_q_ItoG"),
+    ("clone_t_ns", lambda m: setattr(m, "clone_t_ns", m.clone_t_ns + b"\0"), "clone_t_ns"),
+    ("slam_p_FinG", lambda m: setattr(m, "slam_p_FinG", m.slam_p_FinG[:-8] + np.array([np.inf]).tobytes()),
+     "non-finite"),
+])
+def test_state_summary_with_valid_crc_but_bad_fields_is_refused_naming_the_field(field, tamper, match):
+    """The fast decoder must refuse exactly what the field-by-field one refuses."""
+    m = codec._enc_StateSummary(_state(_rng(1)), 32)
+    tamper(m)
+    with pytest.raises(ProtocolError, match=match) as err:
+        codec.decode("StateSummary", _reframe(m))
+    assert field.split(".")[0] in str(err.value) or "covariance" in str(err.value)
+
+
+def test_encoding_reads_only_the_lower_triangle_of_a_nearly_symmetric_covariance():
+    """A covariance whose triangles differ by rounding (as a filter's do) still round-trips
+    to float32 precision, and the caller's array is left untouched."""
+    rng = _rng(5)
+    msg = _state(rng)
+    P = msg.covariance + 1e-15 * rng.normal(size=msg.covariance.shape) * np.abs(msg.covariance).max()
+    msg.covariance = P
+    before = P.copy()
+    back = codec.decode("StateSummary", codec.encode(msg))
+    assert np.array_equal(P, before)
+    scale = np.sqrt(np.outer(np.diag(P), np.diag(P)))
+    assert np.max(np.abs(back.covariance - 0.5 * (P + P.T)) / scale) < 1e-5
