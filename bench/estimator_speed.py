@@ -8,6 +8,8 @@ median and p95) and the real-time factor = simulated time / wall time of the est
 """
 from __future__ import annotations
 
+import os
+
 import argparse
 import sys
 import time
@@ -75,8 +77,8 @@ def main(argv=None) -> int:
              f"Command: `.venv/bin/python -m bench.estimator_speed --duration {args.duration:g} --seed {args.seed}`",
              "", "Real-time factor = simulated seconds / estimator wall seconds (IMU feed + frames + pose).",
              "Goal: >= 15x at the Table I configuration; the paper's C++ takes ~3 ms per frame (Table IV).",
-             "Measured on the shared 2-core development machine with other jobs running (load > 2 per",
-             "core), so wall-clock figures are pessimistic; the CPU-time factor excludes waiting for the CPU.", "",
+             f"Load average when the run ended: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (a shared",
+             "machine: wall-clock figures grow with load; the CPU-time factor excludes waiting for the CPU).", "",
              "| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
