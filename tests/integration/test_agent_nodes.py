@@ -16,6 +16,7 @@ import pytest
 
 from protocol import codec, keys
 from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from tests.integration.procs import read_events, stop_process_groups, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -33,36 +34,14 @@ def spawn(tmp: Path, agent_id: str, fleet: str, listen: int, connect: list[int],
 
 
 def events(tmp: Path, agent_id: str) -> list[dict]:
-    path = tmp / f"{agent_id}.jsonl"
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def wait_for(pred, timeout: float = 15.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
+    return read_events(tmp / f"{agent_id}.jsonl")
 
 
 def membership_events(tmp, who, kind, member, after=0.0):
     return [e for e in events(tmp, who) if e["event"] == kind and e.get("id") == member and e["wall"] >= after]
 
 
-def stop_all(procs):
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+stop_all = stop_process_groups
 
 
 @pytest.mark.timeout(90)

@@ -19,6 +19,7 @@ from hub.store import HistoryStore
 from protocol import codec, keys
 from protocol.traffic import encoding_for
 from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from tests.integration.procs import read_events, stop_process_groups, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -44,38 +45,7 @@ def spawn_hub(tmp: Path, fleet: str, port: int, connect: list[int], *extra: str)
                             stderr=open(tmp / "hub.stderr", "ab"), start_new_session=True)
 
 
-def read_events(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except ValueError:
-            pass  # a line cut by SIGKILL
-    return out
-
-
-def wait_for(pred, timeout=20.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def stop(procs):
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+stop = stop_process_groups
 
 
 def agent_window_ids(session, fleet: str, aid: str) -> set[int]:
