@@ -154,12 +154,12 @@ def simulate_record_and_evaluate(config, seed: int, variants: list[str], out: Pa
     from sim.recording import write_recording
     from sim.simulate import simulate
 
-    print(f"[1/3] simulating (seed {seed}) ...", file=sys.stderr)
+    print(f"  simulating (seed {seed}) ...", file=sys.stderr)
     result = simulate(config, seed)
     recording = out / "recording.mcap"
     write_recording(recording, result)
-    print(f"      {len(result.sensors)} agents, recording -> {recording}", file=sys.stderr)
-    print(f"[2/3] running variants: {', '.join(variants)}", file=sys.stderr)
+    print(f"  {len(result.sensors)} agents, recording -> {recording}", file=sys.stderr)
+    print(f"  running variants: {', '.join(variants)}", file=sys.stderr)
     reports = {}
     for variant in variants:
         seed_run = run_seed(variant, result.sensors, result.truth, seed)
@@ -170,8 +170,7 @@ def simulate_record_and_evaluate(config, seed: int, variants: list[str], out: Pa
     from eval.rerun_log import write_run_rrd
 
     rrd = write_run_rrd(out / "run.rrd", [r.estimates for r in seed_run.runs], seed_run.truths, result.landmarks)
-    print(f"      rerun recording -> {rrd} (open with: rerun {rrd})", file=sys.stderr)
-    print("[3/3] summary", file=sys.stderr)
+    print(f"  rerun recording -> {rrd} (open with: rerun {rrd})", file=sys.stderr)
     return reports
 
 

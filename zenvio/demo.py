@@ -91,7 +91,6 @@ def run_fleet_part(args, out: Path) -> dict:
     bad = {k: v for k, v in result["exit_codes"].items() if v != 0}
     if bad:
         raise RuntimeError(f"fleet agents exited with errors {bad}; logs in {result['workdir']}")
-    print(file=sys.stderr)
     return result["report"]
 
 

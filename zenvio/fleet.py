@@ -243,14 +243,18 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
     try:
         fleet.start()
         last = 0.0
+        # One line rewritten in place on a terminal; a line every 5 s in a log file.
+        tty = sys.stderr.isatty()
+        period = 1.0 if tty else 5.0
         while fleet.running() and not stop.is_set():
             stop.wait(0.1)
-            if not options.quiet and time.monotonic() - last > 1.0:
+            if not options.quiet and time.monotonic() - last > period:
                 last = time.monotonic()
                 prog = fleet.progress()
                 text = "  ".join(f"agent {a}: {k}/{n}" for a, (k, n) in prog.items())
-                print(f"\r[fleet {time.monotonic() - t0:6.1f} s] {text}", end="", file=sys.stderr, flush=True)
-        if not options.quiet:
+                print(f"{chr(13) if tty else ''}[fleet {time.monotonic() - t0:6.1f} s] {text}",
+                      end="" if tty else "\n", file=sys.stderr, flush=True)
+        if not options.quiet and tty:
             print(file=sys.stderr)
     finally:
         fleet.shutdown()
