@@ -35,17 +35,6 @@ RESULTS = ROOT / "results" / "fusion_tables.md"
 ROWS = ("indp", "indp-slam", "dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window", "dc-cmsckf-trace", "naive-ekf")
 
 
-def _landmarks(res):
-    out = []
-    for k, s in enumerate(res.sensors):
-        d = {}
-        for j, f in enumerate(s.frames):
-            for tid, lm in zip(f.track_ids.tolist(), res.obs_landmark_ids[k][j].tolist()):
-                d.setdefault(tid, lm)
-        out.append(d)
-    return out
-
-
 def run_one(row: str, seed: int, duration: float, features: int) -> dict:
     from sim.scenario import load_scenario
     from sim.simulate import simulate
@@ -72,7 +61,7 @@ def run_one(row: str, seed: int, duration: float, features: int) -> dict:
                        "common_features": r.counters.get("common_features", 0.0)})
     out = {"agents": agents, "fused": 0, "wrong": 0}
     if fleet is not None:
-        lm = _landmarks(res)
+        lm = res.track_landmarks()
         for k, ag in enumerate(fleet.agents):
             for mine, a, theirs in ag.used_pairs:
                 out["fused"] += 1

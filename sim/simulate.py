@@ -53,6 +53,18 @@ class SimResult:
     obs_landmark_ids: list[list[np.ndarray]] = field(default_factory=list)
     obs_outlier: list[list[np.ndarray]] = field(default_factory=list)
 
+    def track_landmarks(self) -> list[dict[int, int]]:
+        """Per agent: local track id -> true landmark id of its first observation
+        (ground truth, for scoring associations in tests and benchmarks)."""
+        out = []
+        for k, sensors in enumerate(self.sensors):
+            ids: dict[int, int] = {}
+            for j, frame in enumerate(sensors.frames):
+                for tid, lm in zip(frame.track_ids.tolist(), self.obs_landmark_ids[k][j].tolist()):
+                    ids.setdefault(tid, lm)
+            out.append(ids)
+        return out
+
 
 @dataclass
 class _Motion:

@@ -40,18 +40,6 @@ def _short(sensors, n=PREFIX_FRAMES):
     return [dataclasses.replace(s, frames=s.frames[:n]) for s in sensors]
 
 
-def _track_landmarks(res):
-    """Per agent: local track id -> landmark id (truth; test-only)."""
-    out = []
-    for k, s in enumerate(res.sensors):
-        d = {}
-        for j, f in enumerate(s.frames):
-            for tid, lm in zip(f.track_ids.tolist(), res.obs_landmark_ids[k][j].tolist()):
-                d.setdefault(tid, lm)
-        out.append(d)
-    return out
-
-
 def _tamper(rng):
     """Every 10th keyframe of each sender reaches the others with permuted track ids."""
 
@@ -109,7 +97,7 @@ def test_fused_inter_agent_links_are_right(runs):
     fused = wrong = 0
     gated_wrong = gated_wrong_rejected = 0
     for seed, (res, fleet, _, _) in runs.items():
-        lm = _track_landmarks(res)
+        lm = res.track_landmarks()
         for k, agent in enumerate(fleet.agents):
             for mine, a, theirs in agent.used_pairs:
                 fused += 1
@@ -159,7 +147,7 @@ def test_dc_full_window_uses_common_slam_features_and_stays_consistent(runs):
     counters = [r.counters for r in full]
     assert sum(c.get("common_slam_constraints", 0) for c in counters) > 0
     assert sum(c.get("common_slam_measurement_updates", 0) for c in counters) > 0
-    lm = _track_landmarks(res)
+    lm = res.track_landmarks()
     links = [(k, m, a, t) for k, ag in enumerate(fleet.agents) for m, a, t in ag.used_pairs]
     wrong = sum(lm[k][m] != lm[a][t] for k, m, a, t in links)
     assert wrong / len(links) <= 0.01
