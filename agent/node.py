@@ -11,6 +11,7 @@ Zenoh wiring only, no estimation math. Threads:
   membership updated from liveliness, history / feature-history queries answered.
 
 Malformed payloads are refused, counted per (sender key, reason), logged once.
+The cooperative variants' side (shares, their assembly, hub history) is agent/node_fusion.py.
 """
 from __future__ import annotations
 
@@ -39,7 +40,19 @@ class NodeOptions:
     as possible); *_hz: publication rates in sensor time (0 = never); window_s: length of
     each non-overlapping history window; wait_peers: other agents to wait for (via
     liveliness) before the source starts, at most wait_timeout_s; linger_s: stay up after
-    the source ends so that peers get the last messages and queries are answered."""
+    the source ends so that peers get the last messages and queries are answered.
+
+    Cooperative variants only (run_cooperative_source; state_hz / keyframe_hz / window_s
+    do not apply to them): share_hz: share rate in sensor time; drop_prob: probability
+    of dropping each incoming peer state / keyframe / window message (draws seeded by
+    impair_seed, see Impairment); delay_ms: sensor time between a peer's share and its
+    first use; max_lead_s: lockstep, at most this far ahead (sensor time) of the live
+    peers (0 = off), waiting at most lead_timeout_s (wall) for a silent peer;
+    hub_history_s: dc-full-history asks the hub for matching history this often (sensor
+    time, 0 = never; agent.node_fusion.HubHistoryClient); serve_keyframe_history: keep
+    the published keyframes (max_history_windows of them) and answer ``?kind=keyframe``
+    history queries (capability keys.KEYFRAME_HISTORY_CAPABILITY: the hub recovers the
+    keyframes it missed while down)."""
 
     fleet: str = "default"
     agent_id: str = "0"
@@ -56,15 +69,27 @@ class NodeOptions:
     publish_sensors: bool = False
     sensors_from_zenoh: bool = False
     idle_timeout_s: float = 2.0
+    # Cooperative variants (agent.fusion): see run_cooperative_source.
+    share_hz: float = 3.4
+    drop_prob: float = 0.0
+    delay_ms: float = 0.0
+    impair_seed: int = 0
+    max_lead_s: float = 0.0
+    lead_timeout_s: float = 3.0
+    hub_history_s: float = 1.0
+    serve_keyframe_history: bool = True
 
     def __post_init__(self):
         keys.validate_name(self.fleet, "fleet")
         keys.validate_name(self.agent_id, "agent id")
         if self.speed is not None and not self.speed > 0:
             raise ValueError(f"speed {self.speed!r}: must be > 0 (or None for as fast as possible)")
-        for name in ("state_hz", "keyframe_hz", "window_s", "wait_timeout_s", "linger_s", "idle_timeout_s"):
-            if getattr(self, name) < 0:
+        for name in ("state_hz", "keyframe_hz", "window_s", "wait_timeout_s", "linger_s", "idle_timeout_s",
+                     "share_hz", "delay_ms", "max_lead_s", "lead_timeout_s", "hub_history_s"):
+            if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} {getattr(self, name)!r}: must be >= 0")
+        if not 0.0 <= self.drop_prob < 1.0:
+            raise ValueError(f"drop_prob {self.drop_prob!r}: must be in [0, 1)")
 
 
 class PeerSink(Protocol):
@@ -108,6 +133,47 @@ _SINK_METHOD = {"StateSummary": "on_state", "Keyframe": "on_keyframe", "HistoryW
                 "AgentInfo": "on_info", "MergeResult": "on_merge"}
 
 
+class Impairment:
+    """Drops incoming peer fusion messages (state, keyframe, window) with probability p.
+
+    The draw for the n-th message of one kind from one sender comes from a Generator
+    seeded with (seed, receiver, sender, kind, n): the same run drops the same messages,
+    whatever the thread timing. Control messages (AgentInfo, MergeResult) are not dropped.
+    """
+
+    KINDS = ("StateSummary", "Keyframe", "HistoryWindow")
+
+    def __init__(self, p: float, seed: int, receiver: str):
+        import zlib
+
+        self.p, self.seed, self._crc = float(p), int(seed), zlib.crc32
+        self.receiver = self._crc(str(receiver).encode())
+        self._n: dict[tuple[str, str], int] = defaultdict(int)
+        self.seen: dict[str, int] = defaultdict(int)
+        self.dropped: dict[str, int] = defaultdict(int)
+
+    @property
+    def active(self) -> bool:
+        return self.p > 0
+
+    def drops(self, sender: str, kind: str) -> bool:
+        if self.p <= 0 or kind not in self.KINDS:
+            return False
+        n = self._n[(sender, kind)]
+        self._n[(sender, kind)] = n + 1
+        u = np.random.default_rng([self.seed, self.receiver, self._crc(sender.encode()),
+                                   self.KINDS.index(kind), n]).random()
+        self.seen[kind] += 1
+        if u < self.p:
+            self.dropped[kind] += 1
+            return True
+        return False
+
+    def report(self) -> dict:
+        return {"drop_prob": self.p, "seen": dict(self.seen), "dropped": dict(self.dropped),
+                "dropped_total": int(sum(self.dropped.values()))}
+
+
 class AgentNode:
     """The Zenoh side of one agent. Use as a context manager (the session is always closed)."""
 
@@ -123,7 +189,10 @@ class AgentNode:
         self.members_lock = threading.Condition()
         self.info = info or codec.AgentInfo(options.agent_id, "agent", options.software_version,
                                             ["state", "keyframe", "window", "history"], None, options.variant)
+        if options.serve_keyframe_history and keys.KEYFRAME_HISTORY_CAPABILITY not in self.info.capabilities:
+            self.info.capabilities.append(keys.KEYFRAME_HISTORY_CAPABILITY)
         self.history: deque[codec.HistoryWindow] = deque(maxlen=options.max_history_windows)
+        self.keyframe_history: deque[codec.Keyframe] = deque(maxlen=options.max_history_windows)
         self.history_lock = threading.Lock()
         self._inbox: queue.Queue = queue.Queue(maxsize=10000)
         self.sensor_inbox: queue.Queue = queue.Queue()  # unbounded: sensor data is never dropped
@@ -135,6 +204,7 @@ class AgentNode:
         self._want_info = threading.Event()
         self.last_merge: codec.MergeResult | None = None  # the hub's latest (hub/node.py)
         self.last_pose: tuple | None = None  # (t, q_ItoG, p_IinG) of the latest frame
+        self.impairment = Impairment(options.drop_prob, options.impair_seed, options.agent_id)
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self):
@@ -235,8 +305,11 @@ class AgentNode:
         if kind is None:
             self.rejects.refuse(key, ProtocolError(f"no message type for key {key}", reason="type"))
             return
-        if keys.parse_key(key).member == self.options.agent_id:
+        sender = keys.parse_key(key).member
+        if sender == self.options.agent_id:
             return  # our own id from elsewhere (a replay of our earlier run): not a peer
+        if self.impairment.drops(sender, kind):
+            return  # lost in the (simulated) network: never received, not metered
         self.meter.received(kind, len(payload))
         try:
             msg = codec.decode(kind, payload)
@@ -277,6 +350,14 @@ class AgentNode:
                 data = codec.encode(reply)
                 query.reply(query.key_expr, data, encoding=encoding_for("FeatureHistoryResponse"))
                 self.meter.sent("FeatureHistoryResponse", len(data))
+            elif query.parameters.get("kind") == "keyframe" and self.options.serve_keyframe_history:
+                req = codec.decode("HistoryRequest", payload)
+                with self.history_lock:
+                    kfs = [k for k in self.keyframe_history if req.t_start <= k.t <= req.t_end]
+                for kf in kfs:
+                    data = codec.encode(kf)
+                    query.reply(query.key_expr, data, encoding=encoding_for("Keyframe"))
+                    self.meter.sent("Keyframe(query)", len(data))
             else:
                 req = codec.decode("HistoryRequest", payload)
                 for window in self.windows_between(req.t_start, req.t_end):
@@ -319,6 +400,9 @@ class AgentNode:
             raise ValueError(f"this node does not publish {kind}")
         pub.put(data)
         self.meter.sent(kind, len(data))
+        if kind == "Keyframe" and self.options.serve_keyframe_history:
+            with self.history_lock:
+                self.keyframe_history.append(msg)
         return len(data)
 
     def add_history_window(self, window: codec.HistoryWindow, observations=()) -> None:
@@ -375,9 +459,14 @@ class AgentNode:
 
     def report(self, seconds: float) -> dict:
         counts = self.sink.snapshot_counts() if hasattr(self.sink, "snapshot_counts") else {}
-        return {"bandwidth": self.meter.report(seconds), "received": counts,
-                "rejected": dict(self.rejects.counts), "rejected_total": self.rejects.total,
-                "agents_alive": sorted(self.agents_alive()), "merge": self.merge_report()}
+        out = {"bandwidth": self.meter.report(seconds), "received": counts,
+               "rejected": dict(self.rejects.counts), "rejected_total": self.rejects.total,
+               "agents_alive": sorted(self.agents_alive()), "merge": self.merge_report()}
+        if self.impairment.active:
+            out["impairment"] = self.impairment.report()
+        if hasattr(self.sink, "stats_report"):
+            out["shares"] = self.sink.stats_report()
+        return out
 
     def merge_report(self) -> dict | None:
         """This agent's transform into the common (root) frame from the hub's latest

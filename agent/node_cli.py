@@ -53,15 +53,23 @@ def write_estimates(path, run) -> None:
 
 def main(args) -> int:
     from agent.node import AgentNode, NodeOptions, run_source, run_synthetic, run_zenoh_source
+    from agent.node_fusion import ShareAssembler, is_cooperative, run_cooperative_source
 
     agent_id = args.id if args.id is not None else str(args.agent)
     options = NodeOptions(fleet=args.fleet, agent_id=agent_id, variant=args.variant, speed=_speed(args),
                           state_hz=args.state_hz, keyframe_hz=args.keyframe_hz, window_s=args.window_s,
                           wait_peers=args.wait_peers, wait_timeout_s=args.wait_timeout, linger_s=args.linger,
                           publish_sensors=args.publish_sensors, sensors_from_zenoh=args.sensors_from_zenoh,
-                          idle_timeout_s=args.idle_timeout)
+                          idle_timeout_s=args.idle_timeout, share_hz=args.share_hz, drop_prob=args.drop,
+                          delay_ms=args.delay_ms, impair_seed=args.impair_seed, max_lead_s=args.max_lead,
+                          lead_timeout_s=args.lead_timeout, hub_history_s=args.hub_history,
+                          serve_keyframe_history=not args.no_keyframe_history)
     if args.sensors_from_zenoh and (args.input or args.synthetic is not None):
         raise ValueError("--sensors-from-zenoh takes the sensors from Zenoh: drop --input / --synthetic")
+    cooperative = is_cooperative(options.variant)
+    if cooperative and (args.sensors_from_zenoh or args.synthetic is not None or args.publish_sensors):
+        raise ValueError(f"--variant {options.variant}: cooperative variants run on --input or the simulator "
+                         "(not --sensors-from-zenoh, --synthetic or --publish-sensors)")
     zopts = zenoh_options_from_args(args)
     sensors = None if (args.synthetic is not None or args.sensors_from_zenoh) else load_agent_sensors(args)
     stop = stop_event(args.exit_with_parent, f"agent {agent_id}")
@@ -82,7 +90,8 @@ def main(args) -> int:
 
     result = {}
     wall0 = time.monotonic()
-    with AgentNode(options, zopts, events=events, info=info) as node:
+    sink = ShareAssembler(agent_id) if cooperative else None
+    with AgentNode(options, zopts, sink=sink, events=events, info=info) as node:
         if options.wait_peers:
             ok = node.wait_for_agents(options.wait_peers, options.wait_timeout_s, stop)
             events.emit("peers", id=agent_id, ok=ok, alive=sorted(node.agents_alive()))
@@ -97,6 +106,8 @@ def main(args) -> int:
             result = run_zenoh_source(node, stop, progress=progress)
         elif sensors is None:
             result = run_synthetic(node, args.synthetic, stop, progress=progress)
+        elif cooperative:
+            result = run_cooperative_source(node, sensors, stop, progress=progress)
         else:
             result = run_source(node, sensors, stop, progress=progress)
         events.emit("source_done", id=agent_id, frames=result["frames_done"], frames_total=result["frames_total"])
@@ -114,6 +125,8 @@ def main(args) -> int:
     if run is not None:
         report.update(wall_s=run.wall_s, sim_duration_s=run.sim_duration_s,
                       frame_time_s_median=float(np.median(run.frame_time_s)) if len(run.frame_time_s) else None)
+        if cooperative:
+            report["counters"] = run.counters
         if args.estimates:
             write_estimates(args.estimates, run)
             report["estimates"] = str(args.estimates)
@@ -157,6 +170,22 @@ def register(subparsers) -> None:
     p.add_argument("--state-hz", type=float, default=2.0, help="StateSummary rate, Hz of sensor time")
     p.add_argument("--keyframe-hz", type=float, default=2.0, help="Keyframe rate, Hz of sensor time")
     p.add_argument("--window-s", type=float, default=1.0, help="history window length, s (0 = none)")
+    p.add_argument("--no-keyframe-history", action="store_true",
+                   help="do not keep published keyframes for ?kind=keyframe history queries (hub recovery)")
+    coop = p.add_argument_group("cooperative variants (dc-*)")
+    coop.add_argument("--share-hz", type=float, default=3.4,
+                      help="share (summary + keyframe + new-clone window) rate, Hz of sensor time (default 3.4)")
+    coop.add_argument("--drop", type=float, default=0.0, metavar="P",
+                      help="drop incoming peer state/keyframe/window messages with probability P (seeded)")
+    coop.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
+                      help="hand peers' shares to the filter MS ms of sensor time after they were made")
+    coop.add_argument("--impair-seed", type=int, default=0, help="seed of the --drop draws")
+    coop.add_argument("--max-lead", type=float, default=0.0, metavar="S",
+                      help="lockstep: before a frame at t wait until every live peer was heard at t - S (0 = off)")
+    coop.add_argument("--lead-timeout", type=float, default=3.0, metavar="S",
+                      help="give up waiting for a silent peer after S s (wall), until it is heard again")
+    coop.add_argument("--hub-history", type=float, default=1.0, metavar="S",
+                      help="dc-full-history: ask the hub for matching history every S s of sensor time (0 = never)")
     p.add_argument("--wait-peers", type=int, default=0, help="wait for N other agents before starting")
     p.add_argument("--wait-timeout", type=float, default=20.0, help="how long to wait for them, s")
     p.add_argument("--linger", type=float, default=0.5, help="stay up this long after the source ends, s")

@@ -55,8 +55,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from eval import metrics
-from eval.plots import _colors, _dark
+# eval.metrics and eval.plots (scipy.stats, matplotlib) are imported where used: the
+# subcommands that offer --rerun import this module when the CLI starts.
 
 _log = logging.getLogger(__name__)
 
@@ -251,10 +251,14 @@ class RunVisualizer:
     def agent_color(self, agent_id) -> list[int]:
         """RGB (3,) uint8-valued list: tab10 in order of first appearance (eval.plots)."""
         k = self._order.setdefault(int(agent_id), len(self._order))
+        from eval.plots import _colors
+
         return _rgb(_colors(k + 1)[k])
 
     def _truth_color(self, agent_id) -> list[int]:
         k = self._order.setdefault(int(agent_id), len(self._order))
+        from eval.plots import _colors, _dark
+
         return _rgb(_dark(_colors(k + 1)[k]))
 
     def _axes(self, entity: str) -> None:
@@ -451,7 +455,7 @@ class RunVisualizer:
 def write_run_rrd(path, ests, truths, landmarks=None, *, keyframes=None, merges=None,
                   application_id: str = "zenvio", cov_sigma: float = 3.0,
                   recording_id: str | None = None,
-                  max_dt: float = metrics.DEFAULT_MAX_DT) -> Path:
+                  max_dt: float | None = None) -> Path:
     """A finished run as an ``.rrd`` file; returns its path.
 
     ests: list[PoseEstimates] and truths: list[AgentTruth] in the same order (agent id
@@ -461,6 +465,10 @@ def write_run_rrd(path, ests, truths, landmarks=None, *, keyframes=None, merges=
     agents are placed in the world by their truth's T_ownToWorld. Errors against the truth (no alignment, poses
     matched within max_dt s, as eval.metrics) go to ``metrics/agent/<id>/...``.
     """
+    from eval import metrics
+
+    if max_dt is None:
+        max_dt = metrics.DEFAULT_MAX_DT
     if len(ests) != len(truths):
         raise ValueError(f"write_run_rrd: {len(ests)} estimates but {len(truths)} truths")
     path = Path(path)

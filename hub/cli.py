@@ -20,7 +20,9 @@ def options_from_args(args):
             "consolidation_period_s": args.consolidation_period,
             "consolidation_windows": args.consolidation_windows,
             "consolidation_stall_s": args.consolidation_stall, "recovery_interval_s": args.recovery_interval,
+            "refine_period_s": args.refine_period,
             "memory_budget_mb": args.memory_budget_mb, "max_records_per_agent": args.max_records_per_agent,
+            "memory_enforce": False if args.memory_warn_only else None,
             "max_age_s": args.max_age}
     if args.config:
         return load_hub_options(args.config, **over)
@@ -44,15 +46,28 @@ def main(args) -> int:
             stop.wait(0.1)
         status = hub.status()
         status["bandwidth"] = hub.meter.report(time.monotonic() - t0)
+        # written before the final consolidation too: a launcher that kills a slow stop
+        # still finds a report (rewritten below once the stop completes)
+        _write_report(args.report, status)
+    status.update({k: v for k, v in hub.status_after_close.items()} if hub.status_after_close else {})
     recovered = status["recovered_total"]
-    print(f"zenvio hub: {sum(status['stored']['window'].values())} windows stored, recovered {recovered} windows, "
-          f"{status['merges']} merges published", file=sys.stderr)
-    if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(status, indent=1) + "\n", encoding="utf-8")
+    print(f"zenvio hub: {sum(status['stored']['window'].values())} windows stored, "
+          f"{sum(status['stored']['keyframe'].values())} keyframes stored, recovered {recovered} windows and "
+          f"{status['recovered_keyframes_total']} keyframes, {status['merges']} merges published; peak RSS "
+          f"{status['memory']['peak_rss_bytes'] / 1e6:.0f} MB of a {status['memory']['budget_bytes'] / 1e6:.0f} MB "
+          f"budget, {status['memory']['actions_total']} memory actions", file=sys.stderr)
+    _write_report(args.report, status)
     events.emit("done", id=options.hub_id)
     events.close()
     return 0
+
+
+def _write_report(path, status: dict) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(str(path) + ".tmp")
+        tmp.write_text(json.dumps(status, indent=1) + "\n", encoding="utf-8")
+        tmp.replace(path)
 
 
 def _consolidate_once(options, zopts, events, report) -> int:
@@ -71,8 +86,10 @@ def _consolidate_once(options, zopts, events, report) -> int:
     for a, tr in sorted(summary["transforms"].items()):
         print(f"agent {a} -> root {summary['root']}: p_AinRoot {[round(x, 3) for x in tr['p_AinRoot']]}, "
               f"q_AtoRoot {[round(x, 4) for x in tr['q_AtoRoot']]}")
-    print(f"merge {summary['seq']} (initialization level): components {summary['components']}, "
-          f"{summary['common_features']} common features, {summary['stats']['run_s']:.2f} s", file=sys.stderr)
+    print(f"merge {summary['seq']} ({summary['level']} level): components {summary['components']}, "
+          f"{summary['common_features']} common features, {summary['stats']['run_s']:.2f} s"
+          + (f" + CM refinement {summary['stats']['refine_s']:.2f} s" if summary['level'] == "cm" else ""),
+          file=sys.stderr)
     if report:
         Path(report).parent.mkdir(parents=True, exist_ok=True)
         Path(report).write_text(json.dumps(summary, indent=1, default=float) + "\n", encoding="utf-8")
@@ -94,7 +111,13 @@ def register(subparsers) -> None:
     p.add_argument("--consolidation-stall", type=float, metavar="S",
                    help="artificial stall inside every consolidation (tests)")
     p.add_argument("--recovery-interval", type=float, metavar="S", help="recovery sweep period over live agents")
-    p.add_argument("--memory-budget-mb", type=float, metavar="MB", help="memory budget (keyframe index size)")
+    p.add_argument("--refine-period", type=float, metavar="S",
+                   help="CM refinement of the merge on the stored windows at most every S s (default 0: never)")
+    p.add_argument("--memory-budget-mb", "--memory-budget", type=float, metavar="MB",
+                   help="memory budget, MB (default 512): the hub keeps its RSS within it by evicting from the "
+                   "in-memory keyframe index and consolidating fewer windows (history stays on disk)")
+    p.add_argument("--memory-warn-only", action="store_true",
+                   help="only warn when the RSS exceeds the memory budget (no eviction, no coarser merges)")
     p.add_argument("--max-records-per-agent", type=int, metavar="N", help="retention: records per agent and kind")
     p.add_argument("--max-age", type=float, metavar="S", help="retention: drop records older than S")
     p.add_argument("--consolidate-once", action="store_true",

@@ -10,11 +10,27 @@ zenoh callbacks only enqueue, ZENOH.md):
   busy ingest nor a running consolidation delays an answer;
 * recovery: on an agent's join (liveliness), on a gap in an agent's window ids, and every
   ``recovery_interval_s``, compares the stored window ids with the agent's and fetches the
-  missing ones from the agent's history queryable (``recovered N windows``);
+  missing ones from the agent's history queryable (``recovered N windows``); then the
+  keyframes of the same outage (the time ranges of the missing windows, gaps in the
+  keyframe ids, and everything after the newest stored keyframe) from
+  ``zv/<fleet>/agent/<id>/history?kind=keyframe`` with a HistoryRequest payload (time
+  range), answered with Keyframe payloads -- only from agents whose AgentInfo lists the
+  capability ``keyframe_history`` (KEYFRAME_HISTORY_CAPABILITY); the others are reported
+  as ``keyframe_recovery: unsupported`` in the status;
 * consolidation: every ``consolidation_period_s`` or ``consolidation_windows`` new
-  windows, reads a snapshot through its own connection, merges, publishes MergeResult;
+  windows, reads a snapshot through its own connection, merges (4-dof initialization,
+  then, at most every ``refine_period_s`` and when the memory budget has room for it,
+  the CM refinement on the stored windows: hub/consolidate.py ``refine``), publishes
+  MergeResult (iterations > 0 when refined);
 * status: ``<data_dir>/status.json`` every ``status_interval_s`` (counts, recovery,
-  merges, RSS against the memory budget).
+  merges, RSS against the memory budget), and the memory budget enforced
+  (``enforce_memory_budget``): above MEMORY_HIGH_WATER of ``memory_budget_mb`` the hub
+  evicts the oldest keyframes from its in-memory index (history stays on disk; the
+  index's cap is lowered so it stays small), halves the share of history the next
+  consolidations read (a coarser merge: fewer of the newest windows and keyframes per
+  agent), and returns freed heap to the OS; every action is an event ``memory`` and a
+  row in the status' ``memory.actions``. Below MEMORY_LOW_WATER the merge share grows
+  back.
 
 History queries (selector parameters, all optional; times in s):
     zv/<fleet>/hub/history?kind=window|keyframe;agent=ID;t0=S;t1=S;ids=1,2;limit=N
@@ -24,12 +40,16 @@ History queries (selector parameters, all optional; times in s):
     payload Keyframe (encoding ...Keyframe) [;exclude=ID;top_k=N] -> by descriptor: the
         stored keyframes that match it (verified), best first; attachment JSON with
         n_inliers, inlier_ratio, score, pairs [[query track, stored track], ...]
+    ?kind=info[;agent=ID] -> the agents' AgentInfo as last received (kept in the store)
     ?kind=status -> JSON: counts, window ids per agent, recovery and merge counters
 """
 from __future__ import annotations
 
+import ctypes
+import gc
 import json
 import logging
+import math
 import os
 import queue
 import threading
@@ -39,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hub.consolidate import AgentHistory, ConsolidateOptions, consolidate, merge_result
+from hub.consolidate import AgentHistory, ConsolidateOptions, RefineOptions, consolidate, merge_result, refine
 from hub.service_options import HubOptions
 from hub.store import HistoryStore
 from protocol import codec, keys
@@ -55,6 +75,14 @@ EPS_S = 1e-6  # windows are (t_start, t_end]: excluding a stored neighbour's end
 NAME_BASE = 1_000_000  # store numbers of agents whose wire id is not a plain integer
 SNAPSHOT_BUDGET_SHARE = 0.25  # of the memory budget, for one consolidation's snapshot
 SNAPSHOT_EXPANSION = 3.0  # decoded / stored bytes (dense covariances, float64 arrays)
+MEMORY_HIGH_WATER = 0.9  # of the budget: above, the hub sheds memory
+MEMORY_LOW_WATER = 0.6  # below, the consolidation's share grows back
+MIN_INDEX_KEYFRAMES = 50  # the keyframe index never shrinks below this
+MIN_SNAPSHOT_SCALE = 1.0 / 64
+INDEX_BYTES_PER_PAYLOAD_BYTE = 2.5  # measured: decoded arrays + faiss rows per stored byte
+KEYFRAME_HISTORY_CAPABILITY = keys.KEYFRAME_HISTORY_CAPABILITY  # AgentInfo.capabilities: answers ?kind=keyframe
+KEYFRAME_GAP_FACTOR = 1.5  # an id step this many times the median step is a gap
+REFINE_FINAL_MAX_S = 5.0  # the stop's last consolidation refines only if the last ones took less
 
 
 def _single_threaded_libraries() -> None:
@@ -105,6 +133,54 @@ def missing_ranges(spans: list[tuple[int, int, int]], at_count_limit: bool = Fal
     return out
 
 
+def keyframe_missing_ranges(spans: list[tuple[int, int, int]], window_gaps: list[tuple[float, float]] = (),
+                            at_count_limit: bool = False) -> list[tuple[float, float]]:
+    """Time ranges (s) that may hold keyframes the store misses: ``window_gaps`` (the
+    ranges of the windows missing before this recovery: the hub was down or dropped
+    them), gaps in the stored keyframe ids (a step above KEYFRAME_GAP_FACTOR x the median
+    step: keyframes come at a rate, their ids are frame numbers), before the first stored
+    keyframe (unless retention dropped those) and after the newest. Sorted, merged.
+
+    spans: [(frame id, t_ns, t_ns)] sorted by id."""
+    out = [tuple(r) for r in window_gaps if r[1] < T_MAX_S]  # the open tail comes from the keyframes
+    if not spans:
+        return [(T_MIN_S, T_MAX_S)]
+    ids = np.array([s[0] for s in spans])
+    ts = np.array([s[1] for s in spans]) * 1e-9
+    steps = np.diff(ids)
+    if len(steps):
+        med = float(np.median(steps))
+        for k in np.flatnonzero(steps > KEYFRAME_GAP_FACTOR * med):
+            out.append((ts[k] + EPS_S, ts[k + 1] - EPS_S))
+        if not at_count_limit and ids[0] > KEYFRAME_GAP_FACTOR * med:
+            out.append((T_MIN_S, ts[0] - EPS_S))
+    out.append((float(ts.max()) + EPS_S, T_MAX_S))
+    out = sorted((a, b) for a, b in out if b > a)
+    merged: list[tuple[float, float]] = []
+    for a, b in out:
+        if merged and a <= merged[-1][1]:
+            merged[-1] = (merged[-1][0], max(merged[-1][1], b))
+        else:
+            merged.append((a, b))
+    return merged
+
+
+def _rss_bytes() -> int:
+    import psutil
+
+    return int(psutil.Process().memory_info().rss)
+
+
+def _release_heap() -> None:
+    """Collect garbage and hand freed heap pages back to the OS (glibc malloc_trim):
+    without it, memory freed by evictions stays in the process' RSS."""
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 class HubNode:
     """The hub service. Use as a context manager (the session and the store are closed)."""
 
@@ -132,6 +208,8 @@ class HubNode:
         self._alive: set[str] = set()
         self._infos: dict[str, codec.AgentInfo] = {}
         self.recovered: dict[str, int] = defaultdict(int)
+        self.recovered_keyframes: dict[str, int] = defaultdict(int)
+        self._kf_unsupported_logged: set[str] = set()
         self.received: dict[str, int] = defaultdict(int)
         self.stored_new: dict[str, int] = defaultdict(int)
         self.conflicts: dict[str, int] = defaultdict(int)
@@ -152,6 +230,15 @@ class HubNode:
         self.merge_running = threading.Event()
         self._warned_calibration: set[str] = set()
         self.snapshot_limit = (options.consolidation_max_windows, options.consolidation_max_keyframes)
+        self.snapshot_scale = 1.0  # lowered by enforce_memory_budget: a coarser merge
+        self._last_refine_t: float | None = None
+        self._last_refine_s = float("inf")  # of the last successful refinement
+        self._last_consolidation_s = 0.0
+        self.status_after_close: dict | None = None  # the status once close() is done (its last merge)
+        self.memory_actions: list[dict] = []
+        self.memory_actions_total = 0
+        self._memory_floor_logged = False
+        self.peak_rss_bytes = 0
         self._load_names()
 
     # ------------------------------------------------------------------ ids
@@ -231,10 +318,13 @@ class HubNode:
         self._recover_q.put(None)
         for t in self._threads:
             t.join(timeout=10.0)
-        if self.options.final_consolidation and self._dirty and self._session is not None:
-            # what arrived since the last run is merged once more before leaving (a clean stop)
+        unrefined = self.last_merge is not None and self.last_merge.get("level") != "cm" and len(
+            self.last_merge.get("transforms", {})) > 1 and self._refine_due(final=True)
+        if self.options.final_consolidation and (self._dirty or unrefined) and self._session is not None:
+            # what arrived since the last run is merged once more before leaving (a clean
+            # stop), refined when refining has been quick: the last word is the best one
             try:
-                self.consolidate_once(self.store)
+                self.consolidate_once(self.store, final=True)
             except Exception as exc:
                 log.warning("hub: final consolidation failed: %s", exc)
         if self._session is not None:
@@ -243,6 +333,7 @@ class HubNode:
             finally:
                 self._session = None
         self.write_status()
+        self.status_after_close = self.status()
         self.store.close()
         self.events.emit("closed", id=self.options.hub_id)
 
@@ -315,7 +406,11 @@ class HubNode:
         if kind == "AgentInfo":
             self.store.set_meta(f"agent_info/{name}", payload.hex())
             with self._lock:
+                old = self._infos.get(name)
                 self._infos[name] = msg
+            if KEYFRAME_HISTORY_CAPABILITY in msg.capabilities and (
+                    old is None or KEYFRAME_HISTORY_CAPABILITY not in old.capabilities):
+                self.request_recovery(name)  # its keyframes can be fetched now
             return
         if kind == "HistoryWindow":
             self.store_window(msg, payload, source="live")
@@ -360,7 +455,8 @@ class HubNode:
             self.request_recovery(name)
         return inserted
 
-    def store_keyframe(self, kf: codec.Keyframe, payload: bytes) -> bool:
+    def store_keyframe(self, kf: codec.Keyframe, payload: bytes, source: str = "live") -> bool:
+        """Durably store one keyframe (idempotent) and index it for descriptor queries."""
         from hub.consolidate import _places_keyframe
 
         num = self.agent_num(kf.agent_id)
@@ -369,6 +465,9 @@ class HubNode:
             self.kfdb.add(_places_keyframe(kf, num))
             with self._lock:
                 self._dirty = True
+        if inserted and source == "recovery":
+            with self._lock:
+                self.recovered_keyframes[kf.agent_id] += 1
         return inserted
 
     # ------------------------------------------------------------------ queries
@@ -418,8 +517,17 @@ class HubNode:
             data = json.dumps(self.status()).encode()
             query.reply(query.key_expr, data, encoding="application/json")
             return
+        if kind == "info":
+            # the agents' AgentInfo as last received (durable: a late joiner needs the
+            # calibration of peers that have left to use their history)
+            enc = encoding_for("AgentInfo")
+            for key, hexed in sorted(reader.meta_items("agent_info/").items()):
+                name = key[len("agent_info/"):]
+                if agent is None or name == agent:
+                    query.reply(query.key_expr, bytes.fromhex(hexed), encoding=enc)
+            return
         if kind not in ("window", "keyframe"):
-            raise ValueError(f"hub history: kind={kind!r} (expected window, keyframe or status)")
+            raise ValueError(f"hub history: kind={kind!r} (expected window, keyframe, info or status)")
         num = self.agent_num(agent) if agent is not None else None
         t_range = None if t0 is None and t1 is None else (
             _ns(T_MIN_S if t0 is None else t0), _ns(T_MAX_S if t1 is None else t1))
@@ -494,25 +602,38 @@ class HubNode:
         if joined:
             self.request_recovery(name)
 
-    def recover(self, name: str) -> int:
-        """Fetch the windows of agent ``name`` the store misses from its history queryable;
-        returns how many were stored."""
+    def keyframe_history_supported(self, name: str) -> bool | None:
+        """Whether agent ``name`` answers keyframe history queries (its AgentInfo
+        capabilities); None while no AgentInfo has arrived."""
+        with self._lock:
+            info = self._infos.get(name)
+        return None if info is None else KEYFRAME_HISTORY_CAPABILITY in info.capabilities
+
+    def _ask(self, name: str, t_start: float, t_end: float, params: str = ""):
+        """Replies of agent ``name``'s history queryable to a HistoryRequest [t_start, t_end] s."""
         import zenoh
 
+        key = keys.agent_history_key(self.options.fleet, name)
+        req = codec.HistoryRequest(self.options.hub_id, int(time.time_ns() & 0x7FFFFFFF), t_start, t_end, name)
+        # consolidation NONE: every reply comes on the same key, and the default
+        # consolidation would keep only the last one.
+        return self._session.get(key + params, payload=codec.encode(req), encoding=encoding_for("HistoryRequest"),
+                                 consolidation=zenoh.ConsolidationMode.NONE,
+                                 timeout=self.options.recovery_timeout_s)
+
+    def recover(self, name: str) -> int:
+        """Fetch the windows of agent ``name`` the store misses from its history queryable,
+        then the keyframes of the same gaps (``recover_keyframes``); returns how many
+        windows were stored."""
         num = self.agent_num(name)
         o = self.store.options
         spans = self.store.spans("window", num)
         at_limit = o.max_records_per_agent is not None and len(spans) >= o.max_records_per_agent
         key = keys.agent_history_key(self.options.fleet, name)
+        window_gaps = missing_ranges(spans, at_limit, o.max_age_s)
         got = stored = 0
-        for t_start, t_end in missing_ranges(spans, at_limit, o.max_age_s):
-            req = codec.HistoryRequest(self.options.hub_id, int(time.time_ns() & 0x7FFFFFFF), t_start, t_end, name)
-            # consolidation NONE: every reply comes on the same key, and the default
-            # consolidation would keep only the last one.
-            replies = self._session.get(key, payload=codec.encode(req), encoding=encoding_for("HistoryRequest"),
-                                        consolidation=zenoh.ConsolidationMode.NONE,
-                                        timeout=self.options.recovery_timeout_s)
-            for r in replies:
+        for t_start, t_end in window_gaps:
+            for r in self._ask(name, t_start, t_end):
                 if r.ok is None:
                     continue
                 data = r.ok.payload.to_bytes()
@@ -526,11 +647,50 @@ class HubNode:
                 got += 1
                 self.meter.received("HistoryWindow(recovery)", len(data))
                 stored += self.store_window(w, data, source="recovery")
-        if stored:
+        n_kf = self.recover_keyframes(name, window_gaps if spans else [])
+        if stored or n_kf:
             with self._lock:
-                total = self.recovered[name]
-            log.warning("hub: recovered %d windows from agent %s (%d in total)", stored, name, total)
-            self.events.emit("recovered", agent=name, windows=stored, total=total)
+                total, total_kf = self.recovered[name], self.recovered_keyframes[name]
+            log.warning("hub: recovered %d windows and %d keyframes from agent %s (%d and %d in total)", stored,
+                        n_kf, name, total, total_kf)
+            self.events.emit("recovered", agent=name, windows=stored, keyframes=n_kf, total=total,
+                             total_keyframes=total_kf)
+        return stored
+
+    def recover_keyframes(self, name: str, window_gaps: list[tuple[float, float]] = ()) -> int:
+        """Fetch the keyframes of agent ``name`` the store may miss (keyframe_missing_ranges)
+        from ``.../agent/<id>/history?kind=keyframe``; returns how many were stored. Agents
+        without the ``keyframe_history`` capability are not asked (logged once)."""
+        supported = self.keyframe_history_supported(name)
+        if not supported:
+            if supported is False and name not in self._kf_unsupported_logged:
+                self._kf_unsupported_logged.add(name)
+                log.warning("hub: agent %s does not serve keyframe history (no '%s' capability): keyframes it "
+                            "published while the hub was down cannot be recovered", name,
+                            KEYFRAME_HISTORY_CAPABILITY)
+            return 0
+        num = self.agent_num(name)
+        o = self.store.options
+        spans = self.store.spans("keyframe", num)
+        at_limit = o.max_records_per_agent is not None and len(spans) >= o.max_records_per_agent
+        key = keys.agent_history_key(self.options.fleet, name)
+        stored = 0
+        for t_start, t_end in keyframe_missing_ranges(spans, window_gaps, at_limit):
+            for r in self._ask(name, t_start, t_end, "?kind=keyframe"):
+                if r.ok is None:
+                    continue
+                if not str(r.ok.encoding).endswith("Keyframe"):
+                    continue  # an agent that ignored kind=keyframe (answered windows)
+                data = r.ok.payload.to_bytes()
+                try:
+                    kf = codec.decode("Keyframe", data)
+                except ProtocolError as exc:
+                    self.rejects.refuse(key, exc)
+                    continue
+                if kf.agent_id != name:
+                    continue
+                self.meter.received("Keyframe(recovery)", len(data))
+                stored += self.store_keyframe(kf, data, source="recovery")
         return stored
 
     # ------------------------------------------------------------------ consolidation
@@ -563,12 +723,16 @@ class HubNode:
         finally:
             reader.close()
 
-    def snapshot_limits(self, reader: HistoryStore, n_agents: int) -> tuple[int, int]:
+    def snapshot_limits(self, reader: HistoryStore, n_agents: int, rss_bytes: int | None = None) -> tuple[int, int]:
         """(windows, keyframes) per agent a consolidation may hold: the configured caps,
         lowered so that the decoded snapshot (about SNAPSHOT_EXPANSION x the stored
-        bytes) stays within SNAPSHOT_BUDGET_SHARE of the memory budget."""
+        bytes) stays within SNAPSHOT_BUDGET_SHARE of the memory budget and within half
+        of what the budget has left above the current RSS, times ``snapshot_scale``."""
         o = self.options
-        budget = o.memory_budget_mb * 1e6 * SNAPSHOT_BUDGET_SHARE / max(1, n_agents)
+        total = o.memory_budget_mb * 1e6
+        rss = _rss_bytes() if rss_bytes is None else rss_bytes
+        share = min(total * SNAPSHOT_BUDGET_SHARE, 0.5 * max(0.0, total - rss))
+        budget = share * self.snapshot_scale / max(1, n_agents)
         limits = []
         for kind, cap in (("window", o.consolidation_max_windows), ("keyframe", o.consolidation_max_keyframes)):
             size = reader.mean_payload_bytes(kind) * SNAPSHOT_EXPANSION
@@ -595,6 +759,7 @@ class HubNode:
             if info is not None and info.calibration is not None:
                 h.R_CtoI = np.asarray(info.calibration.R_CtoI, float)
                 h.p_CinI = np.asarray(info.calibration.p_CinI, float)
+                h.calibration = info.calibration
             elif name not in self._warned_calibration:
                 # without its camera-IMU extrinsics the agent's features triangulate wrongly
                 # (and are gated out): it will not merge until its AgentInfo arrives.
@@ -603,8 +768,37 @@ class HubNode:
             out.append(h)
         return out
 
-    def consolidate_once(self, reader: HistoryStore | None = None) -> codec.MergeResult:
-        """One consolidation run: snapshot, merge, publish MergeResult."""
+    def _refine_due(self, final: bool) -> bool:
+        o = self.options
+        if o.refine_period_s <= 0:
+            return False
+        if final:  # the stop waits on it: only when the last consolidation and refinement were quick
+            return (self._last_refine_t is not None
+                    and self._last_refine_s + self._last_consolidation_s < REFINE_FINAL_MAX_S)
+        return self._last_refine_t is None or time.monotonic() - self._last_refine_t >= o.refine_period_s
+
+    def _refine_inplace(self, agents: list, result) -> dict:
+        """CM refinement of ``result`` (its transforms replaced, the 4-dof ones kept in
+        ``result.initialization``) when the memory budget has room; returns the stats
+        (``reason`` when it did not run)."""
+        budget = self.options.memory_budget_mb * 1e6
+        limit = 0.5 * max(0.0, budget - _rss_bytes())
+        t0 = time.perf_counter()
+        out, st = refine(agents, result, RefineOptions(), memory_limit_bytes=limit)
+        self._last_refine_t = time.monotonic()
+        if out is not None:
+            self._last_refine_s = time.perf_counter() - t0
+            result.initialization = result.transforms
+            result.transforms = out
+            result.stats.update(level_refined=1.0, refine_iterations=st["iterations"],
+                                refine_constraints=st["constraints"], refine_s=st["refine_s"],
+                                refine_max_shift_m=st["max_shift_m"])
+        elif st.get("reason") != "one_agent":
+            log.info("hub: no CM refinement: %s", st.get("reason"))
+        return st
+
+    def consolidate_once(self, reader: HistoryStore | None = None, final: bool = False) -> codec.MergeResult:
+        """One consolidation run: snapshot, merge (and refine when due), publish MergeResult."""
         o = self.options
         self.merge_running.set()
         with self._lock:
@@ -620,6 +814,9 @@ class HubNode:
             rng = np.random.default_rng([o.seed, self.merge_seq + 1])
             result = consolidate(agents, rng, ConsolidateOptions(min_common_features=o.min_common_features),
                                  self.places_options)
+            self._last_consolidation_s = time.perf_counter() - t0
+            refine_stats = self._refine_inplace(agents, result) if (
+                len(result.transforms) > 1 and self._refine_due(final)) else {"reason": "not_due"}
             self.merge_seq += 1
             msg = merge_result(result, o.hub_id, self.merge_seq, time.time())
             msg.stats["wall_s"] = time.perf_counter() - t0
@@ -635,7 +832,11 @@ class HubNode:
                        "transforms": {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist(),
                                           "covariance_diag": np.diag(c).tolist()}
                                       for a, (q, p, c) in result.transforms.items()},
-                       "stats": msg.stats, "level": "initialization"}
+                       "stats": msg.stats, "level": "cm" if result.initialization is not None else "initialization",
+                       "refine": {k: (v if isinstance(v, str) else float(v)) for k, v in refine_stats.items()}}
+            if result.initialization is not None:
+                summary["initialization"] = {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist()}
+                                             for a, (q, p, c) in result.initialization.items()}
             tmp = Path(o.data_dir) / "merge_latest.json.tmp"
             tmp.write_text(json.dumps(summary, indent=1, default=float), encoding="utf-8")
             os.replace(tmp, Path(o.data_dir) / "merge_latest.json")
@@ -644,10 +845,84 @@ class HubNode:
                 self.last_merge = summary
             self.events.emit("merge", seq=self.merge_seq, root=result.root, merged=sorted(result.transforms),
                              components=result.components, common_features=result.common_features,
-                             run_s=msg.stats.get("run_s"), wall_s=msg.stats["wall_s"])
+                             run_s=msg.stats.get("run_s"), wall_s=msg.stats["wall_s"], level=summary["level"],
+                             refine_iterations=msg.iterations)
             return msg
         finally:
             self.merge_running.clear()
+
+    # ------------------------------------------------------------------ memory budget
+    def enforce_memory_budget(self, rss_bytes: int | None = None) -> dict | None:
+        """Keep the RSS within ``memory_budget_mb``: above MEMORY_HIGH_WATER of it, evict
+        the oldest keyframes of the in-memory index (enough to bring the RSS to the middle
+        of the water marks at the measured bytes per keyframe, at least a quarter, never below MIN_INDEX_KEYFRAMES; the cap
+        stays lowered), halve ``snapshot_scale`` (coarser consolidations) and release the
+        freed heap. Below MEMORY_LOW_WATER the scale and the cap double back towards
+        1 and the configured cap. Returns the
+        action taken (also in ``memory_actions`` and an event ``memory``), or None.
+        rss_bytes: the measured RSS (None: measure now)."""
+        o = self.options
+        budget = o.memory_budget_mb * 1e6
+        rss = _rss_bytes() if rss_bytes is None else int(rss_bytes)
+        self.peak_rss_bytes = max(self.peak_rss_bytes, rss)
+        if not o.memory_enforce:
+            return None
+        if rss <= MEMORY_HIGH_WATER * budget:
+            full_cap = self.places_options.max_keyframes
+            cap = self.kfdb.options.max_keyframes
+            if rss < MEMORY_LOW_WATER * budget and (self.snapshot_scale < 1.0 or cap < full_cap):
+                self.snapshot_scale = min(1.0, 2.0 * self.snapshot_scale)
+                cap = min(full_cap, 2 * cap)
+                self.kfdb.options = self.kfdb.options.replace(max_keyframes=cap)
+                return self._memory_action({"action": "relax", "rss_bytes": rss, "index_cap": cap,
+                                            "snapshot_scale": self.snapshot_scale})
+            return None
+        n = len(self.kfdb)
+        if n <= MIN_INDEX_KEYFRAMES and self.snapshot_scale <= MIN_SNAPSHOT_SCALE:
+            if not self._memory_floor_logged:  # nothing left to shed: say so once, not every second
+                self._memory_floor_logged = True
+                log.warning("hub: RSS %.0f MB above %.0f%% of the memory budget %.0f MB with nothing left to shed "
+                            "(index at %d keyframes, merge share at its minimum): raise --memory-budget-mb",
+                            rss / 1e6, 100 * MEMORY_HIGH_WATER, budget / 1e6, n)
+            return None
+        per_kf = max(1.0, self.store.mean_payload_bytes("keyframe") * INDEX_BYTES_PER_PAYLOAD_BYTE)
+        excess = rss - 0.5 * (MEMORY_LOW_WATER + MEMORY_HIGH_WATER) * budget
+        keep = max(MIN_INDEX_KEYFRAMES, min(int(0.75 * n), n - math.ceil(excess / per_kf)))
+        evicted = 0
+        if keep < n:
+            for kf in self.kfdb.keyframes()[: n - keep]:  # oldest first
+                evicted += self.kfdb.remove(kf.agent_id, kf.frame_id)
+        cap = max(MIN_INDEX_KEYFRAMES, min(keep, self.kfdb.options.max_keyframes or keep))
+        self.kfdb.options = self.kfdb.options.replace(max_keyframes=cap)
+        self.snapshot_scale = max(MIN_SNAPSHOT_SCALE, 0.5 * self.snapshot_scale)
+        with self._lock:
+            del self.query_latency_s[:-100]
+        _release_heap()
+        after = _rss_bytes() if rss_bytes is None else None
+        act = {"action": "shed", "rss_bytes": rss, "rss_after_bytes": after, "budget_bytes": int(budget),
+               "index_evicted": evicted, "index_cap": cap, "snapshot_scale": self.snapshot_scale}
+        log.warning("hub: RSS %.0f MB above %.0f%% of the memory budget %.0f MB: evicted %d keyframes from the "
+                    "index (cap %d), merge share x%.3g%s", rss / 1e6, 100 * MEMORY_HIGH_WATER, budget / 1e6,
+                    evicted, cap, self.snapshot_scale, f", RSS now {after / 1e6:.0f} MB" if after else "")
+        return self._memory_action(act)
+
+    def _memory_action(self, act: dict) -> dict:
+        act["t_s"] = time.monotonic() - self._t_start
+        with self._lock:
+            self.memory_actions.append(act)
+            del self.memory_actions[:-50]
+            self.memory_actions_total += 1
+        self.events.emit("memory", **act)
+        return act
+
+    def memory_status(self, rss: int | None = None) -> dict:
+        rss = _rss_bytes() if rss is None else rss
+        with self._lock:
+            return {"budget_bytes": int(self.options.memory_budget_mb * 1e6), "rss_bytes": rss,
+                    "peak_rss_bytes": max(self.peak_rss_bytes, rss), "enforced": self.options.memory_enforce,
+                    "index_keyframes": len(self.kfdb), "index_cap": self.kfdb.options.max_keyframes,
+                    "snapshot_scale": self.snapshot_scale, "snapshot_limit": list(self.snapshot_limit),
+                    "actions_total": self.memory_actions_total, "actions": list(self.memory_actions[-10:])}
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict:
@@ -663,6 +938,10 @@ class HubNode:
                 "window_ids": {},
                 "received": dict(self.received), "stored_new": dict(self.stored_new),
                 "recovered": dict(self.recovered), "recovered_total": sum(self.recovered.values()),
+                "recovered_keyframes": dict(self.recovered_keyframes),
+                "recovered_keyframes_total": sum(self.recovered_keyframes.values()),
+                "keyframe_recovery": {n: ("supported" if KEYFRAME_HISTORY_CAPABILITY in i.capabilities
+                                          else "unsupported") for n, i in self._infos.items()},
                 "conflicts": dict(self.conflicts),
                 "alive_agents": sorted(self._alive),
                 "queries": self.queries,
@@ -674,8 +953,12 @@ class HubNode:
                 "rss_bytes": psutil.Process().memory_info().rss,
                 "memory_budget_bytes": int(self.options.memory_budget_mb * 1e6),
             }
+        st["memory"] = self.memory_status(st["rss_bytes"])
+        st["keyframe_ids"] = {}
         for num in counts["window"]:
             st["window_ids"][self.agent_name(num)] = sorted(self.store.ids("window", num))
+        for num in counts["keyframe"]:
+            st["keyframe_ids"][self.agent_name(num)] = sorted(self.store.ids("keyframe", num))
         return st
 
     def write_status(self) -> None:
@@ -688,12 +971,18 @@ class HubNode:
             log.warning("hub: status not written: %s", exc)
 
     def _status_loop(self) -> None:
+        warned = False
         while not self._stop.wait(self.options.status_interval_s):
+            try:
+                self.enforce_memory_budget()
+            except Exception as exc:  # shedding is best effort; serving goes on
+                log.warning("hub: memory budget enforcement failed: %s", exc)
             self.write_status()
-            st = self.status()
-            if st["rss_bytes"] > st["memory_budget_bytes"]:
-                log.warning("hub: RSS %.0f MB above the memory budget %.0f MB", st["rss_bytes"] / 1e6,
-                            st["memory_budget_bytes"] / 1e6)
+            rss, budget = _rss_bytes(), self.options.memory_budget_mb * 1e6
+            if rss > budget and not warned:
+                warned = True
+                log.warning("hub: RSS %.0f MB above the memory budget %.0f MB%s", rss / 1e6, budget / 1e6,
+                            "" if self.options.memory_enforce else " (memory_enforce off)")
 
 
 # ====================================================================== client side

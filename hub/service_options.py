@@ -22,7 +22,12 @@ class HubOptions:
     in a worker thread; ``consolidation_stall_s`` adds an artificial stall inside each
     run (tests: serving must not wait on it). ``consolidation_max_windows`` bounds the
     windows per agent a run reads (the newest), ``consolidation_max_keyframes`` the
-    keyframes per agent it queries with.
+    keyframes per agent it queries with. ``refine_period_s``: a consolidation also runs
+    the CM refinement on the stored windows (hub/consolidate.py ``refine``) when the
+    last one is at least this old and the memory budget has room (0 = never, the
+    default: on the demo scenario the refined transforms placed the agents' own
+    estimates worse than the 4-dof initialization, README "zenvio hub"); the stop's
+    last consolidation refines only when the last consolidation + refinement took < 5 s.
     Recovery: on every agent's join and every ``recovery_interval_s`` s, the hub asks
     the agent's history queryable for the windows it misses (timeout
     ``recovery_timeout_s``). memory_budget_mb bounds the in-memory keyframe index
@@ -43,9 +48,11 @@ class HubOptions:
     consolidation_max_windows: int = 300
     consolidation_max_keyframes: int = 400
     min_common_features: int = 8
+    refine_period_s: float = 0.0
     recovery_interval_s: float = 5.0
     recovery_timeout_s: float = 5.0
     memory_budget_mb: float = 512.0
+    memory_enforce: bool = True
     keyframe_bytes_estimate: int = 16_000
     status_interval_s: float = 1.0
     final_consolidation: bool = True
@@ -60,7 +67,7 @@ class HubOptions:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not v > 0:
                 raise ValueError(f"hub.{name}: expected a number > 0, got {v!r}")
-        for name in ("consolidation_windows", "consolidation_stall_s"):
+        for name in ("consolidation_windows", "consolidation_stall_s", "refine_period_s"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or v < 0:
                 raise ValueError(f"hub.{name}: expected a number >= 0, got {v!r}")
@@ -74,6 +81,8 @@ class HubOptions:
             raise ValueError(f"hub.max_records_per_agent: expected an integer >= 1, got {self.max_records_per_agent!r}")
         if self.max_age_s is not None and not self.max_age_s > 0:
             raise ValueError(f"hub.max_age_s: expected > 0, got {self.max_age_s!r}")
+        if not isinstance(self.memory_enforce, bool):
+            raise ValueError(f"hub.memory_enforce: expected true or false, got {self.memory_enforce!r}")
         if not isinstance(self.places, dict):
             raise ValueError("hub.places: expected a table")
         self.places_options()  # validates the overrides now, naming the field

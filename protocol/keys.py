@@ -19,6 +19,9 @@ ROOT = "zv"
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 # Which message type travels on which agent topic.
+# AgentInfo.capabilities of an agent whose history queryable also answers
+# ``?kind=keyframe`` (HistoryRequest time range -> Keyframe replies): what hub recovery uses.
+KEYFRAME_HISTORY_CAPABILITY = "keyframe_history"
 AGENT_TOPICS: dict[str, str] = {
     "state": "StateSummary",
     "keyframe": "Keyframe",

@@ -43,6 +43,20 @@ class FleetOptions:
     hub_consolidation_s: float = 2.0  # with hub: consolidation period of the hub process
     extra_hub_args: list[str] = field(default_factory=list)
     extra_agent_args: list[str] = field(default_factory=list)
+    # Cooperative variants (agent.node_fusion.run_cooperative_source): share rate, network
+    # impairment of every agent's incoming peer messages, lockstep lead (sensor time).
+    share_hz: float = 3.4
+    drop_prob: float = 0.0
+    delay_ms: float = 0.0
+    impair_seed: int = 0
+    max_lead_s: float = 0.6
+
+    def __post_init__(self):
+        if not 0.0 <= self.drop_prob < 1.0:
+            raise ValueError(f"--drop {self.drop_prob!r}: must be in [0, 1)")
+        for name, flag in (("share_hz", "--share-hz"), ("delay_ms", "--delay-ms"), ("max_lead_s", "--max-lead")):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{flag} {getattr(self, name)!r}: must be >= 0")
 
 
 class Fleet:
@@ -79,6 +93,11 @@ class Fleet:
                "--events", str(f["events"]), "--report", str(f["report"]), "--estimates", str(f["estimates"]),
                "--linger", "1.0", "--exit-with-parent", str(os.getpid())]
         cmd += ["--fast"] if o.speed is None else ["--speed", str(o.speed)]
+        from agent.node_fusion import is_cooperative
+
+        if o.synthetic_s is None and is_cooperative(o.variant):
+            cmd += ["--share-hz", str(o.share_hz), "--drop", str(o.drop_prob), "--delay-ms", str(o.delay_ms),
+                    "--impair-seed", str(o.impair_seed), "--max-lead", str(o.max_lead_s)]
         for p in [*self.ports[:i], *self.extra_connect]:
             cmd += ["--connect", loopback_endpoint(p)]
         return cmd + list(o.extra_agent_args)
@@ -290,6 +309,9 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
         row["received"] = rep.get("received", {})
         row["rejected_total"] = rep.get("rejected_total", 0)
         row["frames_done"] = rep.get("frames_done")
+        for key in ("counters", "shares", "impairment"):
+            if key in rep:
+                row[key] = rep[key]
     if hub_summary is not None:
         report["hub"] = hub_summary
         _merge_into_rows(report.get("agents", []), hub_summary, results)
@@ -405,7 +427,9 @@ def main(args) -> int:
                            state_hz=args.state_hz, keyframe_hz=args.keyframe_hz, window_s=args.window_s,
                            record=args.record, workdir=str(workdir), quiet=args.quiet,
                            synthetic_s=args.synthetic if args.synthetic_agents else None, hub=args.hub,
-                           hub_consolidation_s=args.hub_consolidation)
+                           hub_consolidation_s=args.hub_consolidation, share_hz=args.share_hz,
+                           drop_prob=args.drop, delay_ms=args.delay_ms, impair_seed=args.impair_seed,
+                           max_lead_s=args.max_lead)
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -466,6 +490,16 @@ def register(subparsers) -> None:
     p.add_argument("--state-hz", type=float, default=2.0)
     p.add_argument("--keyframe-hz", type=float, default=2.0)
     p.add_argument("--window-s", type=float, default=1.0)
+    coop = p.add_argument_group("cooperative variants (dc-*)")
+    coop.add_argument("--share-hz", type=float, default=3.4, help="each agent's share rate, Hz of sensor time")
+    coop.add_argument("--drop", type=float, default=0.0, metavar="P",
+                      help="every agent drops incoming peer state/keyframe/window messages with probability P")
+    coop.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
+                      help="peers' shares reach the filter MS ms (sensor time) after they were made")
+    coop.add_argument("--impair-seed", type=int, default=0, help="seed of the --drop draws")
+    coop.add_argument("--max-lead", type=float, default=0.6, metavar="S",
+                      help="lockstep: an agent runs at most S s of sensor time ahead of the peers it hears "
+                      "(0 = off; default 0.6)")
     p.add_argument("--workdir", metavar="DIR", help="keep agents' logs, reports and trajectories here")
     p.add_argument("-q", "--quiet", action="store_true")
     p.add_argument("--synthetic-agents", type=int, metavar="N",

@@ -32,8 +32,10 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
     held_out = k1[7]  # never stored: the descriptor query
     fleet = f"hq{threading.get_ident() % 100000}"
     port = free_tcp_port()
+    # the hub runs inside this test process: its memory budget must not count what other
+    # tests left in the process (the enforcement would evict the index this test queries)
     opts = HubOptions(fleet=fleet, data_dir=str(tmp_path / "hub"), consolidation_period_s=3600.0,
-                      consolidation_windows=0)
+                      consolidation_windows=0, memory_budget_mb=8192.0)
     hub = HubNode(opts, ZenohOptions(listen=[loopback_endpoint(port)]))
     hub.start()
     client = zenoh.open(build_config(ZenohOptions(connect=[loopback_endpoint(port)])))

@@ -1,6 +1,7 @@
 """`zenvio hub` as a real process beside real agent processes on loopback (multicast off,
-free ports): SIGKILL + restart loses no window (counted by id), consolidation resumes,
-agents run throughout; a stalled consolidation never delays history queries or ingest."""
+free ports): SIGKILL + restart loses no window and no keyframe (counted by id; keyframes
+from an agent that serves keyframe history), consolidation resumes, agents run
+throughout; a stalled consolidation never delays history queries or ingest."""
 from __future__ import annotations
 
 import json
@@ -26,8 +27,12 @@ PY = sys.executable
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 
 
-def spawn_agent(tmp: Path, aid: str, fleet: str, port: int, connect: list[int], seconds: float) -> subprocess.Popen:
-    cmd = [PY, "-m", "agent.node_cli", "--synthetic", str(seconds), "--id", aid, "--fleet", fleet,
+def spawn_agent(tmp: Path, aid: str, fleet: str, port: int, connect: list[int], seconds: float,
+                keyframe_history: bool = False) -> subprocess.Popen:
+    # keyframe_history=False plays an agent that does not serve keyframe history (older
+    # builds, or --no-keyframe-history): the hub must say so rather than miscount.
+    entry = ["-m", "agent.node_cli"] + ([] if keyframe_history else ["--no-keyframe-history"])
+    cmd = [PY, *entry, "--synthetic", str(seconds), "--id", aid, "--fleet", fleet,
            "--listen", loopback_endpoint(port), "--window-s", "0.5", "--keyframe-hz", "2", "--speed", "1",
            "--stay", "--events", str(tmp / f"agent{aid}.jsonl"), "--report", str(tmp / f"agent{aid}.json")]
     for c in connect:
@@ -59,6 +64,17 @@ def agent_window_ids(session, fleet: str, aid: str) -> set[int]:
     return {codec.decode("HistoryWindow", r.ok.payload.to_bytes()).window_id for r in replies if r.ok is not None}
 
 
+def agent_keyframe_ids(session, fleet: str, aid: str) -> set[int]:
+    """The keyframe ids an agent that serves keyframe history says it published."""
+    import zenoh
+
+    req = codec.HistoryRequest("test", 2, -1e6, 1e9, aid)
+    replies = session.get(keys.agent_history_key(fleet, aid) + "?kind=keyframe", payload=codec.encode(req),
+                          encoding=encoding_for("HistoryRequest"), consolidation=zenoh.ConsolidationMode.NONE,
+                          timeout=5.0)
+    return {codec.decode("Keyframe", r.ok.payload.to_bytes()).frame_id for r in replies if r.ok is not None}
+
+
 @pytest.mark.timeout(120)
 def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path):
     import zenoh
@@ -66,7 +82,7 @@ def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path)
     fleet = f"hk{os.getpid()}"
     pa, pb, ph, ph2, po = (free_tcp_port() for _ in range(5))
     agents = {"0": spawn_agent(tmp_path, "0", fleet, pa, [], 14.0),
-              "1": spawn_agent(tmp_path, "1", fleet, pb, [pa], 14.0)}
+              "1": spawn_agent(tmp_path, "1", fleet, pb, [pa], 14.0, keyframe_history=True)}
     hub_args = ["--consolidation-period", "0.7", "--recovery-interval", "2"]
     hub = spawn_hub(tmp_path, fleet, ph, [pa, pb], *hub_args)
     merges: list[tuple[float, codec.MergeResult]] = []
@@ -83,11 +99,11 @@ def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path)
     db = tmp_path / "hubdata" / "history.sqlite"
     procs = [*agents.values(), hub]
     try:
-        def stored():
+        def stored(kind="window"):
             if not db.exists():
                 return {}
             with HistoryStore(db) as s:
-                return {a: s.ids("window", int(a)) for a in agents}
+                return {a: s.ids(kind, int(a)) for a in agents}
 
         wait_for(lambda: all(len(v) >= 4 for v in stored().values()) and len(stored()) == 2, 30, "windows stored")
         wait_for(lambda: merges, 10, "a first MergeResult")
@@ -95,12 +111,14 @@ def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path)
         os.killpg(hub.pid, signal.SIGKILL)
         hub.wait()
         t_kill = time.time()
-        at_kill = stored()
+        at_kill, kf_at_kill = stored(), stored("keyframe")["1"]
         seq_before = max(m.seq for _, m in merges)
         time.sleep(2.5)
         assert all(p.poll() is None for p in agents.values()), "an agent exited while the hub was down"
         published_while_down = {a: agent_window_ids(session, fleet, a) - at_kill[a] for a in agents}
         assert all(len(v) >= 3 for v in published_while_down.values()), published_while_down
+        kf_while_down = agent_keyframe_ids(session, fleet, "1") - kf_at_kill
+        assert len(kf_while_down) >= 3, kf_while_down
         t_restart = time.time()
         hub = spawn_hub(tmp_path, fleet, ph2, [pa, pb], *hub_args)
         procs[-1] = hub
@@ -118,6 +136,9 @@ def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path)
             return got
 
         wait_for(lambda: hub_ids() == truth, 20, "the restarted hub holds every window id")
+        kf_truth = agent_keyframe_ids(session, fleet, "1")
+        wait_for(lambda: {att["record_id"] for att, _ in query_hub(session, fleet, kind="keyframe", agent="1")}
+                 == kf_truth, 20, "the restarted hub holds every keyframe id of agent 1")
         wait_for(lambda: any(t > t_restart and m.seq > seq_before for t, m in merges), 15,
                  "a MergeResult after the restart")
         assert all(p.poll() is None for p in agents.values()), "an agent exited during the hub's restart"
@@ -132,6 +153,12 @@ def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path)
         n = sum(e["windows"] for e in ev if e["agent"] == a)
         assert n >= len(published_while_down[a]), (a, n, published_while_down[a])
         assert status["recovered"][a] == n
+    # keyframes: every one published while the hub was down came back (by id), and the
+    # status says who can be asked
+    n_kf = sum(e.get("keyframes", 0) for e in ev if e["agent"] == "1")
+    assert n_kf >= len(kf_while_down) and status["recovered_keyframes"]["1"] == n_kf, (n_kf, kf_while_down)
+    assert status["keyframe_recovery"] == {"0": "unsupported", "1": "supported"}
+    assert kf_while_down <= set(status["keyframe_ids"]["1"])
     # windows stored once each, with their payloads intact
     with HistoryStore(db) as s:
         for a in agents:

@@ -216,9 +216,13 @@ def test_transform_covariance_jacobians_match_finite_differences():
     assert np.allclose(inverse_jacobian(R_e, t_e), num_i, atol=1e-5)
 
 
-def test_consolidation_snapshot_shrinks_to_fit_the_memory_budget(tmp_path, scene):
+def test_consolidation_snapshot_shrinks_to_fit_the_memory_budget(tmp_path, scene, monkeypatch):
+    import hub.node
     from hub.node import SNAPSHOT_BUDGET_SHARE, SNAPSHOT_EXPANSION, HubNode
     from protocol.zenoh_config import ZenohOptions
+
+    # the budget's share, not this test process's RSS (which is above such a budget)
+    monkeypatch.setattr(hub.node, "_rss_bytes", lambda: 0)
 
     L, D, rng = scene
     w0, k0 = make_agent("0", L, D, rng, duration=8.0, window_s=0.5)
@@ -238,3 +242,208 @@ def test_consolidation_snapshot_shrinks_to_fit_the_memory_budget(tmp_path, scene
         roomy.store.close()
     finally:
         hub.store.close()
+
+
+# ---------------------------------------------------------------------------- memory budget
+
+
+def fill_hub_child(data_dir: str, extra_mb: float, enforce: bool, n_kf: int, n_feat: int) -> None:
+    """In a fresh process: a hub (no Zenoh session) with a budget of its baseline RSS +
+    extra_mb, fed n_kf keyframes of n_feat features; prints JSON with the RSS figures."""
+    import json
+    import sys
+
+    from hub.node import HubNode, _rss_bytes
+    from hub.service_options import HubOptions
+    from protocol.zenoh_config import ZenohOptions
+
+    rng = np.random.default_rng(0)
+    node = HubNode(HubOptions(data_dir=data_dir, memory_enforce=enforce), ZenohOptions())
+    base = _rss_bytes()  # the hub as it starts (libraries, empty index and store)
+    budget_mb = base / 1e6 + extra_mb
+    node.options.memory_budget_mb = budget_mb
+    node.kfdb.options = node.kfdb.options.replace(max_keyframes=node.options.max_index_keyframes())
+    peak = 0
+    q, p, cov = np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(6) * 1e-4
+    for i in range(n_kf):
+        kf = codec.Keyframe("0", 5 * i, 0.5 * i, q, p, cov, np.arange(i * n_feat, (i + 1) * n_feat),
+                            rng.normal(size=(n_feat, 2)), rng.integers(0, 256, (n_feat, 32), dtype=np.uint8))
+        node.store_keyframe(kf, codec.encode(kf))
+        if i % 100 == 99:
+            node.enforce_memory_budget()
+            peak = max(peak, _rss_bytes())
+    st = node.memory_status()
+    print(json.dumps({"baseline": base, "budget": budget_mb * 1e6, "peak": peak, "index": len(node.kfdb),
+                      "stored": node.store.counts()["keyframe"].get(0, 0), "actions": st["actions_total"],
+                      "scale": node.snapshot_scale}))
+    node.store.close()
+    sys.stdout.flush()
+
+
+def _run_fill(tmp_path, name: str, enforce: bool) -> dict:
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys; from tests.unit.test_hub_service_consolidate import fill_hub_child as f; "
+            f"f(sys.argv[1], 30.0, {enforce}, 1500, 300)")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / name)], capture_output=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[2], env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert out.returncode == 0, out.stderr.decode()[-2000:]
+    return json.loads(out.stdout.decode().strip().splitlines()[-1])
+
+
+def test_hub_keeps_its_rss_within_the_memory_budget_by_shedding_the_keyframe_index(tmp_path):
+    """Same keyframes, same budget (baseline + 30 MB) in fresh processes: only warning
+    goes over the budget; enforcing stays within it, with every keyframe still on disk."""
+    warn = _run_fill(tmp_path, "warn", False)
+    kept = _run_fill(tmp_path, "enforce", True)
+    assert warn["peak"] > warn["budget"], warn  # the load does not fit: the test can fail
+    assert kept["peak"] <= kept["budget"], kept
+    assert kept["actions"] >= 1 and kept["index"] < warn["index"] and kept["scale"] < 1.0, (kept, warn)
+    assert kept["stored"] == warn["stored"] == 1500  # history itself is never evicted
+
+
+def test_memory_enforcement_sheds_then_relaxes_and_reports_it(tmp_path):
+    from hub.node import HubNode
+    from protocol.zenoh_config import ZenohOptions
+
+    node = HubNode(HubOptions(data_dir=str(tmp_path), memory_budget_mb=100.0), ZenohOptions())
+    rng = np.random.default_rng(1)
+    try:
+        for i in range(400):
+            kf = codec.Keyframe("3", i, 0.1 * i, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6), np.arange(40),
+                                rng.normal(size=(40, 2)), rng.integers(0, 256, (40, 32), dtype=np.uint8))
+            node.store_keyframe(kf, codec.encode(kf))
+        assert node.enforce_memory_budget(rss_bytes=50e6) is None  # within: nothing to do
+        act = node.enforce_memory_budget(rss_bytes=150e6)  # 1.5x the budget
+        assert act["action"] == "shed" and act["index_evicted"] >= 100 and len(node.kfdb) == 400 - act["index_evicted"]
+        # the oldest went first, and the lowered cap holds for new keyframes
+        assert min(kf.t for kf in node.kfdb.keyframes()) > 0.1 * (act["index_evicted"] - 1)
+        assert node.kfdb.options.max_keyframes == act["index_cap"] == len(node.kfdb)
+        node.snapshot_scale = 1.0
+        k1 = node.snapshot_limits(node.store, 1, rss_bytes=99e6)[1]
+        node.snapshot_scale = 0.5
+        k2 = node.snapshot_limits(node.store, 1, rss_bytes=99e6)[1]
+        assert 1 < k2 < k1 < node.options.consolidation_max_keyframes  # a coarser merge at a lower scale
+        # less headroom left above the RSS: the merge reads less as well
+        assert node.snapshot_limits(node.store, 1, rss_bytes=99.5e6)[1] < k2
+        relax = node.enforce_memory_budget(rss_bytes=10e6)
+        assert relax["action"] == "relax" and node.snapshot_scale == 1.0
+        st = node.status()["memory"]
+        assert st["actions_total"] == 2 and [a["action"] for a in st["actions"]] == ["shed", "relax"]
+    finally:
+        node.store.close()
+
+
+# ---------------------------------------------------------------------------- CM refinement
+
+
+def _sim_histories(seed: int, drift_m: float):
+    """Two ar_table agents in their own frames (6 s) as the hub stores them: windows of
+    1 s with every frame a clone (true pose + a random-walk drift of about drift_m, as an
+    estimator's, with a covariance growing from ~0 at the start to drift_m²), the
+    recorded IMU and the frames' normalized observations; keyframes at 2 Hz. -> (AgentHistory list, {agent_id: T_ownToWorld})."""
+    import cv2
+
+    from sim.scenario import load_scenario
+    from sim.simulate import simulate
+
+    cfg = load_scenario("ar_table", duration_s=6.0, frames="own", agents__count=2, camera__max_features=150)
+    res = simulate(cfg, seed)
+    rng = np.random.default_rng(seed)
+    out, T = [], {}
+    for sens, tru in zip(res.sensors, res.truth):
+        cal, aid = sens.calibration, str(sens.agent_id)
+        T[aid] = tru.T_ownToWorld
+        ft = np.array([f.t for f in sens.frames])
+        idx = np.clip(np.searchsorted(tru.t, ft), 0, len(tru.t) - 1)
+        walk = np.cumsum(rng.normal(scale=drift_m / np.sqrt(len(ft)), size=(len(ft), 3)), axis=0)
+        p, q = tru.p_IinG[idx] + walk, tru.q_ItoG[idx]
+        norm = lambda uv: cv2.undistortPoints(np.asarray(uv, float).reshape(-1, 1, 2), cal.camera.K,
+                                              cal.camera.dist_coeffs).reshape(-1, 2)
+        windows, kfs = [], []
+        edges = np.arange(0.0, ft[-1] + 1.0, 1.0)
+        for w_id, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+            ks = np.flatnonzero((ft > a - 1e-9) & (ft <= b - 1e-9)) if w_id else np.flatnonzero(ft <= b - 1e-9)
+            if not len(ks):
+                continue
+            imu = (sens.imu.t > (ft[ks[0] - 1] if ks[0] else -1.0)) & (sens.imu.t <= ft[ks[-1]])
+            obs = [(j, sens.frames[k]) for j, k in enumerate(ks)]
+            windows.append(codec.HistoryWindow(
+                aid, w_id, a, b, ft[ks], q[ks], p[ks], np.diag(np.repeat(1e-8 + drift_m ** 2 * ft[ks] / ft[-1], 6)),
+                np.zeros(0, np.int64),
+                np.zeros((0, 3)), np.concatenate([np.full(len(f.track_ids), j) for j, f in obs]),
+                np.concatenate([f.track_ids for _, f in obs]).astype(np.int64),
+                np.concatenate([norm(f.uv) for _, f in obs]), sens.imu.t[imu], sens.imu.gyro[imu],
+                sens.imu.accel[imu]))
+        for k in range(0, len(ft), 5):
+            f = sens.frames[k]
+            kfs.append(codec.Keyframe(aid, k, ft[k], q[k], p[k], np.eye(6) * 1e-4, np.asarray(f.track_ids, np.int64),
+                                      norm(f.uv), np.asarray(f.descriptors, np.uint8)))
+        out.append(AgentHistory(aid, int(aid), windows, kfs, np.asarray(cal.R_CtoI), np.asarray(cal.p_CinI), cal))
+    return out, T
+
+
+def _transform_error(tr: dict, T: dict, root: str, a: str) -> tuple[float, float]:
+    q, p, _ = tr[a]
+    T_true = np.linalg.inv(T[root]) @ T[a]
+    yaw_err = Rotation.from_matrix(Rotation.from_quat(q).as_matrix() @ T_true[:3, :3].T).magnitude()
+    return float(np.linalg.norm(p - T_true[:3, 3])), float(np.degrees(yaw_err))
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_cm_refinement_on_stored_windows_improves_the_4dof_initialization(seed):
+    """With drifting poses (as estimators have), the initialization inherits the drift
+    in yaw; the CM solve on the windows (IMU + reprojection + common-point constraints)
+    brings the yaw between the frames to a fraction of it, and the position within what
+    6 s of monocular VIO gives (a batch solve from the true poses moves them ~6 cm)."""
+    from hub.consolidate import RefineOptions, agent_map_from_windows, refine
+
+    agents, T = _sim_histories(seed, drift_m=0.03)
+    res = consolidate(agents, np.random.default_rng(0))
+    assert set(res.transforms) == {"0", "1"}, res.pairs
+    m, tracks = agent_map_from_windows(agents[1])
+    assert m.n_kf <= RefineOptions().max_keyframes and m.n_feat == len(tracks) > 50
+    out, st = refine(agents, res)
+    assert out is not None, st
+    init_pos, init_deg = _transform_error(res.transforms, T, res.root, "1")
+    ref_pos, ref_deg = _transform_error(out, T, res.root, "1")
+    assert st["constraints"] >= 15 and st["iterations"] >= 1 and st["converged"]
+    assert ref_deg < 0.5 * init_deg and ref_pos < 0.1, (init_pos, init_deg, ref_pos, ref_deg)
+    assert np.allclose(out["0"][1], 0) and np.allclose(out["0"][0], [0, 0, 0, 1])  # the root stays put
+    # the memory check refuses a problem that does not fit, leaving the initialization
+    none, why = refine(agents, res, memory_limit_bytes=1e3)
+    assert none is None and why["reason"] == "memory_budget"
+
+
+def test_memory_enforcement_stops_acting_when_nothing_is_left_to_shed(tmp_path):
+    from hub.node import MIN_SNAPSHOT_SCALE, HubNode
+    from protocol.zenoh_config import ZenohOptions
+
+    node = HubNode(HubOptions(data_dir=str(tmp_path), memory_budget_mb=100.0), ZenohOptions())
+    try:
+        acts = [node.enforce_memory_budget(rss_bytes=500e6) for _ in range(12)]
+        done = [a for a in acts if a is not None]
+        assert node.snapshot_scale == MIN_SNAPSHOT_SCALE and acts[-1] is None  # no action every second
+        assert len(done) == node.memory_status()["actions_total"] < 12
+    finally:
+        node.store.close()
+
+
+def test_keyframe_missing_ranges_cover_id_gaps_window_gaps_and_the_tail():
+    from hub.node import EPS_S, T_MAX_S, T_MIN_S, keyframe_missing_ranges
+
+    ns = lambda t: int(round(t * 1e9))
+    # keyframes every 5 frames (0.5 s), ids 25..35 missing: the hub was down in between
+    spans = [(i, ns(0.1 * i), ns(0.1 * i)) for i in (0, 5, 10, 15, 20, 40, 45)]
+    assert keyframe_missing_ranges([]) == [(T_MIN_S, T_MAX_S)]
+    got = keyframe_missing_ranges(spans, window_gaps=[(2.2, 3.3), (4.6, T_MAX_S)])
+    assert got == [(2.0 + EPS_S, 4.0 - EPS_S), (4.5 + EPS_S, T_MAX_S)]  # merged with the window gap
+    # the first stored keyframe is not the first published one: ask before it too
+    late = keyframe_missing_ranges(spans[2:])
+    assert late[0] == (T_MIN_S, 1.0 - EPS_S) and late[-1] == (4.5 + EPS_S, T_MAX_S)
+    # ... unless retention dropped those
+    assert keyframe_missing_ranges(spans[2:], at_count_limit=True)[0][0] > 0
