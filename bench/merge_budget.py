@@ -43,7 +43,7 @@ def main(argv=None) -> int:
         measured = {}
         for c in cands:
             if c["grid"] == "init":
-                measured["init"] = {"peak_rss_bytes": 0, "time_per_iter_s": 0.0}
+                measured["init"] = {"peak_rss_bytes": 0, "time_per_iter_s": 0.0, "cpu_per_iter_s": 0.0}
                 continue
             pr = [p for p in plan["_probe_stats"] if p["grid"] == c["grid"]]
             if pr:
@@ -86,13 +86,13 @@ def main(argv=None) -> int:
                      f"{r['predicted_peak_bytes'] / 1e6:.0f} | {r['measured_peak_bytes'] / 1e6:.0f} | {err} | "
                      f"{'yes' if r['within_budget'] else 'NO'} | {nf} | {'yes' if r['finest_that_fits'] else 'NO'} |")
     lines += ["", "Candidates (each solved once in a fresh process):", "",
-              "| grid | constraint dim | predicted peak (MB) | measured peak (MB) | predicted s/iter | measured s/iter |",
+              "| grid | constraint dim | predicted peak (MB) | measured peak (MB) | predicted CPU s/iter | measured CPU s/iter |",
               "|---|---|---|---|---|---|"]
     for c in cands:
         mm = measured[c["grid"]]
         lines.append(f"| {c['grid']} | {c['constraint_dim']} | {c['predicted_peak_bytes'] / 1e6:.0f} | "
                      f"{mm['peak_rss_bytes'] / 1e6:.0f} | {c['predicted_time_per_iter_s']:.2f} | "
-                     f"{mm['time_per_iter_s']:.2f} |")
+                     f"{mm.get('cpu_per_iter_s') or mm['time_per_iter_s']:.2f} |")
     md = "\n".join(lines)
     print(md)
     if args.out:

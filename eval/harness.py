@@ -66,14 +66,17 @@ def _progress_printer(label: str, stream=sys.stderr):
 def run_seed(variant: str, sensors: list, truths: list, seed: int, options=None, quiet=False) -> SeedRun:
     """Run every agent of one source through ``variant``.
 
-    Single-agent variants run one agent after another; cooperative ones (agent.fusion)
-    run the fleet in lockstep with a modelled network delay.
+    Single-agent variants run one agent after another; distributed cooperative ones
+    (agent.fusion) run the fleet in lockstep with a modelled network delay; the
+    centralized references (ce-*) one joint EKF over the whole fleet.
     """
+    from agent.fusion.centralized import CENTRALIZED_VARIANTS, run_centralized
     from agent.fusion.inprocess import COOPERATIVE_VARIANTS, run_fleet_inprocess
 
-    if variant in COOPERATIVE_VARIANTS:
+    if variant in COOPERATIVE_VARIANTS or variant in CENTRALIZED_VARIANTS:
         progress = None if quiet else _progress_printer(f"seed {seed} fleet of {len(sensors)} [{variant}]")
-        runs = run_fleet_inprocess(variant, sensors, options, progress=progress)
+        run = run_centralized if variant in CENTRALIZED_VARIANTS else run_fleet_inprocess
+        runs = run(variant, sensors, options, progress=progress)
     else:
         runs = []
         for s in sensors:

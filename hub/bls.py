@@ -11,26 +11,54 @@ import numpy as np
 import scipy.sparse as sp
 
 from hub.problem import (
-    FEAT_DIM, KF_DIM, residual_single, AgentMap, CommonFeatures, Transforms, linearize_merged, linearize_single,
-    retract_tau_inplace,
+    FEAT_DIM, KF_DIM, residual_single, AgentMap, CommonFeatures, Transforms, hessian_merged, hessian_single,
+    linearize_merged, retract_tau_inplace,
 )
-from hub.sparse_chol import SparseCholesky
+from hub.sparse_chol import SchurCholesky, SparseCholesky
 
 
 @dataclass(frozen=True)
 class GaussNewtonOptions:
     """max_iterations; tol_per_dim: converged when ||dx|| < dim * tol_per_dim (§V-A: 1e-5);
-    backend: "cholmod" | "qdldl" | None (default available)."""
+    backend: "cholmod" | "qdldl" | None (default available); factor: "schur" (points
+    eliminated first, then a sparse Cholesky of the pose system: hub.sparse_chol.
+    SchurCholesky) | "sparse" (one sparse Cholesky of the whole Hessian) for the single
+    maps and CM's G_j; bls_factor: the same choice for the merged BLS baseline (each
+    method gets the factorization that is fastest for it: measured in
+    bench/results/merge_building_*.md); chol_mode: CHOLMOD "simplicial" | "supernodal" |
+    "auto" (both methods). Block times are CPU seconds (time.process_time)."""
 
     max_iterations: int = 20
     tol_per_dim: float = 1e-5
     backend: str | None = None
+    factor: str = "schur"
+    chol_mode: str = "simplicial"
+    bls_factor: str = "sparse"
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
             raise ValueError("GaussNewtonOptions.max_iterations: expected >= 1")
         if not self.tol_per_dim > 0:
             raise ValueError("GaussNewtonOptions.tol_per_dim: expected > 0")
+        for name in ("factor", "bls_factor"):
+            if getattr(self, name) not in ("schur", "sparse"):
+                raise ValueError(f"GaussNewtonOptions.{name}: expected schur|sparse, got {getattr(self, name)!r}")
+        if self.chol_mode not in ("simplicial", "supernodal", "auto"):
+            raise ValueError(f"GaussNewtonOptions.chol_mode: expected simplicial|supernodal|auto, got {self.chol_mode!r}")
+
+
+def factor_hessian(H: sp.spmatrix, point_cols: np.ndarray, opts: GaussNewtonOptions, merged: bool = False):
+    """G with G Gᵀ = H (eq 24) by the configured method; point_cols (F,) first column of
+    each inverse-depth point (eliminated first with factor="schur"); merged: the BLS
+    baseline's Hessian (uses opts.bls_factor)."""
+    if (opts.bls_factor if merged else opts.factor) == "schur":
+        return SchurCholesky(H, point_cols, opts.backend, opts.chol_mode)
+    return SparseCholesky(H, opts.backend, opts.chol_mode)
+
+
+def single_point_cols(m: AgentMap) -> np.ndarray:
+    """First column of each feature in one agent's layout [keyframes, features]."""
+    return KF_DIM * m.n_kf + FEAT_DIM * np.arange(m.n_feat)
 
 
 @dataclass
@@ -43,6 +71,7 @@ class SolveInfo:
     converged: bool = False
     cost: list = field(default_factory=list)
     iter_s: list = field(default_factory=list)
+    iter_cpu_s: list = field(default_factory=list)  # CPU seconds per iteration (robust to load)
     blocks_s: dict = field(default_factory=dict)
     K_bytes: int = 0  # CM: memory of the K_j blocks (last iteration)
 
@@ -52,6 +81,10 @@ class SolveInfo:
     @property
     def time_per_iter_s(self) -> float:
         return float(np.mean(self.iter_s)) if self.iter_s else 0.0
+
+    @property
+    def cpu_per_iter_s(self) -> float:
+        return float(np.mean(self.iter_cpu_s)) if self.iter_cpu_s else 0.0
 
 
 def solve_single_map(
@@ -66,15 +99,14 @@ def solve_single_map(
     info = SolveInfo()
     fac = None
     for _ in range(opts.max_iterations):
-        t0 = time.perf_counter()
-        J, r = linearize_single(m)
-        H = (J.T @ J).tocsc()
-        g = -(J.T @ r)
-        t1 = time.perf_counter()
-        fac = SparseCholesky(H, opts.backend)
-        t2 = time.perf_counter()
+        t0 = time.process_time()
+        w0 = time.perf_counter()
+        H, g, cost0 = hessian_single(m)
+        t1 = time.process_time()
+        fac = None  # the previous iteration's factor is not kept alive while refactoring
+        fac = factor_hessian(H, single_point_cols(m), opts)
+        t2 = time.process_time()
         dx = fac.solve(g)  # eq 24: two triangular solves
-        cost0 = float(r @ r)
         # step halving when the full Gauss-Newton step increases the cost (far from the
         # optimum); near convergence the full step is always taken
         for _half in range(6):
@@ -87,8 +119,9 @@ def solve_single_map(
         m = trial
         info.add_block("linearize", t1 - t0)
         info.add_block("G", t2 - t1)
-        info.iter_s.append(time.perf_counter() - t0)
-        info.cost.append(float(r @ r))
+        info.iter_s.append(time.perf_counter() - w0)
+        info.iter_cpu_s.append(time.process_time() - t0)
+        info.cost.append(cost0)
         info.iterations += 1
         if np.linalg.norm(dx) < len(dx) * opts.tol_per_dim:
             info.converged = True
@@ -142,22 +175,26 @@ def solve_merged_bls(
     info = SolveInfo()
     fac = lay = None
     for it in range(opts.max_iterations):
-        t0 = time.perf_counter()
-        J, r, lay = linearize_merged(maps, common, tau)
-        H = (J.T @ J).tocsc()
-        g = -(J.T @ r)
-        t1 = time.perf_counter()
-        fac = SparseCholesky(H, opts.backend)
-        t2 = time.perf_counter()
+        t0 = time.process_time()
+        w0 = time.perf_counter()
+        fac = None
+        H, g, cost, lay = hessian_merged(maps, common, tau)  # from row chunks
+        t1 = time.process_time()
+        pc = np.concatenate([fc[fc >= 0] for fc in lay.feat_col])
+        fac = None
+        fac = factor_hessian(H, pc, opts, merged=True)
+        del H
+        t2 = time.process_time()
         dx = fac.solve(g)
         merged_state_vector_step(maps, lay, tau, dx)
         info.add_block("linearize", t1 - t0)
         info.add_block("factor", t2 - t1)
-        info.iter_s.append(time.perf_counter() - t0)
-        info.cost.append(float(r @ r))
+        info.iter_s.append(time.perf_counter() - w0)
+        info.iter_cpu_s.append(time.process_time() - t0)
+        info.cost.append(cost)
         info.iterations += 1
         if progress:
-            progress(f"bls iteration {it + 1}: cost {r @ r:.6g}, |dx| {np.linalg.norm(dx):.3g}")
+            progress(f"bls iteration {it + 1}: cost {cost:.6g}, |dx| {np.linalg.norm(dx):.3g}")
         if np.linalg.norm(dx) < len(dx) * opts.tol_per_dim:
             info.converged = True
             break

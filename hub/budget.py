@@ -3,10 +3,11 @@
 Per Gauss-Newton iteration, with m the constraint dimension:
     time(m)  = t_fixed + a1 m + a2 m² + a3 m³   (G_j and linearization: constant; K_j:
                linear; KᵀK: quadratic; T11: cubic)
-    peak(m)  = P_fixed + b1 m + 8 m²            (the G_j factorization peak is constant; K
-               grows with its columns; the dense KᵀK, factored in place into T11)
-P_fixed, t_fixed, a1, a2, b1 come from one probe solve at a coarse grid in a fresh
-process; a3 from a dense Cholesky timed on this machine. The chooser picks the finest
+    peak(m)  = P_fixed + b1 m + kk m²           (one agent's linearization and G_j: constant;
+               column-block temporaries: linear; KᵀK factored in place into T11: kk = 8
+               dense, 4 in the packed form the memory-lean CM uses)
+P_fixed, t_fixed, a1, a2, b1 come from two probe solves (coarse and mid grid) in fresh
+processes; a3 from a dense Cholesky timed on this machine. The chooser picks the finest
 sparsification whose predicted peak (and time, if given) fits.
 """
 from __future__ import annotations
@@ -57,34 +58,46 @@ class CostModel:
     a3: float
     P_fixed: float
     b1: float
+    kk: float = 8.0  # bytes per m² of KᵀK: 8 dense, 4 in packed (RFP) form
 
     @staticmethod
-    def calibrate(probes: list[dict], a3: float) -> "CostModel":
-        """From probe solves (fresh processes; dicts with "constraint_dim", "blocks_s",
-        "time_per_iter_s", "peak_rss_bytes", "K_bytes"), coarsest first.
+    def calibrate(probes: list[dict], a3: float, packed: bool = False) -> "CostModel":
+        """From probe solves (fresh processes; dicts with "constraint_dim", "blocks_s"
+        (CPU s), "cpu_per_iter_s" or "time_per_iter_s", "peak_rss_bytes").
 
-        Time: t_fixed, a1, a2 from the largest probe's blocks. Memory: b1 = 3 x the K
-        bytes per constraint of the largest probe, the 8 m² term is fixed by the
-        algorithm, P_fixed the largest residual over the probes (conservative).
+        Time: the K block (K_j and KᵀK = A_j H_j⁻¹ A_jᵀ, accumulated together) is fitted
+        as a1 m + a2 m² through the probes (one probe: all linear); t_fixed is the rest
+        of the largest probe's iteration less T11. Memory: the dense KᵀK (8 m², factored
+        in place into T11) is fixed by the algorithm; b1 (column-block temporaries and
+        constraint Jacobians, >= 0) from the probes' peaks, P_fixed the largest residual
+        over the probes (conservative).
         """
         big = max(probes, key=lambda p: p["constraint_dim"])
         b = big["blocks_s"]
         m0 = max(1, big["constraint_dim"])
-        t_fixed = big["time_per_iter_s"] - b.get("K", 0) - b.get("KtK", 0) - b.get("T11", 0)
-        a1 = b.get("K", 0.0) / m0
-        a2 = b.get("KtK", 0.0) / m0**2
-        # memory: K_j is held once and copied once to CSR for the KᵀK row chunks, and a
-        # third copy exists while it is built -> 3 K bytes; K bytes grow ~linearly in m
-        b1 = 3.0 * big.get("K_bytes", 0) / m0
-        P_fixed = max(p["peak_rss_bytes"] - b1 * p["constraint_dim"] - 8.0 * p["constraint_dim"] ** 2
-                      for p in probes)
-        return CostModel(t_fixed, a1, a2, a3, P_fixed, b1)
+        per_iter = big.get("cpu_per_iter_s") or big["time_per_iter_s"]
+        t_fixed = per_iter - b.get("K", 0) - b.get("KtK", 0) - b.get("T11", 0)
+        ms = np.array([max(1, p["constraint_dim"]) for p in probes], float)
+        kt = np.array([p["blocks_s"].get("K", 0.0) + p["blocks_s"].get("KtK", 0.0) for p in probes])
+        a1, a2 = float(kt.max() / ms.max()) if len(ms) else 0.0, 0.0
+        if len(np.unique(ms)) >= 2:
+            (f1, f2), *_ = np.linalg.lstsq(np.column_stack([ms, ms**2]), kt, rcond=None)
+            if f1 >= 0 and f2 >= 0:
+                a1, a2 = float(f1), float(f2)
+        kk = 4.0 if packed else 8.0
+        pk = np.array([p["peak_rss_bytes"] - kk * p["constraint_dim"] ** 2 for p in probes], float)
+        b1 = 0.0
+        if len(np.unique(ms)) >= 2:
+            b1 = max(0.0, float(np.polyfit(ms, pk, 1)[0]))
+        P_fixed = float(max(pk - b1 * ms))
+        del m0
+        return CostModel(t_fixed, a1, a2, a3, P_fixed, b1, kk)
 
     def time_per_iter(self, m: int) -> float:
         return self.t_fixed + self.a1 * m + self.a2 * m**2 + self.a3 * m**3
 
     def peak_bytes(self, m: int) -> float:
-        return self.P_fixed + self.b1 * m + 8.0 * m**2
+        return self.P_fixed + self.b1 * m + self.kk * m**2
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)

@@ -7,9 +7,19 @@ Each Gauss-Newton iteration solves the KKT system (37)
     [ 0   Aτᵀ 0  ] [dxτ]   [ 0 ]
 with the factorization (38): G_j G_jᵀ = H_j, G_j K_j = A_jᵀ (39), T11 T11ᵀ = KᵀK (40),
 T11 T21ᵀ = Aτ (41), T22 T22ᵀ = T21 T21ᵀ (42), then two block back-substitutions.
+
+solve_cm never stores K_j: K_jᵀK_j = A_j H_j⁻¹ A_jᵀ and K_jᵀ y1_j = A_j H_j⁻¹ g_j are
+accumulated from column blocks of H_j⁻¹ A_jᵀ (with the Schur factor of hub.sparse_chol:
+only (pose dim x block) dense solves), and the second back-substitution is
+G_j⁻ᵀ(y1_j - K_j λ) = H_j⁻¹(g_j - A_jᵀ λ). The memory-lean mode keeps KᵀK in packed
+(RFP) form, half of a dense m x m. cm_factor / cm_solve keep the explicit-K form (39)
+for small problems and checks.
 """
 from __future__ import annotations
 
+import copy
+import os
+import tempfile
 import time
 from dataclasses import dataclass
 
@@ -19,7 +29,7 @@ import scipy.sparse as sp
 
 from hub.bls import GaussNewtonOptions, SolveInfo
 from hub.problem import (
-    AgentMap, CommonFeatures, Transforms, linearize_constraints, linearize_single,
+    AgentMap, CommonFeatures, Transforms, hessian_single, linearize_constraints,
     retract_tau_inplace, tau_columns,
 )
 from hub.sparse_chol import SparseCholesky
@@ -31,10 +41,11 @@ class CMFactors:
     (dim_j, m)), T11 (m, m) lower, T21 (n_tau, m), T22 (n_tau, n_tau) lower."""
 
     G: list
-    K: list
+    K: list | None
     T11: np.ndarray
     T21: np.ndarray
     T22: np.ndarray
+    A: list | None = None  # the A_j (K_j = G_j⁻¹ A_jᵀ is then never stored)
 
 
 _CHUNK_BYTES = 4 * 2**20  # dense row chunk of K for the KᵀK accumulation
@@ -72,10 +83,68 @@ def _accumulate_KtK_inplace(KtK: np.ndarray, K) -> np.ndarray:
     return KtK
 
 
-def _T_blocks(KtK: np.ndarray, A_tau: sp.spmatrix):
-    """T11 (40, in place on KtK's lower triangle), T21 (41), T22 (42)."""
-    T11 = sla.cholesky(KtK, lower=True, overwrite_a=True, check_finite=False)
-    T21 = sla.solve_triangular(T11, _dense(A_tau), lower=True, check_finite=False).T
+def rfp_index(i, j, n: int) -> np.ndarray:
+    """Position of lower-triangle entry (i, j), i >= j, of an n x n symmetric matrix in
+    LAPACK's rectangular full packed format (transr='N', uplo='L'): n(n+1)/2 doubles,
+    half of a dense m x m KᵀK, with Level-3 BLAS Cholesky (dpftrf) and solves (dtfsm)."""
+    i = np.asarray(i, np.int64)
+    j = np.asarray(j, np.int64)
+    k = n // 2
+    if n % 2 == 0:
+        return np.where(j < k, (i + 1) + j * (n + 1), (j - k) + (i - k) * (n + 1))
+    return np.where(j <= k, i + j * n, (j - k - 1) + (i - k) * n)
+
+
+class PackedLower:
+    """A lower Cholesky factor T (n, n) held in RFP (hub.cm.rfp_index)."""
+
+    def __init__(self, rfp: np.ndarray, n: int) -> None:
+        self.a, self.n = rfp, n
+        self.shape = (n, n)
+
+    @staticmethod
+    def factor_inplace(rfp: np.ndarray, n: int) -> "PackedLower":
+        """T T = the SPD matrix held in rfp (overwritten), eq 40."""
+        if n == 0:
+            return PackedLower(rfp, 0)
+        a, info = sla.lapack.dpftrf(n, rfp, transr="N", uplo="L", overwrite_a=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"KᵀK is not positive definite (dpftrf info {info}): "
+                                        "the kept constraints are rank deficient")
+        return PackedLower(a, n)
+
+    def solve(self, b: np.ndarray, trans: bool = False) -> np.ndarray:
+        """T⁻¹ b (or T⁻ᵀ b) for b (n,) or (n, k)."""
+        b = np.asarray(b, float)
+        vec = b.ndim == 1
+        B = np.asfortranarray(b.reshape(self.n, -1))
+        if B.shape[1] == 0 or self.n == 0:
+            return b.copy()
+        x = sla.lapack.dtfsm(1.0, self.a, B, transr="N", side="L", uplo="L",
+                             trans="T" if trans else "N", diag="N")
+        return x.ravel() if vec else x
+
+    def to_dense(self) -> np.ndarray:
+        T, info = sla.lapack.dtfttr(self.n, self.a, transr="N", uplo="L")
+        return np.tril(T)
+
+
+def _tri_solve(T, b, trans: bool = False):
+    if isinstance(T, PackedLower):
+        return T.solve(b, trans)
+    if trans:
+        return sla.solve_triangular(T.T, b, lower=False, check_finite=False)
+    return sla.solve_triangular(T, b, lower=True, check_finite=False)
+
+
+def _T_blocks(KtK, A_tau: sp.spmatrix):
+    """T11 (40, in place on KtK's lower triangle; KtK dense or an (rfp, m) pair),
+    T21 (41), T22 (42)."""
+    if isinstance(KtK, tuple):
+        T11 = PackedLower.factor_inplace(*KtK)
+    else:
+        T11 = sla.cholesky(KtK, lower=True, overwrite_a=True, check_finite=False)
+    T21 = _tri_solve(T11, _dense(A_tau)).T
     T22 = np.linalg.cholesky(T21 @ T21.T) if T21.shape[0] else np.zeros((0, 0))
     return T11, T21, T22
 
@@ -100,13 +169,13 @@ def cm_factor(G: list, A: list, A_tau: sp.spmatrix, info: SolveInfo | None = Non
 
 def _lam_tau(T11, T21, T22, r, Kty):
     """Middle of the two back-substitutions: (dx_tau, λ) from r and Σ K_jᵀ y1_j."""
-    y2 = sla.solve_triangular(T11, r - Kty, lower=True, check_finite=False)
+    y2 = _tri_solve(T11, r - Kty)
     if T22.shape[0]:
         y3 = sla.solve_triangular(T22, T21 @ y2, lower=True)
         dtau = sla.solve_triangular(T22.T, y3, lower=False)
     else:
         dtau = np.zeros(0)
-    lam = sla.solve_triangular(T11.T, T21.T @ dtau - y2, lower=False, check_finite=False)
+    lam = _tri_solve(T11, T21.T @ dtau - y2, trans=True)
     return dtau, lam
 
 
@@ -119,6 +188,42 @@ def cm_solve(F: CMFactors, g: list, r: np.ndarray) -> tuple[list, np.ndarray, np
     return dx, dtau, lam
 
 
+def _constraint_rows(A_j: sp.spmatrix):
+    """(rows, A_j restricted to them): the constraints that involve agent j."""
+    Ar = sp.csr_matrix(A_j)
+    rows = np.flatnonzero(np.diff(Ar.indptr))
+    return rows, Ar[rows]
+
+
+def _add_inv_quadratic_inplace(KtK: np.ndarray, G, rows: np.ndarray, Aj: sp.csr_matrix,
+                               timer: dict | None = None) -> None:
+    """KtK[rows, rows] += A_j H_j⁻¹ A_jᵀ (= K_jᵀ K_j, eqs 39-40), in column blocks.
+    timer: CPU seconds of "solve" (the K_j part) and "product" (+ accumulation: KᵀK)."""
+    if len(rows) == 0:
+        return
+    if hasattr(G, "inv_quadratic_cols"):
+        for sl, out in G.inv_quadratic_cols(Aj, timer=timer):
+            t0 = time.process_time()
+            if isinstance(KtK, tuple):  # RFP: lower-triangle entries only
+                rfp, n = KtK
+                R, C = rows[:, None], rows[sl][None, :]
+                low = np.broadcast_to(R >= C, out.shape)
+                idx = rfp_index(np.broadcast_to(R, out.shape)[low], np.broadcast_to(C, out.shape)[low], n)
+                rfp[idx] += out[low]
+            else:
+                KtK[np.ix_(rows, rows[sl])] += out
+            if timer is not None:
+                timer["product"] = timer.get("product", 0.0) + time.process_time() - t0
+        return
+    if isinstance(KtK, tuple):
+        raise ValueError("packed KᵀK needs a factor with inv_quadratic_cols")
+    K = _K_block(G, sp.csr_matrix(Aj))  # plain sparse Cholesky: K_j explicitly
+    sub = np.zeros((len(rows), len(rows)), order="F")
+    sub = _accumulate_KtK_inplace(sub, K)
+    sub = np.tril(sub) + np.tril(sub, -1).T
+    KtK[np.ix_(rows, rows)] += sub
+
+
 def solve_cm(
     maps: list[AgentMap], common: CommonFeatures, tau: Transforms,
     G0: list | None = None, options: GaussNewtonOptions | None = None, progress=None,
@@ -128,12 +233,20 @@ def solve_cm(
 
     maps: the single-map estimates; common: the constraints kept (all = exact CM, a
     subset = sparse CM); tau: initial transforms (§V-B); G0: the single-map factors,
-    reused in the first iteration (§V-C4). G_j are built one agent after another, each
-    followed at once by K_j, G_j⁻¹g_j and its KᵀK share. keep_factors=False keeps only
-    one G_j alive at a time (memory ≈ the largest agent's factorization, as the paper's
-    Table III) and re-factors H_j for the second back-substitution (G time doubles).
+    reused in the first iteration (§V-C4).
+
+    Per iteration, one agent after another: linearize C_j, factor G_j G_jᵀ = H_j (38),
+    add K_jᵀK_j = A_j H_j⁻¹ A_jᵀ (39-40: K_j = G_j⁻¹A_jᵀ is formed only in column blocks
+    and never stored) and K_jᵀ y1_j = A_j H_j⁻¹ g_j to the dense m x m system; then T11,
+    T21, T22 (40-42) give dx_tau and λ, and the second back-substitution is
+    dx_j = G_j⁻ᵀ(y1_j - K_j λ) = H_j⁻¹(g_j - A_jᵀ λ). keep_factors=True keeps every G_j
+    in memory for that and KᵀK dense; False keeps only one G_j in memory whole (the
+    others' bulk spilled to a temporary file until the second back-substitution; a
+    factor without spill support is re-factored instead) and KᵀK packed.
     Returns (maps, tau, info, the last iteration's CMFactors or None if not kept).
     """
+    from hub.bls import factor_hessian, single_point_cols
+
     opts = options or GaussNewtonOptions()
     maps = [m.copy() for m in maps]
     tau = tau.copy()
@@ -143,77 +256,99 @@ def solve_cm(
     if len(common) == 0 or not tau.has.any():
         raise ValueError("solve_cm: no common-feature constraints between agents")
     for it in range(opts.max_iterations):
-        t0 = time.perf_counter()
-        a = time.perf_counter()
+        t0 = time.process_time()
+        w0 = time.perf_counter()
+        a = time.process_time()
         A, A_tau, c = linearize_constraints(maps, common, tau, tcol)
-        t_lin = time.perf_counter() - a
-        t_G = t_K = t_KtK = 0.0
+        t_lin = time.process_time() - a
+        t_G = t_K = 0.0
         m_dim = A_tau.shape[0]
-        KtK = np.zeros((m_dim, m_dim), order="F")
+        if keep_factors:  # dense (the covariance of App. C reads T11)
+            KtK = np.zeros((m_dim, m_dim), order="F")
+        else:  # half the memory: rectangular full packed, Level-3 Cholesky
+            KtK = (np.zeros(m_dim * (m_dim + 1) // 2), m_dim)
         Kty = np.zeros(m_dim)
-        Ks, y1s, Gs, Hs = [], [], [], []
+        Gs, hg, rows_A = [], [], []
+        spilled, spill_dir = {}, None
+        kt = {}  # CPU s of the K_j solves and the KᵀK products
+        last_G = None
         for j, m in enumerate(maps):
-            a = time.perf_counter()
-            J, res = linearize_single(m)
-            H = (J.T @ J).tocsc()
-            g = -(J.T @ res)
-            del J, res
-            b = time.perf_counter()
+            a = time.process_time()
+            H, g, _ = hessian_single(m)  # JᵀJ from row chunks: J is never held whole
+            b = time.process_time()
             if it == 0 and G0 is not None and G0[j] is not None:
                 G = G0[j]
             else:
-                G = SparseCholesky(H, opts.backend)
-            c1 = time.perf_counter()
-            K = _K_block(G, A[j])  # (39)
-            y1 = np.asarray(G.solve_G(g)).ravel()
-            c2 = time.perf_counter()
-            KtK = _accumulate_KtK_inplace(KtK, K)
-            Kty += np.asarray(K.T @ y1).ravel()
-            c3 = time.perf_counter()
-            Ks.append(K)
-            y1s.append(y1)
+                last_G = None
+                G = factor_hessian(H, single_point_cols(m), opts)
+            del H
+            c1 = time.process_time()
+            rows, Aj = _constraint_rows(A[j])
+            _add_inv_quadratic_inplace(KtK, G, rows, Aj, kt)  # (39)-(40)
+            x = np.asarray(G.solve(g)).ravel()  # H_j⁻¹ g_j = G_j⁻ᵀ y1_j
+            Kty[rows] += Aj @ x
+            c2 = time.process_time()
+            hg.append(x)
+            rows_A.append((rows, Aj))
             if keep_factors:
                 Gs.append(G)
+            elif hasattr(G, "spill_inplace") and j < len(maps) - 1:
+                # memory-lean: the factor's bulk goes to a temporary file until the second
+                # back-substitution (only one G_j is ever in memory whole)
+                if spill_dir is None:
+                    spill_dir = tempfile.TemporaryDirectory(prefix="zv_cm_")
+                if G is (G0[j] if G0 is not None else None):
+                    G = copy.copy(G)  # do not spill the caller's single-map factor
+                G.spill_inplace(os.path.join(spill_dir.name, f"G{j}.npz"))
+                spilled[j] = G
             else:
-                Hs.append(H)
-                last_G = G  # the last agent's factor is still alive for phase 2
-            del G, H, g
+                last_G = G  # only the last agent's factor survives into phase 2
+            del G, g
             t_lin += b - a
             t_G += c1 - b
             t_K += c2 - c1
-            t_KtK += c3 - c2
-        a = time.perf_counter()
+        a = time.process_time()
         T11, T21, T22 = _T_blocks(KtK, A_tau)
         del KtK
         dtau, lam = _lam_tau(T11, T21, T22, -c, Kty)
-        t_T = time.perf_counter() - a
+        if not keep_factors:
+            T11 = T21 = T22 = None  # m x m: not needed for the second back-substitution
+        t_T = time.process_time() - a
         dx = []
-        for j in range(len(maps)):
-            a = time.perf_counter()
+        for j, m in enumerate(maps):
+            a = time.process_time()
             if keep_factors:
                 G = Gs[j]
+            elif j in spilled:
+                G = spilled.pop(j)
+                G.restore_inplace()
             elif j == len(maps) - 1:
                 G, last_G = last_G, None
             else:
-                G = SparseCholesky(Hs[j], opts.backend)
-            b = time.perf_counter()
-            dx.append(np.asarray(G.solve_Gt(y1s[j] - Ks[j] @ lam)).ravel())
-            if not keep_factors:
-                Hs[j] = None
-                t_G += b - a
+                H, _, _ = hessian_single(m)
+                G = factor_hessian(H, single_point_cols(m), opts)
+                del H
+            b = time.process_time()
+            rows, Aj = rows_A[j]
+            dx.append(hg[j] - np.asarray(G.solve(Aj.T @ lam[rows])).ravel())
+            t_G += b - a
             del G
+        if spill_dir is not None:
+            spill_dir.cleanup()
         for m, d in zip(maps, dx):
             m.retract_inplace(d)
         retract_tau_inplace(tau, dtau)
         info.add_block("linearize", t_lin)
         info.add_block("G", t_G)
-        info.add_block("K", t_K)
-        info.add_block("KtK", t_KtK)
+        # K_jᵀK_j = A_j H_j⁻¹ A_jᵀ is accumulated as K_j's column blocks are solved (no
+        # stored K): "K" = the solves (+ H_j⁻¹ g_j), "KtK" = the products and accumulation
+        info.add_block("K", t_K - kt.get("product", 0.0))
+        info.add_block("KtK", kt.get("product", 0.0))
         info.add_block("T11", t_T)
-        F = CMFactors(Gs, Ks, T11, T21, T22) if keep_factors else None
-        info.K_bytes = int(sum(k.data.nbytes + k.indices.nbytes + k.indptr.nbytes if sp.issparse(k)
-                               else k.nbytes for k in Ks))
-        info.iter_s.append(time.perf_counter() - t0)
+        F = CMFactors(Gs, None, T11, T21, T22, A=A) if keep_factors else None
+        info.K_bytes = 0
+        info.iter_s.append(time.perf_counter() - w0)
+        info.iter_cpu_s.append(time.process_time() - t0)
         info.iterations += 1
         step = np.sqrt(sum(float(d @ d) for d in dx) + float(dtau @ dtau))
         n = sum(len(d) for d in dx) + len(dtau)
@@ -249,7 +384,10 @@ def cm_covariance(F: CMFactors, A_dims: list, select: list) -> np.ndarray:
             E = sp.csc_matrix((np.ones(len(idx)), (idx, np.arange(len(idx)))), shape=(n, len(idx)))
             V = _dense(F.G[blk].solve_G(E))  # (n, s): G⁻¹ E_S
             blocks_inv.append((blk, V))
-            blocks_xK.append(_dense(F.K[blk].T @ V).T)  # (s, m) = E_Sᵀ G⁻ᵀ K
+            if F.K is not None:
+                blocks_xK.append(_dense(F.K[blk].T @ V).T)  # (s, m) = E_Sᵀ G⁻ᵀ K
+            else:  # E_Sᵀ G⁻ᵀ K = E_Sᵀ H⁻¹ A_jᵀ
+                blocks_xK.append(_dense(F.A[blk] @ _dense(F.G[blk].solve_Gt(V))).T)
         sizes.append(len(idx))
     # U = T11⁻¹ Kᵀ G⁻¹ E_S  (m, s) per block
     out = np.zeros((sum(sizes), sum(sizes)))

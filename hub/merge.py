@@ -30,7 +30,9 @@ class MergeOptions:
     align: Align4DofOptions = field(default_factory=Align4DofOptions)
     sparsify: SparsifyOptions = field(default_factory=SparsifyOptions)
     seed: int = 0
-    cm_keep_factors: bool = False  # False: one G_j alive at a time (memory-lean, re-factors)
+    # False: one G_j alive at a time and KᵀK packed (memory-lean; re-linearizes and
+    # re-factors H_j for the second back-substitution); True: every G_j kept (faster)
+    cm_keep_factors: bool = False
 
 
 def grid_label(grid) -> str | float:
@@ -83,6 +85,24 @@ def _peak_rss() -> int | None:
     return None
 
 
+def _warm_up_libraries() -> None:
+    """First calls into BLAS/LAPACK/CHOLMOD allocate their runtime buffers (OpenBLAS: tens
+    of MB); make them before the baseline so that both methods' peaks count only what the
+    solve holds (the same for CM and BLS)."""
+    import scipy.linalg as sla
+    import scipy.sparse as sp
+    from threadpoolctl import threadpool_limits
+
+    from hub.sparse_chol import SparseCholesky
+
+    with threadpool_limits(1):
+        a = np.random.default_rng(0).normal(size=(300, 300))
+        spd = a @ a.T + 300 * np.eye(300)
+        sla.cholesky(spd, lower=True)
+        sla.solve_triangular(np.tril(spd), a, lower=True)
+        SparseCholesky(sp.csc_matrix(spd)).solve(a)
+
+
 def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> None:
     import psutil
     from threadpoolctl import threadpool_limits
@@ -91,6 +111,7 @@ def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> 
         maps, common, tau = pickle.load(fh)
     import gc
 
+    _warm_up_libraries()
     gc.collect()
     # Linux: writing 5 to clear_refs resets the peak RSS (VmHWM) to the current RSS, so
     # transient allocations while loading do not count; elsewhere fall back to ru_maxrss.
@@ -110,6 +131,7 @@ def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> 
     conn.send({
         "positions": positions_in_root(out_maps, out_tau), "iterations": info.iterations,
         "converged": info.converged, "time_per_iter_s": info.time_per_iter_s,
+        "cpu_per_iter_s": info.cpu_per_iter_s,
         "blocks_s": {k: v / max(1, info.iterations) for k, v in info.blocks_s.items()},
         "peak_rss_bytes": int(max(0, peak - base)), "total_s": total, "K_bytes": k_bytes,
         "yaw": out_tau.yaw, "t": out_tau.t,
@@ -126,16 +148,22 @@ def solve_in_fresh_process(maps, common, tau, method: str, gn: GaussNewtonOption
         with os.fdopen(fd, "wb") as fh:
             pickle.dump((maps, common, tau), fh, protocol=pickle.HIGHEST_PROTOCOL)
         parent, child = ctx.Pipe(duplex=False)
-        env_before = os.environ.get("OMP_NUM_THREADS")
-        os.environ["OMP_NUM_THREADS"] = "1"
+        # the child inherits these at spawn: single-threaded BLAS, and a fixed glibc mmap
+        # threshold so that large freed arrays go back to the OS (RSS then measures what
+        # a solve holds, not allocator fragmentation; the same setting for CM and BLS)
+        child_env = {"OMP_NUM_THREADS": "1", "MALLOC_MMAP_THRESHOLD_": "131072",
+                     "MALLOC_TRIM_THRESHOLD_": "131072"}
+        saved = {k: os.environ.get(k) for k in child_env}
+        os.environ.update(child_env)
         try:
             p = ctx.Process(target=_child, args=(path, method, gn, keep_factors, child))
             p.start()
         finally:
-            if env_before is None:
-                os.environ.pop("OMP_NUM_THREADS", None)
-            else:
-                os.environ["OMP_NUM_THREADS"] = env_before
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
         child.close()
         out = parent.recv()
         p.join()
@@ -202,33 +230,39 @@ def run_solves(
         ordered = sorted(grids, key=lambda g: 0 if g == "exact" else 1)
         for grid in ordered:
             cmaps, kept, tau, sinfo = component_constraints(prep, ci, grid, opts)
-            for method in methods:
+            for variant in methods:
+                # "cm-keep": CM keeping every G_j (faster); "cm": as options.cm_keep_factors
+                method = "cm" if variant.startswith("cm") else variant
+                keep = True if variant == "cm-keep" else opts.cm_keep_factors
                 if grid == "init":
-                    if method != "cm":
+                    if variant != "cm":
                         continue
                     pos = positions_in_root(cmaps, tau)
-                    stats = {"iterations": 0, "time_per_iter_s": 0.0, "blocks_s": {},
+                    stats = {"iterations": 0, "time_per_iter_s": 0.0, "cpu_per_iter_s": 0.0, "blocks_s": {},
                              "peak_rss_bytes": 0, "positions": pos, "converged": True}
                 elif fresh_process:
-                    stats = solve_in_fresh_process(cmaps, kept, tau, method, opts.gn, opts.cm_keep_factors)
+                    stats = solve_in_fresh_process(cmaps, kept, tau, method, opts.gn, keep)
                 else:
                     if method == "cm":
                         om, ot, info, _ = solve_cm(cmaps, kept, tau, [prep.factors[a] for a in comp], opts.gn,
-                                                   keep_factors=opts.cm_keep_factors)
+                                                   keep_factors=keep)
                     else:
                         om, ot, info, _, _ = solve_merged_bls(cmaps, kept, tau, opts.gn)
                     stats = {"iterations": info.iterations, "time_per_iter_s": info.time_per_iter_s,
+                             "cpu_per_iter_s": info.cpu_per_iter_s,
                              "blocks_s": {k: v / info.iterations for k, v in info.blocks_s.items()},
                              "peak_rss_bytes": None, "positions": positions_in_root(om, ot),
                              "converged": info.converged}
-                if grid == "exact" and method == "cm":
+                if grid == "exact" and method == "cm" and exact_pos is None:
                     exact_pos = stats["positions"]
                 row = {
                     "component": ci, "agents": [int(a) for a in comp], "method": method,
+                    "cm_keep_factors": bool(keep) if method == "cm" else None,
                     "grid": grid_label(grid), "constraint_dim": 3 * len(kept),
                     "common_features": int(sinfo.get("features", 0)),
                     "iterations": stats["iterations"], "converged": stats["converged"],
                     "time_per_iter_s": stats["time_per_iter_s"],
+                    "cpu_per_iter_s": stats.get("cpu_per_iter_s"),
                     "blocks_s": {k: stats["blocks_s"].get(k, 0.0) for k in ("G", "K", "KtK", "T11")}
                     | {k: v for k, v in stats["blocks_s"].items() if k not in ("G", "K", "KtK", "T11")},
                     "peak_rss_bytes": stats["peak_rss_bytes"],
@@ -292,7 +326,7 @@ def choose_grid(
             st["constraint_dim"] = 3 * len(kept)
             st["grid"] = c["grid"]
             probe.append(st)
-    model = CostModel.calibrate(probe, dense_cholesky_coefficient())
+    model = CostModel.calibrate(probe, dense_cholesky_coefficient(), packed=not opts.cm_keep_factors)
     chosen, rows = choose(cands, model, memory_budget, time_budget, margin)
     return {
         "memory_budget_bytes": memory_budget, "time_budget_s": time_budget, "margin": margin,
@@ -304,6 +338,96 @@ def choose_grid(
         "predicted_time_per_iter_s": chosen["predicted_time_per_iter_s"],
         "_probe_stats": probe,
     }
+
+
+# ------------------------------------------------------------------ from a recording
+
+DEFAULT_VARIANT = "indp-slam"
+
+
+def keyframe_init_from_estimator(sensors, variant: str = DEFAULT_VARIANT, ingest=None,
+                                 estimator_options=None, progress=None):
+    """Run the agent's own estimator (agent.pipeline.AgentPipeline) over its stream and
+    read its IMU state (R, p, v, bg, ba) after each keyframe's frame: the initial values
+    of the single-map BLS (CM paper §V-A: each user's own estimate).
+
+    Keyframes before the estimator is initialized (static start) are dropped: the
+    returned sensors start at the first keyframe that has a state, and its prior
+    covariance is the estimator's there. Returns (sensors, KeyframeInit, info).
+    """
+    from dataclasses import replace
+
+    from agent.pipeline import AgentPipeline, imu_slices
+    from hub.ingest import IngestOptions, KeyframeInit
+    from protocol.sensors import ImuData, InitialState
+
+    opts = ingest or IngestOptions()
+    frames = sensors.frames
+    if len(frames) < 2 * opts.keyframe_every:
+        raise ValueError(f"agent {sensors.agent_id}: only {len(frames)} camera frames; too short to merge")
+    pipe = AgentPipeline(variant, sensors.calibration, sensors.initial, estimator_options)
+    times = np.array([f.t for f in frames])
+    states = {}
+    t0 = time.perf_counter()
+    for k, (imu, frame) in enumerate(zip(imu_slices(sensors.imu, times), frames)):
+        pipe.process_frame(imu, frame)
+        if k % opts.keyframe_every == 0 and pipe.estimator.initialized:
+            states[k] = pipe.estimator.imu_state()
+        if progress and (k + 1) % 500 == 0:
+            progress(f"agent {sensors.agent_id}: estimator at frame {k + 1}/{len(frames)}")
+    est_s = time.perf_counter() - t0
+    if len(states) < 3:
+        raise ValueError(f"agent {sensors.agent_id}: the {variant} estimator produced "
+                         f"{len(states)} keyframe states (needs >= 3)")
+    k0 = min(states)
+    keep = sorted(states)
+    if k0 > 0:  # trim to the first keyframe with an estimate (kept keyframes stay every n-th)
+        R, p, v, bg, ba, cov = states[k0]
+        from scipy.spatial.transform import Rotation
+
+        t_start = frames[k0].t
+        sel = sensors.imu.t >= frames[k0 - 1].t
+        sensors = replace(
+            sensors, frames=frames[k0:],
+            imu=ImuData(sensors.imu.t[sel], sensors.imu.gyro[sel], sensors.imu.accel[sel]),
+            initial=InitialState(t_start, Rotation.from_matrix(R).as_quat(), p, v, bg, ba, cov))
+    st = [states[k] for k in keep]
+    init = KeyframeInit(t=np.array([frames[k].t for k in keep]), R_ItoG=np.stack([x[0] for x in st]),
+                        p_IinG=np.stack([x[1] for x in st]), v_IinG=np.stack([x[2] for x in st]),
+                        bg=np.stack([x[3] for x in st]), ba=np.stack([x[4] for x in st]))
+    return sensors, init, {"variant": variant, "estimator_s": est_s, "keyframes": len(keep),
+                           "first_keyframe_frame": int(k0)}
+
+
+def problem_from_sensors(sensors_list, variant: str = DEFAULT_VARIANT, ingest=None, match=None,
+                         gn: GaussNewtonOptions | None = None, progress=None):
+    """(maps, candidate common features, info) from every agent's sensor stream:
+    estimator-initialized keyframes, tracks -> triangulated features, robust single-map
+    BLS (hub.ingest), descriptor matching (hub.matching)."""
+    from hub.ingest import build_agent_map, robust_single_map
+    from hub.matching import match_agents
+
+    maps, info = [], {"agents": []}
+    for s in sensors_list:
+        s2, init, einfo = keyframe_init_from_estimator(s, variant, ingest, progress=progress)
+        m = build_agent_map(s2, init, ingest)
+        m, st = robust_single_map(m, gn, ingest)
+        maps.append(m)
+        info["agents"].append(dict(einfo, **st, agent_id=int(s.agent_id), observations=int(len(m.obs_feat))))
+        if progress:
+            progress(f"agent {s.agent_id}: {einfo['keyframes']} keyframes from {variant} "
+                     f"({einfo['estimator_s']:.1f} s), {m.n_feat} features")
+    common, mstats = match_agents(maps, match)
+    info["matching"] = mstats
+    return maps, common, info
+
+
+def problem_from_recording(path, variant: str = DEFAULT_VARIANT, ingest=None, match=None,
+                           gn: GaussNewtonOptions | None = None, progress=None):
+    """problem_from_sensors on the sensor channels of a recording (`zenvio sim` MCAP)."""
+    from protocol.recording import read_sensors
+
+    return problem_from_sensors(read_sensors(path), variant, ingest, match, gn, progress)
 
 
 # ------------------------------------------------------------------ problem files
@@ -330,9 +454,8 @@ def load_problem(path) -> tuple[list[AgentMap], CommonFeatures]:
 
     p = Path(path)
     if p.suffix == ".mcap":
-        raise ValueError(f"{p}: merging straight from an MCAP recording needs the agents' keyframe "
-                         "estimates, which this build cannot read yet; give a problem directory "
-                         "(e.g. `python -m bench.merge_synth --out DIR`)")
+        raise ValueError(f"{p}: an MCAP recording is not a problem directory; use "
+                         "problem_from_recording (or `zenvio merge FILE.mcap`)")
     if p.is_dir():
         p = p / PROBLEM_FILE
     if not p.is_file():

@@ -8,8 +8,11 @@ import sys
 import time
 
 from hub.budget import parse_size
+from pathlib import Path
+
 from hub.merge import (
-    MergeOptions, choose_grid, load_problem, parse_grid, prepare, run_solves,
+    DEFAULT_VARIANT, MergeOptions, choose_grid, load_problem, parse_grid, prepare, problem_from_recording,
+    run_solves,
 )
 
 
@@ -31,7 +34,16 @@ def cmd_merge(args: argparse.Namespace) -> int:
     if grid != "auto" and (budget is not None or args.time_budget is not None):
         raise ValueError("--memory-budget/--time-budget choose the grid: use them with --grid auto")
     show = _progress(args.quiet)
-    maps, common = load_problem(args.input)
+    source = {"input": str(args.input)}
+    if str(args.input).endswith(".mcap"):
+        if not Path(args.input).is_file():
+            raise FileNotFoundError(f"{args.input}: no such recording")
+        maps, common, pinfo = problem_from_recording(args.input, args.variant, progress=show)
+        source.update(kind="recording", variant=args.variant, agents=pinfo["agents"],
+                      matching=pinfo["matching"])
+    else:
+        maps, common = load_problem(args.input)
+        source["kind"] = "problem"
     show(f"loaded {len(maps)} agents, {len(common)} candidate common features")
     opts = MergeOptions(seed=args.seed, cm_keep_factors=args.keep_factors)
     prep = prepare(maps, common, opts, progress=show)
@@ -40,7 +52,7 @@ def cmd_merge(args: argparse.Namespace) -> int:
         show(f"agents without usable common features (separate components): {init['separate_agents']}")
     for d in init["degenerate_pairs"]:
         show(f"degenerate common geometry between agents {d['agents']}: {d['reason']}")
-    report = {"initialization": init, "solves": [], "budget": None}
+    report = {"source": source, "initialization": init, "solves": [], "budget": None}
     methods = ("cm", "bls") if args.bls else ("cm",)
     budgets = []
     for ci, comp in enumerate(prep.init.components):
@@ -73,14 +85,17 @@ def cmd_merge(args: argparse.Namespace) -> int:
 def register(subparsers) -> None:
     p = subparsers.add_parser("merge", help="cooperative-mapping merge of agents' maps (batch)",
                               description=__doc__)
-    p.add_argument("input", help="problem directory (or FILE.mcap once agents' estimates are recorded)")
+    p.add_argument("input", help="FILE.mcap (a `zenvio sim` recording: initial values from each agent's "
+                                 "estimator run on it) or a problem directory (hub.merge.save_problem)")
+    p.add_argument("--variant", default=DEFAULT_VARIANT,
+                   help=f"estimator variant that gives the initial keyframe states (default {DEFAULT_VARIANT})")
     p.add_argument("--grid", default="exact", help="init | exact | auto | METRES (sparsification cell size)")
     p.add_argument("--memory-budget", default=None, metavar="SIZE", help="e.g. 512MB, 2GiB (with --grid auto)")
     p.add_argument("--time-budget", type=float, default=None, metavar="S",
                    help="seconds per Gauss-Newton iteration (with --grid auto)")
     p.add_argument("--bls", action="store_true", help="also solve the BLS baseline with the same constraints")
     p.add_argument("--vs-exact", action="store_true", help="also solve exact CM to report rmsd_vs_exact_m")
-    p.add_argument("--keep-factors", action="store_true", help="CM keeps all G_j (faster, more memory)")
+    p.add_argument("--keep-factors", action="store_true", help="CM keeps every G_j in memory and KᵀK dense (no temporary files; more memory)")
     p.add_argument("--in-process", action="store_true", help="no fresh process per solve (no peak memory)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")

@@ -294,8 +294,9 @@ class Triplets:
         c = block.shape[2]
         R = np.broadcast_to(rows[:, :, None], block.shape)
         C = np.broadcast_to(col0[:, None, None] + np.arange(c)[None, None, :], block.shape)
-        self.r.append(R.ravel())
-        self.c.append(C.ravel())
+        # int32 indices: half the memory of the triplets (scipy keeps int32 anyway)
+        self.r.append(R.astype(np.int32).ravel())
+        self.c.append(C.astype(np.int32).ravel())
         self.v.append(block.ravel())
 
     def matrix(self, n_cols: int) -> sp.csr_matrix:
@@ -405,15 +406,62 @@ def linearize_single(m: AgentMap, obs_mask: np.ndarray | None = None) -> tuple[s
     return tri.matrix(lay.n), np.concatenate(res)
 
 
+OBS_CHUNK = 5000  # reprojection rows per chunk when assembling H = JᵀJ without all of J
+
+
+def _normal_eq_inplace(acc: list, J: sp.csr_matrix, r: np.ndarray) -> None:
+    """acc = [H, g, cost] += [JᵀJ, -Jᵀr, rᵀr]."""
+    Jt = J.T.tocsr()
+    HJ = sp.csr_matrix(Jt @ J)
+    acc[0] = HJ if acc[0] is None else acc[0] + HJ  # csr + csr: one new array per chunk
+    acc[1] = acc[1] - Jt @ r
+    acc[2] += float(r @ r)
+
+
+def _as_csc_symmetric(H: sp.csr_matrix) -> sp.csc_matrix:
+    """A symmetric CSR matrix's arrays are its CSC arrays (no copy)."""
+    H = sp.csr_matrix(H)
+    return sp.csc_matrix((H.data, H.indices, H.indptr), shape=H.shape)
+
+
+def hessian_single(m: AgentMap, chunk: int = OBS_CHUNK) -> tuple[sp.csc_matrix, np.ndarray, float]:
+    """(H = JᵀJ, g = -Jᵀr, rᵀr) of the agent's own cost C_j (eq 22), assembled from
+    chunks of reprojection rows so that the whole Jacobian is never held (memory: H
+    plus one chunk). Same numbers as linearize_single."""
+    lay = Layout.single(m)
+    acc = [None, np.zeros(lay.n), 0.0]
+    tri, res = Triplets(), []
+    _prior_and_imu(m, 0, tri, res)
+    _normal_eq_inplace(acc, tri.matrix(lay.n), np.concatenate(res))
+    n = len(m.obs_feat)
+    for s0 in range(0, n, chunk):
+        sel = slice(s0, min(n, s0 + chunk))
+        of, ok = m.obs_feat[sel], m.obs_kf[sel]
+        zero = np.zeros(len(of), int)
+        tri, res = Triplets(), []
+        _reprojection([m], lay, None, zero, ok, m.obs_z[sel], zero, of, tri, res)
+        _normal_eq_inplace(acc, tri.matrix(lay.n), np.concatenate(res))
+    return _as_csc_symmetric(acc[0]), acc[1], acc[2]
+
+
 def residual_single(m: AgentMap) -> np.ndarray:
     """Whitened residual of the agent's own cost (Jacobians computed and discarded)."""
     return linearize_single(m)[1]
 
 
+def hessian_merged(
+    maps: list[AgentMap], common: CommonFeatures, tau: Transforms, chunk: int = OBS_CHUNK,
+) -> tuple[sp.csc_matrix, np.ndarray, float, Layout]:
+    """(H, g, rᵀr, layout) of the merged BLS (eq 33), assembled from chunks of rows like
+    hessian_single (the whole merged Jacobian is never held)."""
+    return linearize_merged(maps, common, tau, chunk=chunk)
+
+
 def linearize_merged(
-    maps: list[AgentMap], common: CommonFeatures, tau: Transforms,
-) -> tuple[sp.csr_matrix, np.ndarray, Layout]:
-    """Whitened J and r of the merged BLS (eq 33): duplicates replaced by representatives."""
+    maps: list[AgentMap], common: CommonFeatures, tau: Transforms, chunk: int | None = None,
+):
+    """Whitened J and r of the merged BLS (eq 33): duplicates replaced by representatives.
+    With chunk: (H, g, rᵀr, layout) from chunks of reprojection rows instead (hessian_merged)."""
     N = len(maps)
     removed = [np.zeros(m.n_feat, bool) for m in maps]
     redirect = [dict() for _ in maps]
@@ -424,6 +472,11 @@ def linearize_merged(
     tri, res = Triplets(), []
     for j, m in enumerate(maps):
         _prior_and_imu(m, lay.kf_col[j], tri, res)
+    acc = None
+    if chunk is not None:
+        acc = [None, np.zeros(lay.n), 0.0]
+        _normal_eq_inplace(acc, tri.matrix(lay.n), np.concatenate(res))
+        tri, res = Triplets(), []
     oa, ok, zz, wa, wf = [], [], [], [], []
     for j, m in enumerate(maps):
         own_a = np.full(len(m.obs_feat), j)
@@ -436,10 +489,17 @@ def linearize_merged(
         zz.append(m.obs_z)
         wa.append(own_a)
         wf.append(own_f)
-    _reprojection(maps, lay, tau, np.concatenate(oa), np.concatenate(ok), np.concatenate(zz),
-                  np.concatenate(wa), np.concatenate(wf), tri, res)
+    oa, ok, zz, wa, wf = (np.concatenate(x) for x in (oa, ok, zz, wa, wf))
     del N
-    return tri.matrix(lay.n), np.concatenate(res), lay
+    if acc is None:
+        _reprojection(maps, lay, tau, oa, ok, zz, wa, wf, tri, res)
+        return tri.matrix(lay.n), np.concatenate(res), lay
+    for s0 in range(0, len(oa), chunk):
+        sel = slice(s0, min(len(oa), s0 + chunk))
+        tri, res = Triplets(), []
+        _reprojection(maps, lay, tau, oa[sel], ok[sel], zz[sel], wa[sel], wf[sel], tri, res)
+        _normal_eq_inplace(acc, tri.matrix(lay.n), np.concatenate(res))
+    return _as_csc_symmetric(acc[0]), acc[1], acc[2], lay
 
 
 def linearize_constraints(

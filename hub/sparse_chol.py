@@ -24,6 +24,14 @@ def default_backend() -> str:
     return "cholmod" if _cholmod is not None else "qdldl"
 
 
+RHS_BLOCK_BYTES = 4 * 2**20  # dense right-hand-side block of H⁻¹Aᵀ (cache-sized, and few MB)
+
+
+def _rhs_block(n: int) -> int:
+    """Columns per dense (n, block) solve: about RHS_BLOCK_BYTES, 16..256."""
+    return int(np.clip(RHS_BLOCK_BYTES // (8 * max(1, n)), 16, 256))
+
+
 class NotPositiveDefinite(ValueError):
     """The Hessian could not be factored (rank deficient: a gauge or observability gap)."""
 
@@ -35,8 +43,10 @@ class SparseCholesky:
     (n, k) or scipy sparse (n, k) (CHOLMOD keeps sparse results sparse).
     """
 
-    def __init__(self, H: sp.spmatrix, backend: str | None = None) -> None:
+    def __init__(self, H: sp.spmatrix, backend: str | None = None, mode: str = "simplicial") -> None:
         self.backend = backend or default_backend()
+        if mode not in ("simplicial", "supernodal", "auto"):
+            raise ValueError(f"sparse_chol mode: expected simplicial|supernodal|auto, got {mode!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"sparse_chol backend: expected one of {BACKENDS}, got {self.backend!r}")
         H = sp.csc_matrix(H)
@@ -48,13 +58,16 @@ class SparseCholesky:
         if np.any(d <= 0):
             raise NotPositiveDefinite(f"Hessian has {int(np.sum(d <= 0))} non-positive diagonal entries")
         self._s = 1.0 / np.sqrt(d)
-        S = sp.diags(self._s)
-        H = sp.csc_matrix(S @ H @ S)
+        H = H.copy()  # one scaled copy (S H S in place: no matrix-product temporaries)
+        H.data *= np.repeat(self._s, np.diff(H.indptr)) * self._s[H.indices]
         if self.backend == "cholmod":
             if _cholmod is None:
                 raise ValueError("sparse_chol backend 'cholmod' needs scikit-sparse")
             try:
-                self._f = _cholmod(H, mode="supernodal")
+                # simplicial by default: on these IMU-chain + covisibility Hessians
+                # CHOLMOD's supernodal numeric factor and solves were 3-4x slower
+                # (bench/results/merge_profile.md); the mode is the same for CM and BLS
+                self._f = _cholmod(H, mode=mode)
             except CholmodNotPositiveDefiniteError as exc:
                 raise NotPositiveDefinite(str(exc)) from exc
         else:
@@ -73,7 +86,32 @@ class SparseCholesky:
         return int(self._f.L().nnz) if self.backend == "cholmod" else int(self._L.nnz)
 
     def solve(self, b):
+        """H⁻¹ b (one CHOLMOD call for dense b)."""
+        if self.backend == "cholmod" and not sp.issparse(b):
+            b = np.asarray(b, float)
+            return self._scale(self._f.solve_A(self._scale(b)))
         return self.solve_Gt(self.solve_G(b))
+
+    def inv_quadratic_cols(self, A: sp.spmatrix, block: int | None = None, timer: dict | None = None):
+        """Yield (column slice, (A H⁻¹ Aᵀ)[:, slice]) for sparse A (m, n): dense solves of
+        (n, block) right-hand sides, so G⁻¹Aᵀ is never stored (see SchurCholesky).
+        timer: optional dict accumulating CPU seconds of "solve" and "product"."""
+        import time
+
+        A = sp.csr_matrix(A)
+        At = sp.csc_matrix(A.T)
+        m = A.shape[0]
+        block = block or _rhs_block(self.n)
+        for s0 in range(0, m, block):
+            sl = slice(s0, min(m, s0 + block))
+            t0 = time.process_time()
+            X = np.asarray(self.solve(At[:, sl].toarray()))
+            t1 = time.process_time()
+            out = A @ X
+            if timer is not None:
+                timer["solve"] = timer.get("solve", 0.0) + t1 - t0
+                timer["product"] = timer.get("product", 0.0) + time.process_time() - t1
+            yield sl, out
 
     def _scale(self, b):
         if sp.issparse(b):
@@ -96,3 +134,194 @@ class SparseCholesky:
             y = y.toarray()
         x = spla.spsolve_triangular(sp.csr_matrix(self._L.T), y, lower=False)
         return self._scale(x[self._Pinv])
+
+
+def _block_lower_inv(blocks: np.ndarray) -> np.ndarray:
+    """(F,3,3) SPD blocks -> (F,3,3) inverses of their lower Cholesky factors."""
+    try:
+        L = np.linalg.cholesky(blocks)
+    except np.linalg.LinAlgError as exc:
+        raise NotPositiveDefinite(f"point block not positive definite ({exc})") from None
+    return np.linalg.inv(L)
+
+
+class SchurCholesky:
+    """Factor of H (n, n) that eliminates 3x3 point blocks first (the bundle-adjustment
+    Schur complement), then a sparse Cholesky of the reduced (pose) system.
+
+    point_cols (F,): first column of each point's 3 variables; H restricted to them must
+    be block diagonal (inverse-depth points: each reprojection row touches one point).
+    With Jacobi scaling D and the order [poses; points]:
+        Lff = chol(Hff) (block diagonal), Lkf = Hkf Lff⁻ᵀ, S = Hkk - Lkf Lkfᵀ = Lk Lkᵀ,
+        G = D⁻¹ Pᵀ [[Lk, Lkf], [0, Lff]]-style factor with G Gᵀ = H,
+    so it is a valid G_j of Theorem 2 (eq 38 only needs G Gᵀ = H and cheap G⁻¹, G⁻ᵀ);
+    same interface as SparseCholesky (G⁻¹ outputs are laid out [poses; points]).
+    """
+
+    def __init__(self, H: sp.spmatrix, point_cols: np.ndarray, backend: str | None = None,
+                 mode: str = "simplicial") -> None:
+        if sp.isspmatrix_csc(H) or isinstance(H, sp.csc_array):
+            # H is symmetric: its CSC arrays are the CSR arrays of Hᵀ = H (no copy)
+            H = sp.csr_matrix((H.data, H.indices, H.indptr), shape=H.shape)
+        else:
+            H = sp.csr_matrix(H)
+        n = H.shape[0]
+        self.n = n
+        d = H.diagonal()
+        if np.any(d <= 0):
+            raise NotPositiveDefinite(f"Hessian has {int(np.sum(d <= 0))} non-positive diagonal entries")
+        self._s = 1.0 / np.sqrt(d)
+        pc = np.asarray(point_cols, np.int64)
+        pf = (pc[:, None] + np.arange(3)).ravel()
+        is_pt = np.zeros(n, bool)
+        is_pt[pf] = True
+        pk = np.flatnonzero(~is_pt)
+        self._pk, self._pf = pk, pf
+        self.nk, self.F = len(pk), len(pc)
+        perm = np.concatenate([pk, pf])
+        nk = self.nk
+        if not np.array_equal(perm, np.arange(n)):  # e.g. a merged layout: one permuted copy
+            Hp = H[perm]
+            inv = np.empty(n, np.int64)
+            inv[perm] = np.arange(n)
+            Hp.indices = inv[Hp.indices].astype(Hp.indices.dtype)
+            Hp.has_sorted_indices = False
+            Hp.sort_indices()
+            H = Hp
+            del Hp
+        sp_ = self._s[perm]
+
+        def block(r0, r1, c0, c1):
+            """Scaled copy of H[r0:r1, c0:c1] (Jacobi scaling D H D on the slice only)."""
+            B = sp.csr_matrix(H[r0:r1, c0:c1])
+            B.data *= np.repeat(sp_[r0:r1], np.diff(B.indptr)) * sp_[c0:c1][B.indices]
+            return B
+
+        Hff = block(nk, n, nk, n).tocoo()
+        if np.any(Hff.row // 3 != Hff.col // 3):
+            raise ValueError("SchurCholesky: the point columns are coupled (H_ff not 3x3 block diagonal)")
+        blocks = np.zeros((self.F, 3, 3))
+        blocks[Hff.row // 3, Hff.row % 3, Hff.col % 3] = Hff.data
+        del Hff
+        self._Linv = _block_lower_inv(blocks)  # (F,3,3) Lff⁻¹ per block
+        del blocks
+        # Lkf = Hkf Lff⁻ᵀ: every pose row touches all 3 columns of a point, so Lkf keeps
+        # Hkf's pattern and each row's 3-vector per point is multiplied by that Lff⁻ᵀ
+        Lkf = block(0, nk, nk, n)
+        Lkf.sort_indices()
+        f3 = Lkf.indices[::3] // 3 if Lkf.nnz % 3 == 0 else None
+        if f3 is not None and np.all(Lkf.indices.reshape(-1, 3) == 3 * f3[:, None] + np.arange(3)):
+            Lkf.data = np.einsum("ni,nji->nj", Lkf.data.reshape(-1, 3), self._Linv[f3]).ravel()
+        else:  # an exact zero was dropped from the pattern: general sparse product
+            Lkf = sp.csr_matrix(Lkf @ self._block_diag(np.swapaxes(self._Linv, 1, 2)))
+        self._Lkf = Lkf
+        Sred = block(0, nk, 0, nk)
+        Sred = sp.csc_matrix(Sred - Lkf @ Lkf.T)
+        del H
+        self._S = SparseCholesky(Sred, backend, mode) if nk else None
+        self.backend = self._S.backend if self._S is not None else (backend or default_backend())
+
+    def spill_inplace(self, path: str) -> None:
+        """Move the point-pose block (Lkf, the bulk of the factor) and the point blocks to
+        the file ``path`` (.npz) and drop them from memory; ``restore_inplace`` reads them
+        back. The pose-system factor (small) stays in memory. Lets the memory-lean CM keep
+        every G_j for the second back-substitution without holding them all."""
+        np.savez(path, data=self._Lkf.data, indices=self._Lkf.indices, indptr=self._Lkf.indptr,
+                 shape=np.array(self._Lkf.shape), Linv=self._Linv)
+        self._spill = path
+        self._Lkf = self._Linv = None
+
+    def restore_inplace(self) -> None:
+        """Read back what spill_inplace moved to its file (then the file may be removed)."""
+        if getattr(self, "_spill", None) is None:
+            return
+        with np.load(self._spill) as z:
+            self._Lkf = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
+            self._Linv = z["Linv"]
+        self._spill = None
+
+    def _block_diag(self, blocks: np.ndarray) -> sp.csr_matrix:
+        F = len(blocks)
+        r = np.repeat(np.arange(3 * F).reshape(F, 3), 3, axis=1).ravel()
+        c = np.tile(np.arange(3 * F).reshape(F, 1, 3), (1, 3, 1)).ravel()
+        return sp.csr_matrix((blocks.ravel(), (r, c)), shape=(3 * F, 3 * F))
+
+    def factor_nnz(self) -> int:
+        return int(self._S.factor_nnz() if self._S else 0) + int(self._Lkf.nnz) + 6 * self.F
+
+    def nbytes(self) -> int:
+        """Approximate memory held by the factor (diagnostics)."""
+        return int(12 * self._Lkf.nnz + self._Linv.nbytes + 12 * (self._S.factor_nnz() if self._S else 0))
+
+    def _pt_mul(self, M: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Blockwise M_f @ y_f for y (3F,) or (3F, k)."""
+        k = y.shape[1] if y.ndim == 2 else None
+        Y = y.reshape(self.F, 3, -1)
+        out = np.einsum("fij,fjk->fik", M, Y)
+        return out.reshape(3 * self.F, k) if k is not None else out.reshape(-1)
+
+    def solve_G(self, b):
+        if sp.issparse(b):
+            b = b.toarray()
+        b = np.asarray(b, float)
+        b = (self._s[:, None] * b) if b.ndim == 2 else self._s * b
+        yf = self._pt_mul(self._Linv, b[self._pf])
+        rk = b[self._pk] - self._Lkf @ yf
+        yk = np.asarray(self._S.solve_G(rk)) if self._S is not None else rk
+        return np.concatenate([yk, yf])
+
+    def solve_Gt(self, y):
+        y = np.asarray(y, float)
+        nk = self.nk
+        xk = np.asarray(self._S.solve_Gt(y[:nk])) if self._S is not None else y[:nk]
+        xf = self._pt_mul(np.swapaxes(self._Linv, 1, 2), y[nk:] - self._Lkf.T @ xk)
+        x = np.empty_like(y)
+        x[self._pk] = xk
+        x[self._pf] = xf
+        return (self._s[:, None] * x) if x.ndim == 2 else self._s * x
+
+    def solve(self, b):
+        """H⁻¹ b."""
+        return self.solve_Gt(self.solve_G(b))
+
+    def inv_quadratic_cols(self, A: sp.spmatrix, block: int | None = None, timer: dict | None = None):
+        """Yield (column slice, (A H⁻¹ Aᵀ)[:, slice]) for sparse A (m, n), column blocks.
+
+        A H⁻¹ Aᵀ = Cf Cfᵀ + B S⁻¹ Bᵀ with Cf = A_f D Lff⁻ᵀ and B = A_k D - Cf Lkfᵀ (the
+        Schur complement applied twice); only one (n_poses, block) dense solve is alive
+        at a time, so K_j = G_j⁻¹ A_jᵀ is never stored (KᵀK = A H⁻¹ Aᵀ, eq 40).
+        timer: optional dict accumulating CPU seconds of "solve" (B, the pose-system
+        solves: linear in m, the K_j part) and "product" (B X and Cf Cfᵀ: quadratic).
+        """
+        import time
+
+        t0 = time.process_time()
+        A = sp.csr_matrix(A @ sp.diags(self._s))
+        Af = A[:, self._pf]
+        Ak = A[:, self._pk]
+        Cf = sp.csr_matrix(Af @ self._block_diag(np.swapaxes(self._Linv, 1, 2)))  # (m, 3F)
+        B = sp.csr_matrix(Ak - Cf @ self._Lkf.T)
+        Bt = sp.csc_matrix(B.T)
+        t1 = time.process_time()
+        CfCf = sp.csc_matrix(Cf @ Cf.T)
+        m = A.shape[0]
+        t_solve, t_prod = t1 - t0, time.process_time() - t1
+        block = block or _rhs_block(self.nk)
+        for s0 in range(0, m, block):
+            sl = slice(s0, min(m, s0 + block))
+            t0 = time.process_time()
+            out = CfCf[:, sl].toarray()
+            if self._S is not None:
+                t1 = time.process_time()
+                X = np.asarray(self._S.solve(Bt[:, sl].toarray()))
+                t2 = time.process_time()
+                out += B @ X
+                t_solve += t2 - t1
+                t_prod += (t1 - t0) + time.process_time() - t2
+            else:
+                t_prod += time.process_time() - t0
+            if timer is not None:
+                timer["solve"] = timer.get("solve", 0.0) + t_solve
+                timer["product"] = timer.get("product", 0.0) + t_prod
+                t_solve = t_prod = 0.0
+            yield sl, out

@@ -36,10 +36,11 @@ NAN = float("nan")
 
 
 def available_variants(wanted: list[str]) -> list[str]:
+    from agent.fusion.centralized import CENTRALIZED_VARIANTS
     from agent.fusion.inprocess import COOPERATIVE_VARIANTS
     from agent.variants import VARIANTS
 
-    known = tuple(VARIANTS) + tuple(COOPERATIVE_VARIANTS)
+    known = tuple(VARIANTS) + tuple(COOPERATIVE_VARIANTS) + tuple(CENTRALIZED_VARIANTS)
     unknown = [v for v in wanted if v not in known]
     if unknown:
         raise ValueError(f"--variants: unknown {unknown}; known: {', '.join(known)}")

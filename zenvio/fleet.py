@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 GRACE_S = 10.0
+HUB_GRACE_S = 30.0  # the hub's last consolidation (a 4-dof merge of everything) takes several s
 
 
 @dataclass
@@ -52,6 +53,10 @@ class FleetOptions:
     max_lead_s: float = 0.6
 
     def __post_init__(self):
+        if self.variant.startswith("ce-"):
+            # one joint EKF over every agent cannot be split into agent processes
+            raise ValueError(f"--variant {self.variant}: the centralized references run in one process; "
+                             f"use `zenvio run --variant {self.variant}`")
         if not 0.0 <= self.drop_prob < 1.0:
             raise ValueError(f"--drop {self.drop_prob!r}: must be in [0, 1)")
         for name, flag in (("share_hz", "--share-hz"), ("delay_ms", "--delay-ms"), ("max_lead_s", "--max-lead")):
@@ -179,9 +184,11 @@ class Fleet:
             if p.poll() is None:
                 _killpg(p.pid, signal.SIGTERM)
         deadline = time.monotonic() + grace_s
+        hub_deadline = time.monotonic() + max(grace_s, HUB_GRACE_S)
         for p in procs:
+            end = hub_deadline if p is self.hub_proc else deadline
             try:
-                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+                p.wait(timeout=max(0.1, end - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
         for p in procs:

@@ -103,6 +103,11 @@ class Estimator:
         self.st: sh.State | None = None
         self._last_imu_t = -np.inf
         self._last_w = np.zeros(3)
+        # Optional hook (centralized fusion): callable(msckf: dict[track id, Track], stats)
+        # -> dict, called with this frame's MSCKF tracks while every clone is in the state;
+        # it may update with some of them itself and returns the ones left for the own
+        # MSCKF update. None (default): unchanged single-agent behaviour.
+        self.msckf_hook = None
         if self.opts.init_mode == "given":
             if initial is None:
                 raise ValueError("init_mode 'given' needs an InitialState")
@@ -252,6 +257,8 @@ class Estimator:
             msckf = {i: msckf[i] for i in keep}
         if intr:
             self._refresh_tracks_inplace(msckf)
+        if self.msckf_hook is not None and msckf:
+            msckf = self.msckf_hook(msckf, stats)
         res.msckf_used = len(msckf_update_batch_inplace(st, msckf, o, stats))
         for tid in lost:
             self.tracks.pop(tid, None)

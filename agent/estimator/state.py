@@ -99,6 +99,10 @@ class State:
     slam: dict = field(default_factory=dict)          # track_id -> SlamFeature
     variables: list = field(default_factory=list)
     P: np.ndarray = None
+    # Centralized fusion (agent.fusion.centralized_state.JointCovariance): when set, P is a
+    # view of this agent's block of a joint covariance over several agents, and the
+    # covariance functions below hand their work to that owner (None: single agent).
+    joint: object = None
 
     # ------------------------------------------------------------------ layout
     def reindex(self) -> None:
@@ -159,6 +163,8 @@ def make_state(t: float, R_ItoG, p, v, bg, ba, cov15, R_CtoI, p_CinI, time_offse
 # ---------------------------------------------------------------------- propagation
 def propagate_covariance_inplace(st: State, Phi: np.ndarray, Q: np.ndarray) -> None:
     """Eq (9) on the IMU block: P_II <- Phi P_II Phi^T + Q, P_Ix <- Phi P_Ix."""
+    if st.joint is not None:
+        return st.joint.propagate_covariance_inplace(st, Phi, Q)
     P = st.P
     PhiP = Phi @ P[:15, :]
     P[:15, :] = PhiP
@@ -218,6 +224,8 @@ def ekf_update_inplace(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarr
 
     H (m, sum sizes), r (m,), R (m, m) or None for unit (whitened) noise.
     """
+    if st.joint is not None:
+        return st.joint.ekf_update_inplace(st, H_order, H, r, R)
     cols = st.cols(H_order)
     P = st.P
     PHt = P[:, cols] @ H.T                       # (n, m)
@@ -258,6 +266,8 @@ def augment_clone_inplace(st: State, t: float, omega_G: np.ndarray | None = None
     With an online time offset the clone also depends on t_d:
     dtheta_c = dtheta + omega_G dt_d, dp_c = dp + v dt_d (pose at t_cam + t_d).
     """
+    if st.joint is not None:
+        return st.joint.augment_clone_inplace(st, t, omega_G)
     n = st.n
     J = np.zeros((6, n))
     i = st.imu_var.idx
@@ -285,6 +295,8 @@ def augment_clone_inplace(st: State, t: float, omega_G: np.ndarray | None = None
 
 def marginalize_inplace(st: State, var: Var) -> None:
     """Drop a variable: delete its rows and columns of P (exact marginal)."""
+    if st.joint is not None:
+        return st.joint.marginalize_inplace(st, var)
     keep = np.ones(st.n, bool)
     keep[var.idx:var.idx + var.size] = False
     st.P = np.ascontiguousarray(st.P[np.ix_(keep, keep)])
@@ -305,6 +317,8 @@ def initialize_invertible_inplace(st: State, new_var: Var, H_order: list[Var],
     P_ff = H_f^-1 (H_x P H_x^T + I) H_f^-T, P_fx = -H_f^-1 H_x P_x.  The caller has already
     set the feature estimate so that r is the residual at the new estimate (r ~ 0).
     """
+    if st.joint is not None:
+        return st.joint.initialize_invertible_inplace(st, new_var, H_order, H_x, H_f, r)
     cols = st.cols(H_order)
     P = st.P
     n = st.n

@@ -98,3 +98,27 @@ def test_memory_lean_cm_equals_bls(merged):
     for a, b in zip(cmaps, bmaps):
         assert np.abs(a.p_IinG - b.p_IinG).max() < 1e-6 * max(1.0, np.abs(b.p_IinG).max())
     assert np.abs(ctau.yaw - btau.yaw).max() < 1e-6
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 8, 13])
+def test_packed_KtK_layout_and_factor(n):
+    """KᵀK in rectangular full packed form (half the memory): the index map matches
+    LAPACK's dtrttf, and its Cholesky solves equal the dense ones."""
+    import scipy.linalg as sla
+
+    from hub.cm import PackedLower, rfp_index
+
+    rng = np.random.default_rng(n)
+    X = rng.normal(size=(n + 3, n))
+    M = X.T @ X + n * np.eye(n)
+    arf, _ = sla.lapack.dtrttf(np.asfortranarray(M), transr="N", uplo="L")
+    i, j = np.tril_indices(n)
+    rfp = np.zeros(n * (n + 1) // 2)
+    rfp[rfp_index(i, j, n)] = M[i, j]
+    np.testing.assert_array_equal(rfp, arf)
+    T = PackedLower.factor_inplace(rfp, n)
+    L = np.linalg.cholesky(M)
+    b = rng.normal(size=(n, 2))
+    np.testing.assert_allclose(T.solve(b), np.linalg.solve(L, b), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(T.solve(b[:, 0], trans=True), np.linalg.solve(L.T, b[:, 0]), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(T.to_dense(), L, rtol=1e-10, atol=1e-12)

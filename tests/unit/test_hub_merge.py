@@ -81,6 +81,9 @@ def test_merge_cli_writes_report(problem, tmp_path):
         assert set(s["blocks_s"]) >= {"G", "K", "KtK", "T11"}
     bls4 = [s for s in rep["solves"] if s["method"] == "bls" and s["grid"] == 4.0][0]
     assert bls4["rmsd_vs_exact_m"] < 0.05
+    missing = parser.parse_args(["merge", str(tmp_path / "none.mcap"), "--quiet", "--report", str(out)])
+    with pytest.raises(FileNotFoundError, match="none.mcap"):
+        missing.func(missing)
     with pytest.raises(ValueError, match="--grid"):
         bad = parser.parse_args(["merge", str(tmp_path / "p"), "--grid", "-2", "--report", str(out)])
         bad.func(bad)

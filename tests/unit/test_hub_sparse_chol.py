@@ -32,3 +32,58 @@ def test_indefinite_raises():
     H = sp.csc_matrix(np.diag([1.0, -1.0, 2.0]))
     with pytest.raises(NotPositiveDefinite):
         SparseCholesky(H)
+
+
+def _ba_like_hessian(rng, n_pose=24, n_pts=15):
+    """H = JᵀJ of a bundle-adjustment-like Jacobian: rows touch 6 pose columns and one
+    3-column point (so H restricted to the points is 3x3 block diagonal)."""
+    n = n_pose + 3 * n_pts
+    rows = []
+    for f in range(n_pts):
+        for _ in range(4):
+            r = np.zeros((2, n))
+            k = rng.integers(0, n_pose - 5)
+            r[:, k:k + 6] = rng.normal(size=(2, 6))
+            r[:, n_pose + 3 * f: n_pose + 3 * f + 3] = rng.normal(size=(2, 3))
+            rows.append(r)
+    J = np.vstack(rows + [np.eye(n)[:n_pose] * 0.1])  # a prior on the poses (gauge)
+    D = np.diag(10.0 ** rng.uniform(-2, 4, n))  # badly scaled columns
+    return sp.csc_matrix(D @ J.T @ J @ D), n_pose + 3 * np.arange(n_pts)
+
+
+@pytest.mark.parametrize("backend", ["cholmod", "qdldl"])
+def test_schur_factor_is_a_cholesky_factor_of_H(backend):
+    from hub.sparse_chol import SchurCholesky
+
+    rng = np.random.default_rng(3)
+    H, pc = _ba_like_hessian(rng)
+    n = H.shape[0]
+    f = SchurCholesky(H, pc, backend)
+    Hd = H.toarray()
+    Gi = f.solve_G(np.eye(n))
+    np.testing.assert_allclose(Gi @ Hd @ Gi.T, np.eye(n), atol=1e-7)  # G Gᵀ = H
+    b = rng.normal(size=n)
+    np.testing.assert_allclose(f.solve(b), np.linalg.solve(Hd, b), rtol=1e-6)
+    np.testing.assert_allclose(f.solve_Gt(f.solve_G(b)), f.solve(b), rtol=1e-12)
+    A = sp.csr_matrix(sp.random(7, n, 0.2, random_state=4))
+    Q = np.zeros((7, 7))
+    for sl, blk in f.inv_quadratic_cols(A, block=3):
+        Q[:, sl] = blk
+    ref = A.toarray() @ np.linalg.solve(Hd, A.toarray().T)
+    np.testing.assert_allclose(Q, ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+    full = SparseCholesky(H, backend)
+    Q2 = np.zeros((7, 7))
+    for sl, blk in full.inv_quadratic_cols(A, block=4):
+        Q2[:, sl] = blk
+    np.testing.assert_allclose(Q2, ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+
+
+def test_schur_factor_rejects_coupled_points():
+    from hub.sparse_chol import SchurCholesky
+
+    H, pc = _ba_like_hessian(np.random.default_rng(5))
+    Hd = H.toarray()
+    a, b = pc[0], pc[1]
+    Hd[a, b] = Hd[b, a] = 1e-3 * np.sqrt(Hd[a, a] * Hd[b, b])  # two points coupled
+    with pytest.raises(ValueError, match="block diagonal"):
+        SchurCholesky(sp.csc_matrix(Hd), pc)
