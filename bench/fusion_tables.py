@@ -1,15 +1,21 @@
-"""Cooperative fusion tables: CI-VIO Table II-like accuracy and Table V/VI-like timing.
+"""Cooperative fusion tables: CI-VIO Table II/III-like accuracy and Table V/VI-like timing.
 
-Accuracy (frames = "shared", ar_table, 3 agents): indp, indp-slam, dc-cmsckf and the
-naive (no-CI) fusion, measured side by side on the same seeds: ATE (deg / m) per robot
-and averaged, raw 3-dof NEES, the false-accept rate of the fused inter-agent links
-(scored with the simulator's truth, here in bench/ only), path length, frame time.
+Accuracy (frames = "shared", 3 agents), on ``ar_table`` (users around a table, Table II)
+and on ``room`` driven by the three EuRoC Machine Hall trajectories (Table III): indp,
+indp-slam, dc-cmsckf, dc-cmsckf-cslam, dc-full-window, dc-full-history (and the same at
+a network-like share rate, share_every = 5 / 10 frames), measured side by side on the
+same seeds: ATE (deg / m) per robot and averaged, the ratio of the average position ATE
+to indp-slam's on the same seeds, raw 3-dof NEES, path length, the false-accept rate of
+the fused inter-agent links (all, and the historical loop-closure links alone; scored
+with the simulator's truth, here in bench/ only) and frame time.
 Timing: the split projection (eqs 23-24) + CI-EKF against the combined projection on the
 stacked Jacobian (Table V), and the SLAM-feature constraint update (eqs 27-29) against
 grabbing the other robot's measurements (Table VI), on systems of the run's sizes.
 
-Run: OMP_NUM_THREADS=1 .venv/bin/python -m bench.fusion_tables [--seeds 0-2] [--duration 20]
-Each finished (variant, seed) is cached in bench/cache/fusion_*.json, so a long table resumes.
+Run: OMP_NUM_THREADS=1 .venv/bin/python -m bench.fusion_tables [--scenarios ar_table,room]
+     [--seeds 0-9] [--duration 40] [--features 150] [--jobs 2]
+Each finished (scenario, row, seed) is cached in bench/cache/fusion_*.json, so a long
+table resumes; --jobs runs seeds in that many processes (single-threaded BLAS each).
 """
 from __future__ import annotations
 
@@ -32,25 +38,57 @@ from eval.metrics import ate, nees, path_length
 ROOT = Path(__file__).resolve().parent
 CACHE = ROOT / "cache"
 RESULTS = ROOT / "results" / "fusion_tables.md"
-ROWS = ("indp", "indp-slam", "dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window", "dc-cmsckf-trace", "naive-ekf")
+EUROC = ROOT.parent.parent / "shared" / "data" / "euroc"
+MH = ("MH_03_medium.txt", "MH_04_difficult.csv", "MH_05_difficult.csv")
+# row -> (variant, FusionOptions overrides); None: single-agent pipeline.
+ROW_SPECS = {
+    "indp": ("indp", None),
+    "indp-slam": ("indp-slam", None),
+    "dc-cmsckf": ("dc-cmsckf", {}),
+    "dc-cmsckf-cslam": ("dc-cmsckf-cslam", {}),
+    "dc-full-window": ("dc-full-window", {}),
+    "dc-full-history": ("dc-full-history", {}),
+    "dc-full-window@share5": ("dc-full-window", {"share_every": 5}),
+    "dc-full-history@share5": ("dc-full-history", {"share_every": 5}),
+    "dc-full-history@share10": ("dc-full-history", {"share_every": 10}),
+    "dc-cmsckf-trace": ("dc-cmsckf", {"weights": "trace"}),
+    "naive-ekf": ("dc-cmsckf", {"weights": "naive"}),
+}
+ROWS = ("indp", "indp-slam", "dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window", "dc-full-history")
+LONG_ROWS = ROWS
+SHARE_ROWS = ("indp-slam", "dc-full-window", "dc-full-history", "dc-full-window@share5", "dc-full-history@share5",
+              "dc-full-history@share10")
 
 
-def run_one(row: str, seed: int, duration: float, features: int) -> dict:
+def scenario(name: str, duration: float, features: int):
+    """The ScenarioConfig of one table: ar_table, or room around the Machine Hall paths."""
     from sim.scenario import load_scenario
+
+    kw = {}
+    if name == "room":
+        kw = {"trajectory__kind": "file", "trajectory__files": [str(EUROC / f) for f in MH]}
+    return load_scenario(name, duration_s=duration, camera__max_features=features, **kw)
+
+
+def _cache_key(scen: str, row: str, seed: int, duration: float, features: int) -> Path:
+    return CACHE / f"fusion_{scen}_{row}_s{seed}_{duration:g}s_{features}f.json"
+
+
+def run_one(scen: str, row: str, seed: int, duration: float, features: int) -> dict:
     from sim.simulate import simulate
 
-    key = CACHE / f"fusion_{row}_s{seed}_{duration:g}s_{features}f.json"
+    key = _cache_key(scen, row, seed, duration, features)
     if key.exists():
         return json.loads(key.read_text())
-    res = simulate(load_scenario("ar_table", duration_s=duration, camera__max_features=features), seed)
-    fleet = None
-    if row in ("indp", "indp-slam"):
-        runs = [run_agent(row, s) for s in res.sensors]
-    else:
-        weights = {"naive-ekf": "naive", "dc-cmsckf-trace": "trace"}.get(row, "fixed")
-        variant = "dc-cmsckf" if row in ("naive-ekf", "dc-cmsckf-trace") else row
-        fleet = CooperativeFleet(variant, res.sensors, FusionOptions(weights=weights))
-        runs = fleet.run()
+    variant, over = ROW_SPECS[row]
+    with threadpool_limits(1):
+        res = simulate(scenario(scen, duration, features), seed)
+        fleet = None
+        if over is None:
+            runs = [run_agent(variant, s) for s in res.sensors]
+        else:
+            fleet = CooperativeFleet(variant, res.sensors, FusionOptions(**over))
+            runs = fleet.run()
     agents = []
     for k, r in enumerate(runs):
         a = ate(r.estimates, res.truth[k])
@@ -58,17 +96,30 @@ def run_one(row: str, seed: int, duration: float, features: int) -> dict:
         agents.append({"ate_rot_deg": a["ate_rot_deg"], "ate_pos_m": a["ate_pos_m"], "nees_pos": n["nees_pos"],
                        "nees_ori": n["nees_ori"], "path_m": path_length(res.truth[k]),
                        "frame_ms_median": 1e3 * float(np.median(r.frame_time_s)),
-                       "common_features": r.counters.get("common_features", 0.0)})
-    out = {"agents": agents, "fused": 0, "wrong": 0}
+                       "common_features": r.counters.get("common_features", 0.0),
+                       "history_features": r.counters.get("history_features", 0.0)})
+    out = {"agents": agents, "fused": 0, "wrong": 0, "fused_history": 0, "wrong_history": 0}
     if fleet is not None:
         lm = res.track_landmarks()
         for k, ag in enumerate(fleet.agents):
             for mine, a, theirs in ag.used_pairs:
                 out["fused"] += 1
                 out["wrong"] += int(lm[k][mine] != lm[a][theirs])
+            for mine, a, theirs in ag.used_history_pairs:
+                out["fused_history"] += 1
+                out["wrong_history"] += int(lm[k][mine] != lm[a][theirs])
     CACHE.mkdir(exist_ok=True)
     key.write_text(json.dumps(out))
     return out
+
+
+def _run_job(job):
+    """(job, result), or (job, None) when the run raised (reported, not cached)."""
+    try:
+        return job, run_one(*job[:5])
+    except Exception as exc:  # a failing run must not cost the rest of a long table
+        print(f"  FAILED {job[0]} {job[1]} seed {job[2]} {job[3]:g} s: {type(exc).__name__}: {exc}", flush=True)
+        return job, None
 
 
 def _time(fn, reps: int) -> tuple[float, float]:
@@ -147,52 +198,161 @@ def timing_tables(rng: np.random.Generator, reps: int = 300) -> list[str]:
     return lines
 
 
+def _rate(fused: int, wrong: int) -> str:
+    return f"{fused} ({wrong}, {100 * wrong / fused:.2f} %)" if fused else "-"
+
+
+def accuracy_table(scen: str, rows, seeds, table: dict) -> list[str]:
+    """One scenario's rows: per robot ATE, average, ratio to indp-slam, NEES, links."""
+    lines = ["| variant | robot 0 | robot 1 | robot 2 | average | / indp-slam | NEES pos / ori | frame ms | "
+             "fused links (wrong, rate) | history links (wrong, rate) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    def avg_pos(row, s):
+        return float(np.mean([a["ate_pos_m"] for a in table[(scen, row, s)]["agents"]]))
+
+    incomplete = []
+    for row in rows:
+        have = [s for s in seeds if table.get((scen, row, s)) is not None]
+        if not have:
+            continue
+        if len(have) < len(seeds):
+            incomplete.append(f"{row}: seeds {','.join(map(str, have))}")
+        got = [table[(scen, row, s)] for s in have]
+        per = np.array([[[a["ate_rot_deg"], a["ate_pos_m"], a["nees_pos"], a["nees_ori"], a["frame_ms_median"],
+                          a["path_m"]] for a in r["agents"]] for r in got])  # (seeds, agents, 6)
+        m = per.mean(axis=0)
+        cells = [f"{m[k, 0]:.3f} / {m[k, 1]:.4f}" for k in range(m.shape[0])]
+        avg = m.mean(axis=0)
+        ratio = "-"
+        both = [s for s in have if table.get((scen, "indp-slam", s)) is not None]
+        if both:   # on the same seeds
+            ratio = f"{np.mean([avg_pos(row, s) for s in both]) / np.mean([avg_pos('indp-slam', s) for s in both]):.2f}"
+        fused = sum(r["fused"] for r in got)
+        wrong = sum(r["wrong"] for r in got)
+        hf = sum(r.get("fused_history", 0) for r in got)
+        hw = sum(r.get("wrong_history", 0) for r in got)
+        lines.append(f"| {row} | " + " | ".join(cells) + f" | {avg[0]:.3f} / {avg[1]:.4f} | {ratio} | "
+                     f"{avg[2]:.2f} / {avg[3]:.2f} | {avg[4]:.1f} | {_rate(fused, wrong)} | {_rate(hf, hw)} |")
+    full = [r for r in rows if all(table.get((scen, r, s)) is not None for s in seeds)]
+    if full:
+        path = np.array([[a["path_m"] for a in table[(scen, full[0], s)]["agents"]] for s in seeds]).mean(axis=0)
+        lines += ["", "Path length per robot (m): " + ", ".join(f"{p:.1f}" for p in path)]
+    if incomplete:
+        lines += ["", "Rows over fewer seeds (runs not finished, or raised: listed below; their ratio is on "
+                  "the same seeds): " + "; ".join(incomplete)]
+    return lines
+
+
+def _durations(text: str, scens: list[str]) -> dict[str, float]:
+    try:
+        if "=" not in text:
+            return {sc: float(text) for sc in scens}
+        got = {k.strip(): float(v) for k, v in (part.split("=", 1) for part in text.split(","))}
+    except ValueError:
+        raise ValueError(f"--duration: expected S or SCENARIO=S,..., got {text!r}") from None
+    missing = [sc for sc in scens if sc not in got]
+    if missing:
+        raise ValueError(f"--duration: no duration for {', '.join(missing)}")
+    return got
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="0-2")
-    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--scenarios", default="ar_table,room")
+    ap.add_argument("--seeds", default="0-9")
+    ap.add_argument("--duration", default="40",
+                    help="seconds, for every scenario or per scenario: ar_table=40,room=30")
     ap.add_argument("--features", type=int, default=150)
+    ap.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated, of {', '.join(ROW_SPECS)}")
+    ap.add_argument("--share-seeds", default="",
+                    help="also a share-rate table on ar_table over these seeds (e.g. 0-2)")
+    ap.add_argument("--share-duration", type=float, default=20.0)
+    ap.add_argument("--long-room", default="", metavar="SEEDS:SECONDS",
+                    help="also room over fewer seeds and a longer duration (e.g. 0-2:60), rows " + ",".join(LONG_ROWS))
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--cached-only", action="store_true", help="tabulate the cached runs only, run nothing")
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args(argv)
     seeds = parse_seeds(args.seeds)
-    lines = ["# Cooperative fusion (dc-cmsckf) on ar_table, frames = shared", "",
-             f"Command: `OMP_NUM_THREADS=1 .venv/bin/python -m bench.fusion_tables --seeds {args.seeds} "
-             f"--duration {args.duration:g} --features {args.features}`", "",
-             f"{len(seeds)} seeds x 3 agents, {args.duration:g} s, {args.features} tracked features per frame, "
-             "CI weights w_o = 0.001 (paper §V). ATE deg / m, no alignment; NEES raw 3-dof (consistent = 3). "
-             "dc-cmsckf-trace = dc-cmsckf with CI weights minimizing trace(P_ii,k|k) ([24]) instead of fixed; "
-             "naive-ekf = the same common-feature update as a plain EKF ignoring cross-correlations. "
-             "Fused links: inter-agent feature links used in updates, the wrong ones scored with the simulator's "
-             "landmark ids (bench only). frame ms: median per-frame compute of one agent (propagation, own "
-             "update, association, CI) from the cached runs, which may come from different loads of the shared "
-             "machine: compare loosely.", "",
-             "| variant | robot 0 | robot 1 | robot 2 | average | NEES pos / ori | frame ms (median) | fused links (wrong) |",
-             "|---|---|---|---|---|---|---|---|"]
+    scens = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    for r in rows:
+        if r not in ROW_SPECS:
+            raise ValueError(f"--rows: unknown row {r!r}; valid: {', '.join(ROW_SPECS)}")
+    durations = _durations(args.duration, scens)
+    jobs = [(sc, r, s, durations[sc], args.features, "main") for sc in scens for s in seeds for r in rows]
+    share_seeds = parse_seeds(args.share_seeds) if args.share_seeds else []
+    jobs += [("ar_table", r, s, args.share_duration, args.features, "share") for s in share_seeds for r in SHARE_ROWS]
+    long_seeds, long_dur = [], 0.0
+    if args.long_room:
+        try:
+            a, b = args.long_room.split(":")
+            long_seeds, long_dur = parse_seeds(a), float(b)
+        except ValueError:
+            raise ValueError(f"--long-room: expected SEEDS:SECONDS, got {args.long_room!r}") from None
+        jobs += [("room", r, s, long_dur, args.features, "long") for s in long_seeds for r in LONG_ROWS]
+    tables = {"main": {}, "share": {}, "long": {}}
+    t0 = time.perf_counter()
+    if args.cached_only:
+        jobs = [j for j in jobs if _cache_key(*j[:5]).exists()]
+    if args.jobs > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(args.jobs) as pool:
+            for done, (job, out) in enumerate(pool.imap_unordered(_run_job, jobs), start=1):
+                tables[job[5]][job[:3]] = out
+                print(f"  [{done}/{len(jobs)}] {job[0]} {job[1]} seed {job[2]} ({time.perf_counter() - t0:.0f} s)",
+                      flush=True)
+    else:
+        for done, job in enumerate(jobs, start=1):
+            tables[job[5]][job[:3]] = _run_job(job)[1]
+            print(f"  [{done}/{len(jobs)}] {job[0]} {job[1]} seed {job[2]} ({time.perf_counter() - t0:.0f} s)",
+                  flush=True)
+    cmd = (f"OMP_NUM_THREADS=1 .venv/bin/python -m bench.fusion_tables --scenarios {args.scenarios} "
+           f"--seeds {args.seeds} --duration {args.duration} --features {args.features}"
+           + ("" if args.rows == ",".join(ROWS) else f" --rows {args.rows}")
+           + (f" --share-seeds {args.share_seeds} --share-duration {args.share_duration:g}" if share_seeds else "")
+           + (f" --long-room {args.long_room}" if long_seeds else ""))
+    lines = ["# Cooperative fusion on ar_table and room (Machine Hall paths), frames = shared", "",
+             f"Command: `{cmd}` (add `--jobs 2` to run two seeds at a time; results are the same)", "",
+             f"{len(seeds)} seeds x 3 agents, " + ", ".join(f"{sc} {durations[sc]:g} s" for sc in scens) +
+             f", {args.features} tracked features per frame "
+             "(a frontend-like count: with ~25, too few landmarks are shared for two-view verification, see "
+             "tests/sim/test_places_ar_table.py), CI weights w_o = 0.001 (paper §V), every historical window its "
+             "own CI component. ATE deg / m, no alignment, mean over seeds; `/ indp-slam`: mean average position "
+             "ATE over that of indp-slam on the same seeds (goal for dc-full-history: <= 0.45). NEES raw 3-dof "
+             "(consistent = 3). `@shareN`: agents share every N-th frame (10 Hz camera: 2 Hz / 1 Hz), not per "
+             "frame. Fused links: inter-agent feature links used in updates (live window, SLAM and history); "
+             "history links: those to the others' stored windows alone (loop closures, §IV-F); the wrong ones "
+             "are scored with the simulator's landmark ids (bench only). frame ms: median per-frame compute of "
+             "one agent from the cached runs, which may come from different loads of the shared machine: "
+             "compare loosely.", ""]
+    for sc in scens:
+        title = {"ar_table": "ar_table (Table II-like: users around a table)",
+                 "room": "room around the EuRoC Machine Hall trajectories MH_03/04/05 (Table III-like)"}.get(sc, sc)
+        lines += [f"## {title}", ""] + accuracy_table(sc, rows, seeds, tables["main"]) + [""]
+    if long_seeds:
+        lines += [f"## room, {long_dur:g} s, {len(long_seeds)} seeds (longer paths: the Machine Hall flights barely "
+                  "leave the ground in the first 20 s)", ""]
+        lines += accuracy_table("room", list(LONG_ROWS), long_seeds, tables["long"]) + [""]
+    if share_seeds:
+        lines += [f"## Share rate (ar_table, {len(share_seeds)} seeds, {args.share_duration:g} s)", "",
+                  "The in-process fleet shares after every frame by default; over a network agents share at a "
+                  "few Hz. `@shareN`: every N-th frame (camera 10 Hz), keyframes and windows included; history "
+                  "windows stay gap-free (agent/fusion/history.py).", ""]
+        lines += accuracy_table("ar_table", list(SHARE_ROWS), share_seeds, tables["share"]) + [""]
+    failed = [f"{sc} {r} seed {sd}" for t in tables.values() for (sc, r, sd), out in sorted(t.items()) if out is None]
+    if failed:
+        lines += ["Runs that raised (left out of their rows; see the bench log for the error): "
+                  + "; ".join(failed), ""]
+    lines += ["## Update timing (Tables V / VI)", "",
+              "Per common feature, single-threaded BLAS, 100-dim own state, 11 clones; proposed = split "
+              "projection + CI on the joint rows + plain EKF on the own rows; naive = CI on the combined "
+              "projection of the stacked Jacobian. SLAM rows: proposed = constraint update (eqs 27-29, "
+              "2 cm, w_o = 0.005), naive = the other robot's measurements of the feature.", ""]
     with threadpool_limits(1):
-        table = {}
-        for row in ROWS:
-            table[row] = [run_one(row, s, args.duration, args.features) for s in seeds]
-            per = np.array([[[a["ate_rot_deg"], a["ate_pos_m"], a["nees_pos"], a["nees_ori"], a["frame_ms_median"],
-                              a["path_m"]] for a in r["agents"]] for r in table[row]])  # (seeds, agents, 6)
-            m = per.mean(axis=0)
-            cells = [f"{m[k, 0]:.3f} / {m[k, 1]:.4f}" for k in range(m.shape[0])]
-            avg = m.mean(axis=0)
-            fused = sum(r["fused"] for r in table[row])
-            wrong = sum(r["wrong"] for r in table[row])
-            links = f"{fused} ({wrong}, {100 * wrong / fused:.2f} %)" if fused else "-"
-            lines.append(f"| {row} | " + " | ".join(cells) + f" | {avg[0]:.3f} / {avg[1]:.4f} | "
-                         f"{avg[2]:.2f} / {avg[3]:.2f} | {avg[4]:.1f} | {links} |")
-            print(lines[-1], flush=True)
-        path = np.array([[a["path_m"] for a in r["agents"]] for r in table["indp"]]).mean(axis=0)
-        lines += ["", "Path length per robot (m): " + ", ".join(f"{p:.1f}" for p in path), ""]
-        lines += ["## Update timing (Tables V / VI)", "",
-                  "Per common feature, single-threaded BLAS, 100-dim own state, 11 clones; proposed = split "
-                  "projection + CI on the joint rows + plain EKF on the own rows; naive = CI on the combined "
-                  "projection of the stacked Jacobian. SLAM rows: proposed = constraint update (eqs 27-29, "
-                  "2 cm, w_o = 0.005), naive = the other robot's measurements of the feature.", ""]
         lines += timing_tables(np.random.default_rng(0))
-    for line in lines[-6:]:
-        print(line)
+    print("\n".join(lines))
     Path(args.out).write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
     return 0

@@ -79,8 +79,15 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
         Jz = project_jacobian(h.reshape(-1, 3)).reshape(F, M, 2, 3) @ dh
         J = (W @ Jz).reshape(F, 2 * M, 3)
         JtJ = J.transpose(0, 2, 1) @ J + 1e-12 * np.eye(3)
-        dx = np.linalg.solve(JtJ, J.transpose(0, 2, 1) @ e.reshape(F, 2 * M, 1))[..., 0]
-        x = x + np.where((valid & ~bad)[:, None], dx, 0.0)
+        Jte = J.transpose(0, 2, 1) @ e.reshape(F, 2 * M, 1)
+        # Rows already given up on may have diverged (JtJ ~ 1e26, or inf): solve an
+        # identity system for them, so one of them cannot make the batch solve singular.
+        live = valid & ~bad & np.isfinite(JtJ).all(axis=(1, 2)) & np.isfinite(Jte).all(axis=(1, 2))
+        valid &= live | bad
+        JtJ = np.where(live[:, None, None], JtJ, np.eye(3))
+        Jte = np.where(live[:, None, None], Jte, 0.0)
+        dx = np.linalg.solve(JtJ, Jte)[..., 0]
+        x = x + np.where(live[:, None], dx, 0.0)
     h, e, bad = residual(x)
     valid &= ~bad
     e2 = np.where(mask, np.sum(e * e, axis=2), 0.0)

@@ -14,6 +14,13 @@ window, adds the common-feature information of §IV-D:
   (eqs 20-22), with the other robot's clone-pose covariance block and weights
   w_o = 0.001 (§V) or the optimal ones.
 
+Variant ``dc-full-history`` (§IV-F) adds loop closures to the others' past: every agent
+keeps their non-overlapping windows and 1 Hz keyframes (agent.fusion.history), queries
+the current frame against that history database too, and a consumed track linked to an
+old track of another agent uses that track's stored observations; each stored window
+involved is its own CI component (weight w_other), so the update stays consistent
+whatever the correlations between windows, the live states and this robot.
+
 All common features of one frame go into ONE CI update (one 1/w_i inflation per frame:
 CI inflates P_ii by 1/w_i at every update, and doing it per feature would inflate the
 unobservable directions geometrically).
@@ -37,10 +44,11 @@ from agent.fusion.ci import (OtherRobot, ci_ekf_update, feature_constraint, fixe
                              optimal_weights, split_projection)
 from agent.fusion.common import View, robust_triangulate_views, view_system
 from agent.fusion.exchange import AgentShare, make_share
+from agent.fusion.history import HistoryStore
 from agent.fusion.options import FusionOptions
 from places import Keyframe as PlacesKeyframe
 from places import KeyframeDatabase
-from protocol.codec import Keyframe as WireKeyframe
+from protocol.codec import HistoryWindow, Keyframe as WireKeyframe
 from protocol.sensors import Calibration, CameraFrame, ImuData, InitialState, PoseEstimates
 
 
@@ -51,7 +59,9 @@ class CooperativeAgent:
     others' extrinsics and pixel whitening. variant: "dc-cmsckf" (common VIO features),
     "dc-cmsckf-cslam" (+ this robot's SLAM features updated with the others'
     measurements), "dc-full-window" (+ the SLAM-feature constraint when both hold it as
-    a SLAM feature), or "indp-slam" (no common update: the baseline through the same code).
+    a SLAM feature), "dc-full-history" (dc-full-window + loop closures to the others'
+    stored windows, §IV-F), or "indp-slam" (no common update: the baseline through the
+    same code).
     """
 
     def __init__(self, agent_id: int, calibration: Calibration, initial: InitialState,
@@ -63,12 +73,22 @@ class CooperativeAgent:
         self.calib = calibration
         self.calibrations = calibrations
         self.opts = options or FusionOptions()
-        if variant not in ("indp-slam", "dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window"):
+        if variant not in ("indp-slam", "dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window", "dc-full-history"):
             raise ValueError(f"unknown cooperative variant {variant!r}")
         self.variant = variant
         self.common = variant != "indp-slam"
-        self.slam_common = variant in ("dc-cmsckf-cslam", "dc-full-window")
-        self.slam_constraint = variant == "dc-full-window"
+        self.slam_common = variant in ("dc-cmsckf-cslam", "dc-full-window", "dc-full-history")
+        self.slam_constraint = variant in ("dc-full-window", "dc-full-history")
+        o = self.opts
+        self.history = (HistoryStore(o.places.replace(max_keyframes=o.history_max_keyframes, max_age_s=0.0),
+                                     o.history_max_windows, o.history_keyframe_period_s)
+                        if variant == "dc-full-history" else None)
+        self.hassoc: dict[int, dict[int, int]] = {}      # my track -> {agent: their historical track}
+        self._hused: set[tuple[int, int]] = set()         # others' tracks fused (live or history), kept
+        self.used_history_pairs: deque = deque(maxlen=1_000_000)   # (my track, agent, their track)
+        self.gate_log_history: deque = deque(maxlen=1_000_000)     # (my, live links, hist links, chi2, dof)
+        self._frame_hist_comps: set = set()
+        self._slam_history_pairs: list = []
         self._used_obs: set[tuple[int, int, float]] = set()   # (agent, track, clone t) fused
         self._used_slam: set[tuple[int, int, int]] = set()    # (agent, track, share seq) constrained
         self.est = make_estimator("indp-slam", calibration, initial, estimator_options)
@@ -101,6 +121,32 @@ class CooperativeAgent:
         if kf is not None and len(kf.track_ids):
             self.db.add(PlacesKeyframe(int(kf.agent_id), kf.frame_id, kf.t, kf.keypoints,
                                        kf.descriptors, kf.track_ids))
+        if self.history is not None:
+            self.history.add_window(share.window, in_order=True)
+            if kf is not None:
+                self.history.add_keyframe(kf)
+
+    def add_history_window(self, window: HistoryWindow) -> int:
+        """Store another agent's past window (from a hub or a peer's history query).
+
+        window.clone_covariance must be the (6K, 6K) joint covariance of the window's
+        clones [dtheta, dp per clone, clone order] as the owner estimated them (the clone
+        block of its StateSummary at that time: 15 + 6K + 3S ordering, rows 15:15+6K);
+        obs_clone / obs_track_ids / obs_uv its observations at those clones (normalized
+        undistorted xy). Only clones no stored window of that agent holds are kept (a
+        trimmed window is an exact marginal). Returns the number of clones stored; 0 for
+        the variants without history. Call it on the estimator thread, like receive().
+        """
+        if self.history is None or int(window.agent_id) == self.agent_id:
+            return 0
+        return self.history.add_window(window, in_order=False)
+
+    def add_history_keyframe(self, kf: WireKeyframe) -> bool:
+        """Put another agent's past keyframe into the history database (same path as the
+        keyframes received in shares, without the 1 Hz rate limit). True if stored."""
+        if self.history is None or int(kf.agent_id) == self.agent_id:
+            return False
+        return self.history.add_keyframe(kf, force=True)
 
     def share(self) -> AgentShare:
         """This agent's information after its latest frame."""
@@ -132,7 +178,9 @@ class CooperativeAgent:
                 del self._window_obs[t]
             self._last_frame = (ids, xy, np.asarray(frame.descriptors))
             if self.common:
-                if self.latest and self.seq % self.opts.query_every == 0 and len(ids):
+                # (history alone is enough: a late joiner fed by the hub has no live peer)
+                heard = self.latest or (self.history is not None and len(self.history.db))
+                if heard and self.seq % self.opts.query_every == 0 and len(ids):
                     self._associate(frame.t, ids, xy, np.asarray(frame.descriptors))
                 consumed = [tid for tid in before if tid not in est.tracks and tid not in st.slam]
                 info["common_features"] = self._common_update(before, consumed)
@@ -140,6 +188,8 @@ class CooperativeAgent:
                 for tid in [t for t in self.assoc if t not in alive]:
                     for a, b in self.assoc.pop(tid).items():
                         self._rev.pop((a, b), None)
+                for tid in [t for t in self.hassoc if t not in alive]:
+                    del self.hassoc[tid]
         if st is not None:  # (a statically initializing estimator has no pose yet)
             t, q, p, cov = est.pose()
             self._t.append(float(t))
@@ -160,6 +210,9 @@ class CooperativeAgent:
         for a, share in self.latest.items():
             alive = set(share.window.obs_track_ids.tolist())
             t0 = float(share.window.clone_t[0]) if len(share.window.clone_t) else np.inf
+            if self.history is not None:
+                # Their observations are still in the history: never fuse them twice.
+                self._hused |= {(b, t) for b, t in self._used if b == a and t not in alive}
             self._used = {(b, t) for b, t in self._used if b != a or t in alive}
             self._used_obs = {(b, t, tt) for b, t, tt in self._used_obs if b != a or tt >= t0}
             self._used_slam = {(b, t, q) for b, t, q in self._used_slam if b != a or q >= share.seq}
@@ -170,10 +223,26 @@ class CooperativeAgent:
         matches = self.db.query(xy, desc, ids, exclude_agent=self.agent_id,
                                 t_min=t - self.opts.keyframe_max_age_s, max_per_agent=1)
         self.counters["place_matches"] += len(matches)
+        self._link(matches, self.assoc, self._rev)
+        if self.history is not None and len(self.history.db):
+            # §IV-F: the same lookup over the others' past keyframes (older than the live ones).
+            hm = self.history.db.query(xy, desc, ids, exclude_agent=self.agent_id,
+                                       t_max=t - self.opts.history_min_age_s, max_per_agent=1)
+            self.counters["history_place_matches"] += len(hm)
+            self._link(hm, self.hassoc, None)
+
+    def _link(self, matches, assoc: dict, rev: dict | None) -> None:
         for m in matches:
             a = m.agent_id
             for mine, theirs in m.pairs.tolist():
-                links = self.assoc.setdefault(mine, {})
+                if rev is None:
+                    # Historical links: latest match wins; the joint gate catches wrong ones.
+                    links = assoc.setdefault(mine, {})
+                    if links.get(a) not in (None, theirs):
+                        self.counters["history_relinks"] += 1
+                    links[a] = theirs
+                    continue
+                links = assoc.setdefault(mine, {})
                 prev = links.get(a)
                 if prev == theirs:
                     continue
@@ -181,14 +250,14 @@ class CooperativeAgent:
                 # partner replaces the old one (latest match wins); a wrong link is caught
                 # by the joint chi-square gate of the update.
                 if prev is not None:
-                    self._rev.pop((a, prev), None)
+                    rev.pop((a, prev), None)
                     self.counters["association_relinks"] += 1
-                owner = self._rev.get((a, theirs))
+                owner = rev.get((a, theirs))
                 if owner is not None and owner != mine:
-                    self.assoc.get(owner, {}).pop(a, None)
+                    assoc.get(owner, {}).pop(a, None)
                     self.counters["association_relinks"] += 1
                 links[a] = theirs
-                self._rev[(a, theirs)] = mine
+                rev[(a, theirs)] = mine
 
     # ------------------------------------------------------------------ CI update
     def _gate_threshold(self, dof: int) -> float:
@@ -220,7 +289,7 @@ class CooperativeAgent:
 
     def _common_update(self, before: dict, consumed: list[int]) -> int:
         """All common-feature updates of this frame; returns the number of features fused."""
-        blocks, pairs = self._vio_blocks(before, consumed)
+        blocks, pairs, hpairs = self._vio_blocks(before, consumed)
         slam_blocks, slam_pairs = self._slam_blocks(constraints=False) if self.slam_common else ([], [])
         used = 0
         if blocks or slam_blocks:
@@ -230,8 +299,18 @@ class CooperativeAgent:
                 for a, their in theirs.items():
                     self._used.add((a, their))
                     self.used_pairs.append((tid, a, their))
+            for tid, theirs in hpairs:
+                for a, their in theirs.items():
+                    self._hused.add((a, their))
+                    self.used_pairs.append((tid, a, their))
+                    self.used_history_pairs.append((tid, a, their))
+            if self.history is not None:
+                self.counters["history_features"] += len(hpairs)
             self.counters["common_slam_measurement_updates"] += len(slam_pairs)
             self.used_pairs.extend(slam_pairs)
+            if self.history is not None:
+                self.used_history_pairs.extend(self._slam_history_pairs)
+                self.counters["history_slam_updates"] += len(self._slam_history_pairs)
         # Linearized after the update above (the constraint residual uses the new estimates).
         constraint_blocks, constraint_pairs = self._slam_blocks(constraints=True) if self.slam_constraint else ([], [])
         if constraint_blocks:
@@ -242,19 +321,60 @@ class CooperativeAgent:
             self.used_pairs.extend(constraint_pairs)
         return used
 
+    def _history_view(self, a: int, their: int):
+        """Agent a's observations of its track ``their`` in the stored windows, older than
+        a's live window: (View over the windows' concatenated clones, parts) or None.
+        parts: [(component key ("h", a, serial), first local clone, clones of that window)]."""
+        if a not in self.calibrations:
+            return None
+        live = self.latest.get(a)
+        t_before = float(live.window.clone_t[0]) if live is not None and len(live.window.clone_t) else np.inf
+        obs = self.history.track_observations(a, their, t_before, self.opts.history_windows_per_track)
+        if sum(len(o[1]) for o in obs) < self.opts.min_other_obs:
+            return None
+        R, p, xy, idx, parts = [], [], [], [], []
+        base = 0
+        for serial, ci, xyo in obs:
+            w = self.history.window(a, serial)
+            R.append(quat_to_rot(np.asarray(w.clone_q_ItoG)[ci]).reshape(-1, 3, 3))
+            p.append(np.asarray(w.clone_p_IinG)[ci])
+            xy.append(xyo)
+            idx.append(ci + base)
+            parts.append((("h", a, serial), base, len(w.clone_t)))
+            base += len(w.clone_t)
+        cal = self.calibrations[a]
+        xy = np.concatenate(xy)
+        W = whitening(cal.camera, xy, cal.pixel_sigma)
+        return View(np.concatenate(R), np.concatenate(p), xy, W, np.asarray(cal.R_CtoI, float),
+                    np.asarray(cal.p_CinI, float), np.concatenate(idx)), parts
+
+    def _component(self, key):
+        """(covariance (D, D), column of the first clone) of one CI component: an agent id
+        (its live StateSummary: IMU 15, clones, SLAM) or ("h", agent, serial) (a stored window)."""
+        if isinstance(key, tuple):
+            return self.history.window(key[1], key[2]).clone_covariance, 0
+        return self.latest[key].summary.covariance, 15
+
     def _vio_blocks(self, before: dict, consumed: list[int]):
-        """§IV-D rows of the common VIO features consumed this frame (joint rows of eq 24)."""
+        """§IV-D/F rows of the common VIO features consumed this frame (joint rows of eq 24).
+
+        Sources of one of my tracks: per linked agent its live track (observations in its
+        shared window; component = its summary) and, with history, its linked historical
+        track (observations in stored windows older than its live window; one component per
+        window). Returns (blocks, pairs, history pairs)."""
         st = self.est.st
         clones = st.clone_list()
         k_of = {c.t: k for k, c in enumerate(clones)}
         K = len(clones)
         clone_cols = st.cols([c.var for c in clones])
         P_cc = st.P[np.ix_(clone_cols, clone_cols)]
-        blocks, pairs = [], []
+        blocks, pairs, hpairs = [], [], []
+        hist_comps = self._frame_hist_comps = set()   # history windows in this frame's CI update
         eo = self.est.opts
         for tid in consumed:
-            links = self.assoc.get(tid)
-            if not links:
+            links = self.assoc.get(tid) or {}
+            hlinks = self.hassoc.get(tid) or {} if self.history is not None else {}
+            if not links and not hlinks:
                 continue
             tr = before[tid]
             keep = [m for m, t in enumerate(tr.times) if t in k_of]
@@ -264,17 +384,31 @@ class CooperativeAgent:
             mine = View(np.stack([clones[k].R_ItoG for k in idx]), np.stack([clones[k].p_IinG for k in idx]),
                         np.asarray([tr.xn[m] for m in keep]), np.asarray([tr.W[m] for m in keep]),
                         st.R_CtoI, st.p_CinI, idx)
-            others = {}
+            # sources: (kind, agent, their track, View, parts [(component, first clone, clones)])
+            sources = []
             for a, their in sorted(links.items()):
                 if (a, their) in self._used:
                     continue
                 v = self._other_view(a, their)
                 if v is not None:
-                    others[a] = (their, v)
-            if not others:
+                    sources.append(("live", a, their, v, [(a, 0, len(self.latest[a].window.clone_t))]))
+            comps_here: set = set()
+            for a, their in sorted(hlinks.items()):
+                if (a, their) in self._used or (a, their) in self._hused:
+                    continue
+                got = self._history_view(a, their)
+                if got is None:
+                    continue
+                keys = {part[0] for part in got[1]}
+                if len(hist_comps | comps_here | keys) > self.opts.history_max_components:
+                    self.counters["history_component_cap"] += 1
+                    continue
+                comps_here |= keys
+                sources.append(("hist", a, their, got[0], got[1]))
+            if not sources:
                 continue
             pf, views, drops = robust_triangulate_views(
-                [mine] + [v for _, v in others.values()], self._obs_gate, None, 3,
+                [mine] + [src[3] for src in sources], self._obs_gate, None, 3,
                 iters=eo.max_triangulation_iters, min_depth=eo.triangulation_min_depth_m,
                 max_depth=eo.triangulation_max_depth_m)
             self.counters["common_outlier_observations"] += drops
@@ -282,35 +416,49 @@ class CooperativeAgent:
                 self.counters["common_triangulation_failed"] += 1
                 continue
             mine = views[0]
-            others = {a: (their, v) for (a, (their, _)), v in zip(others.items(), views[1:])}
             H_i, Hf_i, r_i, _ = view_system(mine, pf)
             H_i = _pad_cols(H_i, 6 * K)
             sys_o = []
-            for a, (_, v) in others.items():
+            for src, v in zip(sources, views[1:]):
                 H_o, Hf_o, r_o, _ = view_system(v, pf)
-                sys_o.append((_pad_cols(H_o, 6 * len(self.latest[a].window.clone_t)), Hf_o, r_o))
+                n_local = sum(part[2] for part in src[4])
+                sys_o.append((_pad_cols(H_o, 6 * n_local), Hf_o, r_o))
             split = split_projection(H_i, Hf_i, r_i, sys_o)
+            rows = len(split.joint_r)
+            # Per component: the rows over its state (summary or window), summed over sources.
+            H_others: dict = {}
+            for src, H_o in zip(sources, split.joint_H_others):
+                for key, base, n_cl in src[4]:
+                    P_c, off = self._component(key)
+                    H_d = H_others.get(key)
+                    if H_d is None:
+                        H_d = H_others[key] = np.zeros((rows, P_c.shape[0]))
+                    H_d[:, off:off + 6 * n_cl] += H_o[:, 6 * base:6 * (base + n_cl)]
             # Gate with the plain covariances (w = 1): a wrong association leaves a residual
-            # the two robots' pose uncertainty cannot explain.
-            S = split.joint_H_i @ P_cc @ split.joint_H_i.T + np.eye(len(split.joint_r))
-            for (a, _), H_o in zip(others.items(), split.joint_H_others):
-                S += H_o @ self.latest[a].window.clone_covariance @ H_o.T
+            # the robots' pose uncertainty cannot explain.
+            S = split.joint_H_i @ P_cc @ split.joint_H_i.T + np.eye(rows)
+            for key, H_d in H_others.items():
+                S += H_d @ self._component(key)[0] @ H_d.T
             c2 = _chi2(split.joint_r, S)
-            self.gate_log.append((tid, {a: their for a, (their, _) in others.items()}, c2, len(split.joint_r)))
-            if not c2 <= self._gate_threshold(len(split.joint_r)):
+            live_links = {src[1]: src[2] for src in sources if src[0] == "live"}
+            hist_links = {src[1]: src[2] for src in sources if src[0] == "hist"}
+            if hist_links:
+                self.gate_log_history.append((tid, live_links, hist_links, c2, rows))
+            else:
+                self.gate_log.append((tid, live_links, c2, rows))
+            if not c2 <= self._gate_threshold(rows):
                 self.counters["common_rejected_chi2"] += 1
+                if hist_links:
+                    self.counters["history_rejected_chi2"] += 1
                 continue
-            H_full = np.zeros((len(split.joint_r), st.n))
+            hist_comps |= {key for key in H_others if isinstance(key, tuple)}
+            H_full = np.zeros((rows, st.n))
             H_full[:, clone_cols] = split.joint_H_i
-            H_others = {}
-            for a, H_o in zip(others, split.joint_H_others):
-                D = self.latest[a].summary.dim
-                H_d = np.zeros((len(split.joint_r), D))
-                H_d[:, 15:15 + H_o.shape[1]] = H_o  # summary order: IMU (15), clones, SLAM
-                H_others[a] = H_d
             blocks.append((H_full, split.joint_r, H_others))
-            pairs.append((tid, {a: their for a, (their, _) in others.items()}))
-        return blocks, pairs
+            pairs.append((tid, live_links))
+            if hist_links:
+                hpairs.append((tid, hist_links))
+        return blocks, pairs, hpairs
 
     def _slam_blocks(self, constraints: bool):
         """§IV-E for this robot's SLAM features linked to another robot's track.
@@ -319,12 +467,18 @@ class CooperativeAgent:
         feature: no nullspace projection, the feature is in x_i). dc-full-window: when the
         other robot holds it as a SLAM feature too, the constraint p_fa - p_fb = 0 instead
         (eqs 27-29), whitened by the synthetic noise. constraints: build only the constraint
-        rows (else only the measurement rows). Returns (blocks, pairs).
+        rows (else only the measurement rows). dc-full-history: also the stored historical
+        observations of a linked old track of another agent (eq 18 over the windows holding
+        them, one CI component per window; each old track used once). Returns (blocks, pairs).
         """
         st = self.est.st
         meas, meas_pairs, cons, cons_pairs = [], [], [], []
+        self._slam_history_pairs = []
         for tid, f in st.slam.items():
             links = self.assoc.get(tid)
+            if self.history is not None and not constraints and self.hassoc.get(tid):
+                j = st.cols([f.var])
+                self._slam_history_block(tid, f, j, st.P[np.ix_(j, j)], meas, meas_pairs)
             if not links:
                 continue
             j = st.cols([f.var])
@@ -380,23 +534,63 @@ class CooperativeAgent:
                 meas_pairs.append((tid, a, their))
         return (cons, cons_pairs) if constraints else (meas, meas_pairs)
 
+    def _slam_history_block(self, tid: int, f, j, P_ff, meas: list, meas_pairs: list) -> None:
+        """Rows of my SLAM feature ``tid`` from its linked historical tracks (see _slam_blocks)."""
+        st = self.est.st
+        for a, their in sorted(self.hassoc[tid].items()):
+            if (a, their) in self._used or (a, their) in self._hused:
+                continue
+            got = self._history_view(a, their)
+            if got is None:
+                continue
+            v, parts = got
+            keys = {part[0] for part in parts}
+            if len(self._frame_hist_comps | keys) > self.opts.history_max_components:
+                self.counters["history_component_cap"] += 1
+                continue
+            H_o, H_f, r, depth = view_system(v, f.p_FinG)
+            if np.any(depth <= 0):
+                continue
+            self._hused.add((a, their))   # tried once, whatever the gate says
+            H_o = _pad_cols(H_o, 6 * sum(part[2] for part in parts))
+            H_d = {}
+            S = H_f @ P_ff @ H_f.T + np.eye(len(r))
+            for key, base, n_cl in parts:
+                P_c, _ = self._component(key)
+                H_d[key] = H_o[:, 6 * base:6 * (base + n_cl)]
+                S += H_d[key] @ P_c @ H_d[key].T
+            c2 = _chi2(r, S)
+            self.gate_log_history.append((tid, {}, {a: their}, c2, len(r)))
+            if not c2 <= self._gate_threshold(len(r)):
+                self.counters["common_rejected_chi2"] += 1
+                self.counters["history_rejected_chi2"] += 1
+                continue
+            self._frame_hist_comps |= keys
+            H_full = np.zeros((len(r), st.n))
+            H_full[:, j] = H_f
+            meas.append((H_full, r, H_d))
+            meas_pairs.append((tid, a, their))
+            self._slam_history_pairs.append((tid, a, their))
+
     def _ci_update_inplace(self, blocks, w_other: float) -> None:
         """One CI-EKF update (eqs 20-22) over stacked rows; blocks: (H_i (p, n), r (p,),
-        {agent: H_o (p, D_agent) over that agent's shared summary state})."""
+        {component: H_o (p, D) over that component's state}): an agent id (its shared
+        summary state) or ("h", agent, serial) (a stored history window, its clones)."""
         st = self.est.st
         H_i = np.concatenate([b[0] for b in blocks])
         r = np.concatenate([b[1] for b in blocks])
         m = len(r)
         offsets = np.cumsum([0] + [len(b[1]) for b in blocks])
         robots = []
-        for a in sorted({a for b in blocks for a in b[2]}):
-            summ = self.latest[a].summary
-            H_o = np.zeros((m, summ.dim))
+        # One CI component per other agent's live state and per stored window (§IV-F).
+        for key in sorted({k for b in blocks for k in b[2]}, key=_component_order):
+            P_c, _ = self._component(key)
+            H_o = np.zeros((m, P_c.shape[0]))
             for f, b in enumerate(blocks):
-                if a in b[2]:
-                    H_o[offsets[f]:offsets[f + 1]] = b[2][a]
+                if key in b[2]:
+                    H_o[offsets[f]:offsets[f + 1]] = b[2][key]
             used_cols = np.flatnonzero(np.any(H_o != 0.0, axis=0))
-            robots.append(OtherRobot(H_o[:, used_cols], summ.covariance[np.ix_(used_cols, used_cols)]))
+            robots.append(OtherRobot(H_o[:, used_cols], P_c[np.ix_(used_cols, used_cols)]))
         R = np.eye(m)
         if self.opts.weights == "naive":
             dx, P_post = naive_ekf_update(st.P, H_i, robots, r, R)
@@ -417,6 +611,11 @@ class CooperativeAgent:
         if not self._t:
             return PoseEstimates(np.zeros(0), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros((0, 6, 6)))
         return PoseEstimates(np.asarray(self._t), np.stack(self._q), np.stack(self._p), np.stack(self._cov))
+
+
+def _component_order(key):
+    """Live agents first (by id), then history windows (by agent, serial): a fixed order."""
+    return (1, key[1], key[2]) if isinstance(key, tuple) else (0, key, 0)
 
 
 def _chi2(r: np.ndarray, S: np.ndarray) -> float:

@@ -2,7 +2,8 @@
 
 Every agent's frames are processed in (time, agent order) order; after each frame the
 agent shares what the Zenoh node would publish (agent.fusion.exchange.AgentShare), and
-the others receive it ``delay_frames`` camera periods later (0: before their own frame
+the others receive it ``delay_frames`` camera periods later (an agent shares after every
+``share_every``-th frame of its own) (0: before their own frame
 at the same time, if they come later in the order). Same input, same run.
 """
 from __future__ import annotations
@@ -18,7 +19,7 @@ from agent.fusion.options import FusionOptions
 from agent.pipeline import AgentRun, imu_slices
 from protocol.sensors import AgentSensors
 
-COOPERATIVE_VARIANTS: tuple[str, ...] = ("dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window")
+COOPERATIVE_VARIANTS: tuple[str, ...] = ("dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window", "dc-full-history")
 
 
 class CooperativeFleet:
@@ -76,7 +77,9 @@ class CooperativeFleet:
                 for _, _, share in sorted(due, key=lambda p: (p[0], p[1])):
                     agent.receive(share)
             agent.process_frame(next(slices[k]), self.sensors[k].frames[j])
-            if self.variant != "indp-slam" and agent.est.st is not None:
+            # options.share_every: agents share every N-th frame (the network's rate), not per frame.
+            if (self.variant != "indp-slam" and agent.est.st is not None
+                    and agent.seq % self.options.share_every == 0):
                 share = agent.share()
                 if self.measure_bandwidth:
                     self._count_bytes(k, share, n - 1)

@@ -42,6 +42,13 @@ class FusionOptions:
     min_other_obs: int = 2
     gate_prob: float = 0.99
     places: PlacesOptions = field(default_factory=_default_places)
+    share_every: int = 1
+    history_keyframe_period_s: float = 1.0
+    history_max_keyframes: int = 3000
+    history_max_windows: int = 600
+    history_min_age_s: float = 3.0
+    history_windows_per_track: int = 3
+    history_max_components: int = 12
 
     def __post_init__(self) -> None:
         if not 0.0 < self.w_other < 0.5:
@@ -54,11 +61,18 @@ class FusionOptions:
             raise ValueError(f"fusion option constraint_sigma_m must be > 0, got {self.constraint_sigma_m}")
         if self.delay_frames < 0:
             raise ValueError(f"fusion option delay_frames must be >= 0, got {self.delay_frames}")
-        for name in ("keyframe_every", "query_every"):
+        for name in ("keyframe_every", "query_every", "share_every", "history_max_keyframes",
+                     "history_max_windows", "history_windows_per_track", "history_max_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"fusion option {name} must be >= 1, got {getattr(self, name)}")
         if self.min_other_obs < 2:
             raise ValueError(f"fusion option min_other_obs must be >= 2, got {self.min_other_obs}")
+        for name in ("history_keyframe_period_s", "history_min_age_s"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"fusion option {name} must be >= 0, got {getattr(self, name)}")
+        if self.history_max_components * self.w_other >= 0.5:
+            raise ValueError(f"fusion option history_max_components ({self.history_max_components}) times w_other "
+                             f"({self.w_other}) must stay below 0.5 (the weight left to the own state)")
         if not 0.0 < self.gate_prob < 1.0:
             raise ValueError(f"fusion option gate_prob must be in (0, 1), got {self.gate_prob}")
 
