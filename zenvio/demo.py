@@ -31,7 +31,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-DEFAULT_VARIANTS = ("imu-only", "indp-slam", "dc-full-window")
+DEFAULT_VARIANTS = ("imu-only", "indp-slam", "dc-full-history")
 NAN = float("nan")
 
 
