@@ -70,7 +70,7 @@ class NodeOptions:
     sensors_from_zenoh: bool = False
     idle_timeout_s: float = 2.0
     # Cooperative variants (agent.fusion): see run_cooperative_source.
-    share_hz: float = 3.4
+    share_hz: float = 1.4
     drop_prob: float = 0.0
     delay_ms: float = 0.0
     impair_seed: int = 0

@@ -173,8 +173,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-keyframe-history", action="store_true",
                    help="do not keep published keyframes for ?kind=keyframe history queries (hub recovery)")
     coop = p.add_argument_group("cooperative variants (dc-*)")
-    coop.add_argument("--share-hz", type=float, default=3.4,
-                      help="share (summary + keyframe + new-clone window) rate, Hz of sensor time (default 3.4)")
+    coop.add_argument("--share-hz", type=float, default=1.4,
+                      help="share (summary + keyframe + new-clone window) rate, Hz of sensor time (default 1.4)")
     coop.add_argument("--drop", type=float, default=0.0, metavar="P",
                       help="drop incoming peer state/keyframe/window messages with probability P (seeded)")
     coop.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",

@@ -285,6 +285,10 @@ def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_hi
     pacer = Pacer(o.speed, stop)
     share_rate = _Rate(o.share_hz)
     delay_s = o.delay_ms / 1e3
+    # A peer is heard once per share: a lead shorter than the share period would make
+    # every agent wait for the next share of the others, which waits for it (a stall
+    # broken only by lead_timeout_s). So the lead is at least 1.5 share periods.
+    lead_s = max(o.max_lead_s, 1.5 / o.share_hz) if o.max_lead_s > 0 and o.share_hz > 0 else o.max_lead_s
     stalled: set[str] = set()
     last_heard: dict[str, float] = {}
     last_sent_t = None
@@ -297,14 +301,14 @@ def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_hi
             break
         # No wait within the first max_lead_s: every agent shares after its first frame,
         # so waiting there for the others' first share would wait for each other.
-        if o.max_lead_s > 0 and frame.t - frame_times[0] >= o.max_lead_s:
+        if lead_s > 0 and frame.t - frame_times[0] >= lead_s:
             peers = node.agents_alive()
             for p in [p for p in stalled if sink.progress.get(p, -np.inf) > last_heard.get(p, -np.inf)]:
                 stalled.discard(p)  # heard again: wait for it again
             wait_on = peers - stalled
             if wait_on:
                 t_w = time.perf_counter()
-                late = sink.wait_for_progress(wait_on, float(frame.t) - o.max_lead_s, o.lead_timeout_s, stop,
+                late = sink.wait_for_progress(wait_on, float(frame.t) - lead_s, o.lead_timeout_s, stop,
                                               alive=node.agents_alive)
                 stats["lockstep_wait_s"] += time.perf_counter() - t_w
                 for p in late:

@@ -171,7 +171,7 @@ def main(argv=None) -> int:
     p.add_argument("--features", type=int, default=150)
     p.add_argument("--drop", type=float, default=0.1)
     p.add_argument("--delay-ms", type=float, default=200.0)
-    p.add_argument("--share-hz", type=float, default=3.4)
+    p.add_argument("--share-hz", type=float, default=1.4)
     p.add_argument("--max-lead", type=float, default=0.6)
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)

@@ -11,7 +11,9 @@ ar_table (150 tracked features, frames = "shared"); agents 0 and 1 move from t =
   AgentInfo (calibration), agent.node_fusion.HubHistoryClient; from then on it also hears
   them live;
 - hearing everyone (the reference): the in-process fleet, where agent 2 receives every
-  share agents 0 and 1 made, from their start;
+  share agents 0 and 1 made, from their start — at the same share rate as the Zenoh run
+  (FusionOptions.share_every = camera rate / --share-hz), so that the one difference is
+  where the past comes from;
 - indp-slam for agent 2 alone (the floor without cooperation).
 
 Issue #7's bound: the late joiner's ATE with the hub at most 1.25x the reference.
@@ -39,12 +41,12 @@ LATE_ID = 2
 
 
 def _agent_cmd(rec: Path, aid: int, fleet: str, port: int, connect: list[int], work: Path, peers: int,
-               speed: float) -> list[str]:
+               speed: float, share_hz: float) -> list[str]:
     from protocol.zenoh_config import loopback_endpoint
 
     cmd = [sys.executable, "-m", "agent.node_cli", "--input", str(rec), "--agent", str(aid), "--fleet", fleet,
            "--variant", VARIANT, "--speed", str(speed), "--listen", loopback_endpoint(port),
-           "--wait-peers", str(peers)]
+           "--wait-peers", str(peers), "--share-hz", str(share_hz)]
     for c in connect:
         cmd += ["--connect", loopback_endpoint(c)]
     return cmd + ["--report", str(work / f"agent_{aid}.json"), "--estimates", str(work / f"agent_{aid}.npz"),
@@ -76,9 +78,12 @@ def _stop(procs, grace_s: float = 15.0) -> None:
 
 
 def run_late_joiner(work: Path, seed: int = 1, duration_s: float = 30.0, late_s: float = 15.0,
-                    features: int = 150, speed: float = 1.0) -> dict:
+                    features: int = 150, speed: float = 1.0, share_hz: float | None = None) -> dict:
     """Run the three cases of the module docstring in ``work``; returns ATE / NEES of the
-    late agent per case ("hub", "ref", "indp") and its counters with the hub."""
+    late agent per case ("hub", "ref", "indp") and its counters with the hub.
+    share_hz: the agents' share rate (None: the node's default)."""
+    from agent.fusion.options import FusionOptions
+    from agent.node import NodeOptions
     from threadpoolctl import threadpool_limits
 
     from agent.fusion.inprocess import run_fleet_inprocess
@@ -99,8 +104,11 @@ def run_late_joiner(work: Path, seed: int = 1, duration_s: float = 30.0, late_s:
     truth = {int(t.agent_id): t for t in read_truth(rec)[0]}[LATE_ID]
     sensors = read_sensors(rec)
     late_sensors = next(s for s in sensors if int(s.agent_id) == LATE_ID)
+    share_hz = NodeOptions().share_hz if share_hz is None else float(share_hz)
+    share_every = max(1, round(late_sensors.calibration.camera_rate_hz / share_hz))
     with threadpool_limits(1):
-        ref = next(r for r in run_fleet_inprocess(VARIANT, sensors) if r.agent_id == LATE_ID)
+        ref = next(r for r in run_fleet_inprocess(VARIANT, sensors, FusionOptions(share_every=share_every))
+                   if r.agent_id == LATE_ID)
         indp = run_agent("indp-slam", late_sensors)
 
     fleet = f"lj{os.getpid()}s{seed}"
@@ -117,12 +125,12 @@ def run_late_joiner(work: Path, seed: int = 1, duration_s: float = 30.0, late_s:
             procs.append(spawn(hub_cmd))
             _wait(lambda: (work / "hub.jsonl").exists() and "ready" in (work / "hub.jsonl").read_text(), 30,
                   "the hub to be ready")
-            early = [spawn(_agent_cmd(rec, a, fleet, ports[1 + a], ports[:1 + a], work, 1, speed)) for a in (0, 1)]
+            early = [spawn(_agent_cmd(rec, a, fleet, ports[1 + a], ports[:1 + a], work, 1, speed, share_hz)) for a in (0, 1)]
             procs += early
             events = lambda a: (work / f"agent_{a}.jsonl").read_text() if (work / f"agent_{a}.jsonl").exists() else ""
             _wait(lambda: all('"start"' in events(a) for a in (0, 1)), 60, "the early agents to start")
             time.sleep(late_s / speed)  # sensor time late_s of theirs: the late agent's first frame
-            joiner = spawn(_agent_cmd(rec, LATE_ID, fleet, ports[3], ports[:3], work, 0, speed))
+            joiner = spawn(_agent_cmd(rec, LATE_ID, fleet, ports[3], ports[:3], work, 0, speed, share_hz))
             procs.append(joiner)
             for p in early + [joiner]:
                 if p.wait(timeout=300 + duration_s / speed) != 0:
@@ -135,7 +143,7 @@ def run_late_joiner(work: Path, seed: int = 1, duration_s: float = 30.0, late_s:
     report = json.loads((work / f"agent_{LATE_ID}.json").read_text())
     return {"seed": seed, "duration_s": duration_s, "late_s": late_s, "features": features,
             "hub": judge(joined), "ref": judge(ref.estimates), "indp": judge(indp.estimates),
-            "counters": report["counters"], "speed": speed}
+            "counters": report["counters"], "speed": speed, "share_hz": share_hz, "share_every": share_every}
 
 
 def main(argv=None) -> int:
@@ -145,6 +153,7 @@ def main(argv=None) -> int:
     p.add_argument("--late", type=float, default=15.0, help="start time of the late agent, s")
     p.add_argument("--features", type=int, default=150)
     p.add_argument("--speed", type=float, default=1.0, help="pacing of the Zenoh run (x real time)")
+    p.add_argument("--share-hz", type=float, default=None, help="agents' share rate (default: the node's)")
     p.add_argument("--out", default=str(REPO / "bench" / "results" / "late_joiner.md"))
     args = p.parse_args(argv)
     from eval.harness import parse_seeds
@@ -152,13 +161,14 @@ def main(argv=None) -> int:
     rows = []
     for seed in parse_seeds(args.seeds):
         with tempfile.TemporaryDirectory(prefix="late_joiner_") as tmp:
-            r = run_late_joiner(Path(tmp), seed, args.duration, args.late, args.features, args.speed)
+            r = run_late_joiner(Path(tmp), seed, args.duration, args.late, args.features, args.speed, args.share_hz)
         rows.append(r)
         print(f"seed {seed}: hub {r['hub']['ate_pos_m']:.4f} m, everyone {r['ref']['ate_pos_m']:.4f} m, "
               f"indp-slam {r['indp']['ate_pos_m']:.4f} m", file=sys.stderr)
     out = Path(args.out)
     cmd = (f"OMP_NUM_THREADS=1 .venv/bin/python -m bench.late_joiner --seeds {args.seeds} --duration {args.duration:g} "
-           f"--late {args.late:g} --features {args.features} --speed {args.speed:g}")
+           f"--late {args.late:g} --features {args.features} --speed {args.speed:g}"
+           + (f" --share-hz {args.share_hz:g}" if args.share_hz else ""))
     lines = ["# Late joiner: history from the hub (dc-full-history)", "", f"Command: `{cmd}`", "",
              __doc__.split("\n\n")[1].replace("\n", " "), "",
              "| seed | with hub: ATE m / deg | hearing everyone: ATE m / deg | hub / everyone | indp-slam ATE m | "
@@ -172,7 +182,8 @@ def main(argv=None) -> int:
                      f"{c.get('hub_history_window_clones_added', 0):.0f} | {c.get('history_features', 0):.0f} |")
     ratio = float(np.mean([r["hub"]["ate_pos_m"] for r in rows]) / np.mean([r["ref"]["ate_pos_m"] for r in rows]))
     lines += ["", f"Mean ATE with the hub / hearing everyone: **{ratio:.2f}** (goal <= 1.25: "
-              f"{'met' if ratio <= 1.25 else 'NOT met'}). The late agent moves {args.duration - args.late:g} s."]
+              f"{'met' if ratio <= 1.25 else 'NOT met'}). The late agent moves {args.duration - args.late:g} s; "
+              f"shares at {rows[0]['share_hz']:g} Hz (in process: every {rows[0]['share_every']} frames)."]
     out.write_text("\n".join(lines) + "\n")
     out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
     print(f"wrote {out}", file=sys.stderr)

@@ -46,7 +46,7 @@ class FleetOptions:
     extra_agent_args: list[str] = field(default_factory=list)
     # Cooperative variants (agent.node_fusion.run_cooperative_source): share rate, network
     # impairment of every agent's incoming peer messages, lockstep lead (sensor time).
-    share_hz: float = 3.4
+    share_hz: float = 1.4
     drop_prob: float = 0.0
     delay_ms: float = 0.0
     impair_seed: int = 0
@@ -498,7 +498,7 @@ def register(subparsers) -> None:
     p.add_argument("--keyframe-hz", type=float, default=2.0)
     p.add_argument("--window-s", type=float, default=1.0)
     coop = p.add_argument_group("cooperative variants (dc-*)")
-    coop.add_argument("--share-hz", type=float, default=3.4, help="each agent's share rate, Hz of sensor time")
+    coop.add_argument("--share-hz", type=float, default=1.4, help="each agent's share rate, Hz of sensor time")
     coop.add_argument("--drop", type=float, default=0.0, metavar="P",
                       help="every agent drops incoming peer state/keyframe/window messages with probability P")
     coop.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
