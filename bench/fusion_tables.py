@@ -74,6 +74,14 @@ def _cache_key(scen: str, row: str, seed: int, duration: float, features: int) -
     return CACHE / f"fusion_{scen}_{row}_s{seed}_{duration:g}s_{features}f.json"
 
 
+def agent_row(run, truth) -> dict:
+    """One agent's accuracy row of the tables: ATE, NEES, path length, common features."""
+    a, n = ate(run.estimates, truth), nees(run.estimates, truth)
+    return {"ate_rot_deg": a["ate_rot_deg"], "ate_pos_m": a["ate_pos_m"], "nees_pos": n["nees_pos"],
+            "nees_ori": n["nees_ori"], "path_m": path_length(truth),
+            "common_features": run.counters.get("common_features", 0.0)}
+
+
 def run_one(scen: str, row: str, seed: int, duration: float, features: int) -> dict:
     from sim.simulate import simulate
 
@@ -89,15 +97,9 @@ def run_one(scen: str, row: str, seed: int, duration: float, features: int) -> d
         else:
             fleet = CooperativeFleet(variant, res.sensors, FusionOptions(**over))
             runs = fleet.run()
-    agents = []
-    for k, r in enumerate(runs):
-        a = ate(r.estimates, res.truth[k])
-        n = nees(r.estimates, res.truth[k])
-        agents.append({"ate_rot_deg": a["ate_rot_deg"], "ate_pos_m": a["ate_pos_m"], "nees_pos": n["nees_pos"],
-                       "nees_ori": n["nees_ori"], "path_m": path_length(res.truth[k]),
-                       "frame_ms_median": 1e3 * float(np.median(r.frame_time_s)),
-                       "common_features": r.counters.get("common_features", 0.0),
-                       "history_features": r.counters.get("history_features", 0.0)})
+    agents = [agent_row(r, res.truth[k]) | {"frame_ms_median": 1e3 * float(np.median(r.frame_time_s)),
+                                             "history_features": r.counters.get("history_features", 0.0)}
+              for k, r in enumerate(runs)]
     out = {"agents": agents, "fused": 0, "wrong": 0, "fused_history": 0, "wrong_history": 0}
     if fleet is not None:
         lm = res.track_landmarks()
@@ -137,8 +139,7 @@ def timing_tables(rng: np.random.Generator, reps: int = 300) -> list[str]:
     n_i, K = 100, 11
     A = rng.normal(size=(n_i, n_i))
     P_i = A @ A.T / n_i + 1e-3 * np.eye(n_i)
-    B = rng.normal(size=(6 * K, 6 * K))
-    P_o = B @ B.T / (6 * K) + 1e-3 * np.eye(6 * K)
+    rng.normal(size=(6 * K, 6 * K))  # (a draw kept so the later systems stay as they were)
     lines = ["| update | rows (proposed / naive) | proposed ms | naive ms | naive / proposed |", "|---|---|---|---|---|"]
     for label, M_i, M_o in (("MSCKF common (window), 6+6 obs", 6, 6), ("MSCKF common (window), 11+11 obs", 11, 11),
                             ("MSCKF common (history-like), 11+60 obs", 11, 60)):

@@ -30,8 +30,8 @@ from threadpoolctl import threadpool_limits
 
 from agent.fusion.centralized import CentralizedFleet
 from agent.fusion.inprocess import CooperativeFleet
+from bench.fusion_tables import agent_row
 from eval.harness import parse_seeds
-from eval.metrics import ate, nees, path_length
 
 ROOT = Path(__file__).resolve().parent
 CACHE = ROOT / "cache"
@@ -179,13 +179,7 @@ def run_row(row: str, seed: int, duration: float) -> dict:
         fleet = CooperativeFleet(row, res.sensors)
         runs = fleet.run()
         pairs = [(k, mine, a, theirs) for k, ag in enumerate(fleet.agents) for mine, a, theirs in ag.used_pairs]
-    agents = []
-    for k, r in enumerate(runs):
-        a = ate(r.estimates, res.truth[k])
-        n = nees(r.estimates, res.truth[k])
-        agents.append({"ate_rot_deg": a["ate_rot_deg"], "ate_pos_m": a["ate_pos_m"], "nees_pos": n["nees_pos"],
-                       "nees_ori": n["nees_ori"], "path_m": path_length(res.truth[k]),
-                       "common_features": r.counters.get("common_features", 0.0)})
+    agents = [agent_row(r, res.truth[k]) for k, r in enumerate(runs)]
     lm = res.track_landmarks()   # truth, to score the fused links (bench only)
     wrong = sum(int(lm[i][t] != lm[o][u]) for i, t, o, u in pairs)
     out = {"agents": agents, "fused": len(pairs), "wrong": wrong}

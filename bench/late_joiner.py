@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tests.integration.procs import stop_process_groups, wait_for
+
 REPO = Path(__file__).resolve().parents[1]
 VARIANT = "dc-full-history"
 LATE_ID = 2
@@ -51,30 +53,6 @@ def _agent_cmd(rec: Path, aid: int, fleet: str, port: int, connect: list[int], w
         cmd += ["--connect", loopback_endpoint(c)]
     return cmd + ["--report", str(work / f"agent_{aid}.json"), "--estimates", str(work / f"agent_{aid}.npz"),
                   "--events", str(work / f"agent_{aid}.jsonl"), "--linger", "1.0", "--exit-with-parent", str(os.getpid())]
-
-
-def _wait(pred, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise RuntimeError(f"timed out waiting for {what}")
-
-
-def _stop(procs, grace_s: float = 15.0) -> None:
-    import signal
-
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 def run_late_joiner(work: Path, seed: int = 1, duration_s: float = 30.0, late_s: float = 15.0,
@@ -123,12 +101,12 @@ def run_late_joiner(work: Path, seed: int = 1, duration_s: float = 30.0, late_s:
         spawn = lambda cmd: subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=log, start_new_session=True)
         try:
             procs.append(spawn(hub_cmd))
-            _wait(lambda: (work / "hub.jsonl").exists() and "ready" in (work / "hub.jsonl").read_text(), 30,
+            wait_for(lambda: (work / "hub.jsonl").exists() and "ready" in (work / "hub.jsonl").read_text(), 30,
                   "the hub to be ready")
             early = [spawn(_agent_cmd(rec, a, fleet, ports[1 + a], ports[:1 + a], work, 1, speed, share_hz)) for a in (0, 1)]
             procs += early
             events = lambda a: (work / f"agent_{a}.jsonl").read_text() if (work / f"agent_{a}.jsonl").exists() else ""
-            _wait(lambda: all('"start"' in events(a) for a in (0, 1)), 60, "the early agents to start")
+            wait_for(lambda: all('"start"' in events(a) for a in (0, 1)), 60, "the early agents to start")
             time.sleep(late_s / speed)  # sensor time late_s of theirs: the late agent's first frame
             joiner = spawn(_agent_cmd(rec, LATE_ID, fleet, ports[3], ports[:3], work, 0, speed, share_hz))
             procs.append(joiner)
@@ -136,7 +114,7 @@ def run_late_joiner(work: Path, seed: int = 1, duration_s: float = 30.0, late_s:
                 if p.wait(timeout=300 + duration_s / speed) != 0:
                     raise RuntimeError(f"an agent failed: {log_path.read_text()[-3000:]}")
         finally:
-            _stop(procs)
+            stop_process_groups(procs)
     est = np.load(work / f"agent_{LATE_ID}.npz")
     joined = PoseEstimates(est["t"], est["q_ItoG"], est["p_IinG"], est["covariance"])
     judge = lambda e: {k: v for k, v in (ate(e, truth) | nees(e, truth)).items() if np.isscalar(v)}

@@ -609,17 +609,34 @@ class HubNode:
             info = self._infos.get(name)
         return None if info is None else KEYFRAME_HISTORY_CAPABILITY in info.capabilities
 
-    def _ask(self, name: str, t_start: float, t_end: float, params: str = ""):
-        """Replies of agent ``name``'s history queryable to a HistoryRequest [t_start, t_end] s."""
+    def _recovered(self, name: str, kind: str, t_start: float, t_end: float):
+        """(message, payload) of every valid ``kind`` (HistoryWindow | Keyframe) of agent
+        ``name`` its history queryable returns for a HistoryRequest [t_start, t_end] s;
+        malformed replies are refused and counted, others' messages skipped."""
         import zenoh
 
         key = keys.agent_history_key(self.options.fleet, name)
         req = codec.HistoryRequest(self.options.hub_id, int(time.time_ns() & 0x7FFFFFFF), t_start, t_end, name)
+        params = "?kind=keyframe" if kind == "Keyframe" else ""
         # consolidation NONE: every reply comes on the same key, and the default
         # consolidation would keep only the last one.
-        return self._session.get(key + params, payload=codec.encode(req), encoding=encoding_for("HistoryRequest"),
-                                 consolidation=zenoh.ConsolidationMode.NONE,
-                                 timeout=self.options.recovery_timeout_s)
+        replies = self._session.get(key + params, payload=codec.encode(req), encoding=encoding_for("HistoryRequest"),
+                                    consolidation=zenoh.ConsolidationMode.NONE,
+                                    timeout=self.options.recovery_timeout_s)
+        for r in replies:
+            if r.ok is None:
+                continue
+            if kind == "Keyframe" and not str(r.ok.encoding).endswith("Keyframe"):
+                continue  # an agent that ignored kind=keyframe (answered windows)
+            data = r.ok.payload.to_bytes()
+            try:
+                msg = codec.decode(kind, data)
+            except ProtocolError as exc:
+                self.rejects.refuse(key, exc)
+                continue
+            if msg.agent_id == name:
+                self.meter.received(f"{kind}(recovery)", len(data))
+                yield msg, data
 
     def recover(self, name: str) -> int:
         """Fetch the windows of agent ``name`` the store misses from its history queryable,
@@ -629,23 +646,10 @@ class HubNode:
         o = self.store.options
         spans = self.store.spans("window", num)
         at_limit = o.max_records_per_agent is not None and len(spans) >= o.max_records_per_agent
-        key = keys.agent_history_key(self.options.fleet, name)
         window_gaps = missing_ranges(spans, at_limit, o.max_age_s)
-        got = stored = 0
+        stored = 0
         for t_start, t_end in window_gaps:
-            for r in self._ask(name, t_start, t_end):
-                if r.ok is None:
-                    continue
-                data = r.ok.payload.to_bytes()
-                try:
-                    w = codec.decode("HistoryWindow", data)
-                except ProtocolError as exc:
-                    self.rejects.refuse(key, exc)
-                    continue
-                if w.agent_id != name:
-                    continue
-                got += 1
-                self.meter.received("HistoryWindow(recovery)", len(data))
+            for w, data in self._recovered(name, "HistoryWindow", t_start, t_end):
                 stored += self.store_window(w, data, source="recovery")
         n_kf = self.recover_keyframes(name, window_gaps if spans else [])
         if stored or n_kf:
@@ -673,23 +677,9 @@ class HubNode:
         o = self.store.options
         spans = self.store.spans("keyframe", num)
         at_limit = o.max_records_per_agent is not None and len(spans) >= o.max_records_per_agent
-        key = keys.agent_history_key(self.options.fleet, name)
         stored = 0
         for t_start, t_end in keyframe_missing_ranges(spans, window_gaps, at_limit):
-            for r in self._ask(name, t_start, t_end, "?kind=keyframe"):
-                if r.ok is None:
-                    continue
-                if not str(r.ok.encoding).endswith("Keyframe"):
-                    continue  # an agent that ignored kind=keyframe (answered windows)
-                data = r.ok.payload.to_bytes()
-                try:
-                    kf = codec.decode("Keyframe", data)
-                except ProtocolError as exc:
-                    self.rejects.refuse(key, exc)
-                    continue
-                if kf.agent_id != name:
-                    continue
-                self.meter.received("Keyframe(recovery)", len(data))
+            for kf, data in self._recovered(name, "Keyframe", t_start, t_end):
                 stored += self.store_keyframe(kf, data, source="recovery")
         return stored
 

@@ -218,16 +218,14 @@ def apply_correction_inplace(st: State, dx: np.ndarray) -> None:
         f.p_FinG = f.p_FinG + dx[j:j + 3]
 
 
-def ekf_update_inplace(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray,
-                       R: np.ndarray | None = None) -> None:
-    """Standard EKF update with the Jacobian over the variables in ``H_order``.
+def ekf_factors(P: np.ndarray, cols: np.ndarray, H: np.ndarray, r: np.ndarray,
+                R: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The EKF update of covariance P (n, n) by H (m, len(cols)) over P's columns
+    ``cols``, r (m,), R (m, m) or None for unit (whitened) noise, as A (m, n) and
+    dx (n,): with S = H P H^T + R = L L^T and A = L^-1 (P H^T)^T, the update is
+    P <- P - A^T A and x <- x + dx (dx = A^T L^-1 r = K r). P is not changed here."""
+    from scipy.linalg import solve_triangular
 
-    H (m, sum sizes), r (m,), R (m, m) or None for unit (whitened) noise.
-    """
-    if st.joint is not None:
-        return st.joint.ekf_update_inplace(st, H_order, H, r, R)
-    cols = st.cols(H_order)
-    P = st.P
     PHt = P[:, cols] @ H.T                       # (n, m)
     S = H @ PHt[cols, :]
     if R is None:
@@ -236,12 +234,21 @@ def ekf_update_inplace(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarr
         S += R
     S = 0.5 * (S + S.T)
     L = np.linalg.cholesky(S)
-    # K = PHt S^-1 ; P <- P - PHt S^-1 PHt^T computed as A^T A with A = L^-1 PHt^T.
-    from scipy.linalg import solve_triangular
-
     A = solve_triangular(L, PHt.T, lower=True, check_finite=False)
     w = solve_triangular(L, r, lower=True, check_finite=False)
-    dx = A.T @ w
+    return A, A.T @ w
+
+
+def ekf_update_inplace(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray,
+                       R: np.ndarray | None = None) -> None:
+    """Standard EKF update with the Jacobian over the variables in ``H_order``.
+
+    H (m, sum sizes), r (m,), R (m, m) or None for unit (whitened) noise.
+    """
+    if st.joint is not None:
+        return st.joint.ekf_update_inplace(st, H_order, H, r, R)
+    P = st.P
+    A, dx = ekf_factors(P, st.cols(H_order), H, r, R)
     P -= A.T @ A
     _symmetrize_inplace(P)
     check_psd(P, "EKF update")

@@ -43,9 +43,10 @@ from scipy.stats import chi2
 from agent.estimator.state import State
 from agent.estimator.updaters import chi2_threshold, compress
 from agent.fusion.centralized_state import JointCovariance
-from agent.fusion.common import View, robust_triangulate_views, view_system
+from agent.fusion.common import View, chi2_of, pad_cols, robust_triangulate_views, view_system
 from agent.fusion.cooperative import CooperativeAgent
 from agent.fusion.exchange import AgentShare
+from agent.fusion.inprocess import check_fleet_sensors
 from agent.fusion.options import FusionOptions
 from agent.pipeline import AgentRun, imu_slices
 from protocol.sensors import AgentSensors
@@ -98,12 +99,7 @@ class CentralizedFleet:
                  estimator_options=None):
         if variant not in CENTRALIZED_VARIANTS:
             raise ValueError(f"unknown centralized variant {variant!r}; valid: {', '.join(CENTRALIZED_VARIANTS)}")
-        ids = [s.agent_id for s in sensors]
-        if len(set(ids)) != len(ids):
-            raise ValueError(f"agent ids must be unique, got {ids}")
-        modes = {s.frame_mode for s in sensors}
-        if modes != {"shared"}:
-            raise ValueError(f"{variant} needs frames = 'shared' (agents in one world frame); got {sorted(modes)}")
+        check_fleet_sensors(variant, sensors)
         self.variant = variant
         self.cslam = variant == "ce-cmsckf-cslam"
         self.sensors = sensors
@@ -238,7 +234,7 @@ class CentralizedFleet:
                 if np.any(depth <= 0):
                     ok = False
                     break
-                blocks.append((("c", a), _pad(H_x, 6 * len(vars_)), vars_))
+                blocks.append((("c", a), pad_cols(H_x, 6 * len(vars_)), vars_))
                 Hf_rows.append(H_f)
                 r_rows.append(r)
             if not ok:
@@ -270,7 +266,7 @@ class CentralizedFleet:
             Hs = np.concatenate([proj[key] for key in proj], axis=1)
             S = Hs @ self.joint.P[np.ix_(cols, cols)] @ Hs.T
             S.flat[::len(S) + 1] += 1.0
-            c2 = _chi2(r, S)
+            c2 = chi2_of(r, S)
             link = {a: their for a, their, _ in tracks}
             if target is not None:
                 link[target[0]] = target[1]
@@ -354,25 +350,14 @@ def run_centralized(variant: str, sensors: list[AgentSensors], options=None, pro
     options: FusionOptions (association and delays, as the distributed fleet), or a dict
     {"fusion": FusionOptions | dict, "estimator": EstimatorOptions}, or None.
     """
-    from agent.fusion.inprocess import _split_options
+    from agent.fusion.inprocess import split_options
 
-    fusion, estimator = _split_options(options)
+    fusion, estimator = split_options(options)
     return CentralizedFleet(variant, sensors, fusion, estimator).run(progress)
 
 
-def _chi2(r: np.ndarray, S: np.ndarray) -> float:
-    try:
-        return float(r @ np.linalg.solve(S, r))
-    except np.linalg.LinAlgError:
-        return np.inf
 
 
-def _pad(H: np.ndarray, n: int) -> np.ndarray:
-    if H.shape[1] == n:
-        return H
-    out = np.zeros((H.shape[0], n))
-    out[:, :H.shape[1]] = H
-    return out
 
 
 def _subset(lin: View, kept: View) -> View:

@@ -28,7 +28,6 @@ P is kept exactly symmetric by construction (mirror-image row/column writes).
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 from agent.estimator import state as sh
 from agent.estimator.state import Clone, State, Var
@@ -167,17 +166,7 @@ class JointCovariance:
         dx = P H^T S^-1 r. Returns dx over the padded joint layout (N,)."""
         cols = np.concatenate([self.cols(s, order) for s, order in parts])
         P = self.P
-        PHt = P[:, cols] @ H.T                      # (N, m)
-        S = H @ PHt[cols, :]
-        if R is None:
-            S.flat[::len(S) + 1] += 1.0
-        else:
-            S += R
-        S = 0.5 * (S + S.T)
-        L = np.linalg.cholesky(S)
-        A = solve_triangular(L, PHt.T, lower=True, check_finite=False)   # (m, N)
-        w = solve_triangular(L, r, lower=True, check_finite=False)
-        dx = A.T @ w
+        A, dx = sh.ekf_factors(P, cols, H, r, R)                          # A (m, N)
         # np.dot of a matrix with its own transpose runs BLAS syrk: half the flops of a
         # general product and an exactly symmetric result, so P stays exactly symmetric
         # (every other operation here writes rows and columns as mirror images) without

@@ -109,3 +109,21 @@ def robust_triangulate_views(views: list[View], gate: float, min_obs: tuple[int,
         views[vi] = View(v.R_ItoG[keep], v.p_IinG[keep], v.xn[keep], v.W[keep], v.R_CtoI, v.p_CinI,
                          np.asarray(v.clone_index)[keep])
     return pf, views, max_drops
+
+
+def chi2_of(r: np.ndarray, S: np.ndarray) -> float:
+    """r^T S^-1 r (inf if S is singular): the gate value of a residual r (m,) with
+    innovation covariance S (m, m)."""
+    try:
+        return float(r @ np.linalg.solve(S, r))
+    except np.linalg.LinAlgError:
+        return np.inf
+
+
+def pad_cols(H: np.ndarray, n: int) -> np.ndarray:
+    """H (m, k) with zero columns appended up to (m, n), k <= n (H itself if k == n)."""
+    if H.shape[1] == n:
+        return H
+    out = np.zeros((H.shape[0], n))
+    out[:, :H.shape[1]] = H
+    return out

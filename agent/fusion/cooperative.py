@@ -42,7 +42,7 @@ from agent.estimator.camera import undistort, whitening
 from geometry.so3 import quat_to_rot
 from agent.fusion.ci import (OtherRobot, ci_ekf_update, feature_constraint, fixed_weights, naive_ekf_update,
                              optimal_weights, split_projection)
-from agent.fusion.common import View, robust_triangulate_views, view_system
+from agent.fusion.common import View, chi2_of, pad_cols, robust_triangulate_views, view_system
 from agent.fusion.exchange import AgentShare, make_share
 from agent.fusion.history import HistoryStore
 from agent.fusion.options import FusionOptions
@@ -417,12 +417,12 @@ class CooperativeAgent:
                 continue
             mine = views[0]
             H_i, Hf_i, r_i, _ = view_system(mine, pf)
-            H_i = _pad_cols(H_i, 6 * K)
+            H_i = pad_cols(H_i, 6 * K)
             sys_o = []
             for src, v in zip(sources, views[1:]):
                 H_o, Hf_o, r_o, _ = view_system(v, pf)
                 n_local = sum(part[2] for part in src[4])
-                sys_o.append((_pad_cols(H_o, 6 * n_local), Hf_o, r_o))
+                sys_o.append((pad_cols(H_o, 6 * n_local), Hf_o, r_o))
             split = split_projection(H_i, Hf_i, r_i, sys_o)
             rows = len(split.joint_r)
             # Per component: the rows over its state (summary or window), summed over sources.
@@ -439,7 +439,7 @@ class CooperativeAgent:
             S = split.joint_H_i @ P_cc @ split.joint_H_i.T + np.eye(rows)
             for key, H_d in H_others.items():
                 S += H_d @ self._component(key)[0] @ H_d.T
-            c2 = _chi2(split.joint_r, S)
+            c2 = chi2_of(split.joint_r, S)
             live_links = {src[1]: src[2] for src in sources if src[0] == "live"}
             hist_links = {src[1]: src[2] for src in sources if src[0] == "hist"}
             if hist_links:
@@ -500,7 +500,7 @@ class CooperativeAgent:
                     sig = self.opts.constraint_sigma_m
                     P_fb = summ.covariance[s0:s0 + 3, s0:s0 + 3]
                     S = H_fa @ P_ff @ H_fa.T + H_fb @ P_fb @ H_fb.T + sig ** 2 * np.eye(3)
-                    c2 = _chi2(r, S)
+                    c2 = chi2_of(r, S)
                     if not c2 <= self._gate_threshold(3):
                         self.counters["common_rejected_chi2"] += 1
                         continue
@@ -522,7 +522,7 @@ class CooperativeAgent:
                 H_d = np.zeros((len(r), D))
                 H_d[:, 15:15 + H_o.shape[1]] = H_o
                 S = H_f @ P_ff @ H_f.T + H_d @ summ.covariance @ H_d.T + np.eye(len(r))
-                c2 = _chi2(r, S)
+                c2 = chi2_of(r, S)
                 for t in share.window.clone_t[np.asarray(v.clone_index)].tolist():
                     self._used_obs.add((a, their, t))
                 if not c2 <= self._gate_threshold(len(r)):
@@ -552,14 +552,14 @@ class CooperativeAgent:
             if np.any(depth <= 0):
                 continue
             self._hused.add((a, their))   # tried once, whatever the gate says
-            H_o = _pad_cols(H_o, 6 * sum(part[2] for part in parts))
+            H_o = pad_cols(H_o, 6 * sum(part[2] for part in parts))
             H_d = {}
             S = H_f @ P_ff @ H_f.T + np.eye(len(r))
             for key, base, n_cl in parts:
                 P_c, _ = self._component(key)
                 H_d[key] = H_o[:, 6 * base:6 * (base + n_cl)]
                 S += H_d[key] @ P_c @ H_d[key].T
-            c2 = _chi2(r, S)
+            c2 = chi2_of(r, S)
             self.gate_log_history.append((tid, {}, {a: their}, c2, len(r)))
             if not c2 <= self._gate_threshold(len(r)):
                 self.counters["common_rejected_chi2"] += 1
@@ -618,16 +618,4 @@ def _component_order(key):
     return (1, key[1], key[2]) if isinstance(key, tuple) else (0, key, 0)
 
 
-def _chi2(r: np.ndarray, S: np.ndarray) -> float:
-    try:
-        return float(r @ np.linalg.solve(S, r))
-    except np.linalg.LinAlgError:
-        return np.inf
 
-
-def _pad_cols(H: np.ndarray, n: int) -> np.ndarray:
-    if H.shape[1] == n:
-        return H
-    out = np.zeros((H.shape[0], n))
-    out[:, :H.shape[1]] = H
-    return out

@@ -22,6 +22,16 @@ from protocol.sensors import AgentSensors
 COOPERATIVE_VARIANTS: tuple[str, ...] = ("dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window", "dc-full-history")
 
 
+def check_fleet_sensors(variant: str, sensors: list[AgentSensors]) -> None:
+    """A fleet run needs unique agent ids and agents in one world frame (frames = shared)."""
+    ids = [s.agent_id for s in sensors]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"agent ids must be unique, got {ids}")
+    modes = {s.frame_mode for s in sensors}
+    if modes != {"shared"}:
+        raise ValueError(f"{variant} needs frames = 'shared' (agents in one world frame); got {sorted(modes)}")
+
+
 class CooperativeFleet:
     """Agents of one fleet and the in-process exchange between them.
 
@@ -40,12 +50,7 @@ class CooperativeFleet:
                  measure_bandwidth: bool = False):
         if variant not in COOPERATIVE_VARIANTS + ("indp-slam",):
             raise ValueError(f"unknown cooperative variant {variant!r}; valid: {', '.join(COOPERATIVE_VARIANTS)}")
-        ids = [s.agent_id for s in sensors]
-        if len(set(ids)) != len(ids):
-            raise ValueError(f"agent ids must be unique, got {ids}")
-        modes = {s.frame_mode for s in sensors}
-        if modes != {"shared"}:
-            raise ValueError(f"{variant} needs frames = 'shared' (agents in one world frame); got {sorted(modes)}")
+        check_fleet_sensors(variant, sensors)
         self.variant = variant
         self.sensors = sensors
         self.options = options or FusionOptions()
@@ -136,11 +141,11 @@ def run_fleet_inprocess(variant: str, sensors: list[AgentSensors], options=None,
     each run's counters (sent_bytes, received_bytes, sent_Bps, received_Bps,
     sent_bytes_<message kind>) — what the Zenoh fleet would carry.
     """
-    fusion, estimator = _split_options(options)
+    fusion, estimator = split_options(options)
     return CooperativeFleet(variant, sensors, fusion, estimator, measure_bandwidth=measure_bandwidth).run(progress)
 
 
-def _split_options(options):
+def split_options(options):
     from agent.estimator import EstimatorOptions
 
     if options is None:
