@@ -239,6 +239,22 @@ def is_cooperative(variant: str) -> bool:
         return False
 
 
+def _fusion_for_frame_mode(fusion_options, sensors):
+    """FusionOptions with ``frames`` = the sensors' frame mode (defaults if None); an
+    explicit frames setting that contradicts the source raises."""
+    import dataclasses
+
+    from agent.fusion.options import FusionOptions
+
+    fo = fusion_options or FusionOptions()
+    if sensors.frame_mode not in ("shared", "own"):
+        raise ValueError(f"agent {sensors.agent_id}: unknown frame mode {sensors.frame_mode!r}")
+    if fusion_options is not None and fo.frames != "shared" and fo.frames != sensors.frame_mode:
+        raise ValueError(f"fusion option frames = {fo.frames!r} but agent {sensors.agent_id}'s source "
+                         f"has frames = {sensors.frame_mode!r}")
+    return dataclasses.replace(fo, frames=sensors.frame_mode)
+
+
 def run_cooperative_source(node: AgentNode, sensors, stop: threading.Event, progress=None,
                            fusion_options=None, estimator_options=None) -> dict:
     """Drive one agent of a cooperative variant: CooperativeAgent over its sensors, shares
@@ -258,9 +274,9 @@ def run_cooperative_source(node: AgentNode, sensors, stop: threading.Event, prog
     sink = node.sink
     if not isinstance(sink, ShareAssembler):
         raise ValueError(f"variant {o.variant}: the node needs a ShareAssembler sink")
-    if sensors.frame_mode != "shared":
-        raise ValueError(f"variant {o.variant} needs frames = 'shared' (agents in one world frame); "
-                         f"agent {sensors.agent_id} has {sensors.frame_mode!r}")
+    # The frame mode comes from the source (a recording stores it per agent): an own-frame
+    # agent estimates the transform to each peer before fusing it (agent.fusion.peer_frames).
+    fusion_options = _fusion_for_frame_mode(fusion_options, sensors)
     me = int(sensors.agent_id)
     calibrations = {me: sensors.calibration}  # filled from the peers' AgentInfo on this thread only
     agent = CooperativeAgent(me, sensors.calibration, sensors.initial, calibrations, fusion_options,

@@ -16,6 +16,13 @@ Run: OMP_NUM_THREADS=1 .venv/bin/python -m bench.fusion_tables [--scenarios ar_t
      [--seeds 0-9] [--duration 40] [--features 150] [--jobs 2]
 Each finished (scenario, row, seed) is cached in bench/cache/fusion_*.json, so a long
 table resumes; --jobs runs seeds in that many processes (single-threaded BLAS each).
+
+--frames own: the same rows with every agent in its own frame (frames = "own": the 4-dof
+transforms to the peers estimated first, agent/fusion/peer_frames.py), each judged in its
+own frame, beside the frames = "shared" rows of the same seeds, and the time each agent
+needed to align to each peer; written to bench/results/fusion_own_frames.md.
+  OMP_NUM_THREADS=1 .venv/bin/python -m bench.fusion_tables --frames own --scenarios ar_table
+     --seeds 0-4 --duration 40 --rows indp-slam,dc-full-history
 """
 from __future__ import annotations
 
@@ -38,6 +45,7 @@ from eval.metrics import ate, nees, path_length
 ROOT = Path(__file__).resolve().parent
 CACHE = ROOT / "cache"
 RESULTS = ROOT / "results" / "fusion_tables.md"
+RESULTS_OWN = ROOT / "results" / "fusion_own_frames.md"
 EUROC = ROOT.parent.parent / "shared" / "data" / "euroc"
 MH = ("MH_03_medium.txt", "MH_04_difficult.csv", "MH_05_difficult.csv")
 # row -> (variant, FusionOptions overrides); None: single-agent pipeline.
@@ -50,6 +58,9 @@ ROW_SPECS = {
     "dc-full-history": ("dc-full-history", {}),
     "dc-full-window@share5": ("dc-full-window", {"share_every": 5}),
     "dc-full-history@share5": ("dc-full-history", {"share_every": 5}),
+    # w_o = 0.003 instead of the paper's 0.001: chosen on room seeds 100-102 (not the
+    # tables' seeds), where it beat 0.001 on every seed (and 0.01 on average)
+    "dc-full-history@w3": ("dc-full-history", {"w_other": 0.003}),
     "dc-full-history@share10": ("dc-full-history", {"share_every": 10}),
     "dc-cmsckf-trace": ("dc-cmsckf", {"weights": "trace"}),
     "naive-ekf": ("dc-cmsckf", {"weights": "naive"}),
@@ -60,18 +71,22 @@ SHARE_ROWS = ("indp-slam", "dc-full-window", "dc-full-history", "dc-full-window@
               "dc-full-history@share10")
 
 
-def scenario(name: str, duration: float, features: int):
+def scenario(name: str, duration: float, features: int, frames: str = "shared"):
     """The ScenarioConfig of one table: ar_table, or room around the Machine Hall paths."""
     from sim.scenario import load_scenario
 
     kw = {}
     if name == "room":
         kw = {"trajectory__kind": "file", "trajectory__files": [str(EUROC / f) for f in MH]}
+    if frames != "shared":
+        kw["frames"] = frames
     return load_scenario(name, duration_s=duration, camera__max_features=features, **kw)
 
 
-def _cache_key(scen: str, row: str, seed: int, duration: float, features: int) -> Path:
-    return CACHE / f"fusion_{scen}_{row}_s{seed}_{duration:g}s_{features}f.json"
+def _cache_key(scen: str, row: str, seed: int, duration: float, features: int, frames: str = "shared") -> Path:
+    # (shared-frame keys as they always were: the lead's cached tables stay valid)
+    tag = "" if frames == "shared" else f"_{frames}"
+    return CACHE / f"fusion_{scen}_{row}_s{seed}_{duration:g}s_{features}f{tag}.json"
 
 
 def agent_row(run, truth) -> dict:
@@ -82,25 +97,31 @@ def agent_row(run, truth) -> dict:
             "common_features": run.counters.get("common_features", 0.0)}
 
 
-def run_one(scen: str, row: str, seed: int, duration: float, features: int) -> dict:
+def run_one(scen: str, row: str, seed: int, duration: float, features: int, frames: str = "shared") -> dict:
     from sim.simulate import simulate
 
-    key = _cache_key(scen, row, seed, duration, features)
+    key = _cache_key(scen, row, seed, duration, features, frames)
     if key.exists():
         return json.loads(key.read_text())
     variant, over = ROW_SPECS[row]
     with threadpool_limits(1):
-        res = simulate(scenario(scen, duration, features), seed)
+        res = simulate(scenario(scen, duration, features, frames), seed)
         fleet = None
         if over is None:
             runs = [run_agent(variant, s) for s in res.sensors]
         else:
-            fleet = CooperativeFleet(variant, res.sensors, FusionOptions(**over))
+            fo = FusionOptions(**over) if frames == "shared" else FusionOptions(**over, frames=frames)
+            fleet = CooperativeFleet(variant, res.sensors, fo)
             runs = fleet.run()
     agents = [agent_row(r, res.truth[k]) | {"frame_ms_median": 1e3 * float(np.median(r.frame_time_s)),
                                              "history_features": r.counters.get("history_features", 0.0)}
               for k, r in enumerate(runs)]
     out = {"agents": agents, "fused": 0, "wrong": 0, "fused_history": 0, "wrong_history": 0}
+    if fleet is not None and frames != "shared":
+        # Own time (s) at which each agent first aligned to each peer (None: never).
+        out["aligned_at"] = [[ag.peer_frames[b].aligned_at if b in ag.peer_frames else None
+                              for b in (x.agent_id for x in fleet.agents) if b != ag.agent_id]
+                             for ag in fleet.agents]
     if fleet is not None:
         lm = res.track_landmarks()
         for k, ag in enumerate(fleet.agents):
@@ -118,7 +139,7 @@ def run_one(scen: str, row: str, seed: int, duration: float, features: int) -> d
 def _run_job(job):
     """(job, result), or (job, None) when the run raised (reported, not cached)."""
     try:
-        return job, run_one(*job[:5])
+        return job, run_one(*job[:5], frames=job[6] if len(job) > 6 else "shared")
     except Exception as exc:  # a failing run must not cost the rest of a long table
         print(f"  FAILED {job[0]} {job[1]} seed {job[2]} {job[3]:g} s: {type(exc).__name__}: {exc}", flush=True)
         return job, None
@@ -257,6 +278,37 @@ def _durations(text: str, scens: list[str]) -> dict[str, float]:
     return got
 
 
+def run_jobs(jobs: list, n_jobs: int, tables: dict, label=lambda job: "") -> None:
+    """Run (or read from the cache) every job, n_jobs processes at a time, with progress;
+    tables[job[5]][(scenario, row, seed)] = its result (None if it raised)."""
+    t0 = time.perf_counter()
+
+    def done_(k: int, job) -> None:
+        print(f"  [{k}/{len(jobs)}] {label(job)}{job[0]} {job[1]} seed {job[2]} ({time.perf_counter() - t0:.0f} s)",
+              flush=True)
+
+    if n_jobs > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(n_jobs) as pool:
+            for k, (job, out) in enumerate(pool.imap_unordered(_run_job, jobs), start=1):
+                tables[job[5]][job[:3]] = out
+                done_(k, job)
+    else:
+        for k, job in enumerate(jobs, start=1):
+            tables[job[5]][job[:3]] = _run_job(job)[1]
+            done_(k, job)
+
+
+def parse_rows(text: str, flag: str) -> list[str]:
+    """Comma-separated row names of ROW_SPECS; an unknown one raises naming the flag."""
+    rows = [r.strip() for r in text.split(",") if r.strip()]
+    for r in rows:
+        if r not in ROW_SPECS:
+            raise ValueError(f"{flag}: unknown row {r!r}; valid: {', '.join(ROW_SPECS)}")
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", default="ar_table,room")
@@ -269,17 +321,23 @@ def main(argv=None) -> int:
                     help="also a share-rate table on ar_table over these seeds (e.g. 0-2)")
     ap.add_argument("--share-duration", type=float, default=20.0)
     ap.add_argument("--long-room", default="", metavar="SEEDS:SECONDS",
-                    help="also room over fewer seeds and a longer duration (e.g. 0-2:60), rows " + ",".join(LONG_ROWS))
+                    help="also room over fewer seeds and a longer duration (e.g. 0-2:60)")
+    ap.add_argument("--long-rows", default=",".join(LONG_ROWS),
+                    help="rows of the --long-room table (comma-separated, as --rows)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--cached-only", action="store_true", help="tabulate the cached runs only, run nothing")
-    ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--frames", choices=("shared", "own"), default="shared",
+                    help="own: the rows with every agent in its own frame, beside the shared ones "
+                         f"(default --out {RESULTS_OWN.relative_to(ROOT.parent)})")
+    ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if args.frames == "own":
+        return main_own(args)
+    args.out = args.out or str(RESULTS)
     seeds = parse_seeds(args.seeds)
     scens = [s.strip() for s in args.scenarios.split(",") if s.strip()]
-    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
-    for r in rows:
-        if r not in ROW_SPECS:
-            raise ValueError(f"--rows: unknown row {r!r}; valid: {', '.join(ROW_SPECS)}")
+    rows = parse_rows(args.rows, "--rows")
+    long_rows = parse_rows(args.long_rows, "--long-rows")
     durations = _durations(args.duration, scens)
     jobs = [(sc, r, s, durations[sc], args.features, "main") for sc in scens for s in seeds for r in rows]
     share_seeds = parse_seeds(args.share_seeds) if args.share_seeds else []
@@ -291,29 +349,17 @@ def main(argv=None) -> int:
             long_seeds, long_dur = parse_seeds(a), float(b)
         except ValueError:
             raise ValueError(f"--long-room: expected SEEDS:SECONDS, got {args.long_room!r}") from None
-        jobs += [("room", r, s, long_dur, args.features, "long") for s in long_seeds for r in LONG_ROWS]
+        jobs += [("room", r, s, long_dur, args.features, "long") for s in long_seeds for r in long_rows]
     tables = {"main": {}, "share": {}, "long": {}}
-    t0 = time.perf_counter()
     if args.cached_only:
         jobs = [j for j in jobs if _cache_key(*j[:5]).exists()]
-    if args.jobs > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(args.jobs) as pool:
-            for done, (job, out) in enumerate(pool.imap_unordered(_run_job, jobs), start=1):
-                tables[job[5]][job[:3]] = out
-                print(f"  [{done}/{len(jobs)}] {job[0]} {job[1]} seed {job[2]} ({time.perf_counter() - t0:.0f} s)",
-                      flush=True)
-    else:
-        for done, job in enumerate(jobs, start=1):
-            tables[job[5]][job[:3]] = _run_job(job)[1]
-            print(f"  [{done}/{len(jobs)}] {job[0]} {job[1]} seed {job[2]} ({time.perf_counter() - t0:.0f} s)",
-                  flush=True)
+    run_jobs(jobs, args.jobs, tables)
     cmd = (f"OMP_NUM_THREADS=1 .venv/bin/python -m bench.fusion_tables --scenarios {args.scenarios} "
            f"--seeds {args.seeds} --duration {args.duration} --features {args.features}"
            + ("" if args.rows == ",".join(ROWS) else f" --rows {args.rows}")
            + (f" --share-seeds {args.share_seeds} --share-duration {args.share_duration:g}" if share_seeds else "")
-           + (f" --long-room {args.long_room}" if long_seeds else ""))
+           + (f" --long-room {args.long_room}" if long_seeds else "")
+           + ("" if not long_seeds or long_rows == list(LONG_ROWS) else f" --long-rows {','.join(long_rows)}"))
     lines = ["# Cooperative fusion on ar_table and room (Machine Hall paths), frames = shared", "",
              f"Command: `{cmd}` (add `--jobs 2` to run two seeds at a time; results are the same)", "",
              f"{len(seeds)} seeds x 3 agents, " + ", ".join(f"{sc} {durations[sc]:g} s" for sc in scens) +
@@ -335,7 +381,7 @@ def main(argv=None) -> int:
     if long_seeds:
         lines += [f"## room, {long_dur:g} s, {len(long_seeds)} seeds (longer paths: the Machine Hall flights barely "
                   "leave the ground in the first 20 s)", ""]
-        lines += accuracy_table("room", list(LONG_ROWS), long_seeds, tables["long"]) + [""]
+        lines += accuracy_table("room", long_rows, long_seeds, tables["long"]) + [""]
     if share_seeds:
         lines += [f"## Share rate (ar_table, {len(share_seeds)} seeds, {args.share_duration:g} s)", "",
                   "The in-process fleet shares after every frame by default; over a network agents share at a "
@@ -356,6 +402,66 @@ def main(argv=None) -> int:
     print("\n".join(lines))
     Path(args.out).write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
+    return 0
+
+
+def _alignment_line(table: dict, scen: str, rows, seeds) -> list[str]:
+    """Time to alignment (own time, s) over every (seed, agent, peer) of the cooperative rows."""
+    out = []
+    for row in rows:
+        got = [table.get((scen, row, s)) for s in seeds]
+        times = [t for r in got if r is not None and "aligned_at" in r for per in r["aligned_at"] for t in per]
+        if not times:
+            continue
+        ok = np.array([t for t in times if t is not None])
+        miss = len(times) - len(ok)
+        out.append(f"- {row}: {len(ok)} of {len(times)} (seed, agent, peer) pairs aligned; time to alignment "
+                   + (f"median {np.median(ok):.1f} s, max {ok.max():.1f} s" if len(ok) else "-")
+                   + (f"; {miss} never aligned" if miss else ""))
+    return out
+
+
+def main_own(args) -> int:
+    """--frames own: own-frame rows and the shared rows of the same seeds, one table each."""
+    seeds = parse_seeds(args.seeds)
+    scens = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    rows = parse_rows(args.rows, "--rows")
+    durations = _durations(args.duration, scens)
+    jobs = [(sc, r, s, durations[sc], args.features, fr, fr) for fr in ("own", "shared")
+            for sc in scens for s in seeds for r in rows]
+    if args.cached_only:
+        jobs = [j for j in jobs if _cache_key(*j[:5], frames=j[6]).exists()]
+    tables = {"own": {}, "shared": {}}
+    run_jobs(jobs, args.jobs, tables, label=lambda job: f"{job[6]} ")
+    cmd = (f"OMP_NUM_THREADS=1 .venv/bin/python -m bench.fusion_tables --frames own --scenarios {args.scenarios} "
+           f"--seeds {args.seeds} --duration {args.duration} --features {args.features} --rows {args.rows}")
+    lines = ["# Cooperative fusion with every agent in its own frame (frames = own), beside frames = shared", "",
+             f"Command: `{cmd}` (add `--jobs 2` to run two at a time; results are the same)", "",
+             f"{len(seeds)} seeds x 3 agents, " + ", ".join(f"{sc} {durations[sc]:g} s" for sc in scens) +
+             f", {args.features} tracked features per frame, CI weights w_o = 0.001 (paper §V). frames = own: "
+             "each agent starts in its first ground-truth pose with yaw and position zeroed and is judged "
+             "against the ground truth mapped into that frame (no fitting); before fusing a peer it estimates "
+             "the 4-dof transform to it from common features (agent/fusion/peer_frames.py: RANSAC + weighted "
+             "least squares, Σ_T carried into the CI update) and fuses once Σ_T is below the thresholds "
+             "(yaw σ 2 deg, translation σ 0.1 m). frames = shared: every agent starts at its true pose in one "
+             "world frame (the papers' setting; same seeds, same world and noise). ATE deg / m, mean over "
+             "seeds; `/ indp-slam`: average position ATE over indp-slam's in the same frame mode on the same "
+             "seeds. NEES raw 3-dof (consistent = 3). Links scored with the simulator's landmark ids.", ""]
+    for sc in scens:
+        for fr in ("own", "shared"):
+            lines += [f"## {sc}, frames = {fr}", ""] + accuracy_table(sc, rows, seeds, tables[fr]) + [""]
+            if fr == "own":
+                al = _alignment_line(tables[fr], sc, rows, seeds)
+                if al:
+                    lines += ["Alignment to the peers (agent's own time since its start):", ""] + al + [""]
+    failed = [f"{fr} {sc} {r} seed {sd}" for fr, t in tables.items() for (sc, r, sd), out in sorted(t.items())
+              if out is None]
+    if failed:
+        lines += ["Runs that raised (left out of their rows; see the bench log): " + "; ".join(failed), ""]
+    out = args.out or str(RESULTS_OWN)
+    print("\n".join(lines))
+    Path(out).write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}")
     return 0
 
 

@@ -130,6 +130,12 @@ def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
                 wall_s=run.wall_s,
             )
             row["id"] = run.agent_id
+            if sr.sensors and sr.sensors[0].frame_mode == "own" and run.variant.startswith("dc-"):
+                # frames = "own": when this agent first aligned to each peer (own time, s).
+                at = [v for k, v in run.counters.items() if k.startswith("aligned_peer") and k.endswith("_at_s")]
+                row["peers_aligned"] = len(at)
+                row["peers"] = len(sr.runs) - 1
+                row["aligned_at_max_s"] = max(at) if len(at) == len(sr.runs) - 1 and at else float("nan")
             rows.append(row)
         per_seed[sr.seed] = rows
     return run_report(variant, per_seed)

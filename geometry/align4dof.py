@@ -244,3 +244,107 @@ def ransac_align_4dof(
     if degenerate is not None:
         yaw_sigma = float("inf")
     return Alignment4Dof(theta, p, inl, rms, degenerate, warnings, float(yaw_sigma))
+
+
+# --------------------------------------------------------------------------- weighted LS + covariance
+# Added for the agent's own-frame fusion (agent/fusion/peer_frames.py). Parameters
+# theta4 = [theta, p_G2inG1 (3)]; residual of one matched pair (eq 26 moved to one side):
+#   r_k = x1_k - (R_z(theta) x2_k + p)        (3,)
+# with covariance C_k = C1_k + R_z C2_k R_z^T (the two points' independent errors).
+
+
+def residuals_4dof(theta: float, p: np.ndarray, x_inG1: np.ndarray, x_inG2: np.ndarray) -> np.ndarray:
+    """(M, 3) residuals x1 - (R_z(theta) x2 + p) of matched points (eq 26)."""
+    return np.asarray(x_inG1, float) - (np.asarray(x_inG2, float) @ yaw_matrix(theta).T + np.asarray(p, float))
+
+
+def jacobian_4dof(theta: float, x_inG2: np.ndarray) -> np.ndarray:
+    """(M, 3, 4) d r_k / d [theta, p] of ``residuals_4dof``.
+
+    d(R_z x2)/d theta = e_z x (R_z x2) = [-y, x, 0] of R_z x2; d r / d p = -I.
+    """
+    y = np.asarray(x_inG2, float) @ yaw_matrix(theta).T
+    J = np.zeros((len(y), 3, 4))
+    J[:, 0, 0] = y[:, 1]
+    J[:, 1, 0] = -y[:, 0]
+    J[:, :, 1:] = -np.eye(3)
+    return J
+
+
+@dataclass
+class Wls4Dof:
+    """Result of ``align_4dof_wls``: x_G1 = p_G2inG1 + R_z(theta) x_G2.
+
+    covariance (4, 4) over [theta, p_G2inG1] = the independent point errors' part
+    (noise_covariance) + a covariance-intersection bound of the correlated ("common")
+    parts; nees_per_dof: weighted residual sum / (3M - 4) (about 1 when the point
+    covariances are right and there are no common parts); gain (M, 4, 3): G_k, the
+    estimate's first-order change is -sum G_k e_k for residual errors e_k (for callers
+    that know more about the correlations than the per-point bound assumes).
+    """
+
+    theta: float
+    p_G2inG1: np.ndarray
+    covariance: np.ndarray
+    noise_covariance: np.ndarray
+    nees_per_dof: float
+    gain: np.ndarray | None = None
+
+
+def align_4dof_wls(x_inG1: np.ndarray, x_inG2: np.ndarray, C1: np.ndarray, C2: np.ndarray,
+                   theta0: float, p0: np.ndarray, common1: np.ndarray | None = None,
+                   common2: np.ndarray | None = None, iters: int = 5) -> Wls4Dof:
+    """Weighted least-squares 4-dof alignment (Gauss-Newton from a RANSAC / eqs 29-30 start).
+
+    x_inG1, x_inG2 (M, 3) matched points (inliers only); C1, C2 (M, 3, 3) their independent
+    error covariances (m²), common1 / common2 (M, 3, 3) optional parts of their errors
+    that are correlated between points in an unknown way (e.g. the observing poses' drift,
+    shared by every point seen from one window). Weights W_k = (C_k + c_k)^-1 (the pair's
+    whole residual covariance, c_k its common part), so that points whose pose part is
+    large count less. The estimate moves by -sum G_k e_k, G_k = I^-1 J_k^T W_k,
+    I = sum J_k^T W_k J_k: the independent parts give sum G_k C_k G_k^T exactly, the common
+    parts the covariance-intersection bound sum G_k c_k G_k^T / w_k, w_k proportional to
+    sqrt(tr(G_k c_k G_k^T)) (valid for any correlation between them, tightest in trace).
+    """
+    x1 = np.asarray(x_inG1, float).reshape(-1, 3)
+    x2 = np.asarray(x_inG2, float).reshape(-1, 3)
+    M = len(x1)
+    if M < 2:
+        raise ValueError("align_4dof_wls needs >= 2 matched points")
+    C1 = np.asarray(C1, float).reshape(M, 3, 3)
+    C2 = np.asarray(C2, float).reshape(M, 3, 3)
+    c1 = np.zeros((M, 3, 3)) if common1 is None else np.asarray(common1, float).reshape(M, 3, 3)
+    c2 = np.zeros((M, 3, 3)) if common2 is None else np.asarray(common2, float).reshape(M, 3, 3)
+
+    def system(theta, p):
+        R = yaw_matrix(theta)
+        C = C1 + R @ C2 @ R.T
+        c = c1 + R @ c2 @ R.T
+        Wk = np.linalg.inv(C + c)
+        J = jacobian_4dof(theta, x2)
+        r = residuals_4dof(theta, p, x1, x2)
+        JtW = np.einsum("mji,mjk->mik", J, Wk)              # (M, 4, 3)
+        info = np.einsum("mij,mjk->ik", JtW, J)
+        return C, c, Wk, r, JtW, info
+
+    theta, p = float(theta0), np.asarray(p0, float).copy()
+    for _ in range(max(1, iters)):
+        _, _, _, r, JtW, info = system(theta, p)
+        step = -np.linalg.solve(info, np.einsum("mij,mj->i", JtW, r))
+        theta += step[0]
+        p = p + step[1:]
+        if np.max(np.abs(step)) < 1e-12:
+            break
+    C, c, Wk, r, JtW, info = system(theta, p)
+    G = np.einsum("ij,mjk->mik", np.linalg.inv(info), JtW)   # (M, 4, 3)
+    noise = np.einsum("mij,mjk,mlk->il", G, C, G)
+    cov = noise.copy()
+    A = G @ c @ np.transpose(G, (0, 2, 1))                    # (M, 4, 4)
+    tr = np.sqrt(np.maximum(np.trace(A, axis1=1, axis2=2), 0.0))
+    if tr.sum() > 0:
+        keep = tr > 0
+        w = tr[keep] / tr.sum()
+        cov = cov + np.sum(A[keep] / w[:, None, None], axis=0)
+    cost = float(np.einsum("mi,mij,mj->", r, Wk, r))
+    return Wls4Dof(float(np.arctan2(np.sin(theta), np.cos(theta))), p, 0.5 * (cov + cov.T),
+                   0.5 * (noise + noise.T), cost / max(3 * M - 4, 1), G)

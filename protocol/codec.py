@@ -30,7 +30,9 @@ from protocol import messages_pb2 as pb
 from protocol.sensors import (DESCRIPTOR_BYTES, CameraFrame, CameraModel, Calibration, ImuData, ImuNoise,
                               InitialState)
 
-SCHEMA_VERSION = 1
+# 2: HistoryWindow observations compact (u2 clone index, i4 track id offsets, f4 xy): 14
+#    instead of 32 bytes per observation.
+SCHEMA_VERSION = 2
 PROTO_PACKAGE = "zenvio.v1"
 
 # Tag of `fixed32 crc32 = 1000` (field 1000, wire type 5) as a varint: 0xC5 0x3E.
@@ -292,7 +294,7 @@ def _ns_array(t: np.ndarray) -> bytes:
 
 
 # Wire (little-endian) and native dtype per wire code, looked up once, not per field.
-_WIRE_DT = {c: np.dtype(c).newbyteorder("<") for c in ("f8", "f4", "i8", "u1")}
+_WIRE_DT = {c: np.dtype(c).newbyteorder("<") for c in ("f8", "f4", "i8", "i4", "u2", "u1")}
 _NATIVE_DT = {c: np.dtype(c) for c in _WIRE_DT}
 
 
@@ -600,9 +602,20 @@ def _enc_HistoryWindow(x: HistoryWindow) -> pb.HistoryWindow:
     _enc_cov(m.clone_covariance, x.clone_covariance, "HistoryWindow.clone_covariance", bits=32)
     m.slam_ids = _pack(x.slam_ids, "i8", (), "slam_ids")
     m.slam_p_FinG = _pack(x.slam_p_FinG, "f8", (3,), "slam_p_FinG")
-    m.obs_clone = _pack(x.obs_clone, "i8", (), "obs_clone")
-    m.obs_track_ids = _pack(x.obs_track_ids, "i8", (), "obs_track_ids")
-    m.obs_uv = _pack(x.obs_uv, "f8", (2,), "obs_uv")
+    # Observations dominate a window: u2 clone index (K <= 65535), track ids as i4 offsets
+    # from the window's smallest (one window spans seconds of tracks), xy in f4 (normalized
+    # coordinates: 1e-7 relative, ~1e-4 px) — 14 bytes per observation instead of 32.
+    obs_clone = np.asarray(x.obs_clone, dtype=np.int64).reshape(-1)
+    if len(obs_clone) and (obs_clone.min() < 0 or obs_clone.max() >= min(K, 65536)):
+        raise ProtocolError(f"HistoryWindow.obs_clone: index out of range [0, {min(K, 65536)})")
+    ids = np.asarray(x.obs_track_ids, dtype=np.int64).reshape(-1)
+    base = int(ids.min()) if len(ids) else 0
+    if len(ids) and int(ids.max()) - base >= 2**31:
+        raise ProtocolError("HistoryWindow.obs_track_ids: the window's track ids span 2^31 or more")
+    m.obs_clone = _pack(obs_clone, "u2", (), "obs_clone")
+    m.obs_track_base = base
+    m.obs_track_ids = _pack(ids - base, "i4", (), "obs_track_ids")
+    m.obs_uv = _pack(x.obs_uv, "f4", (2,), "obs_uv")
     m.obs_descriptors = _pack(x.obs_descriptors, "u1", (DESCRIPTOR_BYTES,), "obs_descriptors")
     m.imu_t_ns = _ns_array(x.imu_t)
     m.imu_gyro = _pack(x.imu_gyro, "f8", (3,), "imu_gyro")
@@ -614,9 +627,9 @@ def _dec_HistoryWindow(m: pb.HistoryWindow) -> HistoryWindow:
     clone_t = _unpack(m.clone_t_ns, "i8", (), "clone_t_ns") * 1e-9
     K = len(clone_t)
     slam_ids = _unpack(m.slam_ids, "i8", (), "slam_ids")
-    obs_clone = _unpack(m.obs_clone, "i8", (), "obs_clone")
+    obs_clone = _unpack(m.obs_clone, "u2", (), "obs_clone").astype(np.int64)
     N = len(obs_clone)
-    if N and (obs_clone.min() < 0 or obs_clone.max() >= K):
+    if N and obs_clone.max() >= K:
         raise ProtocolError(f"obs_clone: index out of range [0, {K})")
     imu_t = _unpack(m.imu_t_ns, "i8", (), "imu_t_ns") * 1e-9
     L = len(imu_t)
@@ -632,8 +645,9 @@ def _dec_HistoryWindow(m: pb.HistoryWindow) -> HistoryWindow:
         slam_ids=slam_ids,
         slam_p_FinG=_unpack(m.slam_p_FinG, "f8", (3,), "slam_p_FinG", count=len(slam_ids)),
         obs_clone=obs_clone,
-        obs_track_ids=_unpack(m.obs_track_ids, "i8", (), "obs_track_ids", count=N),
-        obs_uv=_unpack(m.obs_uv, "f8", (2,), "obs_uv", count=N),
+        obs_track_ids=_unpack(m.obs_track_ids, "i4", (), "obs_track_ids", count=N).astype(np.int64)
+        + int(m.obs_track_base),
+        obs_uv=_unpack(m.obs_uv, "f4", (2,), "obs_uv", count=N).astype(np.float64),
         imu_t=imu_t,
         imu_gyro=_unpack(m.imu_gyro, "f8", (3,), "imu_gyro", count=L),
         imu_accel=_unpack(m.imu_accel, "f8", (3,), "imu_accel", count=L),

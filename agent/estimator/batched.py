@@ -86,7 +86,17 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
         valid &= live | bad
         JtJ = np.where(live[:, None, None], JtJ, np.eye(3))
         Jte = np.where(live[:, None, None], Jte, 0.0)
-        dx = np.linalg.solve(JtJ, Jte)[..., 0]
+        try:
+            dx = np.linalg.solve(JtJ, Jte)[..., 0]
+        except np.linalg.LinAlgError:
+            # A row with degenerate geometry (normal matrix singular in floating point):
+            # solve row by row and give up on the singular ones only (room seed 3).
+            dx = np.zeros((F, 3))
+            for f in np.flatnonzero(live):
+                try:
+                    dx[f] = np.linalg.solve(JtJ[f], Jte[f])[:, 0]
+                except np.linalg.LinAlgError:
+                    live[f] = valid[f] = False
         x = x + np.where(live[:, None], dx, 0.0)
     h, e, bad = residual(x)
     valid &= ~bad

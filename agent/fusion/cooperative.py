@@ -25,6 +25,17 @@ All common features of one frame go into ONE CI update (one 1/w_i inflation per 
 CI inflates P_ii by 1/w_i at every update, and doing it per feature would inflate the
 unobservable directions geometrically).
 
+Frames (FusionOptions.frames): with "shared" every agent estimates in the one world frame
+and a peer's shares are used as received. With "own" each agent estimates in its own
+gravity-aligned frame; ``raw_latest`` keeps the peers' shares as sent (their frames) and
+``latest`` only those of aligned peers, mapped into this frame with the peer's current
+4-dof transform and its covariance (agent.fusion.peer_frames); stored history windows are
+mapped at use time the same way (``_hwindow``). Keyframe association runs for every peer
+(descriptors are frame-free); the consumed linked tracks feed each peer's PeerFrame
+(``_align_peers``); nothing of a peer is fused before it is aligned. Every read of a
+peer's clone poses, covariance or SLAM features goes through ``latest`` / ``_hwindow``,
+so the CI update itself is the same in both modes.
+
 The estimator's internals are read, never edited: the Track objects it consumed this
 frame (same objects as in ``Estimator.tracks`` before the frame), its ``st`` (State) and
 the state module's functions that own the covariance.
@@ -46,6 +57,7 @@ from agent.fusion.common import View, chi2_of, pad_cols, robust_triangulate_view
 from agent.fusion.exchange import AgentShare, make_share
 from agent.fusion.history import HistoryStore
 from agent.fusion.options import FusionOptions
+from agent.fusion.peer_frames import PeerFrame, transform_share, transform_window, view_point
 from places import Keyframe as PlacesKeyframe
 from places import KeyframeDatabase
 from protocol.codec import HistoryWindow, Keyframe as WireKeyframe
@@ -93,7 +105,15 @@ class CooperativeAgent:
         self._used_slam: set[tuple[int, int, int]] = set()    # (agent, track, share seq) constrained
         self.est = make_estimator("indp-slam", calibration, initial, estimator_options)
         self.db = KeyframeDatabase(self.opts.places)
+        # Peers' shares as used (in this agent's frame) and as received (in theirs): the
+        # same dict with frames = "shared"; with "own", latest holds only aligned peers,
+        # mapped with the peer's current transform (agent.fusion.peer_frames).
         self.latest: dict[int, AgentShare] = {}
+        self.own_frames = self.opts.frames == "own"
+        self.raw_latest: dict[int, AgentShare] = {} if self.own_frames else self.latest
+        self.peer_frames: dict[int, PeerFrame] = {}
+        self._align_links: set[tuple[int, int]] = set()   # (agent, their track) given a pair
+        self._hw_cache: dict = {}
         self.assoc: dict[int, dict[int, int]] = {}       # my track -> {agent: their track}
         self._rev: dict[tuple[int, int], int] = {}        # (agent, their track) -> my track
         self._used: set[tuple[int, int]] = set()          # others' tracks already fused
@@ -113,10 +133,12 @@ class CooperativeAgent:
         """Take another agent's latest shared information (keeps the newest per agent)."""
         if share.agent_id == self.agent_id:
             return
-        old = self.latest.get(share.agent_id)
+        old = self.raw_latest.get(share.agent_id)
         if old is not None and old.seq >= share.seq:
             return
-        self.latest[share.agent_id] = share
+        self.raw_latest[share.agent_id] = share
+        if self.own_frames:
+            self._map_peer(share.agent_id)
         kf = share.keyframe
         if kf is not None and len(kf.track_ids):
             self.db.add(PlacesKeyframe(int(kf.agent_id), kf.frame_id, kf.t, kf.keypoints,
@@ -179,7 +201,7 @@ class CooperativeAgent:
             self._last_frame = (ids, xy, np.asarray(frame.descriptors))
             if self.common:
                 # (history alone is enough: a late joiner fed by the hub has no live peer)
-                heard = self.latest or (self.history is not None and len(self.history.db))
+                heard = self.raw_latest or (self.history is not None and len(self.history.db))
                 if heard and self.seq % self.opts.query_every == 0 and len(ids):
                     self._associate(frame.t, ids, xy, np.asarray(frame.descriptors))
                 consumed = [tid for tid in before if tid not in est.tracks and tid not in st.slam]
@@ -207,7 +229,7 @@ class CooperativeAgent:
     def _prune_used(self) -> None:
         """Forget fused-observation records the others' windows no longer hold (a track
         that left a window never returns: tracks are continuous)."""
-        for a, share in self.latest.items():
+        for a, share in self.raw_latest.items():
             alive = set(share.window.obs_track_ids.tolist())
             t0 = float(share.window.clone_t[0]) if len(share.window.clone_t) else np.inf
             if self.history is not None:
@@ -265,10 +287,11 @@ class CooperativeAgent:
             self._gate[dof] = float(chi2.ppf(self.opts.gate_prob, dof))
         return self._gate[dof]
 
-    def _other_view(self, a: int, their_tid: int, new_only: bool = False):
+    def _other_view(self, a: int, their_tid: int, new_only: bool = False, raw: bool = False):
         """The other robot's observations of one of its tracks in its shared window
-        (new_only: those not fused before, at least one; else at least min_other_obs)."""
-        share = self.latest.get(a)
+        (new_only: those not fused before, at least one; else at least min_other_obs);
+        raw: with its clone poses as it sent them (its frame), else as used (this frame)."""
+        share = (self.raw_latest if raw else self.latest).get(a)
         if share is None:
             return None
         idx, xy = share.window_track(their_tid)
@@ -289,6 +312,8 @@ class CooperativeAgent:
 
     def _common_update(self, before: dict, consumed: list[int]) -> int:
         """All common-feature updates of this frame; returns the number of features fused."""
+        if self.own_frames:
+            self._align_peers(before, consumed)
         blocks, pairs, hpairs = self._vio_blocks(before, consumed)
         slam_blocks, slam_pairs = self._slam_blocks(constraints=False) if self.slam_common else ([], [])
         used = 0
@@ -327,7 +352,9 @@ class CooperativeAgent:
         parts: [(component key ("h", a, serial), first local clone, clones of that window)]."""
         if a not in self.calibrations:
             return None
-        live = self.latest.get(a)
+        if self.own_frames and not (a in self.peer_frames and self.peer_frames[a].aligned):
+            return None
+        live = self.raw_latest.get(a)
         t_before = float(live.window.clone_t[0]) if live is not None and len(live.window.clone_t) else np.inf
         obs = self.history.track_observations(a, their, t_before, self.opts.history_windows_per_track)
         if sum(len(o[1]) for o in obs) < self.opts.min_other_obs:
@@ -335,7 +362,7 @@ class CooperativeAgent:
         R, p, xy, idx, parts = [], [], [], [], []
         base = 0
         for serial, ci, xyo in obs:
-            w = self.history.window(a, serial)
+            w = self._hwindow(a, serial)
             R.append(quat_to_rot(np.asarray(w.clone_q_ItoG)[ci]).reshape(-1, 3, 3))
             p.append(np.asarray(w.clone_p_IinG)[ci])
             xy.append(xyo)
@@ -352,8 +379,99 @@ class CooperativeAgent:
         """(covariance (D, D), column of the first clone) of one CI component: an agent id
         (its live StateSummary: IMU 15, clones, SLAM) or ("h", agent, serial) (a stored window)."""
         if isinstance(key, tuple):
-            return self.history.window(key[1], key[2]).clone_covariance, 0
+            return self._hwindow(key[1], key[2]).clone_covariance, 0
         return self.latest[key].summary.covariance, 15
+
+    # ------------------------------------------------------------------ own frames
+    def _hwindow(self, a: int, serial: int):
+        """Stored window ``serial`` of agent a, in this agent's frame (frames = "own": mapped
+        with a's current transform, cached until it changes)."""
+        w = self.history.window(a, serial)
+        if not self.own_frames:
+            return w
+        pf = self.peer_frames[a]
+        got = self._hw_cache.get((a, serial))
+        if got is None or got[0] != pf.version or got[1] is not w:
+            if len(self._hw_cache) > 4 * self.opts.history_max_windows:
+                self._hw_cache.clear()   # (bounded: windows the store dropped stay out)
+            got = self._hw_cache[(a, serial)] = (pf.version, w, transform_window(w, pf.transform))
+        return got[2]
+
+    def _map_peer(self, a: int) -> None:
+        """latest[a] = a's newest share mapped into this frame, if a is aligned."""
+        pf = self.peer_frames.get(a)
+        raw = self.raw_latest.get(a)
+        if pf is not None and pf.aligned and raw is not None:
+            self.latest[a] = transform_share(raw, pf.transform)
+        else:
+            self.latest.pop(a, None)
+
+    def _align_peers(self, before: dict, consumed: list[int]) -> None:
+        """frames = "own": pairs of the consumed linked tracks -> each peer's PeerFrame.
+
+        For a consumed track of mine linked to a peer's track in the peer's window, the
+        feature triangulated from my observations and clones alone (my frame) and from the
+        peer's alone (its frame, its clone poses as sent), each with its noise and pose
+        covariance parts (peer_frames.view_point); one pair per peer track. Then every
+        peer frame with enough new pairs re-estimates; a changed transform re-maps that
+        peer's share and drops its mapped history windows. Runs whether or not the peer is
+        aligned (T is refined as both drift)."""
+        st = self.est.st
+        clones = st.clone_list()
+        k_of = {c.t: k for k, c in enumerate(clones)}
+        clone_cols = st.cols([c.var for c in clones])
+        P_cc = None
+        eo = self.est.opts
+        tri = dict(iters=eo.max_triangulation_iters, min_depth=eo.triangulation_min_depth_m,
+                   max_depth=eo.triangulation_max_depth_m)
+        for tid in consumed:
+            links = self.assoc.get(tid)
+            if not links:
+                continue
+            todo = [(a, b) for a, b in sorted(links.items()) if (a, b) not in self._align_links]
+            if not todo:
+                continue
+            tr = before[tid]
+            keep = [m for m, t in enumerate(tr.times) if t in k_of]
+            if len(keep) < 2:
+                continue
+            if P_cc is None:
+                P_cc = st.P[np.ix_(clone_cols, clone_cols)]
+            idx = np.array([k_of[tr.times[m]] for m in keep])
+            mine = View(np.stack([clones[k].R_ItoG for k in idx]), np.stack([clones[k].p_IinG for k in idx]),
+                        np.asarray([tr.xn[m] for m in keep]), np.asarray([tr.W[m] for m in keep]),
+                        st.R_CtoI, st.p_CinI, idx)
+            own_pt = view_point(mine, P_cc, self._obs_gate, **tri)
+            if own_pt is None:
+                continue
+            for a, their in todo:
+                v = self._other_view(a, their, raw=True)
+                if v is None:
+                    continue
+                raw = self.raw_latest[a]
+                peer_pt = view_point(v, raw.window.clone_covariance, self._obs_gate, **tri)
+                if peer_pt is None:
+                    continue
+                pf = self.peer_frames.get(a)
+                if pf is None:
+                    pf = self.peer_frames[a] = PeerFrame(a, self.opts.peer_frame_options(),
+                                                         seed=1000 * self.agent_id + a)
+                # Same own clones and same peer window this frame: one group of known
+                # joint pose covariance (PeerFrame.add_pair).
+                joint = ((self.seq, raw.seq), own_pt[3], P_cc, peer_pt[3], raw.window.clone_covariance)
+                if pf.add_pair(st.t, *own_pt[:3], *peer_pt[:3], joint=joint):
+                    self._align_links.add((a, their))
+                    self.counters["align_pairs"] += 1
+        if len(self._align_links) > 200_000:
+            self._align_links.clear()   # (bounded; a repeated pair of an old track is harmless)
+        for a, pf in self.peer_frames.items():
+            was = pf.aligned
+            if pf.update(st.t):
+                self.counters["align_updates"] += 1
+                if not was:
+                    self.counters[f"aligned_peer{a}_at_s"] = float(pf.aligned_at)
+                self._hw_cache = {k: v for k, v in self._hw_cache.items() if k[0] != a}
+                self._map_peer(a)
 
     def _vio_blocks(self, before: dict, consumed: list[int]):
         """§IV-D/F rows of the common VIO features consumed this frame (joint rows of eq 24).

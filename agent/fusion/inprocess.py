@@ -22,14 +22,22 @@ from protocol.sensors import AgentSensors
 COOPERATIVE_VARIANTS: tuple[str, ...] = ("dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window", "dc-full-history")
 
 
-def check_fleet_sensors(variant: str, sensors: list[AgentSensors]) -> None:
-    """A fleet run needs unique agent ids and agents in one world frame (frames = shared)."""
+def check_fleet_sensors(variant: str, sensors: list[AgentSensors], frames: str = "shared") -> None:
+    """A fleet run needs unique agent ids and every agent's sensors in the frame mode the
+    fusion is set up for: ``frames`` = "shared" (one world frame; the default, and the only
+    mode the centralized references accept) or "own" (FusionOptions.frames = "own": each agent in its
+    own frame, the transforms between them estimated by agent.fusion.peer_frames)."""
     ids = [s.agent_id for s in sensors]
     if len(set(ids)) != len(ids):
         raise ValueError(f"agent ids must be unique, got {ids}")
     modes = {s.frame_mode for s in sensors}
-    if modes != {"shared"}:
-        raise ValueError(f"{variant} needs frames = 'shared' (agents in one world frame); got {sorted(modes)}")
+    if modes != {frames}:
+        hint = ""
+        if modes == {"own"} and frames == "shared":
+            hint = (" (the centralized references need one world frame)" if variant.startswith("ce-") else
+                    " (set fusion option frames = 'own' to fuse agents in their own frames)")
+        raise ValueError(f"{variant} with fusion frames = {frames!r} needs frames = {frames!r} in every agent's "
+                         f"sensors; got {sorted(modes)}{hint}")
 
 
 class CooperativeFleet:
@@ -50,10 +58,10 @@ class CooperativeFleet:
                  measure_bandwidth: bool = False):
         if variant not in COOPERATIVE_VARIANTS + ("indp-slam",):
             raise ValueError(f"unknown cooperative variant {variant!r}; valid: {', '.join(COOPERATIVE_VARIANTS)}")
-        check_fleet_sensors(variant, sensors)
+        self.options = options or FusionOptions()
+        check_fleet_sensors(variant, sensors, self.options.frames)
         self.variant = variant
         self.sensors = sensors
-        self.options = options or FusionOptions()
         self.tamper = tamper
         self.measure_bandwidth = measure_bandwidth
         self.bytes_by_type: list[dict[str, int]] = [{} for _ in sensors]   # sent, per agent
@@ -136,13 +144,24 @@ def run_fleet_inprocess(variant: str, sensors: list[AgentSensors], options=None,
     """Run a cooperative variant over the whole fleet, deterministically (same order as sensors).
 
     options: FusionOptions, or a dict {"fusion": FusionOptions | dict, "estimator":
-    EstimatorOptions} (what a scenario's TOML tables give), or None for the defaults.
+    EstimatorOptions} (what a scenario's TOML tables give), or None for the defaults
+    (with frames = "own" when the sensors are all in their own frames).
     measure_bandwidth: also encode every share with protocol.codec and put the bytes into
     each run's counters (sent_bytes, received_bytes, sent_Bps, received_Bps,
     sent_bytes_<message kind>) — what the Zenoh fleet would carry.
     """
     fusion, estimator = split_options(options)
+    fusion = fusion_for_sensors(fusion, sensors)
     return CooperativeFleet(variant, sensors, fusion, estimator, measure_bandwidth=measure_bandwidth).run(progress)
+
+
+def fusion_for_sensors(fusion: FusionOptions | None, sensors: list[AgentSensors]) -> FusionOptions | None:
+    """No fusion options given and every agent in its own frame (a frames = "own" scenario
+    or recording): the defaults with frames = "own". Given options are kept as they are
+    (a mismatch with the sensors is then refused by check_fleet_sensors)."""
+    if fusion is None and sensors and all(s.frame_mode == "own" for s in sensors):
+        return FusionOptions(frames="own")
+    return fusion
 
 
 def split_options(options):

@@ -7,6 +7,7 @@ from places import PlacesOptions
 from zenvio.config import from_mapping
 
 WEIGHTS = ("fixed", "trace", "det", "naive")
+FRAMES = ("shared", "own")
 
 
 def _default_places() -> PlacesOptions:
@@ -29,6 +30,13 @@ class FusionOptions:
     projection needs the other's observations to constrain the feature); gate_prob:
     chi-square probability of the joint-row gate (computed with the plain, un-intersected
     covariances, so a wrong association fails it); places: keyframe-database options.
+
+    frames: "shared" (every agent in one world frame: the peers' data are used as sent) or
+    "own" (each agent in its own gravity-aligned frame: the 4-dof transform to each peer
+    is estimated from common features first, agent.fusion.peer_frames, and a peer is fused
+    only once aligned). align_*: that estimator's settings (PeerFrameOptions without the
+    prefix: max_pairs, every, min_inliers, inlier_threshold_m, max_yaw_sigma_deg,
+    max_pos_sigma_m, max_point_sigma_m); unused with frames = "shared".
     """
 
     w_other: float = 0.001
@@ -49,6 +57,14 @@ class FusionOptions:
     history_min_age_s: float = 3.0
     history_windows_per_track: int = 3
     history_max_components: int = 12
+    frames: str = "shared"
+    align_max_pairs: int = 300
+    align_every: int = 10
+    align_min_inliers: int = 15
+    align_inlier_threshold_m: float = 0.15
+    align_max_yaw_sigma_deg: float = 2.0
+    align_max_pos_sigma_m: float = 0.10
+    align_max_point_sigma_m: float = 0.15
 
     def __post_init__(self) -> None:
         if not 0.0 < self.w_other < 0.5:
@@ -73,8 +89,31 @@ class FusionOptions:
         if self.history_max_components * self.w_other >= 0.5:
             raise ValueError(f"fusion option history_max_components ({self.history_max_components}) times w_other "
                              f"({self.w_other}) must stay below 0.5 (the weight left to the own state)")
+        if self.frames not in FRAMES:
+            raise ValueError(f"fusion option frames must be one of {FRAMES}, got {self.frames!r}")
+        for name in ("align_max_pairs", "align_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"fusion option {name} must be >= 1, got {getattr(self, name)}")
+        if self.align_min_inliers < 3 or self.align_min_inliers > self.align_max_pairs:
+            raise ValueError(f"fusion option align_min_inliers must be in [3, align_max_pairs], "
+                             f"got {self.align_min_inliers}")
+        for name in ("align_inlier_threshold_m", "align_max_yaw_sigma_deg", "align_max_pos_sigma_m",
+                     "align_max_point_sigma_m"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"fusion option {name} must be > 0, got {getattr(self, name)}")
         if not 0.0 < self.gate_prob < 1.0:
             raise ValueError(f"fusion option gate_prob must be in (0, 1), got {self.gate_prob}")
+
+    def peer_frame_options(self):
+        """The align_* settings as agent.fusion.peer_frames.PeerFrameOptions."""
+        from agent.fusion.peer_frames import PeerFrameOptions
+
+        return PeerFrameOptions(max_pairs=self.align_max_pairs, every=self.align_every,
+                                min_inliers=self.align_min_inliers,
+                                inlier_threshold_m=self.align_inlier_threshold_m,
+                                max_yaw_sigma_deg=self.align_max_yaw_sigma_deg,
+                                max_pos_sigma_m=self.align_max_pos_sigma_m,
+                                max_point_sigma_m=self.align_max_point_sigma_m)
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "fusion") -> "FusionOptions":

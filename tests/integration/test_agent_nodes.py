@@ -119,7 +119,7 @@ def test_bad_payloads_are_refused_counted_logged_once_and_history_is_served(tmp_
             # A well-formed payload from a future schema version (valid CRC).
             body = codec.decode("StateSummary", good)
             m = codec._enc_StateSummary(body)
-            m.schema_version = 2
+            m.schema_version = codec.SCHEMA_VERSION + 1
             raw = m.SerializeToString()
             wrong_version = raw + codec._CRC_TAG + struct.pack("<I", zlib.crc32(raw))
             bad = [b"", b"\x00garbage" * 10, good[: len(good) // 2], wrong_version, b"\x08" * (3 * 1024 * 1024)]

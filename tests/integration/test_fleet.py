@@ -95,6 +95,7 @@ def test_fleet_records_traffic_with_schemas_and_replay_reproduces_it(tmp_path):
     # The schema in the file alone decodes the messages (what Foxglove / mcap tools do).
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
+    from protocol import codec
     from protocol.traffic import read_recorded, replay
 
     sch = next(s for s in summary.schemas.values() if s.name == "zenvio.v1.StateSummary")
@@ -105,7 +106,7 @@ def test_fleet_records_traffic_with_schemas_and_replay_reproduces_it(tmp_path):
     cls = message_factory.GetMessageClass(pool.FindMessageTypeByName("zenvio.v1.StateSummary"))
     recorded = list(read_recorded(rec))
     state = [d for k, s, t, d in recorded if k.endswith("/state")]
-    assert state and cls.FromString(state[0]).schema_version == 1
+    assert state and cls.FromString(state[0]).schema_version == codec.SCHEMA_VERSION
 
     # Replay into a fresh session: the same payloads arrive, byte for byte, in order per key.
     import threading

@@ -111,3 +111,24 @@ def test_static_init_mode_end_to_end():
     # Gravity aligned: the true 'up' expressed in I maps to +z.
     assert np.allclose(R @ (Rt.T @ np.array([0, 0, 1.0])), [0, 0, 1], atol=3e-3)
     assert np.allclose(p, 0.0) and cov[2, 2] < 1e-8            # yaw/position define the frame
+
+
+def test_a_singular_feature_does_not_break_the_batch_triangulation():
+    """Recorded from room seed 3 (dc-cmsckf, 60 s), where one feature's normal matrix went
+    singular mid Gauss-Newton and numpy's stacked solve raised for the whole frame: now
+    that feature alone is given up, the others triangulate exactly as they do alone."""
+    from pathlib import Path
+
+    from agent.estimator.batched import _triangulate_once
+
+    z = np.load(Path(__file__).parent / "data" / "singular_triangulation.npz")
+    o = EstimatorOptions(max_triangulation_iters=8, triangulation_min_depth_m=0.1, triangulation_max_depth_m=60.0,
+                         max_baseline_ratio=30.0)
+    geo = (z["Rc"], z["pc"])
+    rows = (z["CI"], z["XN"], z["W"], z["mask"])
+    pf, valid, _ = _triangulate_once(*geo, *rows, z["R_CtoI"], z["p_CinI"], o)
+    assert not valid[6] and valid.sum() == 7
+    for f in np.flatnonzero(valid):
+        one = tuple(a[f:f + 1] for a in rows)
+        p1, v1, _ = _triangulate_once(*geo, *one, z["R_CtoI"], z["p_CinI"], o)
+        assert v1[0] and np.array_equal(p1[0], pf[f])

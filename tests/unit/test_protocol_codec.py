@@ -94,10 +94,16 @@ def messages(draw):
 
 
 def assert_same(a, b, path="msg"):
-    """Structural equality: times to 1 ns, covariances to float32 precision, rest exact."""
+    """Structural equality: times to 1 ns, covariances and window xy to float32 precision,
+    rest exact."""
     if hasattr(a, "__dataclass_fields__"):
         assert type(a) is type(b), path
         for name in a.__dataclass_fields__:
+            if type(a).__name__ == "HistoryWindow" and name == "obs_uv":
+                # float32 on the wire (normalized image coordinates: ~1e-4 px at f = 500)
+                np.testing.assert_allclose(b.obs_uv, np.asarray(a.obs_uv).reshape(b.obs_uv.shape),
+                                           rtol=2.0**-23, atol=0, err_msg=f"{path}.obs_uv")
+                continue
             assert_same(getattr(a, name), getattr(b, name), f"{path}.{name}")
     elif isinstance(a, (list, tuple)):
         assert len(a) == len(b), path
@@ -178,12 +184,12 @@ def test_garbage_is_refused(blob, kind):
 def test_wrong_version_and_oversize_are_refused_with_reason():
     msg = codec.HistoryRequest("a", 1, 0.0, 1.0)
     m = codec._enc_HistoryRequest(msg)
-    m.schema_version = 2
+    m.schema_version = codec.SCHEMA_VERSION + 1
     body = m.SerializeToString()
     import struct
     import zlib
     payload = body + codec._CRC_TAG + struct.pack("<I", zlib.crc32(body))
-    with pytest.raises(ProtocolError, match="schema_version 2") as err:
+    with pytest.raises(ProtocolError, match=f"schema_version {codec.SCHEMA_VERSION + 1}") as err:
         codec.decode("HistoryRequest", payload)
     assert err.value.reason == "version"
     big = codec.encode(codec.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
@@ -297,3 +303,26 @@ def test_encoding_reads_only_the_lower_triangle_of_a_nearly_symmetric_covariance
     assert np.array_equal(P, before)
     scale = np.sqrt(np.outer(np.diag(P), np.diag(P)))
     assert np.max(np.abs(back.covariance - 0.5 * (P + P.T)) / scale) < 1e-5
+
+
+def _window_with_obs(track_ids, K=4):
+    rng = _rng(3)
+    N = len(track_ids)
+    return codec.HistoryWindow("a", 1, 0.0, 1.0, np.linspace(0.1, 1.0, K), _quat(rng, K), rng.normal(size=(K, 3)),
+                               _psd(rng, 6 * K), np.zeros(0, np.int64), np.zeros((0, 3)),
+                               rng.integers(0, K, N), np.asarray(track_ids, np.int64), rng.normal(size=(N, 2)),
+                               np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+
+
+def test_window_observations_cost_14_bytes_each_and_keep_large_track_ids():
+    ids = 2**40 + np.arange(2000) // 3  # a device that has been tracking for a long time
+    small, big = (codec.encode(_window_with_obs(ids[:n])) for n in (1000, 2000))
+    assert (len(big) - len(small)) / 1000 == pytest.approx(14, abs=0.1)
+    back = codec.decode("HistoryWindow", big)
+    assert np.array_equal(back.obs_track_ids, ids) and back.obs_track_ids.dtype == np.int64
+    with pytest.raises(ProtocolError, match="span"):
+        codec.encode(_window_with_obs(np.array([0, 2**31])))
+    with pytest.raises(ProtocolError, match="obs_clone"):
+        w = _window_with_obs(ids[:10])
+        w.obs_clone[0] = 4
+        codec.encode(w)
