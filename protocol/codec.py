@@ -30,8 +30,9 @@ from protocol import messages_pb2 as pb
 from protocol.sensors import (DESCRIPTOR_BYTES, CameraFrame, CameraModel, Calibration, ImuData, ImuNoise,
                               InitialState)
 
-# 2: HistoryWindow observations compact (u2 clone index, i4 track id offsets, f4 xy): 14
-#    instead of 32 bytes per observation.
+# 2: compact arrays — HistoryWindow observations (u2 clone index, i4 track id offsets,
+#    f4 xy: 14 instead of 32 bytes each) and IMU (f4), Keyframe keypoints (f4 xy, i4 track
+#    id offsets: 44 instead of 56 bytes each with the descriptor).
 SCHEMA_VERSION = 2
 PROTO_PACKAGE = "zenvio.v1"
 
@@ -332,6 +333,20 @@ def _unpack(data: bytes, dtype: str, shape_tail: tuple[int, ...], name: str, cou
     return _view(data, dtype, shape_tail, name, count).astype(_NATIVE_DT[dtype], copy=True)
 
 
+def _pack_ids(ids, name: str) -> tuple[int, bytes]:
+    """Track ids (N,) -> (smallest, i4 offsets from it): ids of one message span seconds of
+    tracks, so 4 bytes each instead of 8 whatever their size."""
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    base = int(ids.min()) if len(ids) else 0
+    if len(ids) and int(ids.max()) - base >= 2**31:
+        raise ProtocolError(f"{name}: the track ids span 2^31 or more")
+    return base, _pack(ids - base, "i4", (), name)
+
+
+def _unpack_ids(data: bytes, base: int, name: str, count: int | None = None) -> np.ndarray:
+    return _unpack(data, "i4", (), name, count=count).astype(np.int64) + int(base)
+
+
 def _fixed(data: bytes, n: int, name: str) -> np.ndarray:
     return _unpack(data, "f8", (), name, count=n)
 
@@ -571,21 +586,21 @@ def _enc_Keyframe(x: Keyframe) -> pb.Keyframe:
     m.q_ItoG = _pack(x.q_ItoG, "f8", (), "q_ItoG")
     m.p_IinG = _pack(x.p_IinG, "f8", (), "p_IinG")
     _enc_cov(m.pose_covariance, x.pose_covariance, "Keyframe.pose_covariance")
-    m.track_ids = _pack(x.track_ids, "i8", (), "track_ids")
-    m.keypoints = _pack(x.keypoints, "f8", (2,), "keypoints")
+    m.track_base, m.track_ids = _pack_ids(x.track_ids, "Keyframe.track_ids")
+    m.keypoints = _pack(x.keypoints, "f4", (2,), "keypoints")
     m.descriptors = _pack(x.descriptors, "u1", (DESCRIPTOR_BYTES,), "descriptors")
     return m
 
 
 def _dec_Keyframe(m: pb.Keyframe) -> Keyframe:
-    ids = _unpack(m.track_ids, "i8", (), "track_ids")
+    ids = _unpack_ids(m.track_ids, m.track_base, "track_ids")
     M = len(ids)
     return Keyframe(
         agent_id=m.agent_id, frame_id=int(m.frame_id), t=_s(m.t_ns),
         q_ItoG=_fixed(m.q_ItoG, 4, "q_ItoG"), p_IinG=_fixed(m.p_IinG, 3, "p_IinG"),
         pose_covariance=_dec_cov(m.pose_covariance, "pose_covariance", dim=6),
         track_ids=ids,
-        keypoints=_unpack(m.keypoints, "f8", (2,), "keypoints", count=M),
+        keypoints=_unpack(m.keypoints, "f4", (2,), "keypoints", count=M).astype(np.float64),
         descriptors=_unpack(m.descriptors, "u1", (DESCRIPTOR_BYTES,), "descriptors", count=M),
     )
 
@@ -608,18 +623,14 @@ def _enc_HistoryWindow(x: HistoryWindow) -> pb.HistoryWindow:
     obs_clone = np.asarray(x.obs_clone, dtype=np.int64).reshape(-1)
     if len(obs_clone) and (obs_clone.min() < 0 or obs_clone.max() >= min(K, 65536)):
         raise ProtocolError(f"HistoryWindow.obs_clone: index out of range [0, {min(K, 65536)})")
-    ids = np.asarray(x.obs_track_ids, dtype=np.int64).reshape(-1)
-    base = int(ids.min()) if len(ids) else 0
-    if len(ids) and int(ids.max()) - base >= 2**31:
-        raise ProtocolError("HistoryWindow.obs_track_ids: the window's track ids span 2^31 or more")
     m.obs_clone = _pack(obs_clone, "u2", (), "obs_clone")
-    m.obs_track_base = base
-    m.obs_track_ids = _pack(ids - base, "i4", (), "obs_track_ids")
+    m.obs_track_base, m.obs_track_ids = _pack_ids(x.obs_track_ids, "HistoryWindow.obs_track_ids")
     m.obs_uv = _pack(x.obs_uv, "f4", (2,), "obs_uv")
     m.obs_descriptors = _pack(x.obs_descriptors, "u1", (DESCRIPTOR_BYTES,), "obs_descriptors")
     m.imu_t_ns = _ns_array(x.imu_t)
-    m.imu_gyro = _pack(x.imu_gyro, "f8", (3,), "imu_gyro")
-    m.imu_accel = _pack(x.imu_accel, "f8", (3,), "imu_accel")
+    # f4 IMU: 1e-7 relative, far below any IMU's noise; halves the window's IMU bytes
+    m.imu_gyro = _pack(x.imu_gyro, "f4", (3,), "imu_gyro")
+    m.imu_accel = _pack(x.imu_accel, "f4", (3,), "imu_accel")
     return m
 
 
@@ -645,12 +656,11 @@ def _dec_HistoryWindow(m: pb.HistoryWindow) -> HistoryWindow:
         slam_ids=slam_ids,
         slam_p_FinG=_unpack(m.slam_p_FinG, "f8", (3,), "slam_p_FinG", count=len(slam_ids)),
         obs_clone=obs_clone,
-        obs_track_ids=_unpack(m.obs_track_ids, "i4", (), "obs_track_ids", count=N).astype(np.int64)
-        + int(m.obs_track_base),
+        obs_track_ids=_unpack_ids(m.obs_track_ids, m.obs_track_base, "obs_track_ids", count=N),
         obs_uv=_unpack(m.obs_uv, "f4", (2,), "obs_uv", count=N).astype(np.float64),
         imu_t=imu_t,
-        imu_gyro=_unpack(m.imu_gyro, "f8", (3,), "imu_gyro", count=L),
-        imu_accel=_unpack(m.imu_accel, "f8", (3,), "imu_accel", count=L),
+        imu_gyro=_unpack(m.imu_gyro, "f4", (3,), "imu_gyro", count=L).astype(np.float64),
+        imu_accel=_unpack(m.imu_accel, "f4", (3,), "imu_accel", count=L).astype(np.float64),
         obs_descriptors=desc if len(desc) else np.zeros((0, DESCRIPTOR_BYTES), np.uint8),
     )
 

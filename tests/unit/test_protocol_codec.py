@@ -93,16 +93,20 @@ def messages(draw):
     return codec.HistoryRequest(aid, 9, t, t + 3.0, draw(st.sampled_from(["", aid])))
 
 
+FLOAT32_ON_WIRE = {"HistoryWindow": ("obs_uv", "imu_gyro", "imu_accel"), "Keyframe": ("keypoints",)}
+
+
 def assert_same(a, b, path="msg"):
-    """Structural equality: times to 1 ns, covariances and window xy to float32 precision,
-    rest exact."""
+    """Structural equality: times to 1 ns, covariances and FLOAT32_ON_WIRE fields to float32
+    precision, rest exact."""
     if hasattr(a, "__dataclass_fields__"):
         assert type(a) is type(b), path
         for name in a.__dataclass_fields__:
-            if type(a).__name__ == "HistoryWindow" and name == "obs_uv":
-                # float32 on the wire (normalized image coordinates: ~1e-4 px at f = 500)
-                np.testing.assert_allclose(b.obs_uv, np.asarray(a.obs_uv).reshape(b.obs_uv.shape),
-                                           rtol=2.0**-23, atol=0, err_msg=f"{path}.obs_uv")
+            if name in FLOAT32_ON_WIRE.get(type(a).__name__, ()):
+                # float32 on the wire (image xy ~1e-4 px at f = 500; IMU far below its noise)
+                got, want = getattr(b, name), np.asarray(getattr(a, name))
+                np.testing.assert_allclose(got, want.reshape(got.shape), rtol=2.0**-23, atol=0,
+                                           err_msg=f"{path}.{name}")
                 continue
             assert_same(getattr(a, name), getattr(b, name), f"{path}.{name}")
     elif isinstance(a, (list, tuple)):
@@ -326,3 +330,15 @@ def test_window_observations_cost_14_bytes_each_and_keep_large_track_ids():
         w = _window_with_obs(ids[:10])
         w.obs_clone[0] = 4
         codec.encode(w)
+
+
+def test_keyframe_keypoints_cost_44_bytes_each_with_their_descriptor():
+    rng = _rng(4)
+
+    def kf(n):
+        return codec.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
+                              2**40 + np.arange(n), rng.normal(size=(n, 2)), rng.integers(0, 256, (n, 32), np.uint8))
+    small, big = (codec.encode(kf(n)) for n in (200, 400))
+    assert (len(big) - len(small)) / 200 == pytest.approx(44, abs=0.1)
+    back = codec.decode("Keyframe", big)
+    assert np.array_equal(back.track_ids, 2**40 + np.arange(400))
