@@ -267,6 +267,18 @@ def chi2_value(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray) -> f
 
 
 # ---------------------------------------------------------------------- clones
+def clone_jacobian(st: State, omega_G: np.ndarray | None = None) -> np.ndarray:
+    """(6, n) Jacobian of a new clone's error [dtheta, dp] in the current error state:
+    the IMU pose, plus omega_G / v on t_d with an online time offset."""
+    J = np.zeros((6, st.n))
+    i = st.imu_var.idx
+    J[:, i:i + 6] = np.eye(6)
+    if st.td_var is not None and omega_G is not None:
+        J[0:3, st.td_var.idx] = omega_G
+        J[3:6, st.td_var.idx] = st.imu.v_IinG
+    return J
+
+
 def augment_clone_inplace(st: State, t: float, omega_G: np.ndarray | None = None) -> Clone:
     """Clone the current IMU pose (stochastic cloning).
 
@@ -276,12 +288,7 @@ def augment_clone_inplace(st: State, t: float, omega_G: np.ndarray | None = None
     if st.joint is not None:
         return st.joint.augment_clone_inplace(st, t, omega_G)
     n = st.n
-    J = np.zeros((6, n))
-    i = st.imu_var.idx
-    J[:, i:i + 6] = np.eye(6)
-    if st.td_var is not None and omega_G is not None:
-        J[0:3, st.td_var.idx] = omega_G
-        J[3:6, st.td_var.idx] = st.imu.v_IinG
+    J = clone_jacobian(st, omega_G)
     P = st.P
     JP = J @ P
     Pn = np.empty((n + 6, n + 6))

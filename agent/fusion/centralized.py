@@ -45,10 +45,9 @@ from agent.estimator.updaters import chi2_threshold, compress
 from agent.fusion.centralized_state import JointCovariance
 from agent.fusion.common import View, chi2_of, pad_cols, robust_triangulate_views, view_system
 from agent.fusion.cooperative import CooperativeAgent
-from agent.fusion.exchange import AgentShare
-from agent.fusion.inprocess import check_fleet_sensors
+from agent.fusion.inprocess import Lockstep, check_fleet_sensors
 from agent.fusion.options import FusionOptions
-from agent.pipeline import AgentRun, imu_slices
+from agent.pipeline import AgentRun
 from protocol.sensors import AgentSensors
 
 CENTRALIZED_VARIANTS: tuple[str, ...] = ("ce-cmsckf", "ce-cmsckf-cslam")
@@ -308,28 +307,14 @@ class CentralizedFleet:
     def run(self, progress: Callable[[int, int], None] | None = None) -> list[AgentRun]:
         """Process every frame of every agent; AgentRuns in the order of ``sensors``."""
         n = len(self.sensors)
-        events = sorted((float(f.t), k, j) for k, s in enumerate(self.sensors) for j, f in enumerate(s.frames))
-        slices = [imu_slices(s.imu, np.array([f.t for f in s.frames])) for s in self.sensors]
-        periods = [1.0 / s.calibration.camera_rate_hz for s in self.sensors]
-        pending: list[list[tuple[float, int, AgentShare]]] = [[] for _ in range(n)]
-        order = 0
-        for done, (t, k, j) in enumerate(events, start=1):
+        clock = Lockstep(self.sensors, self.agents, self.options.delay_frames)
+        for done, (k, imu, frame, t) in enumerate(clock.frames(), start=1):
             agent = self.agents[k]
-            due = [p for p in pending[k] if p[0] <= t + 1e-9]
-            if due:
-                pending[k] = [p for p in pending[k] if p[0] > t + 1e-9]
-                for _, _, share in sorted(due, key=lambda p: (p[0], p[1])):
-                    agent.receive(share)
-            agent.process_frame(next(slices[k]), self.sensors[k].frames[j])
+            agent.process_frame(imu, frame)
             if agent.est.st is not None and n > 1:
-                share = agent.share()
-                deliver_t = t + self.options.delay_frames * periods[k] - 1e-6
-                for r in range(n):
-                    if r != k:
-                        order += 1
-                        pending[r].append((deliver_t, order, share))
+                clock.post(k, t, agent.share())
             if progress is not None:
-                progress(done, len(events))
+                progress(done, clock.n_frames)
         runs = []
         for k, (s, agent) in enumerate(zip(self.sensors, self.agents)):
             ft = np.asarray(agent.frame_time_s)

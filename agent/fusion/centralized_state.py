@@ -188,12 +188,7 @@ class JointCovariance:
         self._reserve(k, 6)
         n = st.n
         o = self.off[k]
-        J = np.zeros((6, n))
-        i = st.imu_var.idx
-        J[:, i:i + 6] = np.eye(6)
-        if st.td_var is not None and omega_G is not None:
-            J[0:3, st.td_var.idx] = omega_G
-            J[3:6, st.td_var.idx] = st.imu.v_IinG
+        J = sh.clone_jacobian(st, omega_G)
         P = self.P
         JP = J @ P[o:o + n, :]                      # (6, N); zero in the new slot
         new = slice(o + n, o + n + 6)

@@ -40,6 +40,48 @@ def check_fleet_sensors(variant: str, sensors: list[AgentSensors], frames: str =
                          f"sensors; got {sorted(modes)}{hint}")
 
 
+class Lockstep:
+    """Every agent's frames in (time, agent order) order, with the in-process network: a
+    share posted after an agent's frame at t reaches each other agent ``delay_frames`` of
+    the poster's camera periods later, before that agent's first frame at or after then,
+    in posting order. Shared by the distributed and the centralized fleets."""
+
+    def __init__(self, sensors: list[AgentSensors], agents: list, delay_frames: int):
+        self._sensors, self._agents, self._delay = sensors, agents, delay_frames
+        self._events = sorted((float(f.t), k, j) for k, s in enumerate(sensors) for j, f in enumerate(s.frames))
+        self._slices = [imu_slices(s.imu, np.array([f.t for f in s.frames])) for s in sensors]
+        self._periods = [1.0 / s.calibration.camera_rate_hz for s in sensors]
+        self._pending: list[list[tuple[float, int, AgentShare]]] = [[] for _ in sensors]
+        self._order = 0
+
+    @property
+    def n_frames(self) -> int:
+        return len(self._events)
+
+    def frames(self):
+        """Yield (agent index k, its IMU slice up to the frame, the frame, t), having handed
+        agent k (``receive``) every share due by t."""
+        for t, k, j in self._events:
+            due = [p for p in self._pending[k] if p[0] <= t + 1e-9]
+            if due:
+                self._pending[k] = [p for p in self._pending[k] if p[0] > t + 1e-9]
+                for _, _, share in sorted(due, key=lambda p: (p[0], p[1])):
+                    self._agents[k].receive(share)
+            yield k, next(self._slices[k]), self._sensors[k].frames[j], t
+
+    def post(self, k: int, t: float, share: AgentShare, tamper=None) -> None:
+        """Agent k's share after its frame at t, to every other agent r; tamper(r, share)
+        may replace it per receiver or drop it (None)."""
+        deliver_t = t + self._delay * self._periods[k] - 1e-6
+        for r in range(len(self._sensors)):
+            if r == k:
+                continue
+            s = share if tamper is None else tamper(r, share)
+            if s is not None:
+                self._order += 1
+                self._pending[r].append((deliver_t, self._order, s))
+
+
 class CooperativeFleet:
     """Agents of one fleet and the in-process exchange between them.
 
@@ -72,40 +114,21 @@ class CooperativeFleet:
     def run(self, progress: Callable[[int, int], None] | None = None) -> list[AgentRun]:
         """Process every frame of every agent; AgentRuns in the order of ``sensors``."""
         n = len(self.sensors)
-        events = []
-        for k, s in enumerate(self.sensors):
-            for j, f in enumerate(s.frames):
-                events.append((float(f.t), k, j))
-        events.sort()
-        slices = [imu_slices(s.imu, np.array([f.t for f in s.frames])) for s in self.sensors]
-        periods = [1.0 / s.calibration.camera_rate_hz for s in self.sensors]
-        pending: list[list[tuple[float, int, AgentShare]]] = [[] for _ in range(n)]
-        order = 0
+        clock = Lockstep(self.sensors, self.agents, self.options.delay_frames)
+        tamper = None if self.tamper is None else (lambda r, share: self.tamper(share, self.agents[r].agent_id))
         wall0 = time.perf_counter()
-        for done, (t, k, j) in enumerate(events, start=1):
+        for done, (k, imu, frame, t) in enumerate(clock.frames(), start=1):
             agent = self.agents[k]
-            due = [p for p in pending[k] if p[0] <= t + 1e-9]
-            if due:
-                pending[k] = [p for p in pending[k] if p[0] > t + 1e-9]
-                for _, _, share in sorted(due, key=lambda p: (p[0], p[1])):
-                    agent.receive(share)
-            agent.process_frame(next(slices[k]), self.sensors[k].frames[j])
+            agent.process_frame(imu, frame)
             # options.share_every: agents share every N-th frame (the network's rate), not per frame.
             if (self.variant != "indp-slam" and agent.est.st is not None
                     and agent.seq % self.options.share_every == 0):
                 share = agent.share()
                 if self.measure_bandwidth:
                     self._count_bytes(k, share, n - 1)
-                deliver_t = t + self.options.delay_frames * periods[k] - 1e-6
-                for r in range(n):
-                    if r == k:
-                        continue
-                    s = share if self.tamper is None else self.tamper(share, self.agents[r].agent_id)
-                    if s is not None:
-                        order += 1
-                        pending[r].append((deliver_t, order, s))
+                clock.post(k, t, share, tamper)
             if progress is not None:
-                progress(done, len(events))
+                progress(done, clock.n_frames)
         wall = time.perf_counter() - wall0
         runs = []
         for s, agent in zip(self.sensors, self.agents):
