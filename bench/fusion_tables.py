@@ -63,6 +63,9 @@ ROW_SPECS = {
     "dc-full-history@w3": ("dc-full-history", {"w_other": 0.003}),
     "dc-full-history@share10": ("dc-full-history", {"share_every": 10}),
     "dc-cmsckf-trace": ("dc-cmsckf", {"weights": "trace"}),
+    # CI weights minimizing the trace / log-determinant of each update's posterior (§IV-C.1)
+    "dc-full-history@trace": ("dc-full-history", {"weights": "trace"}),
+    "dc-full-history@det": ("dc-full-history", {"weights": "det"}),
     "naive-ekf": ("dc-cmsckf", {"weights": "naive"}),
 }
 ROWS = ("indp", "indp-slam", "dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window", "dc-full-history")

@@ -59,35 +59,92 @@ def fixed_weights(n_others: int, w_other: float = 0.001) -> np.ndarray:
     return np.array([1.0 - n_others * w_other] + [w_other] * n_others)
 
 
+class _WeightCost:
+    """The CI posterior cost of eq 21 as a function of the weights, on (m, m) matrices only.
+
+    With P~ = P_ii / w_0, S(w) = H_i P_ii H_i^T / w_0 + sum_l A_l / w_l + R and
+    A_l = H_l P_ll H_l^T (eq 22), the posterior P~ - P~ H_i^T S^-1 H_i P~ has
+      trace  = tr(P_ii) / w_0 - tr(S^-1 M) / w_0^2,          M = H_i P_ii^2 H_i^T,
+      logdet = logdet P_ii - n log w_0 + logdet S_o - logdet S,  S_o = S - H_i P_ii H_i^T / w_0
+    (matrix determinant lemma), so one evaluation costs an (m, m) Cholesky instead of the
+    (n, n) posterior. value_and_grad gives the cost and its gradient in the weights.
+    """
+
+    def __init__(self, P_ii, H_i, others: list[OtherRobot], R, criterion: str) -> None:
+        PHt = P_ii @ H_i.T
+        self.n = P_ii.shape[0]
+        self.criterion = criterion
+        self.A = [H_i @ PHt] + [o.H @ o.P @ o.H.T for o in others]
+        self.M = PHt.T @ PHt
+        self.trP = float(np.trace(P_ii))
+        self.R = np.asarray(R, dtype=float)
+
+    def value_and_grad(self, w: np.ndarray) -> tuple[float, np.ndarray]:
+        S = self.R + sum(A / wl for A, wl in zip(self.A, w))
+        try:
+            cS = scipy.linalg.cho_factor(S)
+        except np.linalg.LinAlgError:
+            return np.inf, np.zeros(len(w))
+        w0 = w[0]
+        g = np.zeros(len(w))
+        if self.criterion == "trace":
+            SiM = scipy.linalg.cho_solve(cS, self.M)
+            t = float(np.trace(SiM))
+            X = scipy.linalg.cho_solve(cS, SiM.T)  # S^-1 M S^-1 (symmetric)
+            # d tr(S^-1 M) / d w_l = tr(A_l X) / w_l^2
+            dt = np.array([float(np.sum(A * X)) for A in self.A]) / w**2
+            g[0] = -self.trP / w0**2 + 2.0 * t / w0**3
+            g -= dt / w0**2
+            return self.trP / w0 - t / w0**2, g
+        S_o = S - self.A[0] / w0
+        try:
+            cSo = scipy.linalg.cho_factor(S_o)
+        except np.linalg.LinAlgError:
+            return np.inf, g
+        logdet = lambda c: 2.0 * float(np.sum(np.log(np.diag(c[0]))))
+        val = -self.n * np.log(w0) + logdet(cSo) - logdet(cS)
+        trS = np.array([float(np.sum(scipy.linalg.cho_solve(cS, A).diagonal())) for A in self.A])
+        trSo = np.array([0.0] + [float(np.sum(scipy.linalg.cho_solve(cSo, A).diagonal())) for A in self.A[1:]])
+        g = (trS - trSo) / w**2
+        g[0] -= self.n / w0
+        return val, g
+
+
 def _posterior_cost(P_ii, H_i, others, R, weights, criterion: str) -> float:
-    _, P_post = ci_ekf_update(P_ii, H_i, others, np.zeros(H_i.shape[0]), R, weights)
-    if criterion == "trace":
-        return float(np.trace(P_post))
-    sign, logdet = np.linalg.slogdet(P_post)
-    return float(logdet) if sign > 0 else np.inf
+    """Trace or log-determinant of the CI posterior P_ii (eq 21) for these weights."""
+    return _WeightCost(P_ii, H_i, others, R, criterion).value_and_grad(np.asarray(weights, float))[0]
 
 
-def optimal_weights(P_ii, H_i, others: list[OtherRobot], R, criterion: str = "trace") -> np.ndarray:
+def optimal_weights(P_ii, H_i, others: list[OtherRobot], R, criterion: str = "trace",
+                    start: np.ndarray | None = None) -> np.ndarray:
     """CI weights minimizing the trace or log-determinant of P_ii,k|k ([24], §IV-C.1).
 
-    Weights live on the simplex; parameterized by a softmax so the search is unconstrained.
+    Weights live on the simplex, w = softmax([0, z]); L-BFGS-B on z with the analytic
+    gradient of _WeightCost, started from ``start`` (default: equal weights) and never
+    returning weights worse than that start.
     """
     if criterion not in ("trace", "det"):
         raise ValueError(f"criterion must be 'trace' or 'det', got {criterion!r}")
     n = 1 + len(others)
+    if n == 1:
+        return np.ones(1)
+    cost = _WeightCost(P_ii, H_i, others, R, criterion)
 
     def weights_of(z):
-        logits = np.concatenate([[0.0], np.atleast_1d(z)])
+        logits = np.concatenate([[0.0], z])
         w = np.exp(logits - logits.max())
-        w = np.clip(w / w.sum(), 1e-9, None)
         return w / w.sum()
 
-    cost = lambda z: _posterior_cost(P_ii, H_i, others, R, weights_of(z), criterion)
-    if n == 2:
-        res = scipy.optimize.minimize_scalar(cost, bounds=(-20.0, 20.0), method="bounded")
-        return weights_of(np.array([res.x]))
-    res = scipy.optimize.minimize(cost, np.zeros(n - 1), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-12})
-    return weights_of(res.x)
+    def fun(z):
+        w = weights_of(z)
+        f, g = cost.value_and_grad(w)
+        return f, w[1:] * (g[1:] - g @ w)  # chain rule through the softmax (z_0 = 0 fixed)
+
+    w_start = np.full(n, 1.0 / n) if start is None else np.asarray(start, float)
+    z0 = np.log(w_start[1:] / w_start[0])
+    res = scipy.optimize.minimize(fun, z0, jac=True, method="L-BFGS-B", bounds=[(-25.0, 25.0)] * (n - 1))
+    w = weights_of(res.x)
+    return w if fun(res.x)[0] <= fun(z0)[0] else w_start
 
 
 def left_nullspace_split(H_f: np.ndarray):

@@ -623,10 +623,9 @@ class CooperativeAgent(OwnFramesMixin):
         if self.opts.weights == "naive":
             dx, P_post = naive_ekf_update(st.P, H_i, robots, r, R)
         else:
-            if self.opts.weights == "fixed":
-                weights = fixed_weights(len(robots), w_other)
-            else:
-                weights = optimal_weights(st.P, H_i, robots, R, self.opts.weights)
+            weights = fixed_weights(len(robots), w_other)
+            if self.opts.weights != "fixed":  # optimized, never worse than the fixed ones
+                weights = optimal_weights(st.P, H_i, robots, R, self.opts.weights, start=weights)
             dx, P_post = ci_ekf_update(st.P, H_i, robots, r, R, weights)
         st.P = np.ascontiguousarray(P_post)
         sh.check_psd(st.P, "CI-EKF common update")

@@ -19,7 +19,9 @@ def _default_places() -> PlacesOptions:
 @dataclass
 class FusionOptions:
     """w_other: fixed CI weight of each other robot (paper §V: 0.001); weights: "fixed", the
-    optimal "trace" / "det" criterion ([24]), or "naive" (plain EKF ignoring the unknown
+    optimal "trace" / "det" criterion ([24]: per update, the weights that minimize the
+    trace / log-determinant of the posterior, searched from the fixed ones and never worse
+    than them; agent.fusion.ci.optimal_weights), or "naive" (plain EKF ignoring the unknown
     cross-correlations: inconsistent, for comparison only); w_other_constraint and
     constraint_sigma_m: CI weight and synthetic noise (m) of the SLAM-feature constraint
     update of dc-full-window (paper §V: 0.005, 2 cm); delay_frames: frames between an agent

@@ -151,3 +151,37 @@ def test_feature_constraint_linearization():
     # With the true feature p (both errors dp = p - p_hat), r = H_a dp_a + H_b dp_b exactly.
     p = np.array([1.05, 1.95, 3.02])
     np.testing.assert_allclose(H_a @ (p - p_a) + H_b @ (p - p_b), r, atol=1e-12)
+
+
+def test_weight_cost_matches_the_posterior_and_its_gradient():
+    """The (m, m) trace / logdet formulas equal the (n, n) posterior's; gradient by finite differences."""
+    from agent.fusion.ci import _WeightCost
+
+    rng = np.random.default_rng(7)
+    n, m = 9, 5
+    P_i = _spd(rng, n)
+    others = [OtherRobot(rng.normal(size=(m, k)), _spd(rng, k, 0.3)) for k in (4, 6)]
+    H_i, R = rng.normal(size=(m, n)), _spd(rng, m, 0.05)
+    w = np.array([0.6, 0.3, 0.1])
+    _, P_post = ci_ekf_update(P_i, H_i, others, np.zeros(m), R, w)
+    for criterion, direct in (("trace", np.trace(P_post)), ("det", np.linalg.slogdet(P_post)[1] - np.linalg.slogdet(P_i)[1])):
+        c = _WeightCost(P_i, H_i, others, R, criterion)
+        f, g = c.value_and_grad(w)
+        assert f == pytest.approx(direct, rel=1e-9)
+        h = 1e-6
+        fd = [(c.value_and_grad(w + h * e)[0] - c.value_and_grad(w - h * e)[0]) / (2 * h) for e in np.eye(3)]
+        np.testing.assert_allclose(g, fd, rtol=1e-5)
+
+
+def test_optimal_weights_with_many_components_beat_every_sampled_weight():
+    rng = np.random.default_rng(8)
+    n, m = 12, 8
+    P_i = _spd(rng, n)
+    others = [OtherRobot(rng.normal(size=(m, 6)), _spd(rng, 6, s)) for s in (0.01, 0.1, 1.0, 3.0)]
+    H_i, R = rng.normal(size=(m, n)), 0.1 * np.eye(m)
+    w = optimal_weights(P_i, H_i, others, R, "trace", start=fixed_weights(4, 0.001))
+    assert w.shape == (5,) and abs(w.sum() - 1) < 1e-9 and np.all(w > 0)
+    trace = lambda w: np.trace(ci_ekf_update(P_i, H_i, others, np.zeros(m), R, w)[1])
+    best = trace(w)
+    assert best <= trace(fixed_weights(4, 0.001)) + 1e-9
+    assert all(best <= trace(rng.dirichlet(np.ones(5))) + 1e-9 for _ in range(200))
