@@ -124,24 +124,27 @@ def triangulate_batch(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts, stats):
     """
     CI, XN, W, mask = CI.copy(), XN.copy(), W.copy(), mask.copy()
     F = len(CI)
-    for it in range(3):
-        pf, valid, e2 = _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts)
-        if it == 2:
-            break
-        worst = np.argmax(e2, axis=1)
-        drop = valid & (e2[np.arange(F), worst] > _OBS_GATE * opts.chi2_multiplier) \
-            & (mask.sum(1) > opts.min_track_length)
+    pf, valid, e2 = _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts)
+    redo = np.arange(F)        # features triangulated in the last round
+    for it in range(2):
+        worst = np.argmax(e2[redo], axis=1)
+        drop = valid[redo] & (e2[redo, worst] > _OBS_GATE * opts.chi2_multiplier) \
+            & (mask[redo].sum(1) > opts.min_track_length)
         if not drop.any():
             break
         stats["outlier_obs"] = stats.get("outlier_obs", 0) + int(drop.sum())
-        for f in np.flatnonzero(drop):
+        for f, k in zip(redo[drop], worst[drop]):
             # Remove observation `worst` by shifting the rest left (keeps padding at the end).
-            k = worst[f]
             for arr in (CI, XN, W, mask):
                 arr[f, k:-1] = arr[f, k + 1:].copy()
             mask[f, -1] = False
             W[f, -1] = 0.0
             CI[f, -1] = CI[f, 0]
+        # Only the features that lost an observation change: each feature's rows of the
+        # padded problem are independent of the others', so re-solve those alone.
+        redo = redo[drop]
+        pf[redo], valid[redo], e2[redo] = _triangulate_once(Rc, pc, CI[redo], XN[redo], W[redo], mask[redo],
+                                                            R_CtoI, p_CinI, opts)
     return pf, valid, mask, W, CI, XN
 
 

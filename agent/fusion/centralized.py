@@ -43,7 +43,7 @@ from scipy.stats import chi2
 from agent.estimator.state import State
 from agent.estimator.updaters import chi2_threshold, compress
 from agent.fusion.centralized_state import JointCovariance
-from agent.fusion.common import View, chi2_of, pad_cols, robust_triangulate_views, view_system
+from agent.fusion.common import View, chi2_of, pad_cols, robust_triangulate_views_batch, view_systems
 from agent.fusion.cooperative import CooperativeAgent
 from agent.fusion.inprocess import Lockstep, check_fleet_sensors
 from agent.fusion.options import FusionOptions
@@ -187,10 +187,8 @@ class CentralizedFleet:
         claimed: set[tuple[int, int]] = set()
         keys: dict[tuple, tuple[State, list]] = {}
         cnt = self.counters[k]
-        for tid, tr in msckf.items():
-            links = links_of.get(tid)
-            if not links:
-                continue
+
+        def select(links: dict):
             target = None           # (a, their, SlamFeature) for a common SLAM feature
             tracks = []             # (a, their, Track) other agents' unused tracks
             for a, their in sorted(links.items()):
@@ -206,14 +204,40 @@ class CentralizedFleet:
                 tr_a = self.agents[a].est.tracks.get(their)
                 if tr_a is not None and len(tr_a.times) >= self.options.min_other_obs:
                     tracks.append((a, their, tr_a))
+            return target, tracks
+
+        tri_kw = dict(iters=eo.max_triangulation_iters, min_depth=eo.triangulation_min_depth_m,
+                      max_depth=eo.triangulation_max_depth_m)
+        # Nothing but ``claimed`` changes during the loop below, and it rarely changes which
+        # tracks a feature uses: triangulate every linked feature's first choice in one
+        # batched pass; a feature whose choice the claims change is redone on its own.
+        spec = {}
+        for tid, tr in msckf.items():
+            links = links_of.get(tid)
+            if links:
+                target, tracks = select(links)
+                if target is None and tracks:
+                    spec[tid] = (tracks, [self._view(k, tr, fej)] + [self._view(a, t, fej) for a, _, t in tracks])
+        if spec:
+            for tid, got in zip(list(spec), robust_triangulate_views_batch(
+                    [[b[0] for b in built] for _, built in spec.values()], self._obs_gate, 3, **tri_kw)):
+                spec[tid] += (got,)
+        for tid, tr in msckf.items():
+            links = links_of.get(tid)
+            if not links:
+                continue
+            target, tracks = select(links)
             if target is None and not tracks:
                 continue
             owners = [k] + [a for a, _, _ in tracks]
-            built = [self._view(k, tr, fej)] + [self._view(a, t, fej) for a, _, t in tracks]
             if target is None:
-                pf, views, drops = robust_triangulate_views(
-                    [b[0] for b in built], self._obs_gate, None, 3, iters=eo.max_triangulation_iters,
-                    min_depth=eo.triangulation_min_depth_m, max_depth=eo.triangulation_max_depth_m)
+                sp = spec.get(tid)
+                if sp is not None and [t[:2] for t in sp[0]] == [t[:2] for t in tracks]:
+                    built, (pf, views, drops) = sp[1], sp[2]
+                else:
+                    built = [self._view(k, tr, fej)] + [self._view(a, t, fej) for a, _, t in tracks]
+                    pf, views, drops = robust_triangulate_views_batch([[b[0] for b in built]], self._obs_gate, 3,
+                                                                      **tri_kw)[0]
                 cnt["common_outlier_observations"] += drops
                 if pf is None:
                     cnt["common_triangulation_failed"] += 1
@@ -223,13 +247,19 @@ class CentralizedFleet:
                              for v, (cur, lin, vars_) in zip(views, built)]
                 pf_lin = pf_res = pf
             else:
+                built = [self._view(k, tr, fej)] + [self._view(a, t, fej) for a, _, t in tracks]
                 f = target[2]
                 pf_res = f.p_FinG
                 pf_lin = f.p_fej if (fej and f.p_fej is not None) else f.p_FinG
+            n_b = len(built)
+            same = all(lin is cur for cur, lin, _ in built) and pf_lin is pf_res
+            sys_ = view_systems([b[0] for b in built] + ([] if same else [b[1] for b in built]),
+                                np.stack([pf_res] * n_b + ([] if same else [pf_lin] * n_b)))
+            sys_lin = sys_ if same else sys_[n_b:]
             blocks, Hf_rows, r_rows, ok = [], [], [], True
-            for a, (cur, lin, vars_) in zip(owners, built):
-                _, _, r, depth = view_system(cur, pf_res)
-                H_x, H_f, _, _ = view_system(lin, pf_lin)
+            for j, (a, (cur, lin, vars_)) in enumerate(zip(owners, built)):
+                _, _, r, depth = sys_[j]
+                H_x, H_f, _, _ = sys_lin[j]
                 if np.any(depth <= 0):
                     ok = False
                     break

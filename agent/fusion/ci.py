@@ -197,3 +197,31 @@ def naive_ekf_update(P_ii, H_i, others: list[OtherRobot], r, R):
     K = scipy.linalg.cho_solve(cho, PHt.T).T
     P_post = P_ii - K @ PHt.T
     return K @ r, 0.5 * (P_post + P_post.T)
+
+
+def split_projection_joint_many(features: list) -> list[tuple[np.ndarray, list[np.ndarray], np.ndarray]]:
+    """The joint rows of split_projection (eq 24, first equation) for many features at once.
+
+    features: per feature (H_x_i, H_f_i, r_i, others) as split_projection's arguments.
+    Returns per feature (joint_H_i, joint_H_others, joint_r), the same rows as
+    split_projection up to an orthonormal change of basis (the range and nullspace bases
+    come from the same Householder QR, batched over every robot's H_f in one call), which
+    leaves the update and its chi2 unchanged. The own nullspace rows are not formed: the
+    estimator's MSCKF already applied them.
+    """
+    sys_ = [(H, Hf, r) for H_x_i, Hf_i, r_i, others in features for H, Hf, r in [(H_x_i, Hf_i, r_i)] + list(others)]
+    m = max(len(s[1]) for s in sys_)
+    Hf = np.zeros((len(sys_), m, 3))
+    for j, s in enumerate(sys_):
+        Hf[j, :len(s[1])] = s[1]
+    Q1, U = np.linalg.qr(Hf, mode="reduced")                     # (V, m, 3), (V, 3, 3)
+    out, j = [], 0
+    for H_x_i, _, _, others in features:
+        n = 1 + len(others)
+        rows_H = [Q1[j + l, :len(s[1])].T @ s[0] for l, s in enumerate(sys_[j:j + n])]
+        rows_r = np.concatenate([Q1[j + l, :len(s[1])].T @ s[2] for l, s in enumerate(sys_[j:j + n])])
+        Q, _ = np.linalg.qr(U[j:j + n].reshape(3 * n, 3), mode="complete")
+        N = Q[:, 3:]                                               # left nullspace of [U_i; U_o...]
+        out.append((N[:3].T @ rows_H[0], [N[3 * l:3 * l + 3].T @ rows_H[l] for l in range(1, n)], N.T @ rows_r))
+        j += n
+    return out

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.estimator.features import jacobians, predict, triangulate
+from agent.estimator.features import jacobians, predict, project_jacobian, triangulate
+from geometry.so3 import skew
 
 
 @dataclass
@@ -126,4 +127,201 @@ def pad_cols(H: np.ndarray, n: int) -> np.ndarray:
         return H
     out = np.zeros((H.shape[0], n))
     out[:, :H.shape[1]] = H
+    return out
+
+
+# ---------------------------------------------------------------------- batched (one numpy pass)
+def _flatten(view_sets: list[list[View]]):
+    """Every observation of every view of every feature, concatenated (view order kept).
+
+    Returns per observation R_ItoG (N,3,3), p_IinG (N,3), R_CtoI (N,3,3), p_CinI (N,3),
+    xn (N,2), W (N,2,2), feature index (N,), view index in its feature (N,), index in its
+    view (N,); and per feature its observation count (F,).
+    """
+    views = [v for vs in view_sets for v in vs]
+    n_v = np.array([len(v) for v in views], dtype=np.int64)
+    R = np.concatenate([v.R_ItoG for v in views])
+    p = np.concatenate([v.p_IinG for v in views])
+    Rci = np.repeat(np.stack([v.R_CtoI for v in views]), n_v, axis=0)
+    pci = np.repeat(np.stack([v.p_CinI for v in views]), n_v, axis=0)
+    xn = np.concatenate([v.xn for v in views])
+    W = np.concatenate([v.W for v in views])
+    per_feat = np.array([len(vs) for vs in view_sets], dtype=np.int64)
+    fv = np.repeat(np.arange(len(view_sets)), per_feat)            # feature of each view
+    vi = np.arange(len(views)) - np.repeat(np.cumsum(per_feat) - per_feat, per_feat)
+    f_obs = np.repeat(fv, n_v)
+    v_obs = np.repeat(vi, n_v)
+    m_obs = np.arange(len(R)) - np.repeat(np.cumsum(n_v) - n_v, n_v)
+    n_f = np.bincount(f_obs, minlength=len(view_sets))
+    return R, p, Rci, pci, xn, W, f_obs, v_obs, m_obs, n_f
+
+
+def _padded_slots(f_obs: np.ndarray, n_f: np.ndarray):
+    """(feature, slot) of every flattened observation in an (F, max obs) padded layout."""
+    start = np.cumsum(n_f) - n_f
+    return f_obs, np.arange(len(f_obs)) - start[f_obs]
+
+
+def triangulate_views_batch(view_sets: list[list[View]], iters: int = 8, min_depth: float = 0.1,
+                            max_depth: float = 60.0):
+    """triangulate_views for F features in one padded numpy pass.
+
+    view_sets: per feature its views (the first view's first camera is the anchor).
+    Returns p_FinG (F,3) and ok (F,) bool (False where triangulate_views returns None).
+    Same steps and tests as features.triangulate (linear init by SVD least squares, its
+    depth and conditioning checks, anchored inverse-depth Gauss-Newton with the same
+    per-feature convergence test, range and in-front checks); padded observations have
+    zero whitening and zero linear-system rows, so they change none of the sums.
+    """
+    F = len(view_sets)
+    R, p, Rci, pci, xn_f, W_f, f_obs, _, _, n_f = _flatten(view_sets)
+    fi, si = _padded_slots(f_obs, n_f)
+    M = int(n_f.max())
+    # Camera poses as triangulate_views forms them (R_CtoG = R_ItoG R_CtoI, p_CinG).
+    Rc_f = R @ Rci
+    pc_f = p + (R @ pci[..., None])[..., 0]
+    Rc = np.broadcast_to(np.eye(3), (F, M, 3, 3)).copy()
+    pc = np.zeros((F, M, 3))
+    xn = np.zeros((F, M, 2))
+    W = np.zeros((F, M, 2, 2))
+    mask = np.zeros((F, M), bool)
+    Rc[fi, si], pc[fi, si], xn[fi, si], W[fi, si], mask[fi, si] = Rc_f, pc_f, xn_f, W_f, True
+    RA = Rc[:, 0]
+    RcT = Rc.transpose(0, 1, 3, 2)
+    R_AtoC = RcT @ RA[:, None]                                        # (F,M,3,3)
+    p_AinC = (RcT @ (pc[:, :1] - pc)[..., None])[..., 0]              # (F,M,3)
+    # Linear initial guess [b]x (R p + t) = 0, least squares through the SVD of A (as lstsq).
+    b = np.concatenate([xn, np.ones((F, M, 1))], axis=2)
+    Bx = skew(b) * mask[..., None, None]
+    A = (Bx @ R_AtoC).reshape(F, 3 * M, 3)
+    y = -(Bx @ p_AinC[..., None]).reshape(F, 3 * M)
+    U, sv, Vt = np.linalg.svd(A, full_matrices=False)
+    s_safe = np.where(sv > 0, sv, 1.0)
+    p_A = (Vt.transpose(0, 2, 1) @ ((U.transpose(0, 2, 1) @ y[..., None])[..., 0] * np.where(sv > 0, 1.0 / s_safe, 0.0))[..., None])[..., 0]
+    ok = (p_A[:, 2] > min_depth) & (p_A[:, 2] < max_depth)
+    ok &= ~((sv[:, -1] < 1e-9 * sv[:, 0]) | (sv[:, 0] / np.maximum(sv[:, -1], 1e-300) > 1e4))
+    z0 = np.where(ok, p_A[:, 2], 1.0)
+    x = np.where(ok[:, None], np.stack([p_A[:, 0] / z0, p_A[:, 1] / z0, 1.0 / z0], axis=1), [0.0, 0.0, 1.0])
+    dh = np.concatenate([R_AtoC[..., :2], p_AinC[..., None]], axis=3)  # (F,M,3,3)
+    run = ok.copy()
+    cost_prev = np.full(F, np.inf)
+    eye = np.eye(3)
+    for _ in range(iters):
+        if not run.any():
+            break
+        h = (R_AtoC @ np.concatenate([x[:, :2], np.ones((F, 1))], 1)[:, None, :, None])[..., 0] \
+            + x[:, None, 2:3] * p_AinC                                # (F,M,3) = rho p_FinC
+        behind = run & np.any(mask & (h[..., 2] <= 0), axis=1)
+        ok &= ~behind
+        run &= ~behind
+        h[..., 2] = np.where(mask & run[:, None], h[..., 2], 1.0)
+        z = h[..., :2] / h[..., 2:3]
+        res = (W @ (xn - z)[..., None])[..., 0].reshape(F, 2 * M)
+        Jz = project_jacobian(h.reshape(-1, 3)).reshape(F, M, 2, 3) @ dh
+        J = (W @ Jz).reshape(F, 2 * M, 3)
+        cost = np.einsum("fi,fi->f", res, res)
+        JtJ = np.where(run[:, None, None], J.transpose(0, 2, 1) @ J + 1e-9 * eye, eye)
+        Jtr = np.where(run[:, None], (J.transpose(0, 2, 1) @ res[..., None])[..., 0], 0.0)
+        try:
+            dx = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            dx = np.zeros((F, 3))
+            for f in np.flatnonzero(run):
+                try:
+                    dx[f] = np.linalg.solve(JtJ[f], Jtr[f])
+                except np.linalg.LinAlgError:   # features.triangulate returns None here
+                    ok[f] = run[f] = False
+        x = np.where(run[:, None], x + dx, x)
+        conv = (np.abs(cost_prev - cost) < 1e-6 * np.maximum(cost, 1e-12)) & (np.max(np.abs(dx), axis=1) < 1e-8)
+        cost_prev = np.where(run, cost, cost_prev)
+        run &= ~conv
+    ok &= (x[:, 2] > 1.0 / max_depth) & (x[:, 2] < 1.0 / min_depth)
+    rho = np.where(ok, x[:, 2], 1.0)
+    p_FinA = np.stack([x[:, 0], x[:, 1], np.ones(F)], axis=1) / rho[:, None]
+    p_FinG = (RA @ p_FinA[..., None])[..., 0] + pc[:, 0]
+    # Every observing camera must see it in front (predict with identity extrinsics).
+    p_FinC = ((p_FinG[:, None] - pc)[..., None, :] @ Rc)[..., 0, :]
+    ok &= ~np.any(mask & (p_FinC[..., 2] < min_depth), axis=1)
+    return p_FinG, ok
+
+
+def robust_triangulate_views_batch(view_sets: list[list[View]], gate: float, max_drops: int = 3,
+                                   **tri_kwargs) -> list:
+    """robust_triangulate_views (min_obs 2 per view) for F features, each round of
+    triangulations in one triangulate_views_batch pass.
+
+    Returns per feature (p_FinG (3,) or None, views kept, drops), as the per-feature call.
+    """
+    cur = [list(vs) for vs in view_sets]
+    drops = [0] * len(cur)
+    out: list = [None] * len(cur)
+    active = [f for f in range(len(cur))]
+    while active:
+        sets = [cur[f] for f in active]
+        pf, ok = triangulate_views_batch(sets, **tri_kwargs)
+        R, p, Rci, pci, xn, W, f_obs, v_obs, m_obs, n_f = _flatten(sets)
+        # Whitened residual of every observation at its feature's estimate (predict's steps).
+        d = pf[f_obs] - p
+        p_FinI = (d[:, None, :] @ R)[:, 0, :]
+        p_FinC = ((p_FinI - pci)[:, None, :] @ Rci)[:, 0, :]
+        z = p_FinC[:, :2] / np.where(p_FinC[:, 2:3] != 0.0, p_FinC[:, 2:3], 1.0)
+        e = (W @ (xn - z)[..., None])[..., 0]
+        e2 = np.sum(e * e, axis=1)
+        fi, si = _padded_slots(f_obs, n_f)
+        E = np.full((len(sets), int(n_f.max())), -np.inf)
+        E[fi, si] = e2
+        worst = np.argmax(E, axis=1)                  # first largest, in view order
+        start = np.cumsum(n_f) - n_f
+        nxt = []
+        for j, f in enumerate(active):
+            if not ok[j]:
+                out[f] = (None, cur[f], drops[f])
+                continue
+            k = start[j] + worst[j]
+            if e2[k] <= gate or drops[f] == max_drops:
+                out[f] = (pf[j], cur[f], drops[f])
+                continue
+            vi, m = int(v_obs[k]), int(m_obs[k])
+            v = cur[f][vi]
+            if len(v) <= 2:
+                out[f] = (None, cur[f], drops[f])   # an outlier we cannot drop
+                continue
+            keep = np.arange(len(v)) != m
+            cur[f] = cur[f][:vi] + [View(v.R_ItoG[keep], v.p_IinG[keep], v.xn[keep], v.W[keep], v.R_CtoI,
+                                         v.p_CinI, np.asarray(v.clone_index)[keep])] + cur[f][vi + 1:]
+            drops[f] += 1
+            nxt.append(f)
+        active = nxt
+    return out
+
+
+def view_systems(views: list[View], p_FinG: np.ndarray) -> list:
+    """view_system of many views in one numpy pass; p_FinG (V,3), one point per view.
+
+    Returns per view (H_x (2M, 6K), H_f (2M, 3), r (2M,), depth (M,)) as view_system.
+    """
+    R, p, Rci, pci, xn, W, v_obs, _, m_obs, n_v = _flatten([[v] for v in views])
+    pf = np.asarray(p_FinG, float)[v_obs]
+    d = pf - p
+    p_FinI = (d[:, None, :] @ R)[:, 0, :]
+    p_FinC = ((p_FinI - pci)[:, None, :] @ Rci)[:, 0, :]
+    z = p_FinC[:, :2] / p_FinC[:, 2:3]
+    r = np.einsum("mij,mj->mi", W, xn - z)
+    Hp = project_jacobian(p_FinC)
+    R_GtoC = Rci.transpose(0, 2, 1) @ R.transpose(0, 2, 1)
+    HpR = Hp @ R_GtoC
+    WHpR = W @ HpR
+    Hth = W @ (HpR @ skew(pf - p))
+    Hp_w = W @ -HpR
+    out = []
+    start = np.cumsum(n_v) - n_v
+    for j, v in enumerate(views):
+        s, M = start[j], int(n_v[j])
+        ci = np.asarray(v.clone_index, int)
+        K = int(np.max(ci)) + 1
+        H_x = np.zeros((M, 2, K, 6))
+        H_x[np.arange(M), :, ci, 0:3] = Hth[s:s + M]
+        H_x[np.arange(M), :, ci, 3:6] = Hp_w[s:s + M]
+        out.append((H_x.reshape(2 * M, 6 * K), WHpR[s:s + M].reshape(-1, 3), r[s:s + M].reshape(-1),
+                    p_FinC[s:s + M, 2]))
     return out

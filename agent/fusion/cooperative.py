@@ -52,8 +52,9 @@ from agent.estimator import state as sh
 from agent.estimator.camera import undistort, whitening
 from geometry.so3 import quat_to_rot
 from agent.fusion.ci import (OtherRobot, ci_ekf_update, feature_constraint, fixed_weights, naive_ekf_update,
-                             optimal_weights, split_projection)
-from agent.fusion.common import View, chi2_of, pad_cols, robust_triangulate_views, view_system
+                             optimal_weights, split_projection_joint_many)
+from agent.fusion.common import (View, chi2_of, pad_cols, robust_triangulate_views_batch, view_system,
+                                 view_systems)
 from agent.fusion.exchange import AgentShare, make_share
 from agent.fusion.history import HistoryStore
 from agent.fusion.options import FusionOptions
@@ -389,73 +390,105 @@ class CooperativeAgent(OwnFramesMixin):
         Sources of one of my tracks: per linked agent its live track (observations in its
         shared window; component = its summary) and, with history, its linked historical
         track (observations in stored windows older than its live window; one component per
-        window). Returns (blocks, pairs, history pairs)."""
+        window). Returns (blocks, pairs, history pairs).
+
+        Without history every feature of the frame is independent of the others' gate
+        results, so all are triangulated (robust_triangulate_views_batch) and linearized
+        (view_systems) in one numpy pass each; with history the component cap depends on
+        the previous features' gates, so features go one at a time through the same code."""
         st = self.est.st
         clones = st.clone_list()
-        k_of = {c.t: k for k, c in enumerate(clones)}
-        K = len(clones)
-        clone_cols = st.cols([c.var for c in clones])
-        P_cc = st.P[np.ix_(clone_cols, clone_cols)]
-        blocks, pairs, hpairs = [], [], []
+        ctx = {"clones": clones, "k_of": {c.t: k for k, c in enumerate(clones)}, "K": len(clones),
+               "clone_cols": st.cols([c.var for c in clones])}
+        ctx["P_cc"] = st.P[np.ix_(ctx["clone_cols"], ctx["clone_cols"])]
+        out = ([], [], [])
         hist_comps = self._frame_hist_comps = set()   # history windows in this frame's CI update
-        eo = self.est.opts
-        for tid in consumed:
-            links = self.assoc.get(tid) or {}
-            hlinks = self.hassoc.get(tid) or {} if self.history is not None else {}
-            if not links and not hlinks:
+        if self.history is None:
+            cands = [c for c in (self._vio_candidate(tid, before[tid], ctx, hist_comps) for tid in consumed
+                                 if self.assoc.get(tid)) if c is not None]
+            self._vio_finish(cands, ctx, hist_comps, out)
+        else:
+            for tid in consumed:
+                if self.assoc.get(tid) or self.hassoc.get(tid):
+                    c = self._vio_candidate(tid, before[tid], ctx, hist_comps)
+                    if c is not None:
+                        self._vio_finish([c], ctx, hist_comps, out)
+        return out
+
+    def _vio_candidate(self, tid: int, tr, ctx: dict, hist_comps: set):
+        """(tid, my View, sources) of one consumed linked track, or None (no usable source).
+        sources: (kind, agent, their track, View, parts [(component, first clone, clones)])."""
+        links = self.assoc.get(tid) or {}
+        hlinks = self.hassoc.get(tid) or {} if self.history is not None else {}
+        k_of, clones, st = ctx["k_of"], ctx["clones"], self.est.st
+        keep = [m for m, t in enumerate(tr.times) if t in k_of]
+        if len(keep) < 2:
+            return None
+        idx = np.array([k_of[tr.times[m]] for m in keep])
+        sources = []
+        for a, their in sorted(links.items()):
+            if (a, their) in self._used:
                 continue
-            tr = before[tid]
-            keep = [m for m, t in enumerate(tr.times) if t in k_of]
-            if len(keep) < 2:
+            v = self._other_view(a, their)
+            if v is not None:
+                sources.append(("live", a, their, v, [(a, 0, len(self.latest[a].window.clone_t))]))
+        comps_here: set = set()
+        for a, their in sorted(hlinks.items()):
+            if (a, their) in self._used or (a, their) in self._hused:
                 continue
-            idx = np.array([k_of[tr.times[m]] for m in keep])
-            mine = View(np.stack([clones[k].R_ItoG for k in idx]), np.stack([clones[k].p_IinG for k in idx]),
-                        np.asarray([tr.xn[m] for m in keep]), np.asarray([tr.W[m] for m in keep]),
-                        st.R_CtoI, st.p_CinI, idx)
-            # sources: (kind, agent, their track, View, parts [(component, first clone, clones)])
-            sources = []
-            for a, their in sorted(links.items()):
-                if (a, their) in self._used:
-                    continue
-                v = self._other_view(a, their)
-                if v is not None:
-                    sources.append(("live", a, their, v, [(a, 0, len(self.latest[a].window.clone_t))]))
-            comps_here: set = set()
-            for a, their in sorted(hlinks.items()):
-                if (a, their) in self._used or (a, their) in self._hused:
-                    continue
-                got = self._history_view(a, their)
-                if got is None:
-                    continue
-                keys = {part[0] for part in got[1]}
-                if len(hist_comps | comps_here | keys) > self.opts.history_max_components:
-                    self.counters["history_component_cap"] += 1
-                    continue
-                comps_here |= keys
-                sources.append(("hist", a, their, got[0], got[1]))
-            if not sources:
+            got = self._history_view(a, their)
+            if got is None:
                 continue
-            pf, views, drops = robust_triangulate_views(
-                [mine] + [src[3] for src in sources], self._obs_gate, None, 3,
-                iters=eo.max_triangulation_iters, min_depth=eo.triangulation_min_depth_m,
-                max_depth=eo.triangulation_max_depth_m)
+            keys = {part[0] for part in got[1]}
+            if len(hist_comps | comps_here | keys) > self.opts.history_max_components:
+                self.counters["history_component_cap"] += 1
+                continue
+            comps_here |= keys
+            sources.append(("hist", a, their, got[0], got[1]))
+        if not sources:
+            return None
+        mine = View(np.stack([clones[k].R_ItoG for k in idx]), np.stack([clones[k].p_IinG for k in idx]),
+                    np.asarray([tr.xn[m] for m in keep]), np.asarray([tr.W[m] for m in keep]),
+                    st.R_CtoI, st.p_CinI, idx)
+        return tid, mine, sources
+
+    def _vio_finish(self, cands: list, ctx: dict, hist_comps: set, out: tuple) -> None:
+        """Triangulate, project (eq 24) and gate the candidates; accepted rows into out."""
+        if not cands:
+            return
+        st, eo = self.est.st, self.est.opts
+        blocks, pairs, hpairs = out
+        K, P_cc, clone_cols = ctx["K"], ctx["P_cc"], ctx["clone_cols"]
+        tri = robust_triangulate_views_batch(
+            [[mine] + [src[3] for src in sources] for _, mine, sources in cands], self._obs_gate, 3,
+            iters=eo.max_triangulation_iters, min_depth=eo.triangulation_min_depth_m,
+            max_depth=eo.triangulation_max_depth_m)
+        good = []
+        for cand, (pf, views, drops) in zip(cands, tri):
             self.counters["common_outlier_observations"] += drops
             if pf is None:
                 self.counters["common_triangulation_failed"] += 1
                 continue
-            mine = views[0]
-            H_i, Hf_i, r_i, _ = view_system(mine, pf)
-            H_i = pad_cols(H_i, 6 * K)
+            good.append((cand, pf, views))
+        if not good:
+            return
+        systems = iter(view_systems([v for _, _, views in good for v in views],
+                                    np.concatenate([np.repeat(pf[None], len(views), 0) for _, pf, views in good])))
+        feats = []
+        for (tid, _, sources), pf, views in good:
+            H_i, Hf_i, r_i, _ = next(systems)
             sys_o = []
-            for src, v in zip(sources, views[1:]):
-                H_o, Hf_o, r_o, _ = view_system(v, pf)
+            for src in sources:
+                H_o, Hf_o, r_o, _ = next(systems)
                 n_local = sum(part[2] for part in src[4])
                 sys_o.append((pad_cols(H_o, 6 * n_local), Hf_o, r_o))
-            split = split_projection(H_i, Hf_i, r_i, sys_o)
-            rows = len(split.joint_r)
+            feats.append((pad_cols(H_i, 6 * K), Hf_i, r_i, sys_o))
+        for ((tid, _, sources), _, _), (joint_H_i, joint_H_others, joint_r) in zip(
+                good, split_projection_joint_many(feats)):
+            rows = len(joint_r)
             # Per component: the rows over its state (summary or window), summed over sources.
             H_others: dict = {}
-            for src, H_o in zip(sources, split.joint_H_others):
+            for src, H_o in zip(sources, joint_H_others):
                 for key, base, n_cl in src[4]:
                     P_c, off = self._component(key)
                     H_d = H_others.get(key)
@@ -464,10 +497,10 @@ class CooperativeAgent(OwnFramesMixin):
                     H_d[:, off:off + 6 * n_cl] += H_o[:, 6 * base:6 * (base + n_cl)]
             # Gate with the plain covariances (w = 1): a wrong association leaves a residual
             # the robots' pose uncertainty cannot explain.
-            S = split.joint_H_i @ P_cc @ split.joint_H_i.T + np.eye(rows)
+            S = joint_H_i @ P_cc @ joint_H_i.T + np.eye(rows)
             for key, H_d in H_others.items():
                 S += H_d @ self._component(key)[0] @ H_d.T
-            c2 = chi2_of(split.joint_r, S)
+            c2 = chi2_of(joint_r, S)
             live_links = {src[1]: src[2] for src in sources if src[0] == "live"}
             hist_links = {src[1]: src[2] for src in sources if src[0] == "hist"}
             if hist_links:
@@ -481,12 +514,11 @@ class CooperativeAgent(OwnFramesMixin):
                 continue
             hist_comps |= {key for key in H_others if isinstance(key, tuple)}
             H_full = np.zeros((rows, st.n))
-            H_full[:, clone_cols] = split.joint_H_i
-            blocks.append((H_full, split.joint_r, H_others))
+            H_full[:, clone_cols] = joint_H_i
+            blocks.append((H_full, joint_r, H_others))
             pairs.append((tid, live_links))
             if hist_links:
                 hpairs.append((tid, hist_links))
-        return blocks, pairs, hpairs
 
     def _slam_blocks(self, constraints: bool):
         """§IV-E for this robot's SLAM features linked to another robot's track.

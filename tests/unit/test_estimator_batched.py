@@ -132,3 +132,29 @@ def test_a_singular_feature_does_not_break_the_batch_triangulation():
         one = tuple(a[f:f + 1] for a in rows)
         p1, v1, _ = _triangulate_once(*geo, *one, z["R_CtoI"], z["p_CinI"], o)
         assert v1[0] and np.array_equal(p1[0], pf[f])
+
+
+def test_drop_rounds_retriangulate_only_what_changed():
+    """triangulate_batch re-solves only the features that lost an observation; the result
+    equals solving every feature on its own (all rounds), with outliers forcing 0-2 drops."""
+    from agent.estimator.batched import _clone_arrays, _pad, triangulate_batch
+
+    est, tracks = _state_with_tracks()
+    rng = np.random.default_rng(5)
+    for k, tr in enumerate(tracks.values()):
+        for j in range(k % 3):              # 0, 1 or 2 gross outliers
+            tr.xn[j + 1] = tr.xn[j + 1] + rng.normal(scale=0.05, size=2)
+    st, o = est.st, EstimatorOptions()
+    _, Rc, pc, _, _ = _clone_arrays(st, o.use_fej)
+    col = {c.t: k for k, c in enumerate(st.clones.values())}
+    ids, CI, XN, W, mask = _pad(tracks, col)
+    stats = {}
+    got = triangulate_batch(Rc, pc, CI, XN, W, mask, st.R_CtoI, st.p_CinI, o, stats)
+    assert stats["outlier_obs"] >= 3
+    one_stats = {}
+    for f in range(len(ids)):
+        sl = slice(f, f + 1)
+        ref = triangulate_batch(Rc, pc, CI[sl], XN[sl], W[sl], mask[sl], st.R_CtoI, st.p_CinI, o, one_stats)
+        for a, b in zip(got, ref):
+            np.testing.assert_allclose(a[f], b[0], rtol=0, atol=1e-12)
+    assert one_stats["outlier_obs"] == stats["outlier_obs"]
