@@ -341,10 +341,11 @@ class Estimator:
         """
         o, st = self.opts, self.st
         K = o.zupt_window
-        d = [np.linalg.norm(tr.xn[-1] - tr.xn[-1 - K]) for tr in self.tracks.values()
-             if len(tr.times) > K]
-        if len(d) < 10:
+        xs = [tr.xn for tr in self.tracks.values() if len(tr.times) > K]
+        if len(xs) < 10:
             return
+        dz = np.array([x[-1] for x in xs]) - np.array([x[-1 - K] for x in xs])
+        d = np.sqrt(dz[:, 0] * dz[:, 0] + dz[:, 1] * dz[:, 1])
         f = 0.5 * (self.calib.camera.fx + self.calib.camera.fy)
         if np.median(d) * f / self.calib.pixel_sigma > o.zupt_max_disparity_px:
             return

@@ -173,8 +173,13 @@ def triangulate_views_batch(view_sets: list[list[View]], iters: int = 8, min_dep
     per-feature convergence test, range and in-front checks); padded observations have
     zero whitening and zero linear-system rows, so they change none of the sums.
     """
-    F = len(view_sets)
-    R, p, Rci, pci, xn_f, W_f, f_obs, _, _, n_f = _flatten(view_sets)
+    return _triangulate_flat(_flatten(view_sets), iters, min_depth, max_depth)
+
+
+def _triangulate_flat(flat: tuple, iters: int, min_depth: float, max_depth: float):
+    """triangulate_views_batch on the arrays of _flatten."""
+    R, p, Rci, pci, xn_f, W_f, f_obs, _, _, n_f = flat
+    F = len(n_f)
     fi, si = _padded_slots(f_obs, n_f)
     M = int(n_f.max())
     # Camera poses as triangulate_views forms them (R_CtoG = R_ItoG R_CtoI, p_CinG).
@@ -258,8 +263,10 @@ def robust_triangulate_views_batch(view_sets: list[list[View]], gate: float, max
     active = [f for f in range(len(cur))]
     while active:
         sets = [cur[f] for f in active]
-        pf, ok = triangulate_views_batch(sets, **tri_kwargs)
-        R, p, Rci, pci, xn, W, f_obs, v_obs, m_obs, n_f = _flatten(sets)
+        flat = _flatten(sets)
+        pf, ok = _triangulate_flat(flat, tri_kwargs.get("iters", 8), tri_kwargs.get("min_depth", 0.1),
+                                   tri_kwargs.get("max_depth", 60.0))
+        R, p, Rci, pci, xn, W, f_obs, v_obs, m_obs, n_f = flat
         # Whitened residual of every observation at its feature's estimate (predict's steps).
         d = pf[f_obs] - p
         p_FinI = (d[:, None, :] @ R)[:, 0, :]

@@ -116,6 +116,7 @@ class CooperativeAgent(OwnFramesMixin):
         self.peer_frames: dict[int, PeerFrame] = {}
         self._align_links: set[tuple[int, int]] = set()   # (agent, their track) given a pair
         self._hw_cache: dict = {}
+        self._clone_R: dict = {}   # (agent, raw) -> (share, its window's clone R_ItoG (K, 3, 3))
         self.assoc: dict[int, dict[int, int]] = {}       # my track -> {agent: their track}
         self._rev: dict[tuple[int, int], int] = {}        # (agent, their track) -> my track
         self._used: set[tuple[int, int]] = set()          # others' tracks already fused
@@ -307,7 +308,11 @@ class CooperativeAgent(OwnFramesMixin):
             return None
         w = share.window
         cal = self.calibrations[a]
-        R = quat_to_rot(w.clone_q_ItoG[idx])
+        # The share's clone rotations, converted once per received share (not per track).
+        got = self._clone_R.get((a, raw))
+        if got is None or got[0] is not share:
+            got = self._clone_R[(a, raw)] = (share, quat_to_rot(w.clone_q_ItoG).reshape(-1, 3, 3))
+        R = got[1][idx]
         W = whitening(cal.camera, xy, cal.pixel_sigma)
         return View(R.reshape(-1, 3, 3), w.clone_p_IinG[idx], xy, W, np.asarray(cal.R_CtoI, float),
                     np.asarray(cal.p_CinI, float), idx)
