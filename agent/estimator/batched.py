@@ -71,13 +71,16 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
         h[..., 2] = np.where(mask & (h[..., 2] > 1e-9), h[..., 2], 1.0)
         z = h[..., :2] / h[..., 2:3]
         e = (W @ (XN - z)[..., None])[..., 0]
-        return h, e, bad
+        return h, e, bad, z
 
+    # d z / d x = (dh[:2] - z dh[2]) / h_z (eq 13 through dh); W dh[:2] is fixed over the
+    # iterations, so each one needs only W z (not the (2,3) projection Jacobian products).
+    W_dh = W @ dh[..., :2, :]                                  # (F,M,2,3)
+    dh2 = dh[..., 2:3, :]                                      # (F,M,1,3)
     bad = np.zeros(F, bool)
     for _ in range(opts.max_triangulation_iters):
-        h, e, bad = residual(x)
-        Jz = project_jacobian(h.reshape(-1, 3)).reshape(F, M, 2, 3) @ dh
-        J = (W @ Jz).reshape(F, 2 * M, 3)
+        h, e, bad, z = residual(x)
+        J = ((W_dh - (W @ z[..., None]) * dh2) / h[..., 2, None, None]).reshape(F, 2 * M, 3)
         JtJ = J.transpose(0, 2, 1) @ J + 1e-12 * np.eye(3)
         Jte = J.transpose(0, 2, 1) @ e.reshape(F, 2 * M, 1)
         # Rows already given up on may have diverged (JtJ ~ 1e26, or inf): solve an
@@ -98,7 +101,7 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
                 except np.linalg.LinAlgError:
                     live[f] = valid[f] = False
         x = x + np.where(live[:, None], dx, 0.0)
-    h, e, bad = residual(x)
+    h, e, bad, _ = residual(x)
     valid &= ~bad
     e2 = np.where(mask, np.sum(e * e, axis=2), 0.0)
     rho = x[:, 2]

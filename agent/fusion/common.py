@@ -164,69 +164,67 @@ def _padded_slots(f_obs: np.ndarray, n_f: np.ndarray):
 
 def triangulate_views_batch(view_sets: list[list[View]], iters: int = 8, min_depth: float = 0.1,
                             max_depth: float = 60.0):
-    """triangulate_views for F features in one padded numpy pass.
+    """triangulate_views for F features in one numpy pass.
 
     view_sets: per feature its views (the first view's first camera is the anchor).
     Returns p_FinG (F,3) and ok (F,) bool (False where triangulate_views returns None).
-    Same steps and tests as features.triangulate (linear init by SVD least squares, its
-    depth and conditioning checks, anchored inverse-depth Gauss-Newton with the same
-    per-feature convergence test, range and in-front checks); padded observations have
-    zero whitening and zero linear-system rows, so they change none of the sums.
+    Same steps and tests as features.triangulate (linear least-squares init, its depth and
+    conditioning checks, anchored inverse-depth Gauss-Newton with the same per-feature
+    convergence test, range and in-front checks); results agree with it to rounding.
     """
     return _triangulate_flat(_flatten(view_sets), iters, min_depth, max_depth)
 
 
 def _triangulate_flat(flat: tuple, iters: int, min_depth: float, max_depth: float):
-    """triangulate_views_batch on the arrays of _flatten."""
-    R, p, Rci, pci, xn_f, W_f, f_obs, _, _, n_f = flat
+    """triangulate_views_batch on the arrays of _flatten: per-observation terms on the flat
+    arrays, per-feature sums (normal equations, cost) by np.add.reduceat over each
+    feature's contiguous observations, 3x3 solves batched over features."""
+    R, p, Rci, pci, xn, W, f_obs, _, _, n_f = flat
     F = len(n_f)
-    fi, si = _padded_slots(f_obs, n_f)
-    M = int(n_f.max())
+    start = np.cumsum(n_f) - n_f
     # Camera poses as triangulate_views forms them (R_CtoG = R_ItoG R_CtoI, p_CinG).
-    Rc_f = R @ Rci
-    pc_f = p + (R @ pci[..., None])[..., 0]
-    Rc = np.broadcast_to(np.eye(3), (F, M, 3, 3)).copy()
-    pc = np.zeros((F, M, 3))
-    xn = np.zeros((F, M, 2))
-    W = np.zeros((F, M, 2, 2))
-    mask = np.zeros((F, M), bool)
-    Rc[fi, si], pc[fi, si], xn[fi, si], W[fi, si], mask[fi, si] = Rc_f, pc_f, xn_f, W_f, True
-    RA = Rc[:, 0]
-    RcT = Rc.transpose(0, 1, 3, 2)
-    R_AtoC = RcT @ RA[:, None]                                        # (F,M,3,3)
-    p_AinC = (RcT @ (pc[:, :1] - pc)[..., None])[..., 0]              # (F,M,3)
-    # Linear initial guess [b]x (R p + t) = 0, least squares through the SVD of A (as lstsq).
-    b = np.concatenate([xn, np.ones((F, M, 1))], axis=2)
-    Bx = skew(b) * mask[..., None, None]
-    A = (Bx @ R_AtoC).reshape(F, 3 * M, 3)
-    y = -(Bx @ p_AinC[..., None]).reshape(F, 3 * M)
-    U, sv, Vt = np.linalg.svd(A, full_matrices=False)
-    s_safe = np.where(sv > 0, sv, 1.0)
-    p_A = (Vt.transpose(0, 2, 1) @ ((U.transpose(0, 2, 1) @ y[..., None])[..., 0] * np.where(sv > 0, 1.0 / s_safe, 0.0))[..., None])[..., 0]
-    ok = (p_A[:, 2] > min_depth) & (p_A[:, 2] < max_depth)
-    ok &= ~((sv[:, -1] < 1e-9 * sv[:, 0]) | (sv[:, 0] / np.maximum(sv[:, -1], 1e-300) > 1e4))
+    Rc = R @ Rci
+    pc = p + np.einsum("nij,nj->ni", R, pci)
+    RA, pA0 = Rc[start], pc[start]                                   # anchor camera (F,3,3), (F,3)
+    R_AtoC = Rc.transpose(0, 2, 1) @ RA[f_obs]                       # (N,3,3)
+    p_AinC = np.einsum("nji,nj->ni", Rc, pA0[f_obs] - pc)            # (N,3)
+    # Linear initial guess [b]x (R p + t) = 0 in least squares; the conditioning test of
+    # features.triangulate on the singular values of A = sqrt(eigenvalues of A^T A).
+    Bx = skew(np.concatenate([xn, np.ones((len(xn), 1))], axis=1))
+    A = Bx @ R_AtoC
+    y = -np.einsum("nij,nj->ni", Bx, p_AinC)
+    AtA = np.add.reduceat(A.transpose(0, 2, 1) @ A, start)
+    Aty = np.add.reduceat(np.einsum("nki,nk->ni", A, y), start)
+    ev = np.linalg.eigvalsh(AtA)
+    s_min, s_max = np.sqrt(np.maximum(ev[:, 0], 0.0)), np.sqrt(np.maximum(ev[:, 2], 0.0))
+    ok = ~((s_min < 1e-9 * s_max) | (s_max / np.maximum(s_min, 1e-300) > 1e4))
+    eye = np.eye(3)
+    p_A = np.linalg.solve(np.where(ok[:, None, None], AtA, eye), np.where(ok[:, None], Aty, 0.0)[..., None])[..., 0]
+    ok &= (p_A[:, 2] > min_depth) & (p_A[:, 2] < max_depth)
     z0 = np.where(ok, p_A[:, 2], 1.0)
     x = np.where(ok[:, None], np.stack([p_A[:, 0] / z0, p_A[:, 1] / z0, 1.0 / z0], axis=1), [0.0, 0.0, 1.0])
-    dh = np.concatenate([R_AtoC[..., :2], p_AinC[..., None]], axis=3)  # (F,M,3,3)
+    # d z / d x = (dh[:2] - z dh[2]) / h_z (eq 13 through dh), with W dh[:2] fixed.
+    dh = np.concatenate([R_AtoC[:, :, :2], p_AinC[:, :, None]], axis=2)   # (N,3,3)
+    W_dh = W @ dh[:, :2, :]
+    dh2 = dh[:, 2:3, :]
     run = ok.copy()
     cost_prev = np.full(F, np.inf)
-    eye = np.eye(3)
     for _ in range(iters):
         if not run.any():
             break
-        h = (R_AtoC @ np.concatenate([x[:, :2], np.ones((F, 1))], 1)[:, None, :, None])[..., 0] \
-            + x[:, None, 2:3] * p_AinC                                # (F,M,3) = rho p_FinC
-        behind = run & np.any(mask & (h[..., 2] <= 0), axis=1)
+        xo = x[f_obs]
+        h = np.einsum("nij,nj->ni", R_AtoC[:, :, :2], xo[:, :2]) + R_AtoC[:, :, 2] + xo[:, 2:3] * p_AinC
+        behind = run & np.logical_or.reduceat(h[:, 2] <= 0, start)
         ok &= ~behind
         run &= ~behind
-        h[..., 2] = np.where(mask & run[:, None], h[..., 2], 1.0)
-        z = h[..., :2] / h[..., 2:3]
-        res = (W @ (xn - z)[..., None])[..., 0].reshape(F, 2 * M)
-        Jz = project_jacobian(h.reshape(-1, 3)).reshape(F, M, 2, 3) @ dh
-        J = (W @ Jz).reshape(F, 2 * M, 3)
-        cost = np.einsum("fi,fi->f", res, res)
-        JtJ = np.where(run[:, None, None], J.transpose(0, 2, 1) @ J + 1e-9 * eye, eye)
-        Jtr = np.where(run[:, None], (J.transpose(0, 2, 1) @ res[..., None])[..., 0], 0.0)
+        hz = np.where(run[f_obs], h[:, 2], 1.0)
+        z = h[:, :2] / hz[:, None]
+        res = np.einsum("nij,nj->ni", W, xn - z)
+        Wz = np.einsum("nij,nj->ni", W, z)
+        J = (W_dh - Wz[:, :, None] * dh2) / hz[:, None, None]      # (N,2,3)
+        cost = np.add.reduceat(np.einsum("ni,ni->n", res, res), start)
+        JtJ = np.where(run[:, None, None], np.add.reduceat(J.transpose(0, 2, 1) @ J, start) + 1e-9 * eye, eye)
+        Jtr = np.where(run[:, None], np.add.reduceat(np.einsum("nki,nk->ni", J, res), start), 0.0)
         try:
             dx = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
         except np.linalg.LinAlgError:
@@ -243,10 +241,10 @@ def _triangulate_flat(flat: tuple, iters: int, min_depth: float, max_depth: floa
     ok &= (x[:, 2] > 1.0 / max_depth) & (x[:, 2] < 1.0 / min_depth)
     rho = np.where(ok, x[:, 2], 1.0)
     p_FinA = np.stack([x[:, 0], x[:, 1], np.ones(F)], axis=1) / rho[:, None]
-    p_FinG = (RA @ p_FinA[..., None])[..., 0] + pc[:, 0]
+    p_FinG = np.einsum("fij,fj->fi", RA, p_FinA) + pA0
     # Every observing camera must see it in front (predict with identity extrinsics).
-    p_FinC = ((p_FinG[:, None] - pc)[..., None, :] @ Rc)[..., 0, :]
-    ok &= ~np.any(mask & (p_FinC[..., 2] < min_depth), axis=1)
+    depth = np.einsum("nji,nj->ni", Rc, p_FinG[f_obs] - pc)[:, 2]
+    ok &= ~np.logical_or.reduceat(depth < min_depth, start)
     return p_FinG, ok
 
 
