@@ -64,13 +64,15 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
     x = np.stack([pA[:, 0] / z0, pA[:, 1] / z0, 1.0 / z0], axis=1)
     dh = np.concatenate([R_AtoC[..., :2], p_AinC[..., None]], axis=3)   # (F,M,3,3)
 
+    R_AtoC2, R_AtoC_z = R_AtoC[..., :2], R_AtoC[..., 2]
+
     def residual(x):
-        h = (R_AtoC @ np.concatenate([x[:, :2], np.ones((F, 1))], 1)[:, None, :, None])[..., 0] \
-            + x[:, None, 2:3] * p_AinC                          # (F,M,3) = rho p_FinC
+        # (F,M,3) = rho p_FinC = R_AtoC [alpha, beta, 1] + rho p_AinC
+        h = np.einsum("fmij,fj->fmi", R_AtoC2, x[:, :2]) + R_AtoC_z + x[:, None, 2:3] * p_AinC
         bad = np.any(mask & (h[..., 2] <= 1e-9), axis=1)
         h[..., 2] = np.where(mask & (h[..., 2] > 1e-9), h[..., 2], 1.0)
         z = h[..., :2] / h[..., 2:3]
-        e = (W @ (XN - z)[..., None])[..., 0]
+        e = np.einsum("fmij,fmj->fmi", W, XN - z)
         return h, e, bad, z
 
     # d z / d x = (dh[:2] - z dh[2]) / h_z (eq 13 through dh); W dh[:2] is fixed over the
@@ -80,7 +82,7 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
     bad = np.zeros(F, bool)
     for _ in range(opts.max_triangulation_iters):
         h, e, bad, z = residual(x)
-        J = ((W_dh - (W @ z[..., None]) * dh2) / h[..., 2, None, None]).reshape(F, 2 * M, 3)
+        J = ((W_dh - np.einsum("fmij,fmj->fmi", W, z)[..., None] * dh2) / h[..., 2, None, None]).reshape(F, 2 * M, 3)
         JtJ = J.transpose(0, 2, 1) @ J + 1e-12 * np.eye(3)
         Jte = J.transpose(0, 2, 1) @ e.reshape(F, 2 * M, 1)
         # Rows already given up on may have diverged (JtJ ~ 1e26, or inf): solve an
