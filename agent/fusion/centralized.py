@@ -17,7 +17,8 @@ links its tracks to theirs; no ground truth):
   update our state with all available measurements (15) through the standard EKF"): when
   agent i's MSCKF is about to use a track linked to another agent o's track that o's
   estimator has not used yet, all observations of both (every clone still in both
-  windows) are stacked, triangulated together (robust_triangulate_views), projected on
+  windows) are stacked, triangulated together (robust_triangulate_views_batch: all of
+  the step's features in one numpy pass), projected on
   the left nullspace of the stacked feature Jacobian (eqs 16-17 over both robots) and
   applied in ONE standard EKF update over both agents' clones; o's track observations
   are then taken out of o's estimator (each measurement is used once: exact, no CI).
