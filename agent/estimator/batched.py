@@ -64,20 +64,25 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
     x = np.stack([pA[:, 0] / z0, pA[:, 1] / z0, 1.0 / z0], axis=1)
     dh = np.concatenate([R_AtoC[..., :2], p_AinC[..., None]], axis=3)   # (F,M,3,3)
 
+    R_AtoC2, R_AtoC_z = R_AtoC[..., :2], R_AtoC[..., 2]
+
     def residual(x):
-        h = (R_AtoC @ np.concatenate([x[:, :2], np.ones((F, 1))], 1)[:, None, :, None])[..., 0] \
-            + x[:, None, 2:3] * p_AinC                          # (F,M,3) = rho p_FinC
+        # (F,M,3) = rho p_FinC = R_AtoC [alpha, beta, 1] + rho p_AinC
+        h = np.einsum("fmij,fj->fmi", R_AtoC2, x[:, :2]) + R_AtoC_z + x[:, None, 2:3] * p_AinC
         bad = np.any(mask & (h[..., 2] <= 1e-9), axis=1)
         h[..., 2] = np.where(mask & (h[..., 2] > 1e-9), h[..., 2], 1.0)
         z = h[..., :2] / h[..., 2:3]
-        e = (W @ (XN - z)[..., None])[..., 0]
-        return h, e, bad
+        e = np.einsum("fmij,fmj->fmi", W, XN - z)
+        return h, e, bad, z
 
+    # d z / d x = (dh[:2] - z dh[2]) / h_z (eq 13 through dh); W dh[:2] is fixed over the
+    # iterations, so each one needs only W z (not the (2,3) projection Jacobian products).
+    W_dh = W @ dh[..., :2, :]                                  # (F,M,2,3)
+    dh2 = dh[..., 2:3, :]                                      # (F,M,1,3)
     bad = np.zeros(F, bool)
     for _ in range(opts.max_triangulation_iters):
-        h, e, bad = residual(x)
-        Jz = project_jacobian(h.reshape(-1, 3)).reshape(F, M, 2, 3) @ dh
-        J = (W @ Jz).reshape(F, 2 * M, 3)
+        h, e, bad, z = residual(x)
+        J = ((W_dh - np.einsum("fmij,fmj->fmi", W, z)[..., None] * dh2) / h[..., 2, None, None]).reshape(F, 2 * M, 3)
         JtJ = J.transpose(0, 2, 1) @ J + 1e-12 * np.eye(3)
         Jte = J.transpose(0, 2, 1) @ e.reshape(F, 2 * M, 1)
         # Rows already given up on may have diverged (JtJ ~ 1e26, or inf): solve an
@@ -98,7 +103,7 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
                 except np.linalg.LinAlgError:
                     live[f] = valid[f] = False
         x = x + np.where(live[:, None], dx, 0.0)
-    h, e, bad = residual(x)
+    h, e, bad, _ = residual(x)
     valid &= ~bad
     e2 = np.where(mask, np.sum(e * e, axis=2), 0.0)
     rho = x[:, 2]
@@ -124,24 +129,27 @@ def triangulate_batch(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts, stats):
     """
     CI, XN, W, mask = CI.copy(), XN.copy(), W.copy(), mask.copy()
     F = len(CI)
-    for it in range(3):
-        pf, valid, e2 = _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts)
-        if it == 2:
-            break
-        worst = np.argmax(e2, axis=1)
-        drop = valid & (e2[np.arange(F), worst] > _OBS_GATE * opts.chi2_multiplier) \
-            & (mask.sum(1) > opts.min_track_length)
+    pf, valid, e2 = _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts)
+    redo = np.arange(F)        # features triangulated in the last round
+    for it in range(2):
+        worst = np.argmax(e2[redo], axis=1)
+        drop = valid[redo] & (e2[redo, worst] > _OBS_GATE * opts.chi2_multiplier) \
+            & (mask[redo].sum(1) > opts.min_track_length)
         if not drop.any():
             break
         stats["outlier_obs"] = stats.get("outlier_obs", 0) + int(drop.sum())
-        for f in np.flatnonzero(drop):
+        for f, k in zip(redo[drop], worst[drop]):
             # Remove observation `worst` by shifting the rest left (keeps padding at the end).
-            k = worst[f]
             for arr in (CI, XN, W, mask):
                 arr[f, k:-1] = arr[f, k + 1:].copy()
             mask[f, -1] = False
             W[f, -1] = 0.0
             CI[f, -1] = CI[f, 0]
+        # Only the features that lost an observation change: each feature's rows of the
+        # padded problem are independent of the others', so re-solve those alone.
+        redo = redo[drop]
+        pf[redo], valid[redo], e2[redo] = _triangulate_once(Rc, pc, CI[redo], XN[redo], W[redo], mask[redo],
+                                                            R_CtoI, p_CinI, opts)
     return pf, valid, mask, W, CI, XN
 
 
