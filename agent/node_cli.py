@@ -107,7 +107,10 @@ def main(args) -> int:
         elif sensors is None:
             result = run_synthetic(node, args.synthetic, stop, progress=progress)
         elif cooperative:
-            result = run_cooperative_source(node, sensors, stop, progress=progress)
+            from agent.fusion.options import FusionOptions
+
+            result = run_cooperative_source(node, sensors, stop, progress=progress,
+                                            fusion_options=FusionOptions(weights=args.ci_weights))
         else:
             result = run_source(node, sensors, stop, progress=progress)
         events.emit("source_done", id=agent_id, frames=result["frames_done"], frames_total=result["frames_total"])
@@ -173,6 +176,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-keyframe-history", action="store_true",
                    help="do not keep published keyframes for ?kind=keyframe history queries (hub recovery)")
     coop = p.add_argument_group("cooperative variants (dc-*)")
+    coop.add_argument("--ci-weights", choices=("fixed", "trace", "det"), default="fixed",
+                      help="CI weights: the paper's fixed ones (default) or, per update, those minimizing "
+                           "the trace / log-determinant of the posterior")
     coop.add_argument("--share-hz", type=float, default=1.4,
                       help="share (summary + keyframe + new-clone window) rate, Hz of sensor time (default 1.4)")
     coop.add_argument("--drop", type=float, default=0.0, metavar="P",

@@ -6,6 +6,7 @@ read (DESIGN.md); the estimators it drives see sensor data only.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass
@@ -72,7 +73,12 @@ def run_seed(variant: str, sensors: list, truths: list, seed: int, options=None,
     """
     from agent.fusion.centralized import CENTRALIZED_VARIANTS, run_centralized
     from agent.fusion.inprocess import COOPERATIVE_VARIANTS, run_fleet_inprocess
+    from agent.fusion.options import FusionOptions
 
+    if variant in COOPERATIVE_VARIANTS and isinstance(options, FusionOptions) and options.frames == "shared" \
+            and sensors and all(s.frame_mode == "own" for s in sensors):
+        # as an agent process does (agent.node_fusion): the frame mode comes from the source
+        options = dataclasses.replace(options, frames="own")
     if variant in COOPERATIVE_VARIANTS or variant in CENTRALIZED_VARIANTS:
         progress = None if quiet else _progress_printer(f"seed {seed} fleet of {len(sensors)} [{variant}]")
         run = run_centralized if variant in CENTRALIZED_VARIANTS else run_fleet_inprocess
@@ -186,16 +192,25 @@ def simulate_record_and_evaluate(config, seed: int, variants: list[str], out: Pa
 def main(args: argparse.Namespace) -> int:
     from eval.report import write_json
 
+    options = None
+    if getattr(args, "ci_weights", "fixed") != "fixed":
+        from agent.fusion.inprocess import COOPERATIVE_VARIANTS
+        from agent.fusion.options import FusionOptions
+
+        if args.variant not in COOPERATIVE_VARIANTS:
+            raise ValueError(f"--ci-weights applies to the distributed cooperative variants "
+                             f"({', '.join(COOPERATIVE_VARIANTS)}), not {args.variant}")
+        options = FusionOptions(weights=args.ci_weights)
     if args.input:
         if args.seeds:
             raise ValueError("--seeds needs a simulated source: a recording holds one noise draw")
-        seed_runs = [recorded_seed_run(args.variant, args.input, quiet=args.quiet)]
+        seed_runs = [recorded_seed_run(args.variant, args.input, options, quiet=args.quiet)]
     else:
         from sim.cli import config_from_args
 
         config = config_from_args(args)
         seeds = parse_seeds(args.seeds) if args.seeds else [int(getattr(args, "seed", 0) or 0)]
-        seed_runs = simulated_seed_runs(args.variant, config, seeds, quiet=args.quiet)
+        seed_runs = simulated_seed_runs(args.variant, config, seeds, options, quiet=args.quiet)
     report = report_for(args.variant, seed_runs)
     write_json(args.report, report)
     if args.plots:
@@ -224,5 +239,8 @@ def register(subparsers) -> None:
     p.add_argument("--variant", default="indp-slam", help="estimator variant (default indp-slam)")
     p.add_argument("--report", required=True, metavar="FILE.json", help="where to write the report")
     p.add_argument("--plots", metavar="DIR", help="also write PNG plots of the first seed here")
+    p.add_argument("--ci-weights", choices=("fixed", "trace", "det"), default="fixed",
+                   help="cooperative variants: CI weights fixed (the paper's, default) or optimized per "
+                        "update (trace / log-determinant of the posterior)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=main)

@@ -51,6 +51,7 @@ class FleetOptions:
     delay_ms: float = 0.0
     impair_seed: int = 0
     max_lead_s: float = 0.6
+    ci_weights: str = "fixed"  # agent.fusion.options.FusionOptions.weights
 
     def __post_init__(self):
         if self.variant.startswith("ce-"):
@@ -102,7 +103,8 @@ class Fleet:
 
         if o.synthetic_s is None and is_cooperative(o.variant):
             cmd += ["--share-hz", str(o.share_hz), "--drop", str(o.drop_prob), "--delay-ms", str(o.delay_ms),
-                    "--impair-seed", str(o.impair_seed), "--max-lead", str(o.max_lead_s)]
+                    "--impair-seed", str(o.impair_seed), "--max-lead", str(o.max_lead_s),
+                    "--ci-weights", o.ci_weights]
         for p in [*self.ports[:i], *self.extra_connect]:
             cmd += ["--connect", loopback_endpoint(p)]
         return cmd + list(o.extra_agent_args)
@@ -436,7 +438,7 @@ def main(args) -> int:
                            synthetic_s=args.synthetic if args.synthetic_agents else None, hub=args.hub,
                            hub_consolidation_s=args.hub_consolidation, share_hz=args.share_hz,
                            drop_prob=args.drop, delay_ms=args.delay_ms, impair_seed=args.impair_seed,
-                           max_lead_s=args.max_lead)
+                           max_lead_s=args.max_lead, ci_weights=args.ci_weights)
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -499,6 +501,8 @@ def register(subparsers) -> None:
     p.add_argument("--window-s", type=float, default=1.0)
     coop = p.add_argument_group("cooperative variants (dc-*)")
     coop.add_argument("--share-hz", type=float, default=1.4, help="each agent's share rate, Hz of sensor time")
+    coop.add_argument("--ci-weights", choices=("fixed", "trace", "det"), default="fixed",
+                      help="CI weights: fixed (the paper's, default) or optimized per update (trace / det)")
     coop.add_argument("--drop", type=float, default=0.0, metavar="P",
                       help="every agent drops incoming peer state/keyframe/window messages with probability P")
     coop.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
