@@ -206,9 +206,7 @@ def _add_inv_quadratic_inplace(KtK: np.ndarray, G, rows: np.ndarray, Aj: sp.csr_
             t0 = time.process_time()
             if isinstance(KtK, tuple):  # RFP: lower-triangle entries only
                 rfp, n = KtK
-                R, C = rows[:, None], rows[sl][None, :]
-                low = np.broadcast_to(R >= C, out.shape)
-                idx = rfp_index(np.broadcast_to(R, out.shape)[low], np.broadcast_to(C, out.shape)[low], n)
+                low, idx = _lower_block_rfp(rows, sl, n)
                 rfp[idx] += out[low]
             else:
                 KtK[np.ix_(rows, rows[sl])] += out
@@ -222,6 +220,43 @@ def _add_inv_quadratic_inplace(KtK: np.ndarray, G, rows: np.ndarray, Aj: sp.csr_
     sub = _accumulate_KtK_inplace(sub, K)
     sub = np.tril(sub) + np.tril(sub, -1).T
     KtK[np.ix_(rows, rows)] += sub
+
+
+def _lower_block_rfp(rows: np.ndarray, sl: slice, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(mask (len(rows), len(rows[sl])), RFP positions (count,)) of the lower-triangle
+    entries of KtK[rows, rows[sl]]; the positions follow the mask's row-major order."""
+    low = rows[:, None] >= rows[sl][None, :]
+    ri, ci = np.nonzero(low)
+    return low, rfp_index(rows[ri], rows[sl][ci], n)
+
+
+def _write_inv_quadratic(fh, G, rows: np.ndarray, Aj: sp.csr_matrix,
+                         timer: dict | None = None) -> list[slice]:
+    """Write the lower-triangle entries of A_j H_j⁻¹ A_jᵀ (= K_jᵀK_j, eqs 39-40: KtK[rows,
+    rows]) to the binary file fh, one column block after another (float64, each block's
+    entries in row-major order); returns the column slices for _add_written_inplace.
+    Out-of-core accumulation: agent j's part waits on disk (it is read back and summed)
+    so that KᵀK is never in memory together with a factorization."""
+    if not hasattr(G, "inv_quadratic_cols"):
+        raise ValueError("packed KᵀK needs a factor with inv_quadratic_cols")
+    slices = []
+    for sl, out in G.inv_quadratic_cols(Aj, timer=timer):
+        t0 = time.process_time()
+        out[rows[:, None] >= rows[sl][None, :]].tofile(fh)
+        slices.append(sl)
+        if timer is not None:
+            timer["product"] = timer.get("product", 0.0) + time.process_time() - t0
+    return slices
+
+
+def _add_written_inplace(rfp: np.ndarray, n: int, fh, rows: np.ndarray, slices: list[slice]) -> None:
+    """rfp (RFP KᵀK, n x n) += what _write_inv_quadratic wrote to fh (opened for reading)."""
+    for sl in slices:
+        _, idx = _lower_block_rfp(rows, sl, n)
+        vals = np.fromfile(fh, dtype=np.float64, count=len(idx))
+        if len(vals) != len(idx):
+            raise OSError(f"KᵀK spill file ended early ({len(vals)} of {len(idx)} values)")
+        rfp[idx] += vals
 
 
 def solve_cm(
@@ -240,9 +275,11 @@ def solve_cm(
     and never stored) and K_jᵀ y1_j = A_j H_j⁻¹ g_j to the dense m x m system; then T11,
     T21, T22 (40-42) give dx_tau and λ, and the second back-substitution is
     dx_j = G_j⁻ᵀ(y1_j - K_j λ) = H_j⁻¹(g_j - A_jᵀ λ). keep_factors=True keeps every G_j
-    in memory for that and KᵀK dense; False keeps only one G_j in memory whole (the
-    others' bulk spilled to a temporary file until the second back-substitution; a
-    factor without spill support is re-factored instead) and KᵀK packed.
+    in memory for that and KᵀK dense; False (memory-lean) holds at most one G_j, and KᵀK
+    packed never together with one: each G_j goes whole to a temporary file until the
+    second back-substitution (a factor without spill support is re-factored instead),
+    each K_jᵀK_j is written to a temporary file as it is computed, and KᵀK is summed
+    from those files after the last G_j is gone.
     Returns (maps, tau, info, the last iteration's CMFactors or None if not kept).
     """
     from hub.bls import factor_hessian, single_point_cols
@@ -263,13 +300,14 @@ def solve_cm(
         t_lin = time.process_time() - a
         t_G = t_K = 0.0
         m_dim = A_tau.shape[0]
+        KtK = None  # memory-lean: allocated (packed) after the last G_j is spilled
         if keep_factors:  # dense (the covariance of App. C reads T11)
             KtK = np.zeros((m_dim, m_dim), order="F")
-        else:  # half the memory: rectangular full packed, Level-3 Cholesky
-            KtK = (np.zeros(m_dim * (m_dim + 1) // 2), m_dim)
         Kty = np.zeros(m_dim)
-        Gs, hg, rows_A = [], [], []
+        Gs, hg, rows_A, written = [], [], [], []
         spilled, spill_dir = {}, None
+        if not keep_factors:
+            spill_dir = tempfile.TemporaryDirectory(prefix="zv_cm_")
         kt = {}  # CPU s of the K_j solves and the KᵀK products
         last_G = None
         for j, m in enumerate(maps):
@@ -284,7 +322,12 @@ def solve_cm(
             del H
             c1 = time.process_time()
             rows, Aj = _constraint_rows(A[j])
-            _add_inv_quadratic_inplace(KtK, G, rows, Aj, kt)  # (39)-(40)
+            if keep_factors:
+                _add_inv_quadratic_inplace(KtK, G, rows, Aj, kt)  # (39)-(40)
+            else:  # K_jᵀK_j to a file now, summed into KᵀK after the last G_j is gone
+                path = os.path.join(spill_dir.name, f"KtK{j}.bin")
+                with open(path, "wb") as fh:
+                    written.append((path, _write_inv_quadratic(fh, G, rows, Aj, kt)))
             x = np.asarray(G.solve(g)).ravel()  # H_j⁻¹ g_j = G_j⁻ᵀ y1_j
             Kty[rows] += Aj @ x
             c2 = time.process_time()
@@ -292,21 +335,29 @@ def solve_cm(
             rows_A.append((rows, Aj))
             if keep_factors:
                 Gs.append(G)
-            elif hasattr(G, "spill_inplace") and j < len(maps) - 1:
-                # memory-lean: the factor's bulk goes to a temporary file until the second
-                # back-substitution (only one G_j is ever in memory whole)
-                if spill_dir is None:
-                    spill_dir = tempfile.TemporaryDirectory(prefix="zv_cm_")
+            elif hasattr(G, "spill_inplace"):
+                # memory-lean: the factor goes to a temporary file until the second
+                # back-substitution (only one G_j is ever in memory)
                 if G is (G0[j] if G0 is not None else None):
                     G = copy.copy(G)  # do not spill the caller's single-map factor
                 G.spill_inplace(os.path.join(spill_dir.name, f"G{j}.npz"))
                 spilled[j] = G
-            else:
-                last_G = G  # only the last agent's factor survives into phase 2
+            else:  # no spill support: only the last agent's factor survives into phase 2
+                last_G = G if j == len(maps) - 1 else None
             del G, g
             t_lin += b - a
             t_G += c1 - b
             t_K += c2 - c1
+        if not keep_factors:  # KᵀK (packed, half of m x m) summed from the written K_jᵀK_j
+            a = time.process_time()
+            KtK = (np.zeros(m_dim * (m_dim + 1) // 2), m_dim)
+            for (path, slices), (rows, _) in zip(written, rows_A):
+                with open(path, "rb") as fh:
+                    _add_written_inplace(KtK[0], m_dim, fh, rows, slices)
+                os.remove(path)
+            dt = time.process_time() - a
+            t_K += dt
+            kt["product"] = kt.get("product", 0.0) + dt
         a = time.process_time()
         T11, T21, T22 = _T_blocks(KtK, A_tau)
         del KtK
@@ -322,7 +373,7 @@ def solve_cm(
             elif j in spilled:
                 G = spilled.pop(j)
                 G.restore_inplace()
-            elif j == len(maps) - 1:
+            elif j == len(maps) - 1 and last_G is not None:
                 G, last_G = last_G, None
             else:
                 H, _, _ = hessian_single(m)

@@ -7,6 +7,8 @@ of the CM paper (G Gᵀ = H, eq 24) up to the permutation; ``solve_G`` applies G
 """
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -81,13 +83,59 @@ class SparseCholesky:
             self._P = P
             self._Pinv = np.argsort(P)
 
+    _tri = None  # (L csc, P, P⁻¹) once the factor was spilled and read back
+    _spill = None
+
     def factor_nnz(self) -> int:
         """Nonzeros of L (a copy is made for CHOLMOD's supernodal factor: diagnostics only)."""
+        if self._tri is not None:
+            return int(self._tri[0].nnz)
         return int(self._f.L().nnz) if self.backend == "cholmod" else int(self._L.nnz)
+
+    def spill_inplace(self, path: str) -> None:
+        """Move the factor (L (n, n) lower CSC and the permutation P, P S H S Pᵀ = L Lᵀ) to
+        the file ``path`` (.npz) and drop it from memory (CHOLMOD's own factor too: it
+        cannot be rebuilt from L, so ``restore_inplace`` gives triangular solves with the
+        read-back L instead: the same G⁻¹, G⁻ᵀ, slower for many right-hand sides)."""
+        if self._tri is not None:
+            L, P = self._tri[0], self._tri[1]
+        elif self.backend == "cholmod":
+            L, P = self._f.L(), self._f.P()
+        else:
+            L, P = sp.csc_matrix(self._L), self._P
+        np.savez(path, data=L.data, indices=L.indices, indptr=L.indptr, n=np.array(self.n), P=P)
+        del L
+        self._f = self._L = self._P = self._Pinv = self._tri = None
+        self._spill = path
+
+    def restore_inplace(self) -> None:
+        """Read back what spill_inplace moved to its file (then the file may be removed)."""
+        if self._spill is None:
+            return
+        with np.load(self._spill) as z:
+            n = int(z["n"])
+            L = sp.csc_matrix((z["data"], z["indices"], z["indptr"]), shape=(n, n))
+            P = z["P"]
+        self._tri = (L, P, np.argsort(P))
+        self._spill = None
+
+    def _tri_solve_G(self, b):
+        L, P, _ = self._tri
+        if sp.issparse(b):
+            b = b.toarray()
+        return spla.spsolve_triangular(L, np.asarray(b, float)[P], lower=True)
+
+    def _tri_solve_Gt(self, y):
+        L, _, Pinv = self._tri
+        if sp.issparse(y):
+            y = y.toarray()
+        Lt = sp.csr_matrix((L.data, L.indices, L.indptr), shape=L.shape)  # Lᵀ in CSR: no copy
+        x = spla.spsolve_triangular(Lt, np.asarray(y, float), lower=False)
+        return self._scale(x[Pinv])
 
     def solve(self, b):
         """H⁻¹ b (one CHOLMOD call for dense b)."""
-        if self.backend == "cholmod" and not sp.issparse(b):
+        if self.backend == "cholmod" and self._tri is None and not sp.issparse(b):
             b = np.asarray(b, float)
             return self._scale(self._f.solve_A(self._scale(b)))
         return self.solve_Gt(self.solve_G(b))
@@ -120,6 +168,8 @@ class SparseCholesky:
 
     def solve_G(self, b):
         b = self._scale(b)
+        if self._tri is not None:
+            return self._tri_solve_G(b)
         if self.backend == "cholmod":
             return self._f.solve_L(self._f.apply_P(b), use_LDLt_decomposition=False)
         bp = b[self._P]
@@ -128,6 +178,8 @@ class SparseCholesky:
         return spla.spsolve_triangular(self._L, bp, lower=True)
 
     def solve_Gt(self, y):
+        if self._tri is not None:
+            return self._tri_solve_Gt(y)
         if self.backend == "cholmod":
             return self._scale(self._f.apply_Pt(self._f.solve_Lt(y, use_LDLt_decomposition=False)))
         if sp.issparse(y):
@@ -222,14 +274,19 @@ class SchurCholesky:
         self.backend = self._S.backend if self._S is not None else (backend or default_backend())
 
     def spill_inplace(self, path: str) -> None:
-        """Move the point-pose block (Lkf, the bulk of the factor) and the point blocks to
-        the file ``path`` (.npz) and drop them from memory; ``restore_inplace`` reads them
-        back. The pose-system factor (small) stays in memory. Lets the memory-lean CM keep
-        every G_j for the second back-substitution without holding them all."""
+        """Move the whole factor to files and drop it from memory: the point-pose block
+        (Lkf) and the point blocks to ``path`` (.npz), the pose-system factor to
+        ``path`` + ".S.npz" (SparseCholesky.spill_inplace: after ``restore_inplace`` its
+        solves are triangular solves with the read-back L). Lets the memory-lean CM keep
+        every G_j for the second back-substitution (one right-hand side each) without
+        holding any of them while KᵀK is in memory."""
         np.savez(path, data=self._Lkf.data, indices=self._Lkf.indices, indptr=self._Lkf.indptr,
                  shape=np.array(self._Lkf.shape), Linv=self._Linv)
         self._spill = path
         self._Lkf = self._Linv = None
+        if self._S is not None:
+            self._S = copy.copy(self._S)  # a shallow copy: a caller's factor stays intact
+            self._S.spill_inplace(path + ".S.npz")
 
     def restore_inplace(self) -> None:
         """Read back what spill_inplace moved to its file (then the file may be removed)."""
@@ -239,6 +296,8 @@ class SchurCholesky:
             self._Lkf = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
             self._Linv = z["Linv"]
         self._spill = None
+        if self._S is not None:
+            self._S.restore_inplace()
 
     def _block_diag(self, blocks: np.ndarray) -> sp.csr_matrix:
         F = len(blocks)

@@ -87,3 +87,30 @@ def test_schur_factor_rejects_coupled_points():
     Hd[a, b] = Hd[b, a] = 1e-3 * np.sqrt(Hd[a, a] * Hd[b, b])  # two points coupled
     with pytest.raises(ValueError, match="block diagonal"):
         SchurCholesky(sp.csc_matrix(Hd), pc)
+
+
+@pytest.mark.parametrize("backend", ["cholmod", "qdldl"])
+def test_spilled_factor_reads_back_to_the_same_solves(backend, tmp_path):
+    """spill_inplace drops the whole factor (the pose-system factor too); after
+    restore_inplace the solves (triangular, with the read-back L) equal the original's,
+    and a shallow copy's spill leaves the original factor in memory and usable."""
+    import copy
+
+    from hub.sparse_chol import SchurCholesky
+
+    rng = np.random.default_rng(5)
+    H, pc = _ba_like_hessian(rng)
+    n = H.shape[0]
+    b = rng.normal(size=(n, 3))
+    for f in (SchurCholesky(H, pc, backend), SparseCholesky(H, backend)):
+        x, y = f.solve(b), f.solve_G(b)
+        g = copy.copy(f)
+        g.spill_inplace(str(tmp_path / f"G_{type(f).__name__}.npz"))
+        inner = g._S if isinstance(g, SchurCholesky) else g
+        assert inner._f is None and inner._L is None  # nothing of the factor left in memory
+        np.testing.assert_allclose(f.solve(b), x, rtol=1e-12)  # the original is untouched
+        g.restore_inplace()
+        np.testing.assert_allclose(g.solve(b), x, rtol=1e-10, atol=1e-12 * np.abs(x).max())
+        np.testing.assert_allclose(g.solve_G(b), y, rtol=1e-10, atol=1e-12 * np.abs(y).max())
+        np.testing.assert_allclose(g.solve_Gt(g.solve_G(b[:, 0])), x[:, 0], rtol=1e-10,
+                                   atol=1e-12 * np.abs(x).max())
