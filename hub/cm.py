@@ -222,12 +222,14 @@ def _add_inv_quadratic_inplace(KtK: np.ndarray, G, rows: np.ndarray, Aj: sp.csr_
     KtK[np.ix_(rows, rows)] += sub
 
 
-def _lower_block_rfp(rows: np.ndarray, sl: slice, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(mask (len(rows), len(rows[sl])), RFP positions (count,)) of the lower-triangle
-    entries of KtK[rows, rows[sl]]; the positions follow the mask's row-major order."""
-    low = rows[:, None] >= rows[sl][None, :]
+def _lower_block_rfp(rows: np.ndarray, sl: slice, n: int,
+                     rsel: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    """(mask (len(rows[rsel]), len(rows[sl])), RFP positions (count,)) of the lower-triangle
+    entries of KtK[rows[rsel], rows[sl]]; the positions follow the mask's row-major order."""
+    r, c = rows[rsel], rows[sl]
+    low = r[:, None] >= c[None, :]
     ri, ci = np.nonzero(low)
-    return low, rfp_index(rows[ri], rows[sl][ci], n)
+    return low, rfp_index(r[ri], c[ci], n)
 
 
 def _write_inv_quadratic(fh, G, rows: np.ndarray, Aj: sp.csr_matrix,
@@ -249,14 +251,21 @@ def _write_inv_quadratic(fh, G, rows: np.ndarray, Aj: sp.csr_matrix,
     return slices
 
 
+_REPLAY_ENTRIES = 2**16  # entries per read-back chunk (its index temporaries: a few MB)
+
+
 def _add_written_inplace(rfp: np.ndarray, n: int, fh, rows: np.ndarray, slices: list[slice]) -> None:
-    """rfp (RFP KᵀK, n x n) += what _write_inv_quadratic wrote to fh (opened for reading)."""
+    """rfp (RFP KᵀK, n x n) += what _write_inv_quadratic wrote to fh (opened for reading),
+    read in chunks of block rows (row-major: contiguous in the file) so that the index
+    temporaries stay small next to KᵀK."""
     for sl in slices:
-        _, idx = _lower_block_rfp(rows, sl, n)
-        vals = np.fromfile(fh, dtype=np.float64, count=len(idx))
-        if len(vals) != len(idx):
-            raise OSError(f"KᵀK spill file ended early ({len(vals)} of {len(idx)} values)")
-        rfp[idx] += vals
+        step = max(1, _REPLAY_ENTRIES // max(1, sl.stop - sl.start))
+        for r0 in range(0, len(rows), step):
+            _, idx = _lower_block_rfp(rows, sl, n, slice(r0, r0 + step))
+            vals = np.fromfile(fh, dtype=np.float64, count=len(idx))
+            if len(vals) != len(idx):
+                raise OSError(f"KᵀK spill file ended early ({len(vals)} of {len(idx)} values)")
+            rfp[idx] += vals
 
 
 def solve_cm(

@@ -122,3 +122,35 @@ def test_packed_KtK_layout_and_factor(n):
     np.testing.assert_allclose(T.solve(b), np.linalg.solve(L, b), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(T.solve(b[:, 0], trans=True), np.linalg.solve(L.T, b[:, 0]), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(T.to_dense(), L, rtol=1e-10, atol=1e-12)
+
+
+def test_written_KtK_parts_sum_to_the_in_place_accumulation(tmp_path, monkeypatch):
+    """Memory-lean CM: K_jᵀK_j written block by block and read back in small row chunks
+    adds the same RFP entries as the in-place accumulation (eqs 39-40)."""
+    import hub.cm as cm
+
+    rng = np.random.default_rng(0)
+    n = 37
+    rows = np.sort(rng.choice(n, 23, replace=False))
+    M = rng.normal(size=(23, 23))
+    M = M @ M.T
+
+    class Blocks:  # stands in for a factor: yields column blocks of A H⁻¹ Aᵀ
+        def inv_quadratic_cols(self, A, timer=None):
+            for s0 in range(0, 23, 5):
+                sl = slice(s0, min(23, s0 + 5))
+                yield sl, M[:, sl].copy()
+
+    ref = (np.zeros(n * (n + 1) // 2), n)
+    cm._add_inv_quadratic_inplace(ref, Blocks(), rows, None)
+    monkeypatch.setattr(cm, "_REPLAY_ENTRIES", 7)  # several chunks per block
+    path = tmp_path / "KtK.bin"
+    with open(path, "wb") as fh:
+        slices = cm._write_inv_quadratic(fh, Blocks(), rows, None)
+    out = np.zeros_like(ref[0])
+    for _ in range(2):  # two agents' parts add up
+        with open(path, "rb") as fh:
+            cm._add_written_inplace(out, n, fh, rows, slices)
+    np.testing.assert_array_equal(out, 2 * ref[0])
+    D = cm.PackedLower(out / 2, n).to_dense()  # the lower triangle of M on rows x rows
+    np.testing.assert_allclose(D[np.ix_(rows, rows)], np.tril(M))
