@@ -74,6 +74,9 @@ class SolveInfo:
     iter_cpu_s: list = field(default_factory=list)  # CPU seconds per iteration (robust to load)
     blocks_s: dict = field(default_factory=dict)
     K_bytes: int = 0  # CM: memory of the K_j blocks (last iteration)
+    # memory-lean CM: the process's RSS (bytes) just before the packed KᵀK is allocated
+    # (every G_j spilled), max over iterations; 0 otherwise (hub.budget's P_K)
+    rss_before_KtK: int = 0
 
     def add_block(self, name: str, dt: float) -> None:
         self.blocks_s[name] = self.blocks_s.get(name, 0.0) + dt

@@ -3,11 +3,14 @@
 Per Gauss-Newton iteration, with m the constraint dimension:
     time(m)  = t_fixed + a1 m + a2 m² + a3 m³   (G_j and linearization: constant; K_j:
                linear; KᵀK: quadratic; T11: cubic)
-    peak(m)  = P_fixed + b1 m + kk m²           (one agent's linearization and G_j: constant;
-               column-block temporaries: linear; KᵀK factored in place into T11: kk = 8
-               dense, 4 in the packed form the memory-lean CM uses)
-P_fixed, t_fixed, a1, a2, b1 come from two probe solves (coarse and mid grid) in fresh
-processes; a3 from a dense Cholesky timed on this machine. The chooser picks the finest
+    peak(m)  = P_fixed + b1 m + kk m²           (all G_j kept: one agent's linearization and
+               G_j: constant; column-block temporaries and A: linear; the dense KᵀK
+               factored in place into T11: kk = 8)
+    peak(m)  = max(P_fixed + b1 m, P_K + b1 m + kk m²)   (memory-lean CM: KᵀK, packed,
+               kk = 4, is summed only after every G_j is spilled, so it never shares
+               memory with a factorization; P_K = what the solve holds then, measured)
+P_fixed, P_K, t_fixed, a1, a2, b1 come from two probe solves (coarse and mid grid) in
+fresh processes; a3 from a dense Cholesky timed on this machine. The chooser picks the finest
 sparsification whose predicted peak (and time, if given) fits.
 """
 from __future__ import annotations
@@ -59,6 +62,7 @@ class CostModel:
     P_fixed: float
     b1: float
     kk: float = 8.0  # bytes per m² of KᵀK: 8 dense, 4 in packed (RFP) form
+    P_K: float | None = None  # memory-lean: bytes held while KᵀK is summed (None: overlap)
 
     @staticmethod
     def calibrate(probes: list[dict], a3: float, packed: bool = False) -> "CostModel":
@@ -70,7 +74,9 @@ class CostModel:
         of the largest probe's iteration less T11. Memory: the dense KᵀK (8 m², factored
         in place into T11) is fixed by the algorithm; b1 (column-block temporaries and
         constraint Jacobians, >= 0) from the probes' peaks, P_fixed the largest residual
-        over the probes (conservative).
+        over the probes (conservative). Memory-lean probes (packed, with
+        "resident_before_KtK_bytes"): KᵀK is held apart from the factorizations, so the
+        peaks fit P_fixed + b1 m directly and P_K is the largest resident figure.
         """
         big = max(probes, key=lambda p: p["constraint_dim"])
         b = big["blocks_s"]
@@ -85,19 +91,25 @@ class CostModel:
             if f1 >= 0 and f2 >= 0:
                 a1, a2 = float(f1), float(f2)
         kk = 4.0 if packed else 8.0
-        pk = np.array([p["peak_rss_bytes"] - kk * p["constraint_dim"] ** 2 for p in probes], float)
+        res = [p.get("resident_before_KtK_bytes") for p in probes]
+        apart = packed and all(r is not None for r in res)
+        P_K = float(max(res)) if apart else None
+        pk = np.array([p["peak_rss_bytes"] - (0.0 if apart else kk * p["constraint_dim"] ** 2)
+                       for p in probes], float)
         b1 = 0.0
         if len(np.unique(ms)) >= 2:
             b1 = max(0.0, float(np.polyfit(ms, pk, 1)[0]))
         P_fixed = float(max(pk - b1 * ms))
         del m0
-        return CostModel(t_fixed, a1, a2, a3, P_fixed, b1, kk)
+        return CostModel(t_fixed, a1, a2, a3, P_fixed, b1, kk, P_K)
 
     def time_per_iter(self, m: int) -> float:
         return self.t_fixed + self.a1 * m + self.a2 * m**2 + self.a3 * m**3
 
     def peak_bytes(self, m: int) -> float:
-        return self.P_fixed + self.b1 * m + self.kk * m**2
+        if self.P_K is None:  # KᵀK held together with a factorization
+            return self.P_fixed + self.b1 * m + self.kk * m**2
+        return max(self.P_fixed + self.b1 * m, self.P_K + self.b1 * m + self.kk * m**2)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)

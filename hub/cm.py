@@ -51,6 +51,16 @@ class CMFactors:
 _CHUNK_BYTES = 4 * 2**20  # dense row chunk of K for the KᵀK accumulation
 
 
+def _rss_bytes() -> int:
+    """Resident memory of this process (bytes); 0 where psutil cannot tell."""
+    try:
+        import psutil
+
+        return int(psutil.Process().memory_info().rss)
+    except Exception:  # pragma: no cover - platform without the figure
+        return 0
+
+
 def _dense(x):
     return x.toarray() if sp.issparse(x) else np.asarray(x)
 
@@ -358,6 +368,7 @@ def solve_cm(
             t_G += c1 - b
             t_K += c2 - c1
         if not keep_factors:  # KᵀK (packed, half of m x m) summed from the written K_jᵀK_j
+            info.rss_before_KtK = max(info.rss_before_KtK, _rss_bytes())
             a = time.process_time()
             KtK = (np.zeros(m_dim * (m_dim + 1) // 2), m_dim)
             for (path, slices), (rows, _) in zip(written, rows_A):

@@ -119,9 +119,12 @@ def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> 
     base = psutil.Process().memory_info().rss
     with threadpool_limits(1):
         t0 = time.perf_counter()
+        resident_ktk = None
         if method == "cm":
             out_maps, out_tau, info, F = solve_cm(maps, common, tau, None, gn, keep_factors=keep)
             k_bytes = info.K_bytes
+            if info.rss_before_KtK:  # memory-lean: what is held while KᵀK is summed
+                resident_ktk = int(max(0, info.rss_before_KtK - base))
             del F
         else:
             out_maps, out_tau, info, _, _ = solve_merged_bls(maps, common, tau, gn)
@@ -134,6 +137,7 @@ def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> 
         "cpu_per_iter_s": info.cpu_per_iter_s,
         "blocks_s": {k: v / max(1, info.iterations) for k, v in info.blocks_s.items()},
         "peak_rss_bytes": int(max(0, peak - base)), "total_s": total, "K_bytes": k_bytes,
+        "resident_before_KtK_bytes": resident_ktk,
         "yaw": out_tau.yaw, "t": out_tau.t,
     })
     conn.close()

@@ -88,6 +88,27 @@ def test_budget_picks_the_finest_sparsification_that_fits():
     assert chosen["predicted_time_per_iter_s"] * 1.1 <= 2.0 and chosen["grid"] != "exact"
 
 
+def test_memory_lean_model_keeps_KtK_apart_from_the_factorizations():
+    """Memory-lean probes (packed KᵀK, resident figure reported): the peak is the larger
+    of the factorization phase (P_fixed + b1 m) and the KᵀK phase (P_K + b1 m + 4 m²);
+    without the resident figure the model falls back to the overlapping sum."""
+    def probe(m, peak, resident):
+        return {"constraint_dim": m, "peak_rss_bytes": peak, "cpu_per_iter_s": 2.0,
+                "blocks_s": {"K": 1e-3 * m, "KtK": 0.0, "T11": 0.0},
+                "resident_before_KtK_bytes": resident}
+
+    probes = [probe(300, 60e6 + 300 * 2e3, 5e6), probe(1200, 60e6 + 1200 * 2e3, 7e6)]
+    lean = CostModel.calibrate(probes, a3=1e-11, packed=True)
+    assert lean.P_K == 7e6 and lean.kk == 4.0
+    np.testing.assert_allclose([lean.P_fixed, lean.b1], [60e6, 2e3], rtol=1e-6)
+    small, big = 1000, 20000
+    assert lean.peak_bytes(small) == lean.P_fixed + lean.b1 * small  # factorizations dominate
+    assert lean.peak_bytes(big) == lean.P_K + lean.b1 * big + 4.0 * big**2  # KᵀK dominates
+    old = CostModel.calibrate([dict(p, resident_before_KtK_bytes=None) for p in probes], 1e-11, packed=True)
+    assert old.P_K is None
+    assert old.peak_bytes(big) == old.P_fixed + old.b1 * big + 4.0 * big**2 > lean.peak_bytes(big)
+
+
 def test_parse_size():
     assert parse_size("512MB") == 512_000_000
     assert parse_size("1.5GiB") == int(1.5 * 2**30)
