@@ -89,7 +89,7 @@ def test_cm_covariance_equals_inverse_bls_hessian_block(merged):
 
 
 def test_memory_lean_cm_equals_bls(merged):
-    """keep_factors=False (one G_j alive at a time, re-factored for the back-substitution)."""
+    """keep_factors=False (every G_j spilled whole, K_jᵀK_j written out, KᵀK summed apart)."""
     init = merged["init"]
     cmaps, ctau, info, F = solve_cm(merged["maps"], merged["common"], init.tau[0], None, TIGHT,
                                     keep_factors=False)
