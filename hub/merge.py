@@ -30,8 +30,8 @@ class MergeOptions:
     align: Align4DofOptions = field(default_factory=Align4DofOptions)
     sparsify: SparsifyOptions = field(default_factory=SparsifyOptions)
     seed: int = 0
-    # False: one G_j alive at a time and KᵀK packed (memory-lean; re-linearizes and
-    # re-factors H_j for the second back-substitution); True: every G_j kept (faster)
+    # False: memory-lean (each G_j spilled to a file, KᵀK packed and summed from files
+    # after the factorizations: hub.cm.solve_cm); True: every G_j kept, KᵀK dense (faster)
     cm_keep_factors: bool = False
 
 
