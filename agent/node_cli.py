@@ -142,6 +142,8 @@ def main(args) -> int:
 
 
 def register(subparsers) -> None:
+    from agent.fusion.options import CLI_WEIGHTS
+
     p = subparsers.add_parser(
         "agent", help="one agent as a long-running Zenoh process",
         description="Read one agent's sensors (a `zenvio sim` MCAP or the live simulator), run the estimator, "
@@ -176,7 +178,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-keyframe-history", action="store_true",
                    help="do not keep published keyframes for ?kind=keyframe history queries (hub recovery)")
     coop = p.add_argument_group("cooperative variants (dc-*)")
-    coop.add_argument("--ci-weights", choices=("fixed", "trace", "det"), default="fixed",
+    coop.add_argument("--ci-weights", choices=CLI_WEIGHTS, default="fixed",
                       help="CI weights: the paper's fixed ones (default) or, per update, those minimizing "
                            "the trace / log-determinant of the posterior")
     coop.add_argument("--share-hz", type=float, default=1.4,

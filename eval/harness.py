@@ -225,6 +225,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
+    from agent.fusion.options import CLI_WEIGHTS
     from sim.cli import add_source_args
 
     p = subparsers.add_parser(
@@ -239,7 +240,7 @@ def register(subparsers) -> None:
     p.add_argument("--variant", default="indp-slam", help="estimator variant (default indp-slam)")
     p.add_argument("--report", required=True, metavar="FILE.json", help="where to write the report")
     p.add_argument("--plots", metavar="DIR", help="also write PNG plots of the first seed here")
-    p.add_argument("--ci-weights", choices=("fixed", "trace", "det"), default="fixed",
+    p.add_argument("--ci-weights", choices=CLI_WEIGHTS, default="fixed",
                    help="cooperative variants: CI weights fixed (the paper's, default) or optimized per "
                         "update (trace / log-determinant of the posterior)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")

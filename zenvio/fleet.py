@@ -475,6 +475,8 @@ def main(args) -> int:
 
 
 def register(subparsers) -> None:
+    from agent.fusion.options import CLI_WEIGHTS
+
     p = subparsers.add_parser(
         "fleet", help="the fleet, one OS process per agent, over Zenoh",
         description="Run every agent of a simulated or recorded source as its own process (peers on loopback, "
@@ -501,7 +503,7 @@ def register(subparsers) -> None:
     p.add_argument("--window-s", type=float, default=1.0)
     coop = p.add_argument_group("cooperative variants (dc-*)")
     coop.add_argument("--share-hz", type=float, default=1.4, help="each agent's share rate, Hz of sensor time")
-    coop.add_argument("--ci-weights", choices=("fixed", "trace", "det"), default="fixed",
+    coop.add_argument("--ci-weights", choices=CLI_WEIGHTS, default="fixed",
                       help="CI weights: fixed (the paper's, default) or optimized per update (trace / det)")
     coop.add_argument("--drop", type=float, default=0.0, metavar="P",
                       help="every agent drops incoming peer state/keyframe/window messages with probability P")

@@ -110,11 +110,6 @@ class _WeightCost:
         return val, g
 
 
-def _posterior_cost(P_ii, H_i, others, R, weights, criterion: str) -> float:
-    """Trace or log-determinant of the CI posterior P_ii (eq 21) for these weights."""
-    return _WeightCost(P_ii, H_i, others, R, criterion).value_and_grad(np.asarray(weights, float))[0]
-
-
 def optimal_weights(P_ii, H_i, others: list[OtherRobot], R, criterion: str = "trace",
                     start: np.ndarray | None = None) -> np.ndarray:
     """CI weights minimizing the trace or log-determinant of P_ii,k|k ([24], §IV-C.1).
@@ -143,8 +138,7 @@ def optimal_weights(P_ii, H_i, others: list[OtherRobot], R, criterion: str = "tr
     w_start = np.full(n, 1.0 / n) if start is None else np.asarray(start, float)
     z0 = np.log(w_start[1:] / w_start[0])
     res = scipy.optimize.minimize(fun, z0, jac=True, method="L-BFGS-B", bounds=[(-25.0, 25.0)] * (n - 1))
-    w = weights_of(res.x)
-    return w if fun(res.x)[0] <= fun(z0)[0] else w_start
+    return weights_of(res.x) if res.fun <= fun(z0)[0] else w_start
 
 
 def left_nullspace_split(H_f: np.ndarray):

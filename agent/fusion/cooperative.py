@@ -312,9 +312,8 @@ class CooperativeAgent(OwnFramesMixin):
         got = self._clone_R.get((a, raw))
         if got is None or got[0] is not share:
             got = self._clone_R[(a, raw)] = (share, quat_to_rot(w.clone_q_ItoG).reshape(-1, 3, 3))
-        R = got[1][idx]
         W = whitening(cal.camera, xy, cal.pixel_sigma)
-        return View(R.reshape(-1, 3, 3), w.clone_p_IinG[idx], xy, W, np.asarray(cal.R_CtoI, float),
+        return View(got[1][idx], w.clone_p_IinG[idx], xy, W, np.asarray(cal.R_CtoI, float),
                     np.asarray(cal.p_CinI, float), idx)
 
     def _common_update(self, before: dict, consumed: list[int]) -> int:

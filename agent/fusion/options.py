@@ -7,6 +7,8 @@ from places import PlacesOptions
 from zenvio.config import from_mapping
 
 WEIGHTS = ("fixed", "trace", "det", "naive")
+# what --ci-weights offers (naive ignores the cross-correlations: comparisons only)
+CLI_WEIGHTS = ("fixed", "trace", "det")
 FRAMES = ("shared", "own")
 
 
