@@ -6,19 +6,22 @@
 Prints, in one run: message size per type for the default configuration (AR-like: 11
 clones, 3 SLAM features, 25 tracked features, 400 Hz IMU, 10 Hz camera); the per-agent
 uplink at the node's default rates (state 2 Hz, keyframe 2 Hz, 1 s windows; goal
-<= 100 kB/s), computed from those sizes and measured in a real ``zenvio fleet`` run; the round-trip latency of a StateSummary (encode, put, decode in the other
-process, echo, decode) against a raw Zenoh ping of the same bytes between the same two
-processes (goal <= 1.5x), interleaved so both see the same machine load; encode / decode
-time per message type.
+<= 100 kB/s), computed from those sizes and measured in a real ``zenvio fleet`` run; the
+one-way latency of a StateSummary against a raw Zenoh put of the same bytes between the
+same two processes (goal <= 1.5x), interleaved so both see the same machine load; encode /
+decode time per message type.
 
-Two extra latency rows, interleaved with the same two: the echo also reads the decoded
-``.covariance`` (P is built lazily from its factor, so this is the cost for a receiver
-that needs P), and a floor: raw bytes plus only the sender's Cholesky of P, the one
-O(n^3) step the PSD-by-construction wire format requires.
+Latency is stamped, not inferred from round trips: the sender puts CLOCK_MONOTONIC (one
+clock for all processes on a host) before encoding and at the put into the attachment, the
+receiver stamps arrival, payload copy and decode. Reported: put -> decoded and encode +
+put -> decoded, also for a receiver that reads ``.covariance`` (P is built lazily from its
+factor), with the breakdown (the encode holds the Cholesky of P that the
+PSD-by-construction wire format needs).
 """
 from __future__ import annotations
 
 import argparse
+import struct
 import subprocess
 import sys
 import time
@@ -26,8 +29,6 @@ import timeit
 from pathlib import Path
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf
-
 from protocol import codec
 
 STATE_HZ, KEYFRAME_HZ, WINDOW_S = 2.0, 2.0, 1.0  # agent/node.py NodeOptions defaults
@@ -70,77 +71,95 @@ def default_messages(seed: int = 0) -> dict:
 # --------------------------------------------------------------------------- echo process
 
 
-MODES = ("raw", "codec", "codecP", "chol")
+MODES = ("raw", "codec", "codecP")
+_STAMPS = struct.Struct("<qq")  # the sender's CLOCK_MONOTONIC ns: round start (before encode), put
 
 
 def echo_main(port: int) -> int:
-    """Peer that echoes `bench/ping/{raw,codec,codecP,chol}` to `bench/pong/...`; codec mode
-    decodes first, codecP decodes and reads the covariance; raw and chol echo as is."""
+    """Peer that receives `bench/ping/{raw,codec,codecP}`, stamps arrival, payload copy and
+    decode (codec: decode; codecP: decode and read the covariance; raw: nothing), acks each
+    with a 1-byte `bench/pong`, and at `bench/ping/stop` sends back its stamps as JSON."""
+    import json
+
     import zenoh
     from threadpoolctl import threadpool_limits
 
     from protocol.zenoh_config import ZenohOptions, build_config, loopback_endpoint
 
     threadpool_limits(1)  # single-threaded BLAS on both sides, like the parent
+    clock = time.perf_counter_ns  # CLOCK_MONOTONIC: one clock for every process on the host
+    stamps = []
     with zenoh.open(build_config(ZenohOptions(listen=[loopback_endpoint(port)]))) as s:
         sub = s.declare_subscriber("bench/ping/*", zenoh.handlers.FifoChannel(64))
-        pubs = {m: s.declare_publisher(f"bench/pong/{m}", express=True) for m in MODES + ("stop",)}
+        pong = s.declare_publisher("bench/pong", express=True)
         token = s.liveliness().declare_token("bench/alive/echo")  # noqa: F841
         for sample in sub:
+            t_recv = clock()
             mode = str(sample.key_expr).rsplit("/", 1)[1]
-            data = sample.payload.to_bytes()
             if mode == "stop":
                 break
+            data = sample.payload.to_bytes()
+            t_copy = clock()
             if mode == "codec":
                 codec.decode("StateSummary", data)
             elif mode == "codecP":
                 codec.decode("StateSummary", data).covariance
-            pubs[mode].put(data)
+            t_done = clock()
+            t_start, t_put = _STAMPS.unpack(sample.attachment.to_bytes())
+            stamps.append((mode, t_start, t_put, t_recv, t_copy, t_done))
+            pong.put(b"k")
+        pong.put(json.dumps(stamps).encode())
     return 0
 
 
-def latency(rounds: int, payload_msg) -> dict:
+def latency(rounds: int, payload_msg, gap_s: float = 0.002) -> dict:
+    """One-way times (s) per mode from CLOCK_MONOTONIC stamps taken in both processes:
+    {mode: {"encode", "transit" (put -> the echo has the sample), "copy" (payload to
+    bytes), "decode", "put_to_decoded", "state_to_decoded"} arrays}, plus "bytes". Rounds
+    alternate the mode order and are paced ``gap_s`` apart (a summary stream is sparse:
+    2 Hz, so each message finds cold caches, as in the node)."""
+    import json
+
     import zenoh
 
     from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
 
+    clock = time.perf_counter_ns
     port = free_tcp_port()
     child = subprocess.Popen([sys.executable, "-m", "bench.protocol_wire", "--echo", str(port)])
     try:
-        time.sleep(0.5)
         with zenoh.open(build_config(ZenohOptions(connect=[loopback_endpoint(port)]))) as s:
             alive = s.liveliness().declare_subscriber("bench/alive/*", zenoh.handlers.FifoChannel(4), history=True)
             alive.recv()
-            sub = s.declare_subscriber("bench/pong/*", zenoh.handlers.FifoChannel(64))
+            sub = s.declare_subscriber("bench/pong", zenoh.handlers.FifoChannel(64))
             pubs = {m: s.declare_publisher(f"bench/ping/{m}", express=True) for m in MODES + ("stop",)}
             raw_bytes = codec.encode(payload_msg)
-            P = payload_msg.covariance
             while not pubs["raw"].matching_status.matching:
                 time.sleep(0.01)
             time.sleep(0.2)
-            out = {m: [] for m in MODES}
-            for i in range(rounds + 20):
+            for i in range(rounds + 20):  # the first 20 are warm-up
                 k = i % len(MODES)  # rotate the order so every mode sees every slot
                 for mode in MODES[k:] + MODES[:k]:
-                    t0 = time.perf_counter()
-                    if mode in ("codec", "codecP"):
-                        data = codec.encode(payload_msg)
-                    else:
-                        if mode == "chol":
-                            dpotrf(P.T, lower=0, clean=0)  # the floor: the encoder's factorization only
-                        data = raw_bytes
-                    pubs[mode].put(data)
-                    sub.recv()  # the echo decoded it (codec) before sending it back
-                    dt = time.perf_counter() - t0
-                    if i >= 20:  # warm-up
-                        out[mode].append(dt)
-            pubs["stop"].put(b"")
+                    time.sleep(gap_s)
+                    t_start = clock()
+                    data = raw_bytes if mode == "raw" else codec.encode(payload_msg)
+                    t_put = clock()
+                    pubs[mode].put(data, attachment=_STAMPS.pack(t_start, t_put))
+                    sub.recv()  # the echo's ack
+            pubs["stop"].put(b"", attachment=bytes(16))
+            stamps = json.loads(sub.recv().payload.to_bytes())
     finally:
         try:
             child.wait(timeout=5)
         except subprocess.TimeoutExpired:
             child.kill()
-    return {m: np.asarray(v) for m, v in out.items()} | {"bytes": len(raw_bytes)}
+    out = {}
+    for mode in MODES:
+        a = np.asarray([r[1:] for r in stamps if r[0] == mode], dtype=np.int64)[20:] * 1e-9
+        start, put, recv, copy, done = a.T
+        out[mode] = {"encode": put - start, "transit": recv - put, "copy": copy - recv, "decode": done - copy,
+                     "put_to_decoded": done - put, "state_to_decoded": done - start}
+    return out | {"bytes": len(raw_bytes)}
 
 
 def measured_uplink(scenario: str, duration: float) -> dict | None:
@@ -165,6 +184,29 @@ def measured_uplink(scenario: str, duration: float) -> dict | None:
              "by_type": {k: v["sent_Bps"] for k, v in a["bandwidth"]["by_type"].items()}} for a in report["agents"]]
     types = sorted({k for r in rows for k in r["by_type"]})
     return {"agents": len(rows), "rows": rows, "types": types}
+
+
+def latency_lines(lat: dict, rounds: int) -> list[str]:
+    med = lambda mode, part: float(np.median(lat[mode][part])) * 1e6  # noqa: E731
+    p90 = lambda mode, part: float(np.percentile(lat[mode][part], 90)) * 1e6  # noqa: E731
+    raw = med("raw", "put_to_decoded")
+    lines = ["", f"One way between two processes (peer, TCP loopback), {lat['bytes']} B, {rounds} rounds per path, "
+             "interleaved, 2 ms apart; times from CLOCK_MONOTONIC stamps taken in both processes:", "",
+             "| path | median µs | p90 µs | / raw |", "|---|---:|---:|---:|",
+             f"| raw Zenoh: put → the echo has the bytes (same size) | {raw:.0f} | {p90('raw', 'put_to_decoded'):.0f} | 1.00 |"]
+    for mode, what in (("codec", "StateSummary"), ("codecP", "StateSummary, receiver also reads `.covariance`")):
+        for part, name in (("put_to_decoded", "put → decoded"), ("state_to_decoded", "encode + put → decoded")):
+            lines.append(f"| {what}: {name} | {med(mode, part):.0f} | {p90(mode, part):.0f} | "
+                         f"{med(mode, part) / raw:.2f} |")
+    lines += ["", "Where a StateSummary's one-way time goes (medians, µs): "
+              + ", ".join(f"{name} {med('codec', part):.0f}" for part, name in
+                          (("encode", "encode (Cholesky of P inside)"), ("transit", "put → received"),
+                           ("copy", "payload copy"), ("decode", "decode")))
+              + f"; raw: transit {med('raw', 'transit'):.0f}, copy {med('raw', 'copy'):.0f}.", "",
+              f"Goal ≤ 1.5x raw: put → decoded **{med('codec', 'put_to_decoded') / raw:.2f}x**, with the encode "
+              f"**{med('codec', 'state_to_decoded') / raw:.2f}x** — "
+              + ("met" if med("codec", "state_to_decoded") / raw <= 1.5 else "NOT met") + "."]
+    return lines
 
 
 def main(argv=None) -> int:
@@ -212,25 +254,7 @@ def main(argv=None) -> int:
                 lines.append(f"| {row['id']} | {row['total'] / 1e3:.1f} | "
                              + " | ".join(f"{row['by_type'].get(k, 0) / 1e3:.1f}" for k in measured["types"]) + " |")
         lat = latency(args.rounds, msgs["StateSummary"])
-        med = {m: float(np.median(lat[m])) for m in MODES}
-        p90 = {m: float(np.percentile(lat[m], 90)) for m in MODES}
-        # One way: raw ≈ RT_raw / 2; publish-to-decoded ≈ RT_codec - RT_raw / 2 (the way back
-        # is the same raw echo in both paths).
-        one_raw = med["raw"] / 2
-        one_codec = med["codec"] - one_raw
-        ratio = one_codec / one_raw
-        ratio_P = (med["codecP"] - one_raw) / one_raw
-        ratio_chol = (med["chol"] - one_raw) / one_raw
-        lines += ["", f"Round trip between two processes (peer, TCP loopback), {lat['bytes']} B, {args.rounds} rounds "
-                  "interleaved:", "", "| path | median µs | p90 µs |", "|---|---:|---:|",
-                  f"| raw Zenoh ping (same bytes) | {med['raw'] * 1e6:.0f} | {p90['raw'] * 1e6:.0f} |",
-                  f"| StateSummary encode → put → decoded in the echo → raw echo back | {med['codec'] * 1e6:.0f} | {p90['codec'] * 1e6:.0f} |",
-                  f"| same, and the echo reads `.covariance` (builds P) | {med['codecP'] * 1e6:.0f} | {p90['codecP'] * 1e6:.0f} |",
-                  f"| floor: sender's Cholesky of P only, then raw ping | {med['chol'] * 1e6:.0f} | {p90['chol'] * 1e6:.0f} |",
-                  "", f"One way (raw ≈ RT/2 = {one_raw * 1e6:.0f} µs; publish-to-decoded ≈ RT_codec − RT_raw/2 = "
-                  f"{one_codec * 1e6:.0f} µs): StateSummary / raw ratio **{ratio:.2f}x** (goal ≤ 1.5x: "
-                  f"{'met' if ratio <= 1.5 else 'NOT met'}). Same ratio when the receiver also reads P: "
-                  f"{ratio_P:.2f}x; the floor set by the encoder's Cholesky alone: {ratio_chol:.2f}x."]
+        lines += latency_lines(lat, args.rounds)
     text = "\n".join(lines) + "\n"
     print(text)
     out = Path(args.out)
