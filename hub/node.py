@@ -41,7 +41,8 @@ History queries (selector parameters, all optional; times in s):
         stored keyframes that match it (verified), best first; attachment JSON with
         n_inliers, inlier_ratio, score, pairs [[query track, stored track], ...]
     ?kind=info[;agent=ID] -> the agents' AgentInfo as last received (kept in the store)
-    ?kind=status -> JSON: counts, window ids per agent, recovery and merge counters
+    ?kind=status -> JSON: counts, stored window / keyframe ids per agent as arithmetic runs
+        [[first, last, step], ...] (hub.store.id_runs), recovery and merge counters
 """
 from __future__ import annotations
 
@@ -61,7 +62,7 @@ import numpy as np
 
 from hub.consolidate import AgentHistory, ConsolidateOptions, RefineOptions, consolidate, merge_result, refine
 from hub.service_options import HubOptions
-from hub.store import HistoryStore
+from hub.store import HistoryStore, id_runs
 from protocol import codec, keys
 from protocol.codec import ProtocolError
 from protocol.traffic import BandwidthMeter, encoding_for
@@ -925,7 +926,7 @@ class HubNode:
                 "hub_id": self.options.hub_id, "fleet": self.options.fleet,
                 "uptime_s": time.monotonic() - self._t_start,
                 "stored": {k: {self.agent_name(a): n for a, n in v.items()} for k, v in counts.items()},
-                "window_ids": {},
+                "window_id_runs": {},
                 "received": dict(self.received), "stored_new": dict(self.stored_new),
                 "recovered": dict(self.recovered), "recovered_total": sum(self.recovered.values()),
                 "recovered_keyframes": dict(self.recovered_keyframes),
@@ -944,11 +945,11 @@ class HubNode:
                 "memory_budget_bytes": int(self.options.memory_budget_mb * 1e6),
             }
         st["memory"] = self.memory_status(st["rss_bytes"])
-        st["keyframe_ids"] = {}
+        st["keyframe_id_runs"] = {}
         for num in counts["window"]:
-            st["window_ids"][self.agent_name(num)] = sorted(self.store.ids("window", num))
+            st["window_id_runs"][self.agent_name(num)] = id_runs(self.store.ids("window", num))
         for num in counts["keyframe"]:
-            st["keyframe_ids"][self.agent_name(num)] = sorted(self.store.ids("keyframe", num))
+            st["keyframe_id_runs"][self.agent_name(num)] = id_runs(self.store.ids("keyframe", num))
         return st
 
     def write_status(self) -> None:

@@ -15,6 +15,29 @@ from pathlib import Path
 
 SCHEMA_VERSION = 2  # 2: window payloads of wire schema 2 (compact observations)
 
+def id_runs(ids) -> list[list[int]]:
+    """Sorted ids as arithmetic runs [[first, last, step], ...] (a lone id: step 1).
+
+    Windows are numbered 0, 1, 2, … and keyframes every few frames, so a long session's ids
+    fold into a few runs; the status stays small however long the hub has run."""
+    ids = sorted({int(i) for i in ids})
+    runs: list[list[int]] = []
+    i = 0
+    while i < len(ids):
+        step = ids[i + 1] - ids[i] if i + 1 < len(ids) else 1
+        j = i
+        while j + 1 < len(ids) and ids[j + 1] - ids[j] == step:
+            j += 1
+        runs.append([ids[i], ids[j], step])
+        i = j + 1
+    return runs
+
+
+def expand_id_runs(runs) -> list[int]:
+    """Inverse of id_runs: the sorted ids."""
+    return [i for first, last, step in runs for i in range(first, last + 1, step)]
+
+
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS records (

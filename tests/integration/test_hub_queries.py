@@ -11,6 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from hub.node import HubNode, query_hub
+from hub.store import expand_id_runs
 from hub.service_options import HubOptions
 from protocol import codec, keys
 from protocol.traffic import encoding_for
@@ -93,7 +94,7 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
         rows = query_hub(client, fleet, kind="window", agent="phone-a")
         assert [(a["agent_id"], m.agent_id) for a, m in rows] == [("phone-a", "phone-a")]
         status = query_hub(client, fleet, kind="status")[0][0]
-        assert status["window_ids"]["0"] == [w.window_id for w in w0]
+        assert expand_id_runs(status["window_id_runs"]["0"]) == [w.window_id for w in w0]
         assert status["stored"]["keyframe"]["1"] == len(k1) - 1
 
         # consolidation from the stored history: the 4-dof transform of agent 1

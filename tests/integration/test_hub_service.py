@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from hub.node import query_hub
-from hub.store import HistoryStore
+from hub.store import HistoryStore, expand_id_runs
 from protocol import codec, keys
 from protocol.traffic import encoding_for
 from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
@@ -158,7 +158,7 @@ def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path)
     n_kf = sum(e.get("keyframes", 0) for e in ev if e["agent"] == "1")
     assert n_kf >= len(kf_while_down) and status["recovered_keyframes"]["1"] == n_kf, (n_kf, kf_while_down)
     assert status["keyframe_recovery"] == {"0": "unsupported", "1": "supported"}
-    assert kf_while_down <= set(status["keyframe_ids"]["1"])
+    assert kf_while_down <= set(expand_id_runs(status["keyframe_id_runs"]["1"]))
     # windows stored once each, with their payloads intact
     with HistoryStore(db) as s:
         for a in agents:

@@ -8,9 +8,10 @@ import sys
 import textwrap
 import time
 
+import numpy as np
 import pytest
 
-from hub.store import HistoryStore, StoreOptions
+from hub.store import HistoryStore, StoreOptions, expand_id_runs, id_runs
 
 
 def test_put_is_idempotent_and_queries_filter(tmp_path):
@@ -76,3 +77,15 @@ def test_committed_records_survive_sigkill(tmp_path):
             proc.kill()
     with HistoryStore(db) as store:
         assert store.ids("window", 7) == set(range(200))
+
+
+def test_id_runs_fold_a_long_session_and_expand_back_exactly():
+    rng = np.random.default_rng(0)
+    windows = list(range(3600))  # an hour of 1 s windows
+    keyframes = list(range(0, 36000, 5))  # 2 Hz keyframes of a 10 Hz camera
+    assert id_runs(windows) == [[0, 3599, 1]]
+    assert id_runs(keyframes) == [[0, 35995, 5]]
+    gappy = sorted(set(rng.choice(5000, 800, replace=False).tolist()) | set(range(100, 400)))
+    for ids in (windows, keyframes, gappy, [], [7], [3, 9]):
+        assert expand_id_runs(id_runs(ids)) == sorted(ids)
+    assert id_runs([5, 1, 3, 3]) == [[1, 5, 2]]  # unordered, repeated: sorted set
