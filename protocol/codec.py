@@ -535,21 +535,19 @@ def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
     t_b, ids_b = m.clone_t_ns, m.slam_ids
     K, S = len(t_b) >> 3, len(ids_b) >> 3
     dim = 15 + 6 * K + 3 * S
-    f8 = (m.imu_state, m.clone_q_ItoG, m.clone_p_IinG, m.slam_p_FinG, c.std)
-    sizes = (128, 32 * K, 24 * K, 24 * S, 8 * dim)
+    imu, q, p, f, sd = m.imu_state, m.clone_q_ItoG, m.clone_p_IinG, m.slam_p_FinG, c.std
     bits = c.corr_bits
     tri_b = c.corr_chol
     if (len(t_b) & 7 or len(ids_b) & 7 or c.dim != dim or bits not in (32, 64)
-            or len(tri_b) != (bits >> 3) * dim * (dim + 1) // 2
-            or any(len(b) != n for b, n in zip(f8, sizes))):
+            or len(tri_b) != (bits >> 3) * dim * (dim + 1) // 2 or len(imu) != 128 or len(q) != 32 * K
+            or len(p) != 24 * K or len(f) != 24 * S or len(sd) != 8 * dim):
         return _dec_StateSummary_fields(m)
-    vals = np.frombuffer(b"".join(f8), "<f8")
+    vals = np.frombuffer(b"".join((imu, q, p, f, sd)), "<f8")
     tri = np.frombuffer(tri_b, "<f4" if bits == 32 else "<f8")
-    if not (np.isfinite(vals).all() and np.isfinite(tri).all()):
-        return _dec_StateSummary_fields(m)
     o1, o2, o3 = 16 + 4 * K, 16 + 7 * K, 16 + 7 * K + 3 * S
     std = vals[o3:]  # read-only view of our own immutable join: the factor keeps it
-    if (std < 0).any():
+    # std.min() is NaN (so not >= 0) if any std is: one reduction for both checks.
+    if not (np.isfinite(vals).all() and np.isfinite(tri).all() and std.min() >= 0.0):
         return _dec_StateSummary_fields(m)
     mean = vals[:o3].astype(np.float64, copy=True)  # one writable copy; the fields slice it
     return StateSummary(

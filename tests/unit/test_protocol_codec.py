@@ -295,6 +295,15 @@ def test_state_summary_with_valid_crc_but_bad_fields_is_refused_naming_the_field
     assert field.split(".")[0] in str(err.value) or "covariance" in str(err.value)
 
 
+def test_state_summary_with_huge_but_finite_values_is_accepted_like_the_field_decoder():
+    """Finite is finite, however large: the fast decoder's checks refuse nothing the
+    field-by-field decoder accepts."""
+    msg = _state(_rng(2))
+    msg.slam_p_FinG[:] = 1e308  # finite; a sum of them would overflow
+    back = codec.decode("StateSummary", codec.encode(msg))
+    np.testing.assert_array_equal(back.slam_p_FinG, msg.slam_p_FinG)
+
+
 def test_encoding_reads_only_the_lower_triangle_of_a_nearly_symmetric_covariance():
     """A covariance whose triangles differ by rounding (as a filter's do) still round-trips
     to float32 precision, and the caller's array is left untouched."""
