@@ -17,6 +17,7 @@ from geometry.so3 import skew
 from agent.estimator.updaters import chi2_threshold, compress
 
 _OBS_GATE = float(chi2.ppf(0.999, 2))
+_EYE3 = np.eye(3)
 
 
 def _pad(tracks: dict, col_of_time: dict):
@@ -43,8 +44,9 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
     Returns p_FinG (F,3), valid (F,), per-observation whitened squared residual e2 (F,M).
     """
     F, M = CI.shape
-    R_CtoG = Rc[CI] @ R_CtoI                                   # (F,M,3,3)
-    p_CinG = pc[CI] + (Rc[CI] @ p_CinI)                        # (F,M,3)
+    R_IC = Rc[CI]                                              # (F,M,3,3) observing clones
+    R_CtoG = R_IC @ R_CtoI                                     # (F,M,3,3)
+    p_CinG = pc[CI] + R_IC @ p_CinI                            # (F,M,3)
     RA = R_CtoG[:, 0]                                          # (F,3,3)
     R_GtoC = R_CtoG.transpose(0, 1, 3, 2)
     R_AtoC = R_GtoC @ RA[:, None]                              # (F,M,3,3)
@@ -57,39 +59,45 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
     Aty = (A.transpose(0, 2, 1) @ y[..., None])[..., 0]
     ev = np.linalg.eigvalsh(AtA)
     valid = (ev[:, 0] > 1e-8 * ev[:, 2]) & (ev[:, 0] > 1e-16)   # some parallax
-    AtA_safe = AtA + np.where(valid, 0.0, 1.0)[:, None, None] * np.eye(3)
+    AtA_safe = AtA + np.where(valid, 0.0, 1.0)[:, None, None] * _EYE3
     pA = np.linalg.solve(AtA_safe, Aty[..., None])[..., 0]
     valid &= (pA[:, 2] > opts.triangulation_min_depth_m) & (pA[:, 2] < opts.triangulation_max_depth_m)
     z0 = np.where(valid, pA[:, 2], 1.0)
     x = np.stack([pA[:, 0] / z0, pA[:, 1] / z0, 1.0 / z0], axis=1)
+    # h = rho p_FinC = R_AtoC [alpha, beta, 1] + rho p_AinC = dh x + R_AtoC[:, 2]: linear in
+    # x = (alpha, beta, rho), so each iteration is one batched product.
     dh = np.concatenate([R_AtoC[..., :2], p_AinC[..., None]], axis=3)   # (F,M,3,3)
-
-    R_AtoC2, R_AtoC_z = R_AtoC[..., :2], R_AtoC[..., 2]
+    h0 = R_AtoC[..., 2]                                        # (F,M,3)
+    WXN = (W @ XN[..., None])[..., 0]                          # (F,M,2)
 
     def residual(x):
-        # (F,M,3) = rho p_FinC = R_AtoC [alpha, beta, 1] + rho p_AinC
-        h = np.einsum("fmij,fj->fmi", R_AtoC2, x[:, :2]) + R_AtoC_z + x[:, None, 2:3] * p_AinC
-        bad = np.any(mask & (h[..., 2] <= 1e-9), axis=1)
-        h[..., 2] = np.where(mask & (h[..., 2] > 1e-9), h[..., 2], 1.0)
-        z = h[..., :2] / h[..., 2:3]
-        e = np.einsum("fmij,fmj->fmi", W, XN - z)
-        return h, e, bad, z
+        h = (dh @ x[:, None, :, None])[..., 0] + h0
+        hz = h[..., 2]
+        bad = np.any(mask & (hz <= 1e-9), axis=1)
+        hz = np.where(mask & (hz > 1e-9), hz, 1.0)
+        z = h[..., :2] / hz[..., None]
+        Wz = (W @ z[..., None])[..., 0]
+        return hz, WXN - Wz, bad, Wz                           # e = W (XN - z)
 
     # d z / d x = (dh[:2] - z dh[2]) / h_z (eq 13 through dh); W dh[:2] is fixed over the
     # iterations, so each one needs only W z (not the (2,3) projection Jacobian products).
+    # J and e go into one (2M, 4) matrix whose Gram gives J^T J and J^T e together.
     W_dh = W @ dh[..., :2, :]                                  # (F,M,2,3)
-    dh2 = dh[..., 2:3, :]                                      # (F,M,1,3)
-    bad = np.zeros(F, bool)
+    dh2 = dh[..., None, 2, :]                                  # (F,M,1,3)
+    Je = np.empty((F, M, 2, 4))
     for _ in range(opts.max_triangulation_iters):
-        h, e, bad, z = residual(x)
-        J = ((W_dh - np.einsum("fmij,fmj->fmi", W, z)[..., None] * dh2) / h[..., 2, None, None]).reshape(F, 2 * M, 3)
-        JtJ = J.transpose(0, 2, 1) @ J + 1e-12 * np.eye(3)
-        Jte = J.transpose(0, 2, 1) @ e.reshape(F, 2 * M, 1)
+        hz, e, bad, Wz = residual(x)
+        np.divide(W_dh - Wz[..., None] * dh2, hz[..., None, None], out=Je[..., :3])
+        Je[..., 3] = e
+        Jr = Je.reshape(F, 2 * M, 4)
+        G = Jr.transpose(0, 2, 1)[:, :3] @ Jr                 # [J^T J | J^T e] (F,3,4)
+        JtJ = G[..., :3] + 1e-12 * _EYE3
+        Jte = G[..., 3:]
         # Rows already given up on may have diverged (JtJ ~ 1e26, or inf): solve an
         # identity system for them, so one of them cannot make the batch solve singular.
-        live = valid & ~bad & np.isfinite(JtJ).all(axis=(1, 2)) & np.isfinite(Jte).all(axis=(1, 2))
+        live = valid & ~bad & np.isfinite(G).all(axis=(1, 2))
         valid &= live | bad
-        JtJ = np.where(live[:, None, None], JtJ, np.eye(3))
+        JtJ = np.where(live[:, None, None], JtJ, _EYE3)
         Jte = np.where(live[:, None, None], Jte, 0.0)
         try:
             dx = np.linalg.solve(JtJ, Jte)[..., 0]
@@ -103,7 +111,7 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
                 except np.linalg.LinAlgError:
                     live[f] = valid[f] = False
         x = x + np.where(live[:, None], dx, 0.0)
-    h, e, bad, _ = residual(x)
+    _, e, bad, _ = residual(x)
     valid &= ~bad
     e2 = np.where(mask, np.sum(e * e, axis=2), 0.0)
     rho = x[:, 2]

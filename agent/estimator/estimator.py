@@ -213,21 +213,25 @@ class Estimator:
             W = whitening(cam, xn, self.calib.pixel_sigma)
         seen = set()
         slam_obs: dict[int, Track] = {}
+        tracks, slam = self.tracks, st.slam
+        if len(ids):
+            # Row views as the per-row indexing xn[k] gives them, made in one C loop.
+            xn_rows, W_rows, uv_rows = list(xn), list(W), (list(uv) if intr else None)
         for k, tid in enumerate(ids.tolist()):
             if tid in seen:
                 continue
             seen.add(tid)
-            if tid in st.slam:
-                slam_obs[tid] = Track([t_cam], [xn[k]], [W[k]], [uv[k]] if intr else None)
+            if tid in slam:
+                slam_obs[tid] = Track([t_cam], [xn_rows[k]], [W_rows[k]], [uv_rows[k]] if intr else None)
                 continue
-            tr = self.tracks.get(tid)
+            tr = tracks.get(tid)
             if tr is None:
-                tr = self.tracks[tid] = Track([], [], [], [] if intr else None)
+                tr = tracks[tid] = Track([], [], [], [] if intr else None)
             tr.times.append(t_cam)
-            tr.xn.append(xn[k])
-            tr.W.append(W[k])
+            tr.xn.append(xn_rows[k])
+            tr.W.append(W_rows[k])
             if intr:
-                tr.uv.append(uv[k])
+                tr.uv.append(uv_rows[k])
 
         if o.zupt:
             self._zero_velocity_update(res, stats)
@@ -344,7 +348,7 @@ class Estimator:
         xs = [tr.xn for tr in self.tracks.values() if len(tr.times) > K]
         if len(xs) < 10:
             return
-        dz = np.array([x[-1] for x in xs]) - np.array([x[-1 - K] for x in xs])
+        dz = np.stack([x[-1] for x in xs]) - np.stack([x[-1 - K] for x in xs])
         d = np.sqrt(dz[:, 0] * dz[:, 0] + dz[:, 1] * dz[:, 1])
         f = 0.5 * (self.calib.camera.fx + self.calib.camera.fy)
         if np.median(d) * f / self.calib.pixel_sigma > o.zupt_max_disparity_px:

@@ -17,6 +17,8 @@ import numpy as np
 from agent.estimator.features import jacobians, predict, project_jacobian, triangulate
 from geometry.so3 import skew
 
+_EYE3 = np.eye(3)
+
 
 @dataclass
 class View:
@@ -172,59 +174,76 @@ def triangulate_views_batch(view_sets: list[list[View]], iters: int = 8, min_dep
     conditioning checks, anchored inverse-depth Gauss-Newton with the same per-feature
     convergence test, range and in-front checks); results agree with it to rounding.
     """
-    return _triangulate_flat(_flatten(view_sets), iters, min_depth, max_depth)
+    return _triangulate_flat(_flatten(view_sets), iters, min_depth, max_depth)[:2]
 
 
 def _triangulate_flat(flat: tuple, iters: int, min_depth: float, max_depth: float):
     """triangulate_views_batch on the arrays of _flatten: per-observation terms on the flat
     arrays, per-feature sums (normal equations, cost) by np.add.reduceat over each
-    feature's contiguous observations, 3x3 solves batched over features."""
+    feature's contiguous observations, 3x3 solves batched over features.
+
+    Returns p_FinG (F,3), ok (F,) and every observation's camera-frame point at p_FinG
+    (N,3) (predict with the observing robot's extrinsics: identity on camera poses)."""
     R, p, Rci, pci, xn, W, f_obs, _, _, n_f = flat
     F = len(n_f)
     start = np.cumsum(n_f) - n_f
     # Camera poses as triangulate_views forms them (R_CtoG = R_ItoG R_CtoI, p_CinG).
     Rc = R @ Rci
-    pc = p + np.einsum("nij,nj->ni", R, pci)
+    pc = p + (R @ pci[..., None])[..., 0]
+    RcT = Rc.transpose(0, 2, 1)                                      # R_GtoC (N,3,3)
     RA, pA0 = Rc[start], pc[start]                                   # anchor camera (F,3,3), (F,3)
-    R_AtoC = Rc.transpose(0, 2, 1) @ RA[f_obs]                       # (N,3,3)
-    p_AinC = np.einsum("nji,nj->ni", Rc, pA0[f_obs] - pc)            # (N,3)
+    R_AtoC = RcT @ RA[f_obs]                                         # (N,3,3)
+    p_AinC = (RcT @ (pA0[f_obs] - pc)[..., None])[..., 0]            # (N,3)
     # Linear initial guess [b]x (R p + t) = 0 in least squares; the conditioning test of
     # features.triangulate on the singular values of A = sqrt(eigenvalues of A^T A).
     Bx = skew(np.concatenate([xn, np.ones((len(xn), 1))], axis=1))
     A = Bx @ R_AtoC
-    y = -np.einsum("nij,nj->ni", Bx, p_AinC)
-    AtA = np.add.reduceat(A.transpose(0, 2, 1) @ A, start)
-    Aty = np.add.reduceat(np.einsum("nki,nk->ni", A, y), start)
+    y = -(Bx @ p_AinC[..., None])
+    # [A^T A | A^T y] of every observation in one product, summed per feature.
+    Ay = np.concatenate([A, y], axis=2)                              # (N,3,4)
+    G0 = np.add.reduceat(A.transpose(0, 2, 1) @ Ay, start)           # (F,3,4)
+    AtA, Aty = G0[..., :3], G0[..., 3]
     ev = np.linalg.eigvalsh(AtA)
     s_min, s_max = np.sqrt(np.maximum(ev[:, 0], 0.0)), np.sqrt(np.maximum(ev[:, 2], 0.0))
     ok = ~((s_min < 1e-9 * s_max) | (s_max / np.maximum(s_min, 1e-300) > 1e4))
-    eye = np.eye(3)
-    p_A = np.linalg.solve(np.where(ok[:, None, None], AtA, eye), np.where(ok[:, None], Aty, 0.0)[..., None])[..., 0]
+    p_A = np.linalg.solve(np.where(ok[:, None, None], AtA, _EYE3), np.where(ok[:, None], Aty, 0.0)[..., None])[..., 0]
     ok &= (p_A[:, 2] > min_depth) & (p_A[:, 2] < max_depth)
     z0 = np.where(ok, p_A[:, 2], 1.0)
     x = np.where(ok[:, None], np.stack([p_A[:, 0] / z0, p_A[:, 1] / z0, 1.0 / z0], axis=1), [0.0, 0.0, 1.0])
+    # h = rho p_FinC = R_AtoC [alpha, beta, 1] + rho p_AinC = dh x + R_AtoC[:, 2] (linear in x).
     # d z / d x = (dh[:2] - z dh[2]) / h_z (eq 13 through dh), with W dh[:2] fixed.
     dh = np.concatenate([R_AtoC[:, :, :2], p_AinC[:, :, None]], axis=2)   # (N,3,3)
+    h0 = R_AtoC[:, :, 2]
     W_dh = W @ dh[:, :2, :]
-    dh2 = dh[:, 2:3, :]
+    dh2 = dh[:, None, 2, :]                                          # (N,1,3)
+    WXN = (W @ xn[..., None])[..., 0]
+    # [J | res] per observation (N,2,4), scattered into a zero-padded (F, 2 max obs, 4) block
+    # per feature (padding rows stay zero): one batched Gram gives [J^T J, J^T r; ., cost].
+    Je = np.empty((len(xn), 2, 4))
+    fi, si = _padded_slots(f_obs, n_f)
+    Jp = np.zeros((F, int(n_f.max()), 2, 4))
+    Jf = Jp.reshape(F, -1, 4)
+    JfT = Jf.transpose(0, 2, 1)
     run = ok.copy()
     cost_prev = np.full(F, np.inf)
     for _ in range(iters):
         if not run.any():
             break
-        xo = x[f_obs]
-        h = np.einsum("nij,nj->ni", R_AtoC[:, :, :2], xo[:, :2]) + R_AtoC[:, :, 2] + xo[:, 2:3] * p_AinC
+        h = (dh @ x[f_obs][..., None])[..., 0] + h0
         behind = run & np.logical_or.reduceat(h[:, 2] <= 0, start)
         ok &= ~behind
         run &= ~behind
-        hz = np.where(run[f_obs], h[:, 2], 1.0)
+        run_o = run[f_obs]
+        hz = np.where(run_o, h[:, 2], 1.0)
         z = h[:, :2] / hz[:, None]
-        res = np.einsum("nij,nj->ni", W, xn - z)
-        Wz = np.einsum("nij,nj->ni", W, z)
-        J = (W_dh - Wz[:, :, None] * dh2) / hz[:, None, None]      # (N,2,3)
-        cost = np.add.reduceat(np.einsum("ni,ni->n", res, res), start)
-        JtJ = np.where(run[:, None, None], np.add.reduceat(J.transpose(0, 2, 1) @ J, start) + 1e-9 * eye, eye)
-        Jtr = np.where(run[:, None], np.add.reduceat(np.einsum("nki,nk->ni", J, res), start), 0.0)
+        Wz = (W @ z[..., None])[..., 0]
+        np.divide(W_dh - Wz[:, :, None] * dh2, hz[:, None, None], out=Je[..., :3])
+        np.subtract(WXN, Wz, out=Je[..., 3])                         # res = W (xn - z)
+        Jp[fi, si] = Je
+        G = JfT @ Jf                                                 # (F,4,4)
+        cost = G[:, 3, 3]
+        JtJ = np.where(run[:, None, None], G[:, :3, :3] + 1e-9 * _EYE3, _EYE3)
+        Jtr = np.where(run[:, None], G[:, :3, 3], 0.0)
         try:
             dx = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
         except np.linalg.LinAlgError:
@@ -241,11 +260,11 @@ def _triangulate_flat(flat: tuple, iters: int, min_depth: float, max_depth: floa
     ok &= (x[:, 2] > 1.0 / max_depth) & (x[:, 2] < 1.0 / min_depth)
     rho = np.where(ok, x[:, 2], 1.0)
     p_FinA = np.stack([x[:, 0], x[:, 1], np.ones(F)], axis=1) / rho[:, None]
-    p_FinG = np.einsum("fij,fj->fi", RA, p_FinA) + pA0
+    p_FinG = (RA @ p_FinA[..., None])[..., 0] + pA0
     # Every observing camera must see it in front (predict with identity extrinsics).
-    depth = np.einsum("nji,nj->ni", Rc, p_FinG[f_obs] - pc)[:, 2]
-    ok &= ~np.logical_or.reduceat(depth < min_depth, start)
-    return p_FinG, ok
+    p_FinC = (RcT @ (p_FinG[f_obs] - pc)[..., None])[..., 0]
+    ok &= ~np.logical_or.reduceat(p_FinC[:, 2] < min_depth, start)
+    return p_FinG, ok, p_FinC
 
 
 def robust_triangulate_views_batch(view_sets: list[list[View]], gate: float, max_drops: int = 3,
@@ -262,13 +281,11 @@ def robust_triangulate_views_batch(view_sets: list[list[View]], gate: float, max
     while active:
         sets = [cur[f] for f in active]
         flat = _flatten(sets)
-        pf, ok = _triangulate_flat(flat, tri_kwargs.get("iters", 8), tri_kwargs.get("min_depth", 0.1),
-                                   tri_kwargs.get("max_depth", 60.0))
-        R, p, Rci, pci, xn, W, f_obs, v_obs, m_obs, n_f = flat
-        # Whitened residual of every observation at its feature's estimate (predict's steps).
-        d = pf[f_obs] - p
-        p_FinI = (d[:, None, :] @ R)[:, 0, :]
-        p_FinC = ((p_FinI - pci)[:, None, :] @ Rci)[:, 0, :]
+        pf, ok, p_FinC = _triangulate_flat(flat, tri_kwargs.get("iters", 8), tri_kwargs.get("min_depth", 0.1),
+                                           tri_kwargs.get("max_depth", 60.0))
+        _, _, _, _, xn, W, f_obs, v_obs, m_obs, n_f = flat
+        # Whitened residual of every observation at its feature's estimate (the camera-frame
+        # points the triangulation's in-front test already formed).
         z = p_FinC[:, :2] / np.where(p_FinC[:, 2:3] != 0.0, p_FinC[:, 2:3], 1.0)
         e = (W @ (xn - z)[..., None])[..., 0]
         e2 = np.sum(e * e, axis=1)
@@ -318,15 +335,22 @@ def view_systems(views: list[View], p_FinG: np.ndarray) -> list:
     WHpR = W @ HpR
     Hth = W @ (HpR @ skew(pf - p))
     Hp_w = W @ -HpR
-    out = []
+    # Every view's H_x (M, 2, K, 6) block laid out back to back in one buffer, filled by
+    # one scatter: observation m of view j at clone c fills [m, :, c, 0:3] and [m, :, c, 3:6].
+    ci = np.concatenate([np.asarray(v.clone_index, np.int64) for v in views])
     start = np.cumsum(n_v) - n_v
-    for j, v in enumerate(views):
-        s, M = start[j], int(n_v[j])
-        ci = np.asarray(v.clone_index, int)
-        K = int(np.max(ci)) + 1
-        H_x = np.zeros((M, 2, K, 6))
-        H_x[np.arange(M), :, ci, 0:3] = Hth[s:s + M]
-        H_x[np.arange(M), :, ci, 3:6] = Hp_w[s:s + M]
-        out.append((H_x.reshape(2 * M, 6 * K), WHpR[s:s + M].reshape(-1, 3), r[s:s + M].reshape(-1),
-                    p_FinC[s:s + M, 2]))
+    K_v = np.maximum.reduceat(ci, start) + 1                            # clones per view
+    size = 12 * n_v * K_v                                               # 2M rows x 6K columns
+    base = np.cumsum(size) - size
+    K_o = K_v[v_obs]
+    # flat index of [m, row, c, col] in view j: base_j + ((m * 2 + row) * K_j + c) * 6 + col
+    first = base[v_obs] + (m_obs * 2 * K_o + ci) * 6                    # (N,) row 0, col 0
+    idx = first[:, None, None] + (np.arange(2) * 6)[None, :, None] * K_o[:, None, None] + np.arange(6)
+    buf = np.zeros(int(size.sum()))
+    buf[idx] = np.concatenate([Hth, Hp_w], axis=2)                      # (N,2,6)
+    out = []
+    for j in range(len(views)):
+        s, M, K, b = int(start[j]), int(n_v[j]), int(K_v[j]), int(base[j])
+        out.append((buf[b:b + 12 * M * K].reshape(2 * M, 6 * K), WHpR[s:s + M].reshape(-1, 3),
+                    r[s:s + M].reshape(-1), p_FinC[s:s + M, 2]))
     return out

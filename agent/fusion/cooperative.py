@@ -290,10 +290,12 @@ class CooperativeAgent(OwnFramesMixin):
             self._gate[dof] = float(chi2.ppf(self.opts.gate_prob, dof))
         return self._gate[dof]
 
-    def _other_view(self, a: int, their_tid: int, new_only: bool = False, raw: bool = False):
+    def _other_view(self, a: int, their_tid: int, new_only: bool = False, raw: bool = False,
+                    whiten: bool = True):
         """The other robot's observations of one of its tracks in its shared window
         (new_only: those not fused before, at least one; else at least min_other_obs);
-        raw: with its clone poses as it sent them (its frame), else as used (this frame)."""
+        raw: with its clone poses as it sent them (its frame), else as used (this frame);
+        whiten False: W left None, for _whiten_views to fill (one call for many views)."""
         share = (self.raw_latest if raw else self.latest).get(a)
         if share is None:
             return None
@@ -312,9 +314,25 @@ class CooperativeAgent(OwnFramesMixin):
         got = self._clone_R.get((a, raw))
         if got is None or got[0] is not share:
             got = self._clone_R[(a, raw)] = (share, quat_to_rot(w.clone_q_ItoG).reshape(-1, 3, 3))
-        W = whitening(cal.camera, xy, cal.pixel_sigma)
+        W = whitening(cal.camera, xy, cal.pixel_sigma) if whiten else None
         return View(got[1][idx], w.clone_p_IinG[idx], xy, W, np.asarray(cal.R_CtoI, float),
                     np.asarray(cal.p_CinI, float), idx)
+
+    def _whiten_views(self, views: list) -> None:
+        """Fill W of the other robots' views built with whiten=False: one whitening call
+        per (camera, pixel sigma) over all their observations. whitening is row-wise, so
+        each view gets the values its own call would give."""
+        groups: dict = {}
+        for a, v in views:
+            if v.W is None:
+                cal = self.calibrations[a]
+                groups.setdefault((cal.camera, float(cal.pixel_sigma)), []).append(v)
+        for (cam, sigma), vs in groups.items():
+            W = whitening(cam, np.concatenate([v.xn for v in vs]), sigma)
+            off = 0
+            for v in vs:
+                v.W = W[off:off + len(v)]
+                off += len(v)
 
     def _common_update(self, before: dict, consumed: list[int]) -> int:
         """All common-feature updates of this frame; returns the number of features fused."""
@@ -408,8 +426,9 @@ class CooperativeAgent(OwnFramesMixin):
         out = ([], [], [])
         hist_comps = self._frame_hist_comps = set()   # history windows in this frame's CI update
         if self.history is None:
-            cands = [c for c in (self._vio_candidate(tid, before[tid], ctx, hist_comps) for tid in consumed
-                                 if self.assoc.get(tid)) if c is not None]
+            cands = [c for c in (self._vio_candidate(tid, before[tid], ctx, hist_comps, whiten=False)
+                                 for tid in consumed if self.assoc.get(tid)) if c is not None]
+            self._whiten_views([(src[1], src[3]) for _, _, sources in cands for src in sources])
             self._vio_finish(cands, ctx, hist_comps, out)
         else:
             for tid in consumed:
@@ -419,9 +438,10 @@ class CooperativeAgent(OwnFramesMixin):
                         self._vio_finish([c], ctx, hist_comps, out)
         return out
 
-    def _vio_candidate(self, tid: int, tr, ctx: dict, hist_comps: set):
+    def _vio_candidate(self, tid: int, tr, ctx: dict, hist_comps: set, whiten: bool = True):
         """(tid, my View, sources) of one consumed linked track, or None (no usable source).
-        sources: (kind, agent, their track, View, parts [(component, first clone, clones)])."""
+        sources: (kind, agent, their track, View, parts [(component, first clone, clones)]);
+        whiten False: the live sources' W left for _whiten_views."""
         links = self.assoc.get(tid) or {}
         hlinks = self.hassoc.get(tid) or {} if self.history is not None else {}
         k_of, clones, st = ctx["k_of"], ctx["clones"], self.est.st
@@ -433,7 +453,7 @@ class CooperativeAgent(OwnFramesMixin):
         for a, their in sorted(links.items()):
             if (a, their) in self._used:
                 continue
-            v = self._other_view(a, their)
+            v = self._other_view(a, their, whiten=whiten)
             if v is not None:
                 sources.append(("live", a, their, v, [(a, 0, len(self.latest[a].window.clone_t))]))
         comps_here: set = set()
