@@ -14,7 +14,7 @@ from agent.estimator import state as sh
 from agent.estimator.camera import pixel_residual_system, whitened_intrinsics_jacobian
 from agent.estimator.features import project_jacobian
 from geometry.so3 import skew
-from agent.estimator.updaters import chi2_threshold, compress
+from agent.estimator.updaters import _CHI2_95, chi2_threshold, compress
 
 _OBS_GATE = float(chi2.ppf(0.999, 2))
 _EYE3 = np.eye(3)
@@ -73,7 +73,7 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
     def residual(x):
         h = (dh @ x[:, None, :, None])[..., 0] + h0
         hz = h[..., 2]
-        bad = np.any(mask & (hz <= 1e-9), axis=1)
+        bad = (mask & (hz <= 1e-9)).any(axis=1)
         hz = np.where(mask & (hz > 1e-9), hz, 1.0)
         z = h[..., :2] / hz[..., None]
         Wz = (W @ z[..., None])[..., 0]
@@ -97,8 +97,10 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
         # identity system for them, so one of them cannot make the batch solve singular.
         live = valid & ~bad & np.isfinite(G).all(axis=(1, 2))
         valid &= live | bad
-        JtJ = np.where(live[:, None, None], JtJ, _EYE3)
-        Jte = np.where(live[:, None, None], Jte, 0.0)
+        all_live = live.all()
+        if not all_live:
+            JtJ = np.where(live[:, None, None], JtJ, _EYE3)
+            Jte = np.where(live[:, None, None], Jte, 0.0)
         try:
             dx = np.linalg.solve(JtJ, Jte)[..., 0]
         except np.linalg.LinAlgError:
@@ -110,7 +112,8 @@ def _triangulate_once(Rc, pc, CI, XN, W, mask, R_CtoI, p_CinI, opts):
                     dx[f] = np.linalg.solve(JtJ[f], Jte[f])[:, 0]
                 except np.linalg.LinAlgError:
                     live[f] = valid[f] = False
-        x = x + np.where(live[:, None], dx, 0.0)
+                    all_live = False
+        x = x + (dx if all_live else np.where(live[:, None], dx, 0.0))
     _, e, bad, _ = residual(x)
     valid &= ~bad
     e2 = np.where(mask, np.sum(e * e, axis=2), 0.0)
@@ -261,7 +264,7 @@ def msckf_update_batch_inplace(st, tracks: dict, opts, stats) -> list:
     S[:, np.arange(S.shape[1]), np.arange(S.shape[1])] += 1.0
     c2 = np.einsum("fi,fi->f", r, np.linalg.solve(S, r[..., None])[..., 0])
     dof = 2 * mask.sum(1) - 3
-    thr = np.array([chi2_threshold(int(k), opts.chi2_multiplier) for k in dof])
+    thr = opts.chi2_multiplier * _CHI2_95[np.minimum(dof, len(_CHI2_95)) - 1]   # chi2_threshold per row
     ok = c2 <= thr
     stats["rejected_chi2"] += int((~ok).sum())
     if not ok.any():

@@ -17,8 +17,28 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry.so3 import exp_so3, gamma2_so3, jl_so3, prefix_product, skew
+from geometry.so3 import _EPS, prefix_product, skew
 from protocol.sensors import ImuNoise
+
+
+def exp_jl_gamma2(phi: np.ndarray):
+    """geometry.so3's exp_so3, jl_so3 and gamma2_so3 of phi (N,3) in one pass: the same
+    expressions (so the same values), with the angle, its sine and cosine, [phi]x and
+    [phi]x^2 formed once instead of once per function. Returns three (N,3,3)."""
+    th2 = np.sum(phi * phi, axis=-1)
+    th = np.sqrt(th2)
+    small = th < _EPS
+    ths = np.where(small, 1.0, th)
+    sn, cs = np.sin(ths), np.cos(ths)
+    a = np.where(small, 1.0 - th2 / 6.0, sn / ths)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - cs) / (ths * ths))
+    c = np.where(small, 1.0 / 6.0 - th2 / 120.0, (ths - sn) / (ths ** 3))
+    d = np.where(small, 1.0 / 24.0 - th2 / 720.0, (th2 + 2.0 * cs - 2.0) / (2.0 * ths ** 4))
+    K = skew(phi)
+    KK = K @ K
+    eye = np.broadcast_to(np.eye(3), K.shape)
+    a, b, c, d = a[..., None, None], b[..., None, None], c[..., None, None], d[..., None, None]
+    return eye + a * K + b * KK, eye + b * K + c * KK, 0.5 * eye + c * K + d * KK
 
 
 def integrate(R0, p0, v0, bg, ba, dt, gyro, accel, gravity, noise: ImuNoise | None,
@@ -36,9 +56,7 @@ def integrate(R0, p0, v0, bg, ba, dt, gyro, accel, gravity, noise: ImuNoise | No
     w = gyro - bg                                  # (N,3) body rates
     a = accel - ba                                 # (N,3) body specific force
     phi = w * dt[:, None]
-    E = exp_so3(phi)                               # (N,3,3)
-    Jl = jl_so3(phi)
-    G2 = gamma2_so3(phi)
+    E, Jl, G2 = exp_jl_gamma2(phi)                 # (N,3,3) each
     C = prefix_product(E)                          # R0^-1 R_{k+1}
     Rk = np.empty((N + 1, 3, 3))
     Rk[0] = R0

@@ -32,18 +32,25 @@ def innovation_covariance(P_ii, H_i, others: list[OtherRobot], R, weights) -> np
     return 0.5 * (S + S.T)
 
 
-def ci_ekf_update(P_ii, H_i, others: list[OtherRobot], r, R, weights):
+def ci_ekf_update(P_ii, H_i, others: list[OtherRobot], r, R, weights, cols=None):
     """The CI-EKF update of robot i (eqs 20–22).
 
     P_ii (n, n), H_i (m, n), r (m,), R (m, m), weights (1 + L,) with weights[0] = w_i.
+    cols: if given, H_i is (m, len(cols)) over those columns of the state (the others'
+    columns of H_i are zero; the products then skip them).
     Returns (dx_i (n,), P_ii_post (n, n)).
     """
     weights = np.asarray(weights, dtype=float)
     if weights.shape != (1 + len(others),) or np.any(weights <= 0) or abs(weights.sum() - 1) > 1e-9:
         raise ValueError(f"CI weights must be positive, one per robot, and sum to 1: {weights}")
     P_scaled = P_ii / weights[0]
-    S = innovation_covariance(P_ii, H_i, others, R, weights)
-    PHt = P_scaled @ H_i.T
+    if cols is None:
+        S = innovation_covariance(P_ii, H_i, others, R, weights)
+        PHt = P_scaled @ H_i.T
+    else:
+        cols = np.asarray(cols)
+        S = innovation_covariance(P_ii[np.ix_(cols, cols)], H_i, others, R, weights)
+        PHt = P_scaled[:, cols] @ H_i.T
     cho = scipy.linalg.cho_factor(S)
     K = scipy.linalg.cho_solve(cho, PHt.T).T  # (n, m) = P H^T S^-1 / w_i
     dx = K @ r  # eq 20
@@ -266,13 +273,22 @@ def split_projection_joint_many(features: list) -> list[tuple[np.ndarray, list[n
     for j, s in enumerate(sys_):
         Hf[j, :len(s[1])] = s[1]
     Q1, U = np.linalg.qr(Hf, mode="reduced")                     # (V, m, 3), (V, 3, 3)
-    out, j = [], 0
-    for H_x_i, _, _, others in features:
-        n = 1 + len(others)
+    first = np.cumsum([0] + [1 + len(f[3]) for f in features])[:-1]
+    # The left nullspace of each feature's stacked [U_i; U_o...] (3n, 3): one complete QR
+    # per group of features with the same number of robots n (a batched QR is the QR of
+    # each matrix).
+    by_n: dict = {}
+    for f, feat in enumerate(features):
+        by_n.setdefault(1 + len(feat[3]), []).append(f)
+    null = [None] * len(features)
+    for n, fs in by_n.items():
+        Q, _ = np.linalg.qr(np.stack([U[first[f]:first[f] + n].reshape(3 * n, 3) for f in fs]), mode="complete")
+        for f, q in zip(fs, Q):
+            null[f] = q[:, 3:]
+    out = []
+    for f, (H_x_i, _, _, others) in enumerate(features):
+        j, n, N = first[f], 1 + len(others), null[f]
         rows_H = [Q1[j + l, :len(s[1])].T @ s[0] for l, s in enumerate(sys_[j:j + n])]
         rows_r = np.concatenate([Q1[j + l, :len(s[1])].T @ s[2] for l, s in enumerate(sys_[j:j + n])])
-        Q, _ = np.linalg.qr(U[j:j + n].reshape(3 * n, 3), mode="complete")
-        N = Q[:, 3:]                                               # left nullspace of [U_i; U_o...]
         out.append((N[:3].T @ rows_H[0], [N[3 * l:3 * l + 3].T @ rows_H[l] for l in range(1, n)], N.T @ rows_r))
-        j += n
     return out

@@ -231,10 +231,11 @@ def _triangulate_flat(flat: tuple, iters: int, min_depth: float, max_depth: floa
             break
         h = (dh @ x[f_obs][..., None])[..., 0] + h0
         behind = run & np.logical_or.reduceat(h[:, 2] <= 0, start)
-        ok &= ~behind
-        run &= ~behind
-        run_o = run[f_obs]
-        hz = np.where(run_o, h[:, 2], 1.0)
+        if behind.any():
+            ok &= ~behind
+            run &= ~behind
+        all_run = run.all()
+        hz = h[:, 2] if all_run else np.where(run[f_obs], h[:, 2], 1.0)
         z = h[:, :2] / hz[:, None]
         Wz = (W @ z[..., None])[..., 0]
         np.divide(W_dh - Wz[:, :, None] * dh2, hz[:, None, None], out=Je[..., :3])
@@ -242,8 +243,11 @@ def _triangulate_flat(flat: tuple, iters: int, min_depth: float, max_depth: floa
         Jp[fi, si] = Je
         G = JfT @ Jf                                                 # (F,4,4)
         cost = G[:, 3, 3]
-        JtJ = np.where(run[:, None, None], G[:, :3, :3] + 1e-9 * _EYE3, _EYE3)
-        Jtr = np.where(run[:, None], G[:, :3, 3], 0.0)
+        JtJ = G[:, :3, :3] + 1e-9 * _EYE3
+        Jtr = G[:, :3, 3]
+        if not all_run:
+            JtJ = np.where(run[:, None, None], JtJ, _EYE3)
+            Jtr = np.where(run[:, None], Jtr, 0.0)
         try:
             dx = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
         except np.linalg.LinAlgError:
@@ -253,9 +257,14 @@ def _triangulate_flat(flat: tuple, iters: int, min_depth: float, max_depth: floa
                     dx[f] = np.linalg.solve(JtJ[f], Jtr[f])
                 except np.linalg.LinAlgError:   # features.triangulate returns None here
                     ok[f] = run[f] = False
-        x = np.where(run[:, None], x + dx, x)
-        conv = (np.abs(cost_prev - cost) < 1e-6 * np.maximum(cost, 1e-12)) & (np.max(np.abs(dx), axis=1) < 1e-8)
-        cost_prev = np.where(run, cost, cost_prev)
+        if all_run:
+            x = x + dx
+            conv = (np.abs(cost_prev - cost) < 1e-6 * np.maximum(cost, 1e-12)) & (np.abs(dx) < 1e-8).all(axis=1)
+            cost_prev = cost
+        else:
+            x = np.where(run[:, None], x + dx, x)
+            conv = (np.abs(cost_prev - cost) < 1e-6 * np.maximum(cost, 1e-12)) & (np.abs(dx) < 1e-8).all(axis=1)
+            cost_prev = np.where(run, cost, cost_prev)
         run &= ~conv
     ok &= (x[:, 2] > 1.0 / max_depth) & (x[:, 2] < 1.0 / min_depth)
     rho = np.where(ok, x[:, 2], 1.0)
@@ -278,9 +287,8 @@ def robust_triangulate_views_batch(view_sets: list[list[View]], gate: float, max
     drops = [0] * len(cur)
     out: list = [None] * len(cur)
     active = [f for f in range(len(cur))]
+    flat = _flatten(cur) if cur else None
     while active:
-        sets = [cur[f] for f in active]
-        flat = _flatten(sets)
         pf, ok, p_FinC = _triangulate_flat(flat, tri_kwargs.get("iters", 8), tri_kwargs.get("min_depth", 0.1),
                                            tri_kwargs.get("max_depth", 60.0))
         _, _, _, _, xn, W, f_obs, v_obs, m_obs, n_f = flat
@@ -290,11 +298,11 @@ def robust_triangulate_views_batch(view_sets: list[list[View]], gate: float, max
         e = (W @ (xn - z)[..., None])[..., 0]
         e2 = np.sum(e * e, axis=1)
         fi, si = _padded_slots(f_obs, n_f)
-        E = np.full((len(sets), int(n_f.max())), -np.inf)
+        E = np.full((len(active), int(n_f.max())), -np.inf)
         E[fi, si] = e2
         worst = np.argmax(E, axis=1)                  # first largest, in view order
         start = np.cumsum(n_f) - n_f
-        nxt = []
+        nxt, nxt_j, dropped = [], [], []
         for j, f in enumerate(active):
             if not ok[j]:
                 out[f] = (None, cur[f], drops[f])
@@ -313,8 +321,28 @@ def robust_triangulate_views_batch(view_sets: list[list[View]], gate: float, max
                                          v.p_CinI, np.asarray(v.clone_index)[keep])] + cur[f][vi + 1:]
             drops[f] += 1
             nxt.append(f)
+            nxt_j.append(j)
+            dropped.append(k)
         active = nxt
+        if active:
+            flat = _drop_observations(flat, nxt_j, dropped)
     return out
+
+
+def _drop_observations(flat: tuple, feats: list[int], dropped: list[int]) -> tuple:
+    """The _flatten arrays of the features ``feats`` (increasing) alone, each without its
+    observation ``dropped[j]`` (flat index): what _flatten gives on their rebuilt views."""
+    R, p, Rci, pci, xn, W, f_obs, v_obs, m_obs, n_f = flat
+    keep_f = np.zeros(len(n_f), bool)
+    keep_f[feats] = True
+    keep = keep_f[f_obs]
+    keep[dropped] = False
+    m_new = m_obs.copy()
+    for k in dropped:   # later observations of the same view move up one slot
+        m_new[(f_obs == f_obs[k]) & (v_obs == v_obs[k]) & (m_obs > m_obs[k])] -= 1
+    renum = np.cumsum(keep_f) - 1
+    return (R[keep], p[keep], Rci[keep], pci[keep], xn[keep], W[keep], renum[f_obs[keep]], v_obs[keep],
+            m_new[keep], n_f[feats] - 1)
 
 
 def view_systems(views: list[View], p_FinG: np.ndarray) -> list:

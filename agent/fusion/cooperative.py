@@ -423,6 +423,9 @@ class CooperativeAgent(OwnFramesMixin):
         ctx = {"clones": clones, "k_of": {c.t: k for k, c in enumerate(clones)}, "K": len(clones),
                "clone_cols": st.cols([c.var for c in clones])}
         ctx["P_cc"] = st.P[np.ix_(ctx["clone_cols"], ctx["clone_cols"])]
+        # This frame's clone poses stacked once (each candidate's own View indexes them).
+        ctx["R"] = np.stack([c.R_ItoG for c in clones]) if clones else np.zeros((0, 3, 3))
+        ctx["p"] = np.stack([c.p_IinG for c in clones]) if clones else np.zeros((0, 3))
         out = ([], [], [])
         hist_comps = self._frame_hist_comps = set()   # history windows in this frame's CI update
         if self.history is None:
@@ -471,9 +474,8 @@ class CooperativeAgent(OwnFramesMixin):
             sources.append(("hist", a, their, got[0], got[1]))
         if not sources:
             return None
-        mine = View(np.stack([clones[k].R_ItoG for k in idx]), np.stack([clones[k].p_IinG for k in idx]),
-                    np.asarray([tr.xn[m] for m in keep]), np.asarray([tr.W[m] for m in keep]),
-                    st.R_CtoI, st.p_CinI, idx)
+        mine = View(ctx["R"][idx], ctx["p"][idx], np.stack([tr.xn[m] for m in keep]),
+                    np.stack([tr.W[m] for m in keep]), st.R_CtoI, st.p_CinI, idx)
         return tid, mine, sources
 
     def _vio_finish(self, cands: list, ctx: dict, hist_comps: set, out: tuple) -> None:
@@ -512,6 +514,7 @@ class CooperativeAgent(OwnFramesMixin):
             rows = len(joint_r)
             # Per component: the rows over its state (summary or window), summed over sources.
             H_others: dict = {}
+            span: dict = {}   # per component, the columns its rows touch (its clones)
             for src, H_o in zip(sources, joint_H_others):
                 for key, base, n_cl in src[4]:
                     P_c, off = self._component(key)
@@ -519,11 +522,14 @@ class CooperativeAgent(OwnFramesMixin):
                     if H_d is None:
                         H_d = H_others[key] = np.zeros((rows, P_c.shape[0]))
                     H_d[:, off:off + 6 * n_cl] += H_o[:, 6 * base:6 * (base + n_cl)]
+                    lo, hi = span.get(key, (off, off + 6 * n_cl))
+                    span[key] = (min(lo, off), max(hi, off + 6 * n_cl))
             # Gate with the plain covariances (w = 1): a wrong association leaves a residual
             # the robots' pose uncertainty cannot explain.
             S = joint_H_i @ P_cc @ joint_H_i.T + np.eye(rows)
             for key, H_d in H_others.items():
-                S += H_d @ self._component(key)[0] @ H_d.T
+                lo, hi = span[key]   # (the other columns of H_d are zero)
+                S += H_d[:, lo:hi] @ self._component(key)[0][lo:hi, lo:hi] @ H_d[:, lo:hi].T
             c2 = chi2_of(joint_r, S)
             live_links = {src[1]: src[2] for src in sources if src[0] == "live"}
             hist_links = {src[1]: src[2] for src in sources if src[0] == "hist"}
@@ -682,7 +688,9 @@ class CooperativeAgent(OwnFramesMixin):
             weights = fixed_weights(len(robots), w_other)
             if self.opts.weights != "fixed":  # optimized, never worse than the fixed ones
                 weights = optimal_weights(st.P, H_i, robots, R, self.opts.weights, start=weights)
-            dx, P_post = ci_ekf_update(st.P, H_i, robots, r, R, weights)
+            # Only this robot's columns the rows touch (its window clones, SLAM features).
+            cols_i = np.flatnonzero(np.any(H_i != 0.0, axis=0))
+            dx, P_post = ci_ekf_update(st.P, H_i[:, cols_i], robots, r, R, weights, cols=cols_i)
         st.P = np.ascontiguousarray(P_post)
         sh.check_psd(st.P, "CI-EKF common update")
         sh.apply_correction_inplace(st, dx)
