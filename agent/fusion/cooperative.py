@@ -326,9 +326,11 @@ class CooperativeAgent(OwnFramesMixin):
         for a, v in views:
             if v.W is None:
                 cal = self.calibrations[a]
-                groups.setdefault((cal.camera, float(cal.pixel_sigma)), []).append(v)
-        for (cam, sigma), vs in groups.items():
-            W = whitening(cam, np.concatenate([v.xn for v in vs]), sigma)
+                cam = cal.camera   # (whitening reads fx, fy and the distortion only)
+                key = (float(cam.fx), float(cam.fy), tuple(float(k) for k in cam.distortion), float(cal.pixel_sigma))
+                groups.setdefault(key, (cal, []))[1].append(v)
+        for cal, vs in groups.values():
+            W = whitening(cal.camera, np.concatenate([v.xn for v in vs]), cal.pixel_sigma)
             off = 0
             for v in vs:
                 v.W = W[off:off + len(v)]
@@ -447,7 +449,7 @@ class CooperativeAgent(OwnFramesMixin):
         whiten False: the live sources' W left for _whiten_views."""
         links = self.assoc.get(tid) or {}
         hlinks = self.hassoc.get(tid) or {} if self.history is not None else {}
-        k_of, clones, st = ctx["k_of"], ctx["clones"], self.est.st
+        k_of, st = ctx["k_of"], self.est.st
         keep = [m for m, t in enumerate(tr.times) if t in k_of]
         if len(keep) < 2:
             return None
