@@ -28,7 +28,14 @@ def innovation_covariance(P_ii, H_i, others: list[OtherRobot], R, weights) -> np
     """S (m, m) of eq 22: sum_o H_o P_oo H_o^T / w_o + R.  weights[0] is w_i."""
     S = (H_i @ P_ii @ H_i.T) / weights[0] + R
     for w, other in zip(weights[1:], others):
-        S = S + (other.H @ other.P @ other.H.T) / w
+        # Rows of features this robot did not see are zero in H_o: its term is nonzero on
+        # the (rows, rows) block of the others only.
+        rows = np.flatnonzero(np.any(other.H != 0.0, axis=1))
+        if len(rows) == len(S):
+            S = S + (other.H @ other.P @ other.H.T) / w
+        elif len(rows):
+            H = other.H[rows]
+            S[np.ix_(rows, rows)] += (H @ other.P @ H.T) / w
     return 0.5 * (S + S.T)
 
 

@@ -113,3 +113,27 @@ def test_split_projection_joint_many_rows_match_one_feature_at_a_time():
         np.testing.assert_allclose(jr, rr, rtol=0, atol=1e-12)
         for a, b in zip(jHo, rHo):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_innovation_covariance_with_row_sparse_others_equals_the_dense_sum():
+    """An other robot's H_o is zero on the rows of features it did not see: its term is
+    added on the block of its rows only, the same S as the dense products."""
+    from agent.fusion.ci import OtherRobot, innovation_covariance
+
+    rng = np.random.default_rng(5)
+    n, m = 30, 16
+    A = rng.normal(size=(n, n))
+    P = A @ A.T / n + np.eye(n)
+    H_i = rng.normal(size=(m, n))
+    others = []
+    for rows in (np.arange(m), np.array([0, 1, 2, 7, 8]), np.array([], int), np.array([15])):
+        H = np.zeros((m, 12))
+        H[rows] = rng.normal(size=(len(rows), 12))
+        B = rng.normal(size=(12, 12))
+        others.append(OtherRobot(H, B @ B.T / 12 + np.eye(12)))
+    w = np.array([0.9, 0.04, 0.03, 0.02, 0.01])
+    R = np.eye(m)
+    S = innovation_covariance(P, H_i, others, R, w)
+    ref = H_i @ P @ H_i.T / w[0] + R + sum(o.H @ o.P @ o.H.T / wo for o, wo in zip(others, w[1:]))
+    np.testing.assert_allclose(S, 0.5 * (ref + ref.T), rtol=0, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_array_equal(R, np.eye(m))   # R is not modified
