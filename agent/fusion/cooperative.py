@@ -290,10 +290,12 @@ class CooperativeAgent(OwnFramesMixin):
             self._gate[dof] = float(chi2.ppf(self.opts.gate_prob, dof))
         return self._gate[dof]
 
-    def _other_view(self, a: int, their_tid: int, new_only: bool = False, raw: bool = False):
+    def _other_view(self, a: int, their_tid: int, new_only: bool = False, raw: bool = False,
+                    whiten: bool = True):
         """The other robot's observations of one of its tracks in its shared window
         (new_only: those not fused before, at least one; else at least min_other_obs);
-        raw: with its clone poses as it sent them (its frame), else as used (this frame)."""
+        raw: with its clone poses as it sent them (its frame), else as used (this frame);
+        whiten False: W left None, for _whiten_views to fill (one call for many views)."""
         share = (self.raw_latest if raw else self.latest).get(a)
         if share is None:
             return None
@@ -312,9 +314,27 @@ class CooperativeAgent(OwnFramesMixin):
         got = self._clone_R.get((a, raw))
         if got is None or got[0] is not share:
             got = self._clone_R[(a, raw)] = (share, quat_to_rot(w.clone_q_ItoG).reshape(-1, 3, 3))
-        W = whitening(cal.camera, xy, cal.pixel_sigma)
+        W = whitening(cal.camera, xy, cal.pixel_sigma) if whiten else None
         return View(got[1][idx], w.clone_p_IinG[idx], xy, W, np.asarray(cal.R_CtoI, float),
                     np.asarray(cal.p_CinI, float), idx)
+
+    def _whiten_views(self, views: list) -> None:
+        """Fill W of the other robots' views built with whiten=False: one whitening call
+        per (camera, pixel sigma) over all their observations. whitening is row-wise, so
+        each view gets the values its own call would give."""
+        groups: dict = {}
+        for a, v in views:
+            if v.W is None:
+                cal = self.calibrations[a]
+                cam = cal.camera   # (whitening reads fx, fy and the distortion only)
+                key = (float(cam.fx), float(cam.fy), tuple(float(k) for k in cam.distortion), float(cal.pixel_sigma))
+                groups.setdefault(key, (cal, []))[1].append(v)
+        for cal, vs in groups.values():
+            W = whitening(cal.camera, np.concatenate([v.xn for v in vs]), cal.pixel_sigma)
+            off = 0
+            for v in vs:
+                v.W = W[off:off + len(v)]
+                off += len(v)
 
     def _common_update(self, before: dict, consumed: list[int]) -> int:
         """All common-feature updates of this frame; returns the number of features fused."""
@@ -405,11 +425,15 @@ class CooperativeAgent(OwnFramesMixin):
         ctx = {"clones": clones, "k_of": {c.t: k for k, c in enumerate(clones)}, "K": len(clones),
                "clone_cols": st.cols([c.var for c in clones])}
         ctx["P_cc"] = st.P[np.ix_(ctx["clone_cols"], ctx["clone_cols"])]
+        # This frame's clone poses stacked once (each candidate's own View indexes them).
+        ctx["R"] = np.stack([c.R_ItoG for c in clones]) if clones else np.zeros((0, 3, 3))
+        ctx["p"] = np.stack([c.p_IinG for c in clones]) if clones else np.zeros((0, 3))
         out = ([], [], [])
         hist_comps = self._frame_hist_comps = set()   # history windows in this frame's CI update
         if self.history is None:
-            cands = [c for c in (self._vio_candidate(tid, before[tid], ctx, hist_comps) for tid in consumed
-                                 if self.assoc.get(tid)) if c is not None]
+            cands = [c for c in (self._vio_candidate(tid, before[tid], ctx, hist_comps, whiten=False)
+                                 for tid in consumed if self.assoc.get(tid)) if c is not None]
+            self._whiten_views([(src[1], src[3]) for _, _, sources in cands for src in sources])
             self._vio_finish(cands, ctx, hist_comps, out)
         else:
             for tid in consumed:
@@ -419,12 +443,13 @@ class CooperativeAgent(OwnFramesMixin):
                         self._vio_finish([c], ctx, hist_comps, out)
         return out
 
-    def _vio_candidate(self, tid: int, tr, ctx: dict, hist_comps: set):
+    def _vio_candidate(self, tid: int, tr, ctx: dict, hist_comps: set, whiten: bool = True):
         """(tid, my View, sources) of one consumed linked track, or None (no usable source).
-        sources: (kind, agent, their track, View, parts [(component, first clone, clones)])."""
+        sources: (kind, agent, their track, View, parts [(component, first clone, clones)]);
+        whiten False: the live sources' W left for _whiten_views."""
         links = self.assoc.get(tid) or {}
         hlinks = self.hassoc.get(tid) or {} if self.history is not None else {}
-        k_of, clones, st = ctx["k_of"], ctx["clones"], self.est.st
+        k_of, st = ctx["k_of"], self.est.st
         keep = [m for m, t in enumerate(tr.times) if t in k_of]
         if len(keep) < 2:
             return None
@@ -433,7 +458,7 @@ class CooperativeAgent(OwnFramesMixin):
         for a, their in sorted(links.items()):
             if (a, their) in self._used:
                 continue
-            v = self._other_view(a, their)
+            v = self._other_view(a, their, whiten=whiten)
             if v is not None:
                 sources.append(("live", a, their, v, [(a, 0, len(self.latest[a].window.clone_t))]))
         comps_here: set = set()
@@ -451,9 +476,8 @@ class CooperativeAgent(OwnFramesMixin):
             sources.append(("hist", a, their, got[0], got[1]))
         if not sources:
             return None
-        mine = View(np.stack([clones[k].R_ItoG for k in idx]), np.stack([clones[k].p_IinG for k in idx]),
-                    np.asarray([tr.xn[m] for m in keep]), np.asarray([tr.W[m] for m in keep]),
-                    st.R_CtoI, st.p_CinI, idx)
+        mine = View(ctx["R"][idx], ctx["p"][idx], np.stack([tr.xn[m] for m in keep]),
+                    np.stack([tr.W[m] for m in keep]), st.R_CtoI, st.p_CinI, idx)
         return tid, mine, sources
 
     def _vio_finish(self, cands: list, ctx: dict, hist_comps: set, out: tuple) -> None:
@@ -492,6 +516,7 @@ class CooperativeAgent(OwnFramesMixin):
             rows = len(joint_r)
             # Per component: the rows over its state (summary or window), summed over sources.
             H_others: dict = {}
+            span: dict = {}   # per component, the columns its rows touch (its clones)
             for src, H_o in zip(sources, joint_H_others):
                 for key, base, n_cl in src[4]:
                     P_c, off = self._component(key)
@@ -499,11 +524,14 @@ class CooperativeAgent(OwnFramesMixin):
                     if H_d is None:
                         H_d = H_others[key] = np.zeros((rows, P_c.shape[0]))
                     H_d[:, off:off + 6 * n_cl] += H_o[:, 6 * base:6 * (base + n_cl)]
+                    lo, hi = span.get(key, (off, off + 6 * n_cl))
+                    span[key] = (min(lo, off), max(hi, off + 6 * n_cl))
             # Gate with the plain covariances (w = 1): a wrong association leaves a residual
             # the robots' pose uncertainty cannot explain.
             S = joint_H_i @ P_cc @ joint_H_i.T + np.eye(rows)
             for key, H_d in H_others.items():
-                S += H_d @ self._component(key)[0] @ H_d.T
+                lo, hi = span[key]   # (the other columns of H_d are zero)
+                S += H_d[:, lo:hi] @ self._component(key)[0][lo:hi, lo:hi] @ H_d[:, lo:hi].T
             c2 = chi2_of(joint_r, S)
             live_links = {src[1]: src[2] for src in sources if src[0] == "live"}
             hist_links = {src[1]: src[2] for src in sources if src[0] == "hist"}
@@ -662,7 +690,9 @@ class CooperativeAgent(OwnFramesMixin):
             weights = fixed_weights(len(robots), w_other)
             if self.opts.weights != "fixed":  # optimized, never worse than the fixed ones
                 weights = optimal_weights(st.P, H_i, robots, R, self.opts.weights, start=weights)
-            dx, P_post = ci_ekf_update(st.P, H_i, robots, r, R, weights)
+            # Only this robot's columns the rows touch (its window clones, SLAM features).
+            cols_i = np.flatnonzero(np.any(H_i != 0.0, axis=0))
+            dx, P_post = ci_ekf_update(st.P, H_i[:, cols_i], robots, r, R, weights, cols=cols_i)
         st.P = np.ascontiguousarray(P_post)
         sh.check_psd(st.P, "CI-EKF common update")
         sh.apply_correction_inplace(st, dx)
