@@ -1,6 +1,6 @@
 """Batch least squares: one agent's map (CM paper §V-A, eqs 22-24) and the merged BLS
 baseline over all agents with the transforms (eq 33), both by Gauss-Newton with a sparse
-Cholesky (CHOLMOD supernodal) of the whole Hessian.
+Cholesky (CHOLMOD, GaussNewtonOptions) of the Hessian.
 """
 from __future__ import annotations
 
@@ -14,46 +14,106 @@ from hub.problem import (
     FEAT_DIM, KF_DIM, residual_single, AgentMap, CommonFeatures, Transforms, hessian_merged, hessian_single,
     linearize_merged, retract_tau_inplace,
 )
-from hub.sparse_chol import SchurCholesky, SparseCholesky
+from hub.sparse_chol import DEFAULT_ORDERING, MODES, ORDERINGS, SchurCholesky, SparseCholesky
 
 
 @dataclass(frozen=True)
 class GaussNewtonOptions:
     """max_iterations; tol_per_dim: converged when ||dx|| < dim * tol_per_dim (§V-A: 1e-5);
-    backend: "cholmod" | "qdldl" | None (default available); factor: "schur" (points
-    eliminated first, then a sparse Cholesky of the pose system: hub.sparse_chol.
-    SchurCholesky) | "sparse" (one sparse Cholesky of the whole Hessian) for the single
-    maps and CM's G_j; bls_factor: the same choice for the merged BLS baseline (each
-    method gets the factorization that is fastest for it: measured in
-    bench/results/merge_building_*.md); chol_mode: CHOLMOD "simplicial" | "supernodal" |
-    "auto" (both methods). Block times are CPU seconds (time.process_time)."""
+    backend: "cholmod" | "qdldl" | None (default available).
+
+    factor (the single maps and CM's G_j): "schur" (points eliminated first, then a
+    sparse Cholesky of the pose system: hub.sparse_chol.SchurCholesky) | "sparse" (one
+    sparse Cholesky of the whole Hessian) | "auto" (default: per Hessian the one with the
+    smaller predicted CPU cost, factorization + its right-hand-side solves, measured on
+    the same solve's earlier factorizations: FactorChooser. Schur's reduced system has
+    the cheaper solves, the whole Hessian the cheaper factorization (one synth1500
+    agent: 4.7 against 6.9 s, 9.6 against 7.0 ms per right-hand side), so a coarse grid
+    (few constraint rows per agent) wants "sparse" and the exact CM "schur").
+    bls_factor: the choice for the merged BLS baseline, "sparse" (default: eliminating
+    the points first made the merged pose system 2.5x slower to factor) | "schur".
+    chol_mode / bls_chol_mode: CHOLMOD "simplicial" | "supernodal" | "auto" (default:
+    CHOLMOD's choice from its symbolic analysis; a supernodal factor is converted to
+    simplicial before many right-hand sides: SparseCholesky.prepare_many_solves).
+    ordering: CHOLMOD's fill-reducing ordering (hub.sparse_chol.ORDERINGS; default
+    "metis", 1/4-1/3 of AMD's factor time on one agent's Hessian). Each method gets the
+    factorization that is fastest for it (bench/results/merge_building_*.md). Block
+    times are CPU seconds (time.process_time)."""
 
     max_iterations: int = 20
     tol_per_dim: float = 1e-5
     backend: str | None = None
-    factor: str = "schur"
-    chol_mode: str = "simplicial"
+    factor: str = "auto"
+    chol_mode: str = "auto"
     bls_factor: str = "sparse"
+    bls_chol_mode: str = "auto"
+    ordering: str = DEFAULT_ORDERING
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
             raise ValueError("GaussNewtonOptions.max_iterations: expected >= 1")
         if not self.tol_per_dim > 0:
             raise ValueError("GaussNewtonOptions.tol_per_dim: expected > 0")
-        for name in ("factor", "bls_factor"):
-            if getattr(self, name) not in ("schur", "sparse"):
-                raise ValueError(f"GaussNewtonOptions.{name}: expected schur|sparse, got {getattr(self, name)!r}")
-        if self.chol_mode not in ("simplicial", "supernodal", "auto"):
-            raise ValueError(f"GaussNewtonOptions.chol_mode: expected simplicial|supernodal|auto, got {self.chol_mode!r}")
+        if self.factor not in FACTOR_KINDS + ("auto",):
+            raise ValueError(f"GaussNewtonOptions.factor: expected schur|sparse|auto, got {self.factor!r}")
+        if self.bls_factor not in FACTOR_KINDS:
+            raise ValueError(f"GaussNewtonOptions.bls_factor: expected schur|sparse, got {self.bls_factor!r}")
+        for name in ("chol_mode", "bls_chol_mode"):
+            if getattr(self, name) not in MODES:
+                raise ValueError(f"GaussNewtonOptions.{name}: expected simplicial|supernodal|auto, "
+                                 f"got {getattr(self, name)!r}")
+        if self.ordering not in ORDERINGS:
+            raise ValueError(f"GaussNewtonOptions.ordering: expected one of {ORDERINGS}, got {self.ordering!r}")
 
 
-def factor_hessian(H: sp.spmatrix, point_cols: np.ndarray, opts: GaussNewtonOptions, merged: bool = False):
+FACTOR_KINDS = ("sparse", "schur")
+
+
+class FactorChooser:
+    """factor="auto": which kind ("sparse" | "schur") factors the next Hessian.
+
+    Predicted CPU cost of a kind for a Hessian with nnz(H) nonzeros and r right-hand
+    sides (CM: agent j's constraint rows, K_jᵀK_j = A_j H_j⁻¹ A_jᵀ; single map: 0):
+        nnz(H) (f_kind + r s_kind),
+    f = factorization seconds per nonzero of H, s = seconds of the right-hand-side work
+    (solves and products) per right-hand side and nonzero of H, both measured (CPU
+    time) on this solve's latest factorization of that kind. A kind not yet measured is
+    picked first (in FACTOR_KINDS order), so the first two factorizations calibrate it;
+    the factors are interchangeable (each G Gᵀ = H), so results differ only by rounding.
+    """
+
+    def __init__(self) -> None:
+        self.cost: dict[str, tuple[float, float | None]] = {}
+
+    def pick(self, n_rhs: int = 0) -> str:
+        for k in FACTOR_KINDS:
+            if k not in self.cost:
+                return k
+        def predicted(k):
+            f, s = self.cost[k]
+            return f + n_rhs * (s or 0.0)
+        return min(FACTOR_KINDS, key=predicted)
+
+    def record(self, kind: str, nnz: int, factor_s: float, rhs_s: float | None = None, n_rhs: int = 0) -> None:
+        """Measured CPU seconds of one factorization (and of its n_rhs right-hand sides)."""
+        nnz = max(1, int(nnz))
+        s = rhs_s / (n_rhs * nnz) if (rhs_s is not None and n_rhs > 0) else self.cost.get(kind, (0, None))[1]
+        self.cost[kind] = (factor_s / nnz, s)
+
+
+def factor_hessian(H: sp.spmatrix, point_cols: np.ndarray, opts: GaussNewtonOptions, merged: bool = False,
+                   kind: str | None = None):
     """G with G Gᵀ = H (eq 24) by the configured method; point_cols (F,) first column of
     each inverse-depth point (eliminated first with factor="schur"); merged: the BLS
-    baseline's Hessian (uses opts.bls_factor)."""
-    if (opts.bls_factor if merged else opts.factor) == "schur":
-        return SchurCholesky(H, point_cols, opts.backend, opts.chol_mode)
-    return SparseCholesky(H, opts.backend, opts.chol_mode)
+    baseline's Hessian (uses opts.bls_factor); kind: "schur" | "sparse" overriding
+    opts.factor (a FactorChooser's pick; factor="auto" without one: "sparse")."""
+    mode = opts.bls_chol_mode if merged else opts.chol_mode
+    kind = opts.bls_factor if merged else (kind or opts.factor)
+    if kind == "auto":
+        kind = FACTOR_KINDS[0]
+    if kind == "schur":
+        return SchurCholesky(H, point_cols, opts.backend, mode, opts.ordering)
+    return SparseCholesky(H, opts.backend, mode, opts.ordering)
 
 
 def single_point_cols(m: AgentMap) -> np.ndarray:
@@ -101,14 +161,18 @@ def solve_single_map(
     m = m.copy()
     info = SolveInfo()
     fac = None
+    chooser = FactorChooser() if opts.factor == "auto" else None
     for _ in range(opts.max_iterations):
         t0 = time.process_time()
         w0 = time.perf_counter()
         H, g, cost0 = hessian_single(m)
         t1 = time.process_time()
         fac = None  # the previous iteration's factor is not kept alive while refactoring
-        fac = factor_hessian(H, single_point_cols(m), opts)
+        kind = chooser.pick() if chooser else None
+        fac = factor_hessian(H, single_point_cols(m), opts, kind=kind)
         t2 = time.process_time()
+        if chooser:
+            chooser.record(kind, H.nnz, t2 - t1)
         dx = fac.solve(g)  # eq 24: two triangular solves
         # step halving when the full Gauss-Newton step increases the cost (far from the
         # optimum); near convergence the full step is always taken
@@ -167,7 +231,7 @@ def solve_merged_bls(
     maps: list[AgentMap], common: CommonFeatures, tau: Transforms,
     options: GaussNewtonOptions | None = None, progress=None,
 ) -> tuple[list[AgentMap], Transforms, SolveInfo, SparseCholesky, object]:
-    """The BLS baseline (eq 33): supernodal Cholesky of the whole merged Hessian.
+    """The BLS baseline (eq 33): a sparse Cholesky of the whole merged Hessian (opts.bls_*).
 
     Returns (maps, tau, info, last factor, layout). Duplicates' parameters are not
     variables; on return they are set to their representative's point.

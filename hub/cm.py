@@ -9,7 +9,7 @@ with the factorization (38): G_j G_jᵀ = H_j, G_j K_j = A_jᵀ (39), T11 T11ᵀ
 T11 T21ᵀ = Aτ (41), T22 T22ᵀ = T21 T21ᵀ (42), then two block back-substitutions.
 
 solve_cm never stores K_j: K_jᵀK_j = A_j H_j⁻¹ A_jᵀ and K_jᵀ y1_j = A_j H_j⁻¹ g_j are
-accumulated from column blocks of H_j⁻¹ A_jᵀ (with the Schur factor of hub.sparse_chol:
+accumulated from column blocks of H_j⁻¹ A_jᵀ (with either factor of hub.sparse_chol; Schur:
 only (pose dim x block) dense solves), and the second back-substitution is
 G_j⁻ᵀ(y1_j - K_j λ) = H_j⁻¹(g_j - A_jᵀ λ). The memory-lean mode keeps KᵀK in packed
 (RFP) form, half of a dense m x m. cm_factor / cm_solve keep the explicit-K form (39)
@@ -301,7 +301,7 @@ def solve_cm(
     from those files after the last G_j is gone.
     Returns (maps, tau, info, the last iteration's CMFactors or None if not kept).
     """
-    from hub.bls import factor_hessian, single_point_cols
+    from hub.bls import FactorChooser, factor_hessian, single_point_cols
 
     opts = options or GaussNewtonOptions()
     maps = [m.copy() for m in maps]
@@ -311,6 +311,10 @@ def solve_cm(
     F = None
     if len(common) == 0 or not tau.has.any():
         raise ValueError("solve_cm: no common-feature constraints between agents")
+    # factor="auto": per agent the G_j kind with the smaller measured cost of factoring
+    # plus the len(rows) right-hand sides of K_jᵀK_j (hub.bls.FactorChooser)
+    chooser = FactorChooser() if opts.factor == "auto" else None
+    kinds = [None] * len(maps)
     for it in range(opts.max_iterations):
         t0 = time.process_time()
         w0 = time.perf_counter()
@@ -332,15 +336,18 @@ def solve_cm(
         for j, m in enumerate(maps):
             a = time.process_time()
             H, g, _ = hessian_single(m)  # JᵀJ from row chunks: J is never held whole
+            rows, Aj = _constraint_rows(A[j])
             b = time.process_time()
-            if it == 0 and G0 is not None and G0[j] is not None:
+            reused = it == 0 and G0 is not None and G0[j] is not None
+            if reused:
                 G = G0[j]
             else:
                 last_G = None
-                G = factor_hessian(H, single_point_cols(m), opts)
+                kinds[j] = chooser.pick(len(rows)) if chooser else None
+                G = factor_hessian(H, single_point_cols(m), opts, kind=kinds[j])
+            nnz_H = H.nnz
             del H
             c1 = time.process_time()
-            rows, Aj = _constraint_rows(A[j])
             if keep_factors:
                 _add_inv_quadratic_inplace(KtK, G, rows, Aj, kt)  # (39)-(40)
             else:  # K_jᵀK_j to a file now, summed into KᵀK after the last G_j is gone
@@ -350,6 +357,8 @@ def solve_cm(
             x = np.asarray(G.solve(g)).ravel()  # H_j⁻¹ g_j = G_j⁻ᵀ y1_j
             Kty[rows] += Aj @ x
             c2 = time.process_time()
+            if chooser and not reused:
+                chooser.record(kinds[j], nnz_H, c1 - b, c2 - c1, len(rows))
             hg.append(x)
             rows_A.append((rows, Aj))
             if keep_factors:
@@ -397,7 +406,7 @@ def solve_cm(
                 G, last_G = last_G, None
             else:
                 H, _, _ = hessian_single(m)
-                G = factor_hessian(H, single_point_cols(m), opts)
+                G = factor_hessian(H, single_point_cols(m), opts, kind=kinds[j])
                 del H
             b = time.process_time()
             rows, Aj = rows_A[j]

@@ -1,4 +1,4 @@
-"""One small interface over sparse Cholesky: CHOLMOD (supernodal) or qdldl (pip-only).
+"""One small interface over sparse Cholesky: CHOLMOD or qdldl (pip-only).
 
 With Jacobi scaling S and a fill-reducing permutation P, P S H S Pᵀ = L Lᵀ, so
 G = S⁻¹ Pᵀ L satisfies G Gᵀ = H: it is the Cholesky factor
@@ -14,12 +14,25 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 try:  # scikit-sparse (CHOLMOD); the fallback keeps a pip-only install working
-    from sksparse.cholmod import CholmodNotPositiveDefiniteError, cholesky as _cholmod
+    from sksparse.cholmod import CholmodNotInstalledError, CholmodNotPositiveDefiniteError, cholesky as _cholmod
 except ImportError:  # pragma: no cover - exercised only without scikit-sparse
     _cholmod = None
-    CholmodNotPositiveDefiniteError = RuntimeError
+    CholmodNotPositiveDefiniteError = CholmodNotInstalledError = RuntimeError
 
 BACKENDS = ("cholmod", "qdldl")
+MODES = ("simplicial", "supernodal", "auto")
+# CHOLMOD fill-reducing orderings (scikit-sparse names): "default" is CHOLMOD's own rule
+# (AMD; METIS tried too only when AMD's fill is very large), "best" tries them all and
+# keeps the one its symbolic analysis predicts cheapest (slow to analyze)
+ORDERINGS = ("metis", "amd", "nesdis", "colamd", "default", "best", "natural")
+# METIS (nested dissection) by default: on these IMU-chain + covisibility Hessians its
+# factor has 0.6-0.7 of AMD's nonzeros and takes 1/3-1/2 of its numeric time (one agent
+# of synth1500, simplicial: whole Hessian 8.3 against 27.7 s, Schur 9.6 against 21.3 s:
+# bench/results/factor_profile_synth1500.md). CHOLMOD's "default" rule tries METIS only
+# when AMD's fill is extreme (it did for the merged BLS Hessian of synth1500, not for
+# one agent's, nor for the merged synth900 one). Falls back to "default" in a CHOLMOD
+# built without METIS.
+DEFAULT_ORDERING = "metis"
 
 
 def default_backend() -> str:
@@ -42,13 +55,18 @@ class SparseCholesky:
     """Factor of a sparse SPD matrix H (n, n).
 
     solve(b) = H⁻¹ b; solve_G(b) = G⁻¹ b; solve_Gt(y) = G⁻ᵀ y; b may be dense (n,) /
-    (n, k) or scipy sparse (n, k) (CHOLMOD keeps sparse results sparse).
+    (n, k) or scipy sparse (n, k) (CHOLMOD keeps sparse results sparse). mode: CHOLMOD
+    "simplicial" | "supernodal" | "auto" (CHOLMOD decides from its symbolic analysis);
+    ordering: one of ORDERINGS (CHOLMOD only; qdldl orders by AMD itself).
     """
 
-    def __init__(self, H: sp.spmatrix, backend: str | None = None, mode: str = "simplicial") -> None:
+    def __init__(self, H: sp.spmatrix, backend: str | None = None, mode: str = "auto",
+                 ordering: str = DEFAULT_ORDERING) -> None:
         self.backend = backend or default_backend()
-        if mode not in ("simplicial", "supernodal", "auto"):
+        if mode not in MODES:
             raise ValueError(f"sparse_chol mode: expected simplicial|supernodal|auto, got {mode!r}")
+        if ordering not in ORDERINGS:
+            raise ValueError(f"sparse_chol ordering: expected one of {ORDERINGS}, got {ordering!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"sparse_chol backend: expected one of {BACKENDS}, got {self.backend!r}")
         H = sp.csc_matrix(H)
@@ -66,10 +84,12 @@ class SparseCholesky:
             if _cholmod is None:
                 raise ValueError("sparse_chol backend 'cholmod' needs scikit-sparse")
             try:
-                # simplicial by default: on these IMU-chain + covisibility Hessians
-                # CHOLMOD's supernodal numeric factor and solves were 3-4x slower
-                # (bench/results/merge_profile.md); the mode is the same for CM and BLS
-                self._f = _cholmod(H, mode=mode)
+                try:
+                    self._f = _cholmod(H, mode=mode, ordering_method=ordering)
+                except CholmodNotInstalledError:  # a CHOLMOD build without METIS
+                    if ordering not in ("metis", "nesdis"):
+                        raise
+                    self._f = _cholmod(H, mode=mode, ordering_method="default")
             except CholmodNotPositiveDefiniteError as exc:
                 raise NotPositiveDefinite(str(exc)) from exc
         else:
@@ -85,6 +105,21 @@ class SparseCholesky:
 
     _tri = None  # (L csc, P, P⁻¹) once the factor was spilled and read back
     _spill = None
+    _simplicial = False  # CHOLMOD's factor is (now) simplicial
+
+    def prepare_many_solves(self) -> None:
+        """Before many right-hand sides: a supernodal CHOLMOD factor is converted in place
+        to simplicial LDLᵀ (cholmod_change_factor; 0.06 s after a 5.8 s factorization),
+        whose solves were 2.4x faster per right-hand side on these Hessians (one synth1500
+        agent, whole Hessian, 16 columns: 9.5 against 23 ms). So mode "auto"
+        (CHOLMOD's own choice from its symbolic analysis: supernodal when the predicted
+        flops per nonzero of L are large) keeps the faster numeric factorization without
+        the slower solves. One right-hand side (BLS) skips it: no second copy of L."""
+        if self.backend != "cholmod" or self._tri is not None or self._simplicial or self._f is None:
+            return
+        # scikit-sparse's own conversion (what its LDLᵀ solves call): in place
+        self._f._ensure_L_or_LD_inplace(False)
+        self._simplicial = True
 
     def factor_nnz(self) -> int:
         """Nonzeros of L (a copy is made for CHOLMOD's supernodal factor: diagnostics only)."""
@@ -137,6 +172,8 @@ class SparseCholesky:
         """H⁻¹ b (one CHOLMOD call for dense b)."""
         if self.backend == "cholmod" and self._tri is None and not sp.issparse(b):
             b = np.asarray(b, float)
+            if b.ndim == 2 and b.shape[1] > 1:
+                self.prepare_many_solves()
             return self._scale(self._f.solve_A(self._scale(b)))
         return self.solve_Gt(self.solve_G(b))
 
@@ -149,6 +186,7 @@ class SparseCholesky:
         A = sp.csr_matrix(A)
         At = sp.csc_matrix(A.T)
         m = A.shape[0]
+        self.prepare_many_solves()
         block = block or _rhs_block(self.n)
         for s0 in range(0, m, block):
             sl = slice(s0, min(m, s0 + block))
@@ -171,6 +209,8 @@ class SparseCholesky:
         if self._tri is not None:
             return self._tri_solve_G(b)
         if self.backend == "cholmod":
+            if np.ndim(b) == 2 and b.shape[1] > 1:
+                self.prepare_many_solves()
             return self._f.solve_L(self._f.apply_P(b), use_LDLt_decomposition=False)
         bp = b[self._P]
         if sp.issparse(bp):
@@ -181,6 +221,8 @@ class SparseCholesky:
         if self._tri is not None:
             return self._tri_solve_Gt(y)
         if self.backend == "cholmod":
+            if np.ndim(y) == 2 and y.shape[1] > 1:
+                self.prepare_many_solves()
             return self._scale(self._f.apply_Pt(self._f.solve_Lt(y, use_LDLt_decomposition=False)))
         if sp.issparse(y):
             y = y.toarray()
@@ -211,7 +253,7 @@ class SchurCholesky:
     """
 
     def __init__(self, H: sp.spmatrix, point_cols: np.ndarray, backend: str | None = None,
-                 mode: str = "simplicial") -> None:
+                 mode: str = "auto", ordering: str = DEFAULT_ORDERING) -> None:
         if sp.isspmatrix_csc(H) or isinstance(H, sp.csc_array):
             # H is symmetric: its CSC arrays are the CSR arrays of Hᵀ = H (no copy)
             H = sp.csr_matrix((H.data, H.indices, H.indptr), shape=H.shape)
@@ -270,7 +312,7 @@ class SchurCholesky:
         Sred = block(0, nk, 0, nk)
         Sred = sp.csc_matrix(Sred - Lkf @ Lkf.T)
         del H
-        self._S = SparseCholesky(Sred, backend, mode) if nk else None
+        self._S = SparseCholesky(Sred, backend, mode, ordering) if nk else None
         self.backend = self._S.backend if self._S is not None else (backend or default_backend())
 
     def spill_inplace(self, path: str) -> None:
@@ -365,6 +407,8 @@ class SchurCholesky:
         CfCf = sp.csc_matrix(Cf @ Cf.T)
         m = A.shape[0]
         t_solve, t_prod = t1 - t0, time.process_time() - t1
+        if self._S is not None:
+            self._S.prepare_many_solves()
         block = block or _rhs_block(self.nk)
         for s0 in range(0, m, block):
             sl = slice(s0, min(m, s0 + block))

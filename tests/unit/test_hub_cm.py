@@ -154,3 +154,35 @@ def test_written_KtK_parts_sum_to_the_in_place_accumulation(tmp_path, monkeypatc
     np.testing.assert_array_equal(out, 2 * ref[0])
     D = cm.PackedLower(out / 2, n).to_dense()  # the lower triangle of M on rows x rows
     np.testing.assert_allclose(D[np.ix_(rows, rows)], np.tril(M))
+
+
+@pytest.mark.parametrize("factor,mode,ordering", [("schur", "supernodal", "metis"), ("sparse", "supernodal", "amd"),
+                                                  ("sparse", "simplicial", "metis"), ("auto", "auto", "metis")])
+def test_memory_lean_cm_equals_bls_for_every_factor_choice(merged, factor, mode, ordering):
+    """Each G_j kind / CHOLMOD mode / ordering (supernodal: converted to simplicial before
+    the K_jᵀK_j solves, spilled and restored) gives the BLS solution."""
+    from dataclasses import replace
+
+    opts = replace(TIGHT, factor=factor, chol_mode=mode, ordering=ordering)
+    cmaps, ctau, info, _ = solve_cm(merged["maps"], merged["common"], merged["init"].tau[0], None, opts,
+                                    keep_factors=False)
+    bmaps, btau, _, _, _ = merged["bls"]
+    assert info.converged
+    for a, b in zip(cmaps, bmaps):
+        assert np.abs(a.p_IinG - b.p_IinG).max() < 1e-6 * max(1.0, np.abs(b.p_IinG).max())
+    assert np.abs(ctau.yaw - btau.yaw).max() < 1e-6
+
+
+def test_factor_chooser_tries_each_kind_then_picks_the_cheaper_for_the_rhs_count():
+    from hub.bls import FACTOR_KINDS, FactorChooser
+
+    c = FactorChooser()
+    assert c.pick(100) == FACTOR_KINDS[0]
+    c.record(FACTOR_KINDS[0], nnz=1000, factor_s=1.0, rhs_s=0.5, n_rhs=100)  # cheap factor, dear solves
+    assert c.pick(100) == FACTOR_KINDS[1]  # not measured yet: tried next
+    c.record(FACTOR_KINDS[1], nnz=2000, factor_s=4.0, rhs_s=0.2, n_rhs=100)  # per nnz: 2e-3, 1e-6
+    # per nnz of H: kind 0 costs 1e-3 + r 5e-6, kind 1 2e-3 + r 1e-6: equal at r = 250
+    assert c.pick(0) == FACTOR_KINDS[0] and c.pick(200) == FACTOR_KINDS[0]
+    assert c.pick(300) == FACTOR_KINDS[1] and c.pick(5000) == FACTOR_KINDS[1]
+    c.record(FACTOR_KINDS[0], nnz=1000, factor_s=1.0)  # no right-hand sides: solve cost kept
+    assert c.pick(300) == FACTOR_KINDS[1]

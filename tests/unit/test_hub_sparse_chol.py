@@ -114,3 +114,36 @@ def test_spilled_factor_reads_back_to_the_same_solves(backend, tmp_path):
         np.testing.assert_allclose(g.solve_G(b), y, rtol=1e-10, atol=1e-12 * np.abs(y).max())
         np.testing.assert_allclose(g.solve_Gt(g.solve_G(b[:, 0])), x[:, 0], rtol=1e-10,
                                    atol=1e-12 * np.abs(x).max())
+
+
+@pytest.mark.parametrize("ordering", ["metis", "amd", "default"])
+def test_modes_and_orderings_give_the_same_solves(ordering, tmp_path):
+    """simplicial / supernodal / auto with each ordering: the same H⁻¹ and G⁻¹ (G Gᵀ = H);
+    a supernodal factor converted to simplicial for many right-hand sides
+    (prepare_many_solves) solves the same, and spills and restores like the others."""
+    from hub.sparse_chol import SchurCholesky
+
+    rng = np.random.default_rng(8)
+    H, pc = _ba_like_hessian(rng, n_pose=90, n_pts=60)
+    n = H.shape[0]
+    Hd = H.toarray()
+    b = rng.normal(size=(n, 5))
+    ref = np.linalg.solve(Hd, b)
+    for mode in ("simplicial", "supernodal", "auto"):
+        for f in (SparseCholesky(H, mode=mode, ordering=ordering), SchurCholesky(H, pc, mode=mode, ordering=ordering)):
+            x1 = f.solve(b[:, 0])  # one right-hand side: the factor as CHOLMOD made it
+            np.testing.assert_allclose(x1, ref[:, 0], rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+            x = f.solve(b)  # many: a supernodal factor is converted first
+            inner = f._S if isinstance(f, SchurCholesky) else f
+            assert inner._simplicial
+            np.testing.assert_allclose(x, ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+            Gi = f.solve_G(np.eye(n))
+            np.testing.assert_allclose(Gi @ Hd @ Gi.T, np.eye(n), atol=1e-7)
+            f.spill_inplace(str(tmp_path / f"{mode}.npz"))
+            f.restore_inplace()
+            np.testing.assert_allclose(f.solve(b), x, rtol=1e-9, atol=1e-12 * np.abs(x).max())
+
+
+def test_unknown_ordering_is_rejected():
+    with pytest.raises(ValueError, match="ordering"):
+        SparseCholesky(sp.eye(3, format="csc"), ordering="fastest")
