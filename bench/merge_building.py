@@ -239,7 +239,7 @@ def main(argv=None) -> int:
                 "\"all G_j kept\": factors in "
                 "memory, KᵀK dense. BLS: one CHOLMOD factor (METIS, CHOLMOD's mode choice: "
                 "supernodal) of the merged Hessian (its fastest setting: bench/results/"
-                "factor_profile_synth1500.md). Both assemble H from chunks of rows. Same constraints, same "
+                "factor_profile_synth1500_merged.md). Both assemble H from chunks of rows. Same constraints, same "
                 "convergence test. Memory: RSS peak of a fresh process per solve above its baseline "
                 "after loading the problem (and the BLAS/CHOLMOD runtime).\n\n")
         out.write_text(head + md + "\n")
