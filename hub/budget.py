@@ -10,7 +10,12 @@ Per Gauss-Newton iteration, with m the constraint dimension:
                kk = 4, is summed only after every G_j is spilled, so it never shares
                memory with a factorization; P_K = what the solve holds then, measured)
 P_fixed, P_K, t_fixed, a1, a2, b1 come from two probe solves (coarse and mid grid) in
-fresh processes; a3 from a dense Cholesky timed on this machine. The chooser picks the finest
+fresh processes; a3 from a dense Cholesky timed on this machine. With the default
+factor="auto" (hub.bls.FactorChooser) an agent's G_j kind can change with m (Schur,
+cheaper per constraint row, once the rows outweigh its dearer factorization), so the
+G_j terms are piecewise: the probes calibrate the coarse grids' kind, and a switch at a
+finer grid only happens where it is predicted cheaper (time), with the memory of that
+kind's factor (bench/results/merge_budget.md shows the prediction errors). The chooser picks the finest
 sparsification whose predicted peak (and time, if given) fits.
 """
 from __future__ import annotations
