@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from hub.bls import GaussNewtonOptions
 from hub.merge import MergeOptions, prepare, run_solves
 
 
@@ -107,7 +108,7 @@ def run(args) -> dict:
             cache.parent.mkdir(parents=True, exist_ok=True)
             with open(cache, "wb") as fh:
                 pickle.dump((maps, common, truth, pinfo), fh, protocol=pickle.HIGHEST_PROTOCOL)
-    opts = MergeOptions(cm_keep_factors=False)
+    opts = MergeOptions(gn=GaussNewtonOptions(factor=args.factor), cm_keep_factors=False)
     t0 = time.perf_counter()
     prep = prepare(maps, common, opts, progress=log)
     pinfo["prepare_s"] = time.perf_counter() - t0
@@ -198,6 +199,8 @@ def main(argv=None) -> int:
     p.add_argument("--center-dist", type=float, default=12.0, help="--source synth")
     p.add_argument("--grids", nargs="*", default=["8", "4", "1"])
     p.add_argument("--methods", nargs="*", default=["cm", "cm-keep", "bls"])
+    p.add_argument("--factor", choices=["auto", "schur", "sparse"], default="auto",
+                   help="G_j of the single maps and CM (hub.bls.GaussNewtonOptions.factor; default auto)")
     p.add_argument("--cache", default=None, help="directory keeping the prepared problem")
     p.add_argument("--rebuild", action="store_true", help="ignore a cached problem")
     p.add_argument("--out", default=None, help="markdown file for the table (and .json beside it)")

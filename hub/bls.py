@@ -24,12 +24,17 @@ class GaussNewtonOptions:
 
     factor (the single maps and CM's G_j): "schur" (points eliminated first, then a
     sparse Cholesky of the pose system: hub.sparse_chol.SchurCholesky) | "sparse" (one
-    sparse Cholesky of the whole Hessian) | "auto" (default: per Hessian the one with the
+    sparse Cholesky of the whole Hessian) | "auto" (per Hessian the one with the
     smaller predicted CPU cost, factorization + its right-hand-side solves, measured on
     the same solve's earlier factorizations: FactorChooser. Schur's reduced system has
     the cheaper solves, the whole Hessian the cheaper factorization (one synth1500
     agent: 4.7 against 6.9 s, 9.6 against 7.0 ms per right-hand side), so a coarse grid
     (few constraint rows per agent) wants "sparse" and the exact CM "schur").
+    Default "schur": "auto" pays for trying each kind once per solve, which on small
+    merges (the hub's periodic ones; the 200-keyframe budget problem at a 32 m grid)
+    cost more than it saved (2.91 against 2.26 CPU s/iter, 66 against 52 MB peak); the
+    large tables (bench/results/merge_building_synth*.md) are measured with "auto"
+    (bench.merge_building --factor).
     bls_factor: the choice for the merged BLS baseline, "sparse" (default: eliminating
     the points first made the merged pose system 2.5x slower to factor) | "schur".
     chol_mode / bls_chol_mode: CHOLMOD "simplicial" | "supernodal" | "auto" (default:
@@ -43,7 +48,7 @@ class GaussNewtonOptions:
     max_iterations: int = 20
     tol_per_dim: float = 1e-5
     backend: str | None = None
-    factor: str = "auto"
+    factor: str = "schur"
     chol_mode: str = "auto"
     bls_factor: str = "sparse"
     bls_chol_mode: str = "auto"
