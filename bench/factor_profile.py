@@ -41,30 +41,32 @@ def constraint_like_rows(m, n_rows: int, rng) -> sp.csr_matrix:
     return sp.csr_matrix((rng.normal(size=cols.size), (rows, cols.ravel())), shape=(n_rows, m.dim))
 
 
-def profile(m, kinds, modes, orderings, n_rows: int, log) -> list[dict]:
-    H, _, _ = hessian_single(m)
-    pc = single_point_cols(m)
-    A = constraint_like_rows(m, n_rows, np.random.default_rng(0))
-    out = []
+def _factors(H, pc, kinds, modes, orderings):
+    """Yield (kind, mode, ordering, factor, CPU s of the factorization) for every choice."""
     for kind in kinds:
         for ordering in orderings:
             for mode in modes:
                 gc.collect()
                 t0 = time.process_time()
-                if kind == "schur":
-                    f = SchurCholesky(H, pc, mode=mode, ordering=ordering)
-                else:
-                    f = SparseCholesky(H, mode=mode, ordering=ordering)
-                t1 = time.process_time()
-                for _ in f.inv_quadratic_cols(A):
-                    pass
-                t2 = time.process_time()
-                row = {"kind": kind, "mode": mode, "ordering": ordering, "factor_s": t1 - t0,
-                       "rhs_ms": 1e3 * (t2 - t1) / n_rows, "factor_nnz": f.factor_nnz()}
-                log(f"{kind:6s} {mode:10s} {ordering:8s} factor {row['factor_s']:6.2f} s, "
-                    f"{row['rhs_ms']:5.1f} ms per right-hand side, nnz {row['factor_nnz']}")
-                out.append(row)
-                del f
+                f = (SchurCholesky(H, pc, mode=mode, ordering=ordering) if kind == "schur"
+                     else SparseCholesky(H, mode=mode, ordering=ordering))
+                yield kind, mode, ordering, f, time.process_time() - t0
+
+
+def profile(m, kinds, modes, orderings, n_rows: int, log) -> list[dict]:
+    H, _, _ = hessian_single(m)
+    A = constraint_like_rows(m, n_rows, np.random.default_rng(0))
+    out = []
+    for kind, mode, ordering, f, factor_s in _factors(H, single_point_cols(m), kinds, modes, orderings):
+        t1 = time.process_time()
+        for _ in f.inv_quadratic_cols(A):
+            pass
+        row = {"kind": kind, "mode": mode, "ordering": ordering, "factor_s": factor_s,
+               "rhs_ms": 1e3 * (time.process_time() - t1) / n_rows, "factor_nnz": f.factor_nnz()}
+        log(f"{kind:6s} {mode:10s} {ordering:8s} factor {row['factor_s']:6.2f} s, "
+            f"{row['rhs_ms']:5.1f} ms per right-hand side, nnz {row['factor_nnz']}")
+        out.append(row)
+        del f
     return out
 
 
@@ -80,22 +82,15 @@ def profile_merged(maps, common, grid, kinds, modes, orderings, log) -> list[dic
     pc = np.concatenate([fc[fc >= 0] for fc in lay.feat_col])
     log(f"merged Hessian: n {H.shape[0]}, nnz {H.nnz}, constraint dimension {3 * len(kept)}")
     out = []
-    for kind in kinds:
-        for ordering in orderings:
-            for mode in modes:
-                gc.collect()
-                t0 = time.process_time()
-                f = (SchurCholesky(H, pc, mode=mode, ordering=ordering) if kind == "schur"
-                     else SparseCholesky(H, mode=mode, ordering=ordering))
-                t1 = time.process_time()
-                f.solve(g)
-                t2 = time.process_time()
-                row = {"kind": kind, "mode": mode, "ordering": ordering, "factor_s": t1 - t0,
-                       "rhs_ms": 1e3 * (t2 - t1), "factor_nnz": f.factor_nnz()}
-                log(f"{kind:6s} {mode:10s} {ordering:8s} factor {row['factor_s']:6.2f} s, solve "
-                    f"{row['rhs_ms']:.0f} ms, nnz {row['factor_nnz']}")
-                out.append(row)
-                del f
+    for kind, mode, ordering, f, factor_s in _factors(H, pc, kinds, modes, orderings):
+        t1 = time.process_time()
+        f.solve(g)
+        row = {"kind": kind, "mode": mode, "ordering": ordering, "factor_s": factor_s,
+               "rhs_ms": 1e3 * (time.process_time() - t1), "factor_nnz": f.factor_nnz()}
+        log(f"{kind:6s} {mode:10s} {ordering:8s} factor {row['factor_s']:6.2f} s, solve "
+            f"{row['rhs_ms']:.0f} ms, nnz {row['factor_nnz']}")
+        out.append(row)
+        del f
     return out
 
 
