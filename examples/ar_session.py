@@ -14,6 +14,7 @@ Self-contained: simulates its own recording into a temporary folder (``--out`` k
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -67,12 +68,10 @@ def table(reports: dict[str, dict]) -> str:
 
 
 def main(config: ArSessionConfig) -> int:
-    if config.out:
-        out = Path(config.out)
-        out.mkdir(parents=True, exist_ok=True)
-        print(table(run(config, out)))
-        return 0
-    with tempfile.TemporaryDirectory(prefix="zenvio-ar-") as d:
+    # --out keeps the folder; otherwise a temporary one, removed at the end
+    keep = contextlib.nullcontext(config.out) if config.out else None
+    with keep or tempfile.TemporaryDirectory(prefix="zenvio-ar-") as d:
+        Path(d).mkdir(parents=True, exist_ok=True)
         print(table(run(config, Path(d))))
     return 0
 

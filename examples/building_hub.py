@@ -17,6 +17,7 @@ with the hub's database and every process's log).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -58,12 +59,10 @@ def run(config: BuildingHubConfig, out: Path) -> dict:
 def main(config: BuildingHubConfig) -> int:
     from zenvio.demo import fleet_table
 
-    if config.out:
-        out = Path(config.out)
-        out.mkdir(parents=True, exist_ok=True)
-        print(fleet_table(run(config, out)))
-        return 0
-    with tempfile.TemporaryDirectory(prefix="zenvio-building-") as d:
+    # --out keeps the folder; otherwise a temporary one, removed at the end
+    keep = contextlib.nullcontext(config.out) if config.out else None
+    with keep or tempfile.TemporaryDirectory(prefix="zenvio-building-") as d:
+        Path(d).mkdir(parents=True, exist_ok=True)
         print(fleet_table(run(config, Path(d))))
     return 0
 
