@@ -410,12 +410,27 @@ OBS_CHUNK = 5000  # reprojection rows per chunk when assembling H = JᵀJ withou
 
 
 def _normal_eq_inplace(acc: list, J: sp.csr_matrix, r: np.ndarray) -> None:
-    """acc = [H, g, cost] += [JᵀJ, -Jᵀr, rᵀr]."""
+    """acc = [H parts, g, cost] += [JᵀJ, -Jᵀr, rᵀr]. The chunks' JᵀJ are summed like a
+    binary counter (two partial sums of equal chunk count are added): adding each chunk
+    to the whole H would cost nnz(H) per chunk (quadratic in the problem size), this
+    costs nnz log(chunks). H = _summed(acc[0])."""
     Jt = J.T.tocsr()
-    HJ = sp.csr_matrix(Jt @ J)
-    acc[0] = HJ if acc[0] is None else acc[0] + HJ  # csr + csr: one new array per chunk
+    parts = acc[0]
+    parts.append((sp.csr_matrix(Jt @ J), 1))
+    while len(parts) > 1 and parts[-2][1] == parts[-1][1]:
+        (b, nb), (a, na) = parts.pop(), parts.pop()
+        parts.append((a + b, na + nb))
     acc[1] = acc[1] - Jt @ r
     acc[2] += float(r @ r)
+
+
+def _summed(parts: list) -> sp.csr_matrix:
+    """The sum of _normal_eq_inplace's partial sums, smallest first."""
+    H = None
+    while parts:
+        a, _ = parts.pop()
+        H = a if H is None else H + a
+    return H
 
 
 def _as_csc_symmetric(H: sp.csr_matrix) -> sp.csc_matrix:
@@ -429,7 +444,7 @@ def hessian_single(m: AgentMap, chunk: int = OBS_CHUNK) -> tuple[sp.csc_matrix, 
     chunks of reprojection rows so that the whole Jacobian is never held (memory: H
     plus one chunk). Same numbers as linearize_single."""
     lay = Layout.single(m)
-    acc = [None, np.zeros(lay.n), 0.0]
+    acc = [[], np.zeros(lay.n), 0.0]
     tri, res = Triplets(), []
     _prior_and_imu(m, 0, tri, res)
     _normal_eq_inplace(acc, tri.matrix(lay.n), np.concatenate(res))
@@ -441,7 +456,7 @@ def hessian_single(m: AgentMap, chunk: int = OBS_CHUNK) -> tuple[sp.csc_matrix, 
         tri, res = Triplets(), []
         _reprojection([m], lay, None, zero, ok, m.obs_z[sel], zero, of, tri, res)
         _normal_eq_inplace(acc, tri.matrix(lay.n), np.concatenate(res))
-    return _as_csc_symmetric(acc[0]), acc[1], acc[2]
+    return _as_csc_symmetric(_summed(acc[0])), acc[1], acc[2]
 
 
 def residual_single(m: AgentMap) -> np.ndarray:
@@ -474,7 +489,7 @@ def linearize_merged(
         _prior_and_imu(m, lay.kf_col[j], tri, res)
     acc = None
     if chunk is not None:
-        acc = [None, np.zeros(lay.n), 0.0]
+        acc = [[], np.zeros(lay.n), 0.0]
         _normal_eq_inplace(acc, tri.matrix(lay.n), np.concatenate(res))
         tri, res = Triplets(), []
     oa, ok, zz, wa, wf = [], [], [], [], []
@@ -499,7 +514,7 @@ def linearize_merged(
         tri, res = Triplets(), []
         _reprojection(maps, lay, tau, oa[sel], ok[sel], zz[sel], wa[sel], wf[sel], tri, res)
         _normal_eq_inplace(acc, tri.matrix(lay.n), np.concatenate(res))
-    return _as_csc_symmetric(acc[0]), acc[1], acc[2], lay
+    return _as_csc_symmetric(_summed(acc[0])), acc[1], acc[2], lay
 
 
 def linearize_constraints(

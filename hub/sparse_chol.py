@@ -177,15 +177,55 @@ class SparseCholesky:
             return self._scale(self._f.solve_A(self._scale(b)))
         return self.solve_Gt(self.solve_G(b))
 
-    def inv_quadratic_cols(self, A: sp.spmatrix, block: int | None = None, timer: dict | None = None):
-        """Yield (column slice, (A H⁻¹ Aᵀ)[:, slice]) for sparse A (m, n): dense solves of
-        (n, block) right-hand sides, so G⁻¹Aᵀ is never stored (see SchurCholesky).
-        timer: optional dict accumulating CPU seconds of "solve" and "product"."""
+    def _lower_factor(self):
+        """(L (n, n) lower CSC, P) with P S H S Pᵀ = L Lᵀ (CHOLMOD: a copy of its factor)."""
+        if self._tri is not None:
+            return self._tri[0], self._tri[1]
+        if self.backend == "cholmod":
+            return sp.csc_matrix(self._f.L()), self._f.P()
+        return sp.csc_matrix(self._L), self._P
+
+    def reach_solver(self, A: sp.spmatrix):
+        """(ReachSolver, B_R) for A H⁻¹ Aᵀ = B_R L_RR⁻ᵀ L_RR⁻¹ B_Rᵀ (hub.reach_solve), where
+        B_R (m, r) = (A S Pᵀ) on the reach R of A's columns in L."""
+        from hub.reach_solve import ReachSolver
+
+        L, P = self._lower_factor()
+        L.sort_indices()
+        B = sp.csc_matrix(sp.csr_matrix(A) @ sp.diags(self._s))[:, P]
+        rs = ReachSolver(L, np.flatnonzero(np.diff(B.indptr)))
+        return rs, sp.csr_matrix(B[:, rs.R])
+
+    def inv_quadratic_cols(self, A: sp.spmatrix, block: int | None = None, timer: dict | None = None,
+                           restricted: bool = True):
+        """Yield (column slice, (A H⁻¹ Aᵀ)[:, slice]) for sparse A (m, n), column blocks,
+        so G⁻¹Aᵀ is never stored (see SchurCholesky). restricted: both triangular solves
+        on the etree reach of A's columns only (hub.reach_solve: blocked Level-3 BLAS;
+        faster than CHOLMOD's solves over all of L even when the reach is all of it,
+        bench/results/reach_solve.md); False: dense (n, block) CHOLMOD solves. timer:
+        optional dict accumulating CPU seconds of "solve" and "product"."""
         import time
 
         A = sp.csr_matrix(A)
-        At = sp.csc_matrix(A.T)
         m = A.shape[0]
+        if restricted and m:
+            t0 = time.process_time()
+            rs, BR = self.reach_solver(A)  # A H⁻¹ Aᵀ = B_R L_RR⁻ᵀ L_RR⁻¹ B_Rᵀ
+            if timer is not None:
+                timer["solve"] = timer.get("solve", 0.0) + time.process_time() - t0
+            block = block or _rhs_block(len(rs.R))
+            for s0 in range(0, m, block):
+                sl = slice(s0, min(m, s0 + block))
+                t0 = time.process_time()
+                X = rs.solve_Lt(rs.solve_L(BR[sl].T.toarray()))
+                t1 = time.process_time()
+                out = BR @ X
+                if timer is not None:
+                    timer["solve"] = timer.get("solve", 0.0) + t1 - t0
+                    timer["product"] = timer.get("product", 0.0) + time.process_time() - t1
+                yield sl, out
+            return
+        At = sp.csc_matrix(A.T)
         self.prepare_many_solves()
         block = block or _rhs_block(self.n)
         for s0 in range(0, m, block):
@@ -385,14 +425,16 @@ class SchurCholesky:
         """H⁻¹ b."""
         return self.solve_Gt(self.solve_G(b))
 
-    def inv_quadratic_cols(self, A: sp.spmatrix, block: int | None = None, timer: dict | None = None):
+    def inv_quadratic_cols(self, A: sp.spmatrix, block: int | None = None, timer: dict | None = None,
+                           restricted: bool = True):
         """Yield (column slice, (A H⁻¹ Aᵀ)[:, slice]) for sparse A (m, n), column blocks.
 
         A H⁻¹ Aᵀ = Cf Cfᵀ + B S⁻¹ Bᵀ with Cf = A_f D Lff⁻ᵀ and B = A_k D - Cf Lkfᵀ (the
-        Schur complement applied twice); only one (n_poses, block) dense solve is alive
-        at a time, so K_j = G_j⁻¹ A_jᵀ is never stored (KᵀK = A H⁻¹ Aᵀ, eq 40).
-        timer: optional dict accumulating CPU seconds of "solve" (B, the pose-system
-        solves: linear in m, the K_j part) and "product" (B X and Cf Cfᵀ: quadratic).
+        Schur complement applied twice); B S⁻¹ Bᵀ comes from the pose system's
+        SparseCholesky.inv_quadratic_cols, so K_j = G_j⁻¹ A_jᵀ is never stored (KᵀK =
+        A H⁻¹ Aᵀ, eq 40). timer: optional dict accumulating CPU seconds of "solve" (B,
+        the pose-system solves: the K_j part) and "product" (B X and Cf Cfᵀ);
+        restricted: as SparseCholesky's.
         """
         import time
 
@@ -402,29 +444,22 @@ class SchurCholesky:
         Ak = A[:, self._pk]
         Cf = sp.csr_matrix(Af @ self._block_diag(np.swapaxes(self._Linv, 1, 2)))  # (m, 3F)
         B = sp.csr_matrix(Ak - Cf @ self._Lkf.T)
-        Bt = sp.csc_matrix(B.T)
         t1 = time.process_time()
         CfCf = sp.csc_matrix(Cf @ Cf.T)
         m = A.shape[0]
-        t_solve, t_prod = t1 - t0, time.process_time() - t1
-        if self._S is not None:
-            self._S.prepare_many_solves()
-        block = block or _rhs_block(self.nk)
-        for s0 in range(0, m, block):
-            sl = slice(s0, min(m, s0 + block))
+        if timer is not None:
+            timer["solve"] = timer.get("solve", 0.0) + t1 - t0
+            timer["product"] = timer.get("product", 0.0) + time.process_time() - t1
+        if self._S is None:
+            block = block or _rhs_block(self.nk)
+            for s0 in range(0, m, block):
+                sl = slice(s0, min(m, s0 + block))
+                yield sl, CfCf[:, sl].toarray()
+            return
+        # B S⁻¹ Bᵀ by the pose system's own column blocks (restricted to B's reach there)
+        for sl, out in self._S.inv_quadratic_cols(B, block=block, timer=timer, restricted=restricted):
             t0 = time.process_time()
-            out = CfCf[:, sl].toarray()
-            if self._S is not None:
-                t1 = time.process_time()
-                X = np.asarray(self._S.solve(Bt[:, sl].toarray()))
-                t2 = time.process_time()
-                out += B @ X
-                t_solve += t2 - t1
-                t_prod += (t1 - t0) + time.process_time() - t2
-            else:
-                t_prod += time.process_time() - t0
+            out += CfCf[:, sl].toarray()
             if timer is not None:
-                timer["solve"] = timer.get("solve", 0.0) + t_solve
-                timer["product"] = timer.get("product", 0.0) + t_prod
-                t_solve = t_prod = 0.0
+                timer["product"] = timer.get("product", 0.0) + time.process_time() - t0
             yield sl, out
