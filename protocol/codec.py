@@ -19,6 +19,7 @@ from __future__ import annotations
 import functools
 import math
 import struct
+import sys
 import zlib
 from dataclasses import dataclass, field
 
@@ -94,21 +95,22 @@ class StateSummary:
 class _CovFactor:
     """A decoded, already validated covariance P = D L L^T D kept as its factor.
 
-    std (n,) float64, tri (n(n+1)/2,) float32 or float64: the lower triangle of L row by
-    row (read-only views of the immutable payload bytes); bits 32 or 64 as on the wire.
+    std (n,) "<f8" and tri (n(n+1)/2,) "<f4" or "<f8" (bits 32 or 64): the wire's own
+    immutable bytes, the standard deviations and the lower triangle of L row by row; kept
+    as bytes so that a decode makes no array of them and a relay re-sends them as they are.
     """
 
     __slots__ = ("n", "std", "tri", "bits")
 
-    def __init__(self, n: int, std: np.ndarray, tri: np.ndarray, bits: int):
+    def __init__(self, n: int, std: bytes, tri: bytes, bits: int):
         self.n, self.std, self.tri, self.bits = n, std, tri, bits
 
     def matrix(self) -> np.ndarray:
         """(n, n) float64 P = D L L^T D, PSD by construction (a Gram matrix)."""
         n = self.n
         L = np.zeros((n, n))
-        L.ravel()[_tri_index(n)] = self.tri
-        std = self.std
+        L.ravel()[_tri_index(n)] = np.frombuffer(self.tri, _F4 if self.bits == 32 else _F8)
+        std = np.frombuffer(self.std, _F8)
         if self.bits == 32:
             # Renormalise rows so that diag(L L^T) = 1 exactly despite float32 rounding; stays PSD.
             norms = np.sqrt(np.einsum("ij,ij->i", L, L))
@@ -297,6 +299,8 @@ def _ns_array(t: np.ndarray) -> bytes:
 # Wire (little-endian) and native dtype per wire code, looked up once, not per field.
 _WIRE_DT = {c: np.dtype(c).newbyteorder("<") for c in ("f8", "f4", "i8", "i4", "u2", "u1")}
 _NATIVE_DT = {c: np.dtype(c) for c in _WIRE_DT}
+_F8, _F4, _I8 = _WIRE_DT["f8"], _WIRE_DT["f4"], _WIRE_DT["i8"]
+_LITTLE_ENDIAN = sys.byteorder == "little"  # wire order = native: fast paths view the bytes as they are
 
 
 def _pack(arr, dtype: str, shape_tail: tuple[int, ...], name: str) -> bytes:
@@ -377,7 +381,7 @@ def _enc_cov(out: pb.Covariance, P, name: str, bits: int = 64) -> None:
     if isinstance(P, _CovFactor) and P.bits == bits:
         # A decoded, never-read covariance being re-sent: its factor is already checked.
         out.dim, out.corr_bits = P.n, bits
-        out.std, out.corr_chol = P.std.tobytes(), P.tri.tobytes()
+        out.std, out.corr_chol = P.std, P.tri
         return
     if isinstance(P, _CovFactor):
         P = P.matrix()
@@ -432,15 +436,16 @@ def _dec_cov_factor(msg: pb.Covariance, name: str, dim: int | None = None) -> _C
     if n > 4096:
         raise ProtocolError(f"{name}: dimension {n} too large", reason="size")
     if n == 0:
-        return _CovFactor(0, np.zeros(0), np.zeros(0), 64)
+        return _CovFactor(0, b"", b"", 64)
     bits = msg.corr_bits
     if bits not in (32, 64):
         raise ProtocolError(f"{name}: corr_bits {bits} (expected 32 or 64)")
-    std = _view(msg.std, "f8", (), f"{name}.std", count=n)
+    std_b, tri_b = msg.std, msg.corr_chol
+    std = _view(std_b, "f8", (), f"{name}.std", count=n)
     if (std < 0).any():
         raise ProtocolError(f"{name}.std: negative standard deviation")
-    tri = _view(msg.corr_chol, "f4" if bits == 32 else "f8", (), f"{name}.corr_chol", count=n * (n + 1) // 2)
-    return _CovFactor(n, std, tri, bits)
+    _view(tri_b, "f4" if bits == 32 else "f8", (), f"{name}.corr_chol", count=n * (n + 1) // 2)
+    return _CovFactor(n, std_b, tri_b, bits)
 
 
 def _dec_cov(msg: pb.Covariance, name: str, dim: int | None = None) -> np.ndarray:
@@ -528,37 +533,44 @@ def _enc_StateSummary(x: StateSummary, cov_bits: int = 32) -> pb.StateSummary:
 
 
 def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
-    """Fast path for a well-formed summary: all float64 fields checked for finiteness in
-    one pass over one buffer. Anything unexpected goes to the field-by-field decoder,
+    """Fast path for a well-formed summary. A summary arrives alone every 0.5 s, so it
+    meets cold caches: each numpy call avoided is worth microseconds. So the checks read
+    the bytes, not arrays; the means are one writable array over one joined copy of the
+    8-byte fields (the message's arrays are views of it); the covariance stays the wire's
+    bytes (:class:`_CovFactor`). Anything unexpected goes to the field-by-field decoder,
     which raises the ProtocolError that names the field (or decodes it the same way)."""
     c = m.covariance
     t_b, ids_b = m.clone_t_ns, m.slam_ids
-    K, S = len(t_b) >> 3, len(ids_b) >> 3
-    dim = 15 + 6 * K + 3 * S
     imu, q, p, f, sd = m.imu_state, m.clone_q_ItoG, m.clone_p_IinG, m.slam_p_FinG, c.std
-    bits = c.corr_bits
-    tri_b = c.corr_chol
-    if (len(t_b) & 7 or len(ids_b) & 7 or c.dim != dim or bits not in (32, 64)
-            or len(tri_b) != (bits >> 3) * dim * (dim + 1) // 2 or len(imu) != 128 or len(q) != 32 * K
-            or len(p) != 24 * K or len(f) != 24 * S or len(sd) != 8 * dim):
+    tri_b, bits = c.corr_chol, c.corr_bits
+    K, S = len(t_b) >> 3, len(ids_b) >> 3
+    n = 15 + 6 * K + 3 * S
+    if (not _LITTLE_ENDIAN or len(t_b) & 7 or len(ids_b) & 7 or c.dim != n or bits not in (32, 64)
+            or len(tri_b) != (bits >> 3) * n * (n + 1) // 2 or len(imu) != 128 or len(q) != 32 * K
+            or len(p) != 24 * K or len(f) != 24 * S or len(sd) != 8 * n):
         return _dec_StateSummary_fields(m)
-    vals = np.frombuffer(b"".join((imu, q, p, f, sd)), "<f8")
-    tri = np.frombuffer(tri_b, "<f4" if bits == 32 else "<f8")
     o1, o2, o3 = 16 + 4 * K, 16 + 7 * K, 16 + 7 * K + 3 * S
-    std = vals[o3:]  # read-only view of our own immutable join: the factor keeps it
-    # std.min() is NaN (so not >= 0) if any std is: one reduction for both checks.
-    if not (np.isfinite(vals).all() and np.isfinite(tri).all() and std.min() >= 0.0):
+    raw = bytearray().join((imu, q, p, f, t_b, ids_b))  # the one copy: the means' writable buffer
+    # IEEE 754 on the little-endian bytes: an f8 is inf or NaN only if its exponent bits
+    # are all ones, so its last byte is 0x7F or 0xFF (an f4's 4th byte likewise); no such
+    # byte => all finite. Only |x| >= 2^1008 (f8), 2^127 (f4) also have one: those valid
+    # messages take the slow path, which accepts them. An f8 is >= 0 (and not NaN, -0.0)
+    # if its sign bit, the last byte's top bit, is clear: all last bytes ASCII.
+    hi, sd_hi, tri_hi = raw[7:8 * o3:8], sd[7::8], tri_b[3::4] if bits == 32 else tri_b[7::8]
+    if (b"\x7f" in hi or b"\xff" in hi or b"\x7f" in sd_hi or not sd_hi.isascii()
+            or b"\x7f" in tri_hi or b"\xff" in tri_hi):
         return _dec_StateSummary_fields(m)
-    mean = vals[:o3].astype(np.float64, copy=True)  # one writable copy; the fields slice it
+    buf = np.frombuffer(raw, _F8)
+    ints = buf[o3:].view(_I8)
     return StateSummary(
         agent_id=m.agent_id, seq=int(m.seq), t=_s(m.t_ns),
-        imu_state=mean[:16],
-        clone_t=np.frombuffer(t_b, "<i8") * 1e-9,
-        clone_q_ItoG=mean[16:o1].reshape(K, 4),
-        clone_p_IinG=mean[o1:o2].reshape(K, 3),
-        slam_ids=np.frombuffer(ids_b, "<i8").astype(np.int64, copy=True),
-        slam_p_FinG=mean[o2:o3].reshape(S, 3),
-        covariance=_CovFactor(dim, std, tri, bits),
+        imu_state=buf[:16],
+        clone_t=ints[:K] * 1e-9,
+        clone_q_ItoG=buf[16:o1].reshape(K, 4),
+        clone_p_IinG=buf[o1:o2].reshape(K, 3),
+        slam_ids=ints[K:],
+        slam_p_FinG=buf[o2:o3].reshape(S, 3),
+        covariance=_CovFactor(n, sd, tri_b, bits),
     )
 
 
