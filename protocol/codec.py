@@ -297,10 +297,13 @@ def _ns_array(t: np.ndarray) -> bytes:
 
 
 # Wire (little-endian) and native dtype per wire code, looked up once, not per field.
-_WIRE_DT = {c: np.dtype(c).newbyteorder("<") for c in ("f8", "f4", "i8", "i4", "u2", "u1")}
+_LITTLE_ENDIAN = sys.byteorder == "little"  # wire order = native: fast paths view the bytes as they are
+# On a little-endian host the wire dtypes are numpy's native singletons (newbyteorder("<")
+# would make equal but distinct objects, and _pack's identity test would never match).
+_WIRE_DT = {c: np.dtype(c) if _LITTLE_ENDIAN else np.dtype(c).newbyteorder("<")
+            for c in ("f8", "f4", "i8", "i4", "u2", "u1")}
 _NATIVE_DT = {c: np.dtype(c) for c in _WIRE_DT}
 _F8, _F4, _I8 = _WIRE_DT["f8"], _WIRE_DT["f4"], _WIRE_DT["i8"]
-_LITTLE_ENDIAN = sys.byteorder == "little"  # wire order = native: fast paths view the bytes as they are
 
 
 def _pack(arr, dtype: str, shape_tail: tuple[int, ...], name: str) -> bytes:
@@ -377,6 +380,24 @@ def _chol_psd(corr: np.ndarray) -> np.ndarray:
     raise ProtocolError("covariance is not positive semi-definite", reason="field")
 
 
+def _put_chol(out: pb.Covariance, P: np.ndarray, bits: int) -> bool:
+    """Fast path of :func:`_enc_cov` for a finite (n, n) P: the Cholesky of P itself
+    (P = C C^T, C = D L), then L = D^-1 C; False (``out`` untouched) if P is not positive
+    definite. Like numpy.linalg.cholesky it reads only P's lower triangle (P is a
+    covariance: symmetric up to rounding), so no symmetrised copy. LAPACK is called
+    directly on the Fortran view P.T (dpotrf copies it, P is not touched):
+    P.T = U^T U with U upper, so C = U^T is (U in Fortran order).T."""
+    c, info = dpotrf(P.T, lower=0, clean=0)
+    if info != 0:
+        return False
+    std = np.sqrt(P.diagonal())  # > 0: P_jj = sum_k C_jk^2 and C_jj > 0
+    c /= std  # column j of c (Fortran U) is row j of C: now L = D^-1 C, in place
+    out.std = std.astype(_F8, copy=False).tobytes()
+    # the lower triangle of L, row by row
+    out.corr_chol = c.T.ravel().take(_tri_index(P.shape[0])).astype(_F4 if bits == 32 else _F8).tobytes()
+    return True
+
+
 def _enc_cov(out: pb.Covariance, P, name: str, bits: int = 64) -> None:
     if isinstance(P, _CovFactor) and P.bits == bits:
         # A decoded, never-read covariance being re-sent: its factor is already checked.
@@ -393,23 +414,18 @@ def _enc_cov(out: pb.Covariance, P, name: str, bits: int = 64) -> None:
     out.corr_bits = bits
     if n == 0:
         return
-    if not np.isfinite(P).all():
+    flat = P.reshape(-1)
+    # flat.flat is finite only if every entry is (inf and NaN propagate): one BLAS call, the
+    # cheapest check numpy has (a summary goes out alone every 0.5 s: cold caches). A huge
+    # finite P that overflows it takes the element-wise check.
+    tried = math.isfinite(flat.dot(flat))
+    if tried and _put_chol(out, P, bits):
+        return
+    if not tried and not np.isfinite(P).all():
         raise ProtocolError(f"{name}: non-finite covariance")
     var = P.diagonal()
-    if (var > 0).all():
-        std = np.sqrt(var)
-        # Fast path: Cholesky of P itself (P = C C^T, C = D L), then L = D^-1 C on the
-        # lower triangle only. Like numpy.linalg.cholesky, it reads only P's lower
-        # triangle (P is a covariance: symmetric up to rounding), so no symmetrised copy.
-        # LAPACK is called directly on the Fortran view P.T (dpotrf copies it, P is not
-        # touched): P.T = U^T U with U upper, so C = U^T is (U in Fortran order).T.
-        c, info = dpotrf(P.T, lower=0, clean=0)
-        if info == 0:
-            c *= 1.0 / std  # column j of c (Fortran U) is row j of C: now L = D^-1 C, in place
-            tri = c.T.ravel().take(_tri_index(n))  # the lower triangle of L, row by row
-            out.std = std.astype("<f8", copy=False).tobytes()
-            out.corr_chol = tri.astype("<f4" if bits == 32 else "<f8", copy=False).tobytes()
-            return
+    if not tried and (var > 0).all() and _put_chol(out, P, bits):
+        return
     if (var < 0).any():
         raise ProtocolError(f"{name}: negative variance")
     std = np.sqrt(var)
@@ -816,7 +832,7 @@ def encode(msg, *, cov_bits: int = 32) -> bytes:
     m = enc(msg, cov_bits) if kind == "StateSummary" else enc(msg)
     m.schema_version = SCHEMA_VERSION
     body = m.SerializeToString()
-    return body + _CRC_TAG + struct.pack("<I", zlib.crc32(body))
+    return b"".join((body, _CRC_TAG, struct.pack("<I", zlib.crc32(body))))  # one copy of the body
 
 
 def decode(kind: str, payload, *, max_bytes: int | None = None):
