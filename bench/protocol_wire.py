@@ -21,6 +21,7 @@ PSD-by-construction wire format needs).
 from __future__ import annotations
 
 import argparse
+import os
 import struct
 import subprocess
 import sys
@@ -88,6 +89,7 @@ def echo_main(port: int) -> int:
 
     threadpool_limits(1)  # single-threaded BLAS on both sides, like the parent
     clock = time.perf_counter_ns  # CLOCK_MONOTONIC: one clock for every process on the host
+    cpu = time.thread_time_ns  # this thread's CPU time: the decode without the waits for a core
     stamps = []
     with zenoh.open(build_config(ZenohOptions(listen=[loopback_endpoint(port)]))) as s:
         sub = s.declare_subscriber("bench/ping/*", zenoh.handlers.FifoChannel(64))
@@ -99,14 +101,14 @@ def echo_main(port: int) -> int:
             if mode == "stop":
                 break
             data = sample.payload.to_bytes()
-            t_copy = clock()
+            t_copy, c_copy = clock(), cpu()
             if mode == "codec":
                 codec.decode("StateSummary", data)
             elif mode == "codecP":
                 codec.decode("StateSummary", data).covariance
-            t_done = clock()
+            t_done, c_done = clock(), cpu()
             t_start, t_put = _STAMPS.unpack(sample.attachment.to_bytes())
-            stamps.append((mode, t_start, t_put, t_recv, t_copy, t_done))
+            stamps.append((mode, t_start, t_put, t_recv, t_copy, t_done, c_done - c_copy))
             pong.put(b"k")
         pong.put(json.dumps(stamps).encode())
     return 0
@@ -117,7 +119,8 @@ def latency(rounds: int, payload_msg, gap_s: float = 0.002) -> dict:
     {mode: {"encode", "transit" (put -> the echo has the sample), "copy" (payload to
     bytes), "decode", "put_to_decoded", "state_to_decoded"} arrays}, plus "bytes". Rounds
     alternate the mode order and are paced ``gap_s`` apart (a summary stream is sparse:
-    2 Hz, so each message finds cold caches, as in the node)."""
+    2 Hz, so each message finds cold caches, as in the node). Rows stay in send order
+    (round i of every mode at index i), so blocks of rounds can be compared."""
     import json
 
     import zenoh
@@ -142,7 +145,9 @@ def latency(rounds: int, payload_msg, gap_s: float = 0.002) -> dict:
                 for mode in MODES[k:] + MODES[:k]:
                     time.sleep(gap_s)
                     t_start = clock()
-                    data = raw_bytes if mode == "raw" else codec.encode(payload_msg)
+                    # Both paths put a payload made just now (raw: a fresh copy of the bytes),
+                    # so the sender's allocator and caches are in the same state at the put.
+                    data = bytes(bytearray(raw_bytes)) if mode == "raw" else codec.encode(payload_msg)
                     t_put = clock()
                     pubs[mode].put(data, attachment=_STAMPS.pack(t_start, t_put))
                     sub.recv()  # the echo's ack
@@ -155,11 +160,27 @@ def latency(rounds: int, payload_msg, gap_s: float = 0.002) -> dict:
             child.kill()
     out = {}
     for mode in MODES:
-        a = np.asarray([r[1:] for r in stamps if r[0] == mode], dtype=np.int64)[20:] * 1e-9
-        start, put, recv, copy, done = a.T
-        out[mode] = {"encode": put - start, "transit": recv - put, "copy": copy - recv, "decode": done - copy,
+        a = np.asarray([r[1:] for r in stamps if r[0] == mode], dtype=np.int64)[20:] * 1e-9  # in send order
+        start, put, recv, copy, done, dec_cpu = a.T
+        out[mode] = {"encode": put - start, "transit": recv - put, "copy": copy - recv, "decode": done - copy, "decode_cpu": dec_cpu,
                      "put_to_decoded": done - put, "state_to_decoded": done - start}
     return out | {"bytes": len(raw_bytes)}
+
+
+def cold_times(fns: dict, rounds: int = 300, gap_s: float = 0.002) -> dict:
+    """Median seconds of one call per function, each call alone after a ``gap_s`` sleep
+    (caches cold, as for a 2 Hz message), the functions interleaved in rotating order."""
+    names = list(fns)
+    out = {k: [] for k in names}
+    for i in range(rounds + 10):
+        k = i % len(names)
+        for name in names[k:] + names[:k]:
+            time.sleep(gap_s)
+            t0 = time.perf_counter_ns()
+            fns[name]()
+            if i >= 10:
+                out[name].append(time.perf_counter_ns() - t0)
+    return {k: float(np.median(v)) * 1e-9 for k, v in out.items()}
 
 
 def measured_uplink(scenario: str, duration: float) -> dict | None:
@@ -186,26 +207,49 @@ def measured_uplink(scenario: str, duration: float) -> dict | None:
     return {"agents": len(rows), "rows": rows, "types": types}
 
 
-def latency_lines(lat: dict, rounds: int) -> list[str]:
+def block_ratios(lat: dict, blocks: int = 5) -> np.ndarray:
+    """(blocks, 2) put -> decoded / raw and encode + put -> decoded / raw, medians over
+    consecutive blocks of rounds (the same rounds of both modes): how steady the ratio is."""
+    n = min(len(lat["raw"]["put_to_decoded"]), len(lat["codec"]["put_to_decoded"]))
+    out = []
+    for idx in np.array_split(np.arange(n), blocks):
+        raw = np.median(lat["raw"]["put_to_decoded"][idx])
+        out.append([np.median(lat["codec"][part][idx]) / raw for part in ("put_to_decoded", "state_to_decoded")])
+    return np.asarray(out)
+
+
+def latency_lines(lat: dict, rounds: int, gap_s: float = 0.002) -> list[str]:
     med = lambda mode, part: float(np.median(lat[mode][part])) * 1e6  # noqa: E731
     p90 = lambda mode, part: float(np.percentile(lat[mode][part], 90)) * 1e6  # noqa: E731
+    mean = lambda mode, part: float(np.mean(lat[mode][part])) * 1e6  # noqa: E731
     raw = med("raw", "put_to_decoded")
     lines = ["", f"One way between two processes (peer, TCP loopback), {lat['bytes']} B, {rounds} rounds per path, "
-             "interleaved, 2 ms apart; times from CLOCK_MONOTONIC stamps taken in both processes:", "",
+             f"interleaved, {gap_s * 1e3:g} ms apart; both paths put a payload made just before (raw: a fresh copy); "
+             "times from CLOCK_MONOTONIC stamps taken in both processes:", "",
              "| path | median µs | p90 µs | / raw |", "|---|---:|---:|---:|",
              f"| raw Zenoh: put → the echo has the bytes (same size) | {raw:.0f} | {p90('raw', 'put_to_decoded'):.0f} | 1.00 |"]
     for mode, what in (("codec", "StateSummary"), ("codecP", "StateSummary, receiver also reads `.covariance`")):
         for part, name in (("put_to_decoded", "put → decoded"), ("state_to_decoded", "encode + put → decoded")):
             lines.append(f"| {what}: {name} | {med(mode, part):.0f} | {p90(mode, part):.0f} | "
                          f"{med(mode, part) / raw:.2f} |")
+    parts = (("encode", "encode (Cholesky of P inside)"), ("transit", "put → received"), ("copy", "payload copy"),
+             ("decode", "decode"))
     lines += ["", "Where a StateSummary's one-way time goes (medians, µs): "
-              + ", ".join(f"{name} {med('codec', part):.0f}" for part, name in
-                          (("encode", "encode (Cholesky of P inside)"), ("transit", "put → received"),
-                           ("copy", "payload copy"), ("decode", "decode")))
-              + f"; raw: transit {med('raw', 'transit'):.0f}, copy {med('raw', 'copy'):.0f}.", "",
-              f"Goal ≤ 1.5x raw: put → decoded **{med('codec', 'put_to_decoded') / raw:.2f}x**, with the encode "
-              f"**{med('codec', 'state_to_decoded') / raw:.2f}x** — "
-              + ("met" if med("codec", "state_to_decoded") / raw <= 1.5 else "NOT met") + "."]
+              + ", ".join(f"{name} {med('codec', part):.0f}" for part, name in parts)
+              + f" (its CPU time {med('codec', 'decode_cpu'):.0f})"
+              + f"; raw: transit {med('raw', 'transit'):.0f}, copy {med('raw', 'copy'):.0f}. Means, which add up: "
+              + " + ".join(f"{mean('codec', part):.0f}" for part, _ in parts)
+              + f" = {mean('codec', 'state_to_decoded'):.0f} (raw {mean('raw', 'transit'):.0f} + "
+              f"{mean('raw', 'copy'):.0f} = {mean('raw', 'put_to_decoded'):.0f})."]
+    br = block_ratios(lat)
+    lines += ["", f"The same ratios over {len(br)} consecutive blocks of rounds: put → decoded "
+              + ", ".join(f"{r:.2f}" for r in br[:, 0]) + "; with the encode " + ", ".join(f"{r:.2f}" for r in br[:, 1])
+              + ".", "",
+              f"Goal ≤ 1.5x raw: put → decoded **{med('codec', 'put_to_decoded') / raw:.2f}x** "
+              f"({'met' if med('codec', 'put_to_decoded') / raw <= 1.5 else 'NOT met'}), with the encode "
+              f"**{med('codec', 'state_to_decoded') / raw:.2f}x** ("
+              + ("met" if med("codec", "state_to_decoded") / raw <= 1.5 else "NOT met") + "). "
+              + f"Load average (1 min) at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores."]
     return lines
 
 
@@ -237,6 +281,9 @@ def main(argv=None) -> int:
             if kind == "StateSummary":
                 decP = min(timeit.repeat(lambda: codec.decode(kind, data).covariance, number=n, repeat=3)) / n
                 lines.append(f"| StateSummary, decode + read `.covariance` | {len(data)} | | {decP * 1e6:.1f} |")
+                cold = cold_times({"enc": lambda: codec.encode(msg), "dec": lambda: codec.decode(kind, data)})
+                lines.append(f"| StateSummary, cold (one call after a 2 ms sleep, median) | {len(data)} | "
+                             f"{cold['enc'] * 1e6:.1f} | {cold['dec'] * 1e6:.1f} |")
         uplink = {"StateSummary": sizes["StateSummary"] * STATE_HZ, "Keyframe": sizes["Keyframe"] * KEYFRAME_HZ,
                   "HistoryWindow": sizes["HistoryWindow"] / WINDOW_S}
         total = sum(uplink.values())

@@ -296,6 +296,19 @@ def _ns_array(t: np.ndarray) -> bytes:
     return np.round(np.asarray(t, dtype=np.float64) * 1e9).astype("<i8").tobytes()
 
 
+def _ns_bytes_short(t) -> bytes:
+    """As :func:`_ns_array` for a few times (a window's clones): the same products and
+    round-half-even in Python floats and struct, without four numpy calls; anything
+    unusual (not finite, too large) goes to :func:`_ns_array` and gets what it gives."""
+    v = t.tolist() if type(t) is np.ndarray and t.ndim == 1 and t.dtype is _NATIVE_DT["f8"] else None
+    if v is None or len(v) > 64:
+        return _ns_array(t)
+    try:
+        return _ns_to_s_structs(len(v))[0].pack(*[round(x * 1e9) for x in v])
+    except (ValueError, OverflowError, struct.error):  # NaN, inf, beyond int64
+        return _ns_array(t)
+
+
 # Wire (little-endian) and native dtype per wire code, looked up once, not per field.
 _LITTLE_ENDIAN = sys.byteorder == "little"  # wire order = native: fast paths view the bytes as they are
 # On a little-endian host the wire dtypes are numpy's native singletons (newbyteorder("<")
@@ -534,7 +547,7 @@ def _enc_StateSummary(x: StateSummary, cov_bits: int = 32) -> pb.StateSummary:
     K, S = _rows(x.clone_t, "clone_t"), _rows(x.slam_ids, "slam_ids")
     m = pb.StateSummary(agent_id=x.agent_id, seq=int(x.seq), t_ns=_ns(x.t))
     m.imu_state = _pack(x.imu_state, "f8", (), "imu_state")
-    m.clone_t_ns = _ns_array(x.clone_t)
+    m.clone_t_ns = _ns_bytes_short(x.clone_t)
     m.clone_q_ItoG = _pack(x.clone_q_ItoG, "f8", (4,), "clone_q_ItoG")
     m.clone_p_IinG = _pack(x.clone_p_IinG, "f8", (3,), "clone_p_IinG")
     m.slam_ids = _pack(x.slam_ids, "i8", (), "slam_ids")
@@ -566,7 +579,10 @@ def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
             or len(p) != 24 * K or len(f) != 24 * S or len(sd) != 8 * n):
         return _dec_StateSummary_fields(m)
     o1, o2, o3 = 16 + 4 * K, 16 + 7 * K, 16 + 7 * K + 3 * S
-    raw = bytearray().join((imu, q, p, f, t_b, ids_b))  # the one copy: the means' writable buffer
+    # Clone times ns -> s with struct and Python floats (the same IEEE product as numpy's,
+    # without a ufunc call), then one bytearray for all: the message's writable buffer.
+    i8s, f8s = _ns_to_s_structs(K)
+    raw = bytearray().join((imu, q, p, f, f8s.pack(*[x * 1e-9 for x in i8s.unpack(t_b)]), ids_b))
     # IEEE 754 on the little-endian bytes: an f8 is inf or NaN only if its exponent bits
     # are all ones, so its last byte is 0x7F or 0xFF (an f4's 4th byte likewise); no such
     # byte => all finite. Only |x| >= 2^1008 (f8), 2^127 (f4) also have one: those valid
@@ -577,17 +593,28 @@ def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
             or b"\x7f" in tri_hi or b"\xff" in tri_hi):
         return _dec_StateSummary_fields(m)
     buf = np.frombuffer(raw, _F8)
-    ints = buf[o3:].view(_I8)
-    return StateSummary(
-        agent_id=m.agent_id, seq=int(m.seq), t=_s(m.t_ns),
+    # The dataclass's fields set directly: its __init__ (and the covariance setter) cost
+    # as much again cold, and store exactly this.
+    msg = _new_object(StateSummary)
+    msg.__dict__.update(
+        agent_id=m.agent_id, seq=m.seq, t=m.t_ns * 1e-9,
         imu_state=buf[:16],
-        clone_t=ints[:K] * 1e-9,
+        clone_t=buf[o3:o3 + K],
         clone_q_ItoG=buf[16:o1].reshape(K, 4),
         clone_p_IinG=buf[o1:o2].reshape(K, 3),
-        slam_ids=ints[K:],
+        slam_ids=buf[o3 + K:].view(_I8),
         slam_p_FinG=buf[o2:o3].reshape(S, 3),
         covariance=_CovFactor(n, sd, tri_b, bits),
     )
+    return msg
+
+
+_new_object = object.__new__
+
+
+@functools.lru_cache(maxsize=64)
+def _ns_to_s_structs(k: int) -> tuple[struct.Struct, struct.Struct]:
+    return struct.Struct(f"<{k}q"), struct.Struct(f"<{k}d")
 
 
 def _dec_StateSummary_fields(m: pb.StateSummary) -> StateSummary:
