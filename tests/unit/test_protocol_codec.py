@@ -351,3 +351,103 @@ def test_keyframe_keypoints_cost_44_bytes_each_with_their_descriptor():
     assert (len(big) - len(small)) / 200 == pytest.approx(44, abs=0.1)
     back = codec.decode("Keyframe", big)
     assert np.array_equal(back.track_ids, 2**40 + np.arange(400))
+
+
+# --------------------------------------------------------------------------- StateSummary fast paths
+
+_SPECIAL = [np.nan, -np.nan, np.inf, -np.inf, -0.0, 5e-324, 2.0**1010, -(2.0**1010), 1e308, -1.0, 0.5]
+_F8_FIELDS = ["imu_state", "clone_q_ItoG", "clone_p_IinG", "slam_p_FinG", "covariance.std"]
+
+
+def _set_f8(m, field, i, value):
+    """Put one float64 ``value`` at element ``i`` (mod length) of a bytes field of ``m``."""
+    owner, name = (m.covariance, "std") if field == "covariance.std" else (m, field)
+    a = np.frombuffer(getattr(owner, name), "<f8").copy()
+    a[i % len(a)] = value
+    setattr(owner, name, a.tobytes())
+
+
+def _outcome(fn):
+    try:
+        return "ok", fn()
+    except ProtocolError as exc:
+        return exc.reason, None
+
+
+@SETTINGS
+@given(st.sampled_from(_F8_FIELDS + ["corr_chol"]), st.sampled_from(_SPECIAL), st.integers(0, 10**6),
+       st.sampled_from([32, 64]))
+def test_fast_state_decoder_agrees_with_the_field_decoder_on_special_values(field, value, i, bits):
+    """The byte-level checks (exponent and sign bytes) refuse exactly what the
+    field-by-field decoder refuses and decode the rest to the same message: NaN of either
+    sign, inf, -0.0, subnormal and huge values in every float field, f4 and f8 factors."""
+    m = codec._enc_StateSummary(_state(_rng(i % 7), K=3, S=2), bits)
+    if field == "corr_chol":
+        dt = "<f4" if bits == 32 else "<f8"
+        a = np.frombuffer(m.covariance.corr_chol, dt).copy()
+        a[i % len(a)] = value
+        m.covariance.corr_chol = a.tobytes()
+    else:
+        _set_f8(m, field, i, value)
+    data = _reframe(m)
+    ref = codec.pb.StateSummary()
+    ref.ParseFromString(data[:-codec._CRC_LEN])
+    got, want = _outcome(lambda: codec.decode("StateSummary", data)), _outcome(lambda: codec._dec_StateSummary_fields(ref))
+    assert got[0] == want[0]
+    if got[0] == "ok":
+        assert_same(want[1], got[1])
+        with np.errstate(all="ignore"):  # a huge factor entry may overflow P: compare as the reference does
+            np.testing.assert_array_equal(got[1].covariance, want[1].covariance)
+
+
+def test_fast_state_decoder_takes_well_formed_summaries_and_declines_the_unusual(monkeypatch):
+    """A plain summary never reaches the field-by-field decoder; a -0.0 standard deviation
+    (valid, but its sign bit is set) is left to it, which accepts it."""
+    calls = []
+    fields = codec._dec_StateSummary_fields
+    monkeypatch.setattr(codec, "_dec_StateSummary_fields", lambda m: calls.append(1) or fields(m))
+    msg = _state(_rng(3), K=11, S=3)
+    back = codec.decode("StateSummary", codec.encode(msg))
+    assert calls == [] and back.clone_t.flags.writeable and back.slam_ids.dtype == np.int64
+    np.testing.assert_array_equal(back.slam_ids, msg.slam_ids)
+    m = codec._enc_StateSummary(msg, 32)
+    _set_f8(m, "covariance.std", 0, -0.0)
+    codec.decode("StateSummary", _reframe(m))
+    assert calls == [1]
+
+
+@pytest.mark.skipif(np.little_endian is False, reason="the identity holds on little-endian hosts")
+def test_wire_dtypes_are_numpys_own_so_pack_copies_wire_layout_arrays_in_one_call():
+    for code in ("f8", "f4", "i8", "i4", "u2", "u1"):
+        assert codec._WIRE_DT[code] is np.zeros(1, code).dtype
+
+
+@SETTINGS
+@given(st.lists(st.floats(min_value=-1e9, max_value=1e9, allow_nan=False), max_size=70), st.integers(0, 2))
+def test_clone_times_in_python_floats_give_the_numpy_bytes(ts, halves):
+    """Same products, same round-half-even as numpy, also on exact half nanoseconds."""
+    t = np.asarray(ts, dtype=np.float64)
+    t[:halves] = np.floor(t[:halves] * 1e9) / 1e9 + 0.5e-9
+    assert codec._ns_bytes_short(t) == codec._ns_array(t)
+
+
+def test_clone_times_that_are_not_finite_or_too_large_go_the_numpy_way():
+    with np.errstate(all="ignore"):
+        for t in (np.array([np.nan, 1.0]), np.array([np.inf]), np.array([1e10]), np.arange(3), np.zeros((2, 2))):
+            assert codec._ns_bytes_short(t) == codec._ns_array(t)
+
+
+def test_covariance_encode_checks_all_of_p_and_takes_huge_finite_ones():
+    """The one-dot finiteness check sees the upper triangle too (that dpotrf never reads);
+    a P whose dot overflows is finite and still goes through."""
+    msg = _state(_rng(8))
+    P = msg.covariance.copy()
+    P[0, 5] = np.nan
+    msg.covariance = P
+    with pytest.raises(ProtocolError, match="non-finite"):
+        codec.encode(msg)
+    msg.covariance = _state(_rng(8)).covariance * 1e160
+    with np.errstate(over="ignore"):  # P.P overflows: that is the case under test
+        back = codec.decode("StateSummary", codec.encode(msg))
+    std = np.sqrt(np.diag(msg.covariance))
+    assert np.max(np.abs(back.covariance / std[:, None] / std[None, :] - msg.covariance / std[:, None] / std[None, :])) < 1e-5
