@@ -385,7 +385,8 @@ def test_fast_state_decoder_agrees_with_the_field_decoder_on_special_values(fiel
     if field == "corr_chol":
         dt = "<f4" if bits == 32 else "<f8"
         a = np.frombuffer(m.covariance.corr_chol, dt).copy()
-        a[i % len(a)] = value
+        with np.errstate(over="ignore"):  # a huge value is inf in f4: one more case
+            a[i % len(a)] = value
         m.covariance.corr_chol = a.tobytes()
     else:
         _set_f8(m, field, i, value)
@@ -395,9 +396,10 @@ def test_fast_state_decoder_agrees_with_the_field_decoder_on_special_values(fiel
     got, want = _outcome(lambda: codec.decode("StateSummary", data)), _outcome(lambda: codec._dec_StateSummary_fields(ref))
     assert got[0] == want[0]
     if got[0] == "ok":
+        g, w = (vars(x).pop("covariance") for x in (got[1], want[1]))  # the unbuilt factors
+        assert (g.n, g.std, g.tri, g.bits) == (w.n, w.std, w.tri, w.bits)
+        got[1].covariance = want[1].covariance = None
         assert_same(want[1], got[1])
-        with np.errstate(all="ignore"):  # a huge factor entry may overflow P: compare as the reference does
-            np.testing.assert_array_equal(got[1].covariance, want[1].covariance)
 
 
 def test_fast_state_decoder_takes_well_formed_summaries_and_declines_the_unusual(monkeypatch):
