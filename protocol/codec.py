@@ -564,9 +564,9 @@ def _enc_StateSummary(x: StateSummary, cov_bits: int = 32) -> pb.StateSummary:
 def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
     """Fast path for a well-formed summary. A summary arrives alone every 0.5 s, so it
     meets cold caches: each numpy call avoided is worth microseconds. So the checks read
-    the bytes, not arrays; the means are one writable array over one joined copy of the
-    8-byte fields (the message's arrays are views of it); the covariance stays the wire's
-    bytes (:class:`_CovFactor`). Anything unexpected goes to the field-by-field decoder,
+    the bytes, not arrays; the message's arrays are views of one joined writable copy of
+    the 8-byte fields; the covariance stays the wire's bytes (:class:`_CovFactor`), to
+    be built on the first read of ``.covariance``. Anything unexpected goes to the field-by-field decoder,
     which raises the ProtocolError that names the field (or decodes it the same way)."""
     c = m.covariance
     t_b, ids_b = m.clone_t_ns, m.slam_ids
@@ -592,18 +592,19 @@ def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
     if (b"\x7f" in hi or b"\xff" in hi or b"\x7f" in sd_hi or not sd_hi.isascii()
             or b"\x7f" in tri_hi or b"\xff" in tri_hi):
         return _dec_StateSummary_fields(m)
-    buf = np.frombuffer(raw, _F8)
-    # The dataclass's fields set directly: its __init__ (and the covariance setter) cost
-    # as much again cold, and store exactly this.
+    # Each field one ndarray over ``raw`` (one call each: half the cold time of slicing
+    # and reshaping a frombuffer array); the dataclass's fields set directly (its
+    # __init__ and the covariance setter would cost as much again cold, to store this).
+    nd, F8 = np.ndarray, _F8
     msg = _new_object(StateSummary)
     msg.__dict__.update(
         agent_id=m.agent_id, seq=m.seq, t=m.t_ns * 1e-9,
-        imu_state=buf[:16],
-        clone_t=buf[o3:o3 + K],
-        clone_q_ItoG=buf[16:o1].reshape(K, 4),
-        clone_p_IinG=buf[o1:o2].reshape(K, 3),
-        slam_ids=buf[o3 + K:].view(_I8),
-        slam_p_FinG=buf[o2:o3].reshape(S, 3),
+        imu_state=nd(16, F8, raw),
+        clone_t=nd(K, F8, raw, 8 * o3),
+        clone_q_ItoG=nd((K, 4), F8, raw, 128),
+        clone_p_IinG=nd((K, 3), F8, raw, 8 * o1),
+        slam_ids=nd(S, _I8, raw, 8 * (o3 + K)),
+        slam_p_FinG=nd((S, 3), F8, raw, 8 * o2),
         covariance=_CovFactor(n, sd, tri_b, bits),
     )
     return msg
