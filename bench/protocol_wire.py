@@ -183,6 +183,27 @@ def cold_times(fns: dict, rounds: int = 300, gap_s: float = 0.002) -> dict:
     return {k: float(np.median(v)) * 1e-9 for k, v in out.items()}
 
 
+def cold_dpotrf_by_threads(P: np.ndarray, many: int, rounds: int = 300, gap_s: float = 0.002) -> dict:
+    """Median seconds of the encode's Cholesky (LAPACK dpotrf of P) called alone after a
+    ``gap_s`` sleep, with 1 BLAS thread and with ``many`` (OpenBLAS's default: one per
+    core), interleaved."""
+    from scipy.linalg.lapack import dpotrf
+    from threadpoolctl import ThreadpoolController
+
+    ctl = ThreadpoolController()
+    out = {1: [], many: []}
+    for i in range(rounds + 10):
+        for nt in ((1, many) if i % 2 else (many, 1)):
+            with ctl.limit(limits=nt):
+                time.sleep(gap_s)
+                t0 = time.perf_counter_ns()
+                dpotrf(P.T, lower=0, clean=0)
+                dt = time.perf_counter_ns() - t0
+            if i >= 10:
+                out[nt].append(dt)
+    return {nt: float(np.median(v)) * 1e-9 for nt, v in out.items()}
+
+
 def measured_uplink(scenario: str, duration: float) -> dict | None:
     """Simulate ``scenario``, run it with ``zenvio fleet --fast``, read the per-agent bandwidth."""
     import json
@@ -300,6 +321,11 @@ def main(argv=None) -> int:
             for row in measured["rows"]:
                 lines.append(f"| {row['id']} | {row['total'] / 1e3:.1f} | "
                              + " | ".join(f"{row['by_type'].get(k, 0) / 1e3:.1f}" for k in measured["types"]) + " |")
+        P = msgs["StateSummary"].covariance
+        chol = cold_dpotrf_by_threads(P, os.cpu_count() or 2)
+        lines += ["", f"The encode's Cholesky alone (dpotrf, n = {P.shape[0]}), cold (after a 2 ms sleep, median): "
+                  + ", ".join(f"{nt} BLAS thread{'s' if nt > 1 else ''} {v * 1e6:.1f} µs" for nt, v in chol.items())
+                  + " (agents run with 1: `zenvio fleet` sets OMP/OPENBLAS_NUM_THREADS=1)."]
         lat = latency(args.rounds, msgs["StateSummary"])
         lines += latency_lines(lat, args.rounds)
     text = "\n".join(lines) + "\n"
