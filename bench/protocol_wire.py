@@ -13,10 +13,14 @@ decode time per message type.
 
 Latency is stamped, not inferred from round trips: the sender puts CLOCK_MONOTONIC (one
 clock for all processes on a host) before encoding and at the put into the attachment, the
-receiver stamps arrival, payload copy and decode. Reported: put -> decoded and encode +
-put -> decoded, also for a receiver that reads ``.covariance`` (P is built lazily from its
-factor), with the breakdown (the encode holds the Cholesky of P that the
-PSD-by-construction wire format needs).
+receiver stamps arrival, payload copy and decode (and the decode's CPU time). Reported:
+put -> decoded and encode + put -> decoded, also for a receiver that reads ``.covariance``
+(P is built lazily from its factor), with the breakdown (medians, and means that add up;
+the encode holds the Cholesky of P that the PSD-by-construction wire format needs) and the
+ratios over consecutive blocks of rounds. Both paths put a payload made just before the
+put (raw: a fresh copy of the bytes), after the same gap. The codec table adds the
+StateSummary's encode / decode time cold (one call after a 2 ms sleep, as at 2 Hz), and
+the encode's Cholesky cold with 1 and with one-per-core BLAS threads.
 """
 from __future__ import annotations
 
