@@ -1,6 +1,6 @@
 """Wire protocol benchmark: sizes, uplink, latency against raw Zenoh, codec time.
 
-    .venv/bin/python -m bench.protocol_wire [--rounds N] [--scenario ar_table --duration 10]
+    .venv/bin/python -m bench.protocol_wire [--rounds N (1000)] [--scenario ar_table --duration 10]
                                             [--out bench/results/protocol_wire.md]
 
 Prints, in one run: message size per type for the default configuration (AR-like: 11
@@ -280,7 +280,7 @@ def latency_lines(lat: dict, rounds: int, gap_s: float = 0.002) -> list[str]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rounds", type=int, default=400)
+    p.add_argument("--rounds", type=int, default=1000)
     p.add_argument("--out", default="bench/results/protocol_wire.md")
     p.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     p.add_argument("--scenario", default="ar_table", help="scenario of the measured fleet run ('' = skip)")
