@@ -19,6 +19,7 @@ from __future__ import annotations
 import functools
 import math
 import struct
+import sys
 import zlib
 from dataclasses import dataclass, field
 
@@ -94,21 +95,22 @@ class StateSummary:
 class _CovFactor:
     """A decoded, already validated covariance P = D L L^T D kept as its factor.
 
-    std (n,) float64, tri (n(n+1)/2,) float32 or float64: the lower triangle of L row by
-    row (read-only views of the immutable payload bytes); bits 32 or 64 as on the wire.
+    std (n,) "<f8" and tri (n(n+1)/2,) "<f4" or "<f8" (bits 32 or 64): the wire's own
+    immutable bytes, the standard deviations and the lower triangle of L row by row; kept
+    as bytes so that a decode makes no array of them and a relay re-sends them as they are.
     """
 
     __slots__ = ("n", "std", "tri", "bits")
 
-    def __init__(self, n: int, std: np.ndarray, tri: np.ndarray, bits: int):
+    def __init__(self, n: int, std: bytes, tri: bytes, bits: int):
         self.n, self.std, self.tri, self.bits = n, std, tri, bits
 
     def matrix(self) -> np.ndarray:
         """(n, n) float64 P = D L L^T D, PSD by construction (a Gram matrix)."""
         n = self.n
         L = np.zeros((n, n))
-        L.ravel()[_tri_index(n)] = self.tri
-        std = self.std
+        L.ravel()[_tri_index(n)] = np.frombuffer(self.tri, _F4 if self.bits == 32 else _F8)
+        std = np.frombuffer(self.std, _F8)
         if self.bits == 32:
             # Renormalise rows so that diag(L L^T) = 1 exactly despite float32 rounding; stays PSD.
             norms = np.sqrt(np.einsum("ij,ij->i", L, L))
@@ -294,9 +296,27 @@ def _ns_array(t: np.ndarray) -> bytes:
     return np.round(np.asarray(t, dtype=np.float64) * 1e9).astype("<i8").tobytes()
 
 
+def _ns_bytes_short(t) -> bytes:
+    """As :func:`_ns_array` for a few times (a window's clones): the same products and
+    round-half-even in Python floats and struct, without four numpy calls; anything
+    unusual (not finite, too large) goes to :func:`_ns_array` and gets what it gives."""
+    v = t.tolist() if type(t) is np.ndarray and t.ndim == 1 and t.dtype is _NATIVE_DT["f8"] else None
+    if v is None or len(v) > 64:
+        return _ns_array(t)
+    try:
+        return _ns_to_s_structs(len(v))[0].pack(*[round(x * 1e9) for x in v])
+    except (ValueError, OverflowError, struct.error):  # NaN, inf, beyond int64
+        return _ns_array(t)
+
+
 # Wire (little-endian) and native dtype per wire code, looked up once, not per field.
-_WIRE_DT = {c: np.dtype(c).newbyteorder("<") for c in ("f8", "f4", "i8", "i4", "u2", "u1")}
+_LITTLE_ENDIAN = sys.byteorder == "little"  # wire order = native: fast paths view the bytes as they are
+# On a little-endian host the wire dtypes are numpy's native singletons (newbyteorder("<")
+# would make equal but distinct objects, and _pack's identity test would never match).
+_WIRE_DT = {c: np.dtype(c) if _LITTLE_ENDIAN else np.dtype(c).newbyteorder("<")
+            for c in ("f8", "f4", "i8", "i4", "u2", "u1")}
 _NATIVE_DT = {c: np.dtype(c) for c in _WIRE_DT}
+_F8, _F4, _I8 = _WIRE_DT["f8"], _WIRE_DT["f4"], _WIRE_DT["i8"]
 
 
 def _pack(arr, dtype: str, shape_tail: tuple[int, ...], name: str) -> bytes:
@@ -373,11 +393,29 @@ def _chol_psd(corr: np.ndarray) -> np.ndarray:
     raise ProtocolError("covariance is not positive semi-definite", reason="field")
 
 
+def _put_chol(out: pb.Covariance, P: np.ndarray, bits: int) -> bool:
+    """Fast path of :func:`_enc_cov` for a finite (n, n) P: the Cholesky of P itself
+    (P = C C^T, C = D L), then L = D^-1 C; False (``out`` untouched) if P is not positive
+    definite. Like numpy.linalg.cholesky it reads only P's lower triangle (P is a
+    covariance: symmetric up to rounding), so no symmetrised copy. LAPACK is called
+    directly on the Fortran view P.T (dpotrf copies it, P is not touched):
+    P.T = U^T U with U upper, so C = U^T is (U in Fortran order).T."""
+    c, info = dpotrf(P.T, lower=0, clean=0)
+    if info != 0:
+        return False
+    std = np.sqrt(P.diagonal())  # > 0: P_jj = sum_k C_jk^2 and C_jj > 0
+    c /= std  # column j of c (Fortran U) is row j of C: now L = D^-1 C, in place
+    out.std = std.astype(_F8, copy=False).tobytes()
+    # the lower triangle of L, row by row
+    out.corr_chol = c.T.ravel().take(_tri_index(P.shape[0])).astype(_F4 if bits == 32 else _F8).tobytes()
+    return True
+
+
 def _enc_cov(out: pb.Covariance, P, name: str, bits: int = 64) -> None:
     if isinstance(P, _CovFactor) and P.bits == bits:
         # A decoded, never-read covariance being re-sent: its factor is already checked.
         out.dim, out.corr_bits = P.n, bits
-        out.std, out.corr_chol = P.std.tobytes(), P.tri.tobytes()
+        out.std, out.corr_chol = P.std, P.tri
         return
     if isinstance(P, _CovFactor):
         P = P.matrix()
@@ -389,23 +427,18 @@ def _enc_cov(out: pb.Covariance, P, name: str, bits: int = 64) -> None:
     out.corr_bits = bits
     if n == 0:
         return
-    if not np.isfinite(P).all():
+    flat = P.reshape(-1)
+    # flat.flat is finite only if every entry is (inf and NaN propagate): one BLAS call, the
+    # cheapest check numpy has (a summary goes out alone every 0.5 s: cold caches). A huge
+    # finite P that overflows it takes the element-wise check.
+    tried = math.isfinite(flat.dot(flat))
+    if tried and _put_chol(out, P, bits):
+        return
+    if not tried and not np.isfinite(P).all():
         raise ProtocolError(f"{name}: non-finite covariance")
     var = P.diagonal()
-    if (var > 0).all():
-        std = np.sqrt(var)
-        # Fast path: Cholesky of P itself (P = C C^T, C = D L), then L = D^-1 C on the
-        # lower triangle only. Like numpy.linalg.cholesky, it reads only P's lower
-        # triangle (P is a covariance: symmetric up to rounding), so no symmetrised copy.
-        # LAPACK is called directly on the Fortran view P.T (dpotrf copies it, P is not
-        # touched): P.T = U^T U with U upper, so C = U^T is (U in Fortran order).T.
-        c, info = dpotrf(P.T, lower=0, clean=0)
-        if info == 0:
-            c *= 1.0 / std  # column j of c (Fortran U) is row j of C: now L = D^-1 C, in place
-            tri = c.T.ravel().take(_tri_index(n))  # the lower triangle of L, row by row
-            out.std = std.astype("<f8", copy=False).tobytes()
-            out.corr_chol = tri.astype("<f4" if bits == 32 else "<f8", copy=False).tobytes()
-            return
+    if not tried and (var > 0).all() and _put_chol(out, P, bits):
+        return
     if (var < 0).any():
         raise ProtocolError(f"{name}: negative variance")
     std = np.sqrt(var)
@@ -432,15 +465,16 @@ def _dec_cov_factor(msg: pb.Covariance, name: str, dim: int | None = None) -> _C
     if n > 4096:
         raise ProtocolError(f"{name}: dimension {n} too large", reason="size")
     if n == 0:
-        return _CovFactor(0, np.zeros(0), np.zeros(0), 64)
+        return _CovFactor(0, b"", b"", 64)
     bits = msg.corr_bits
     if bits not in (32, 64):
         raise ProtocolError(f"{name}: corr_bits {bits} (expected 32 or 64)")
-    std = _view(msg.std, "f8", (), f"{name}.std", count=n)
+    std_b, tri_b = msg.std, msg.corr_chol
+    std = _view(std_b, "f8", (), f"{name}.std", count=n)
     if (std < 0).any():
         raise ProtocolError(f"{name}.std: negative standard deviation")
-    tri = _view(msg.corr_chol, "f4" if bits == 32 else "f8", (), f"{name}.corr_chol", count=n * (n + 1) // 2)
-    return _CovFactor(n, std, tri, bits)
+    _view(tri_b, "f4" if bits == 32 else "f8", (), f"{name}.corr_chol", count=n * (n + 1) // 2)
+    return _CovFactor(n, std_b, tri_b, bits)
 
 
 def _dec_cov(msg: pb.Covariance, name: str, dim: int | None = None) -> np.ndarray:
@@ -513,7 +547,7 @@ def _enc_StateSummary(x: StateSummary, cov_bits: int = 32) -> pb.StateSummary:
     K, S = _rows(x.clone_t, "clone_t"), _rows(x.slam_ids, "slam_ids")
     m = pb.StateSummary(agent_id=x.agent_id, seq=int(x.seq), t_ns=_ns(x.t))
     m.imu_state = _pack(x.imu_state, "f8", (), "imu_state")
-    m.clone_t_ns = _ns_array(x.clone_t)
+    m.clone_t_ns = _ns_bytes_short(x.clone_t)
     m.clone_q_ItoG = _pack(x.clone_q_ItoG, "f8", (4,), "clone_q_ItoG")
     m.clone_p_IinG = _pack(x.clone_p_IinG, "f8", (3,), "clone_p_IinG")
     m.slam_ids = _pack(x.slam_ids, "i8", (), "slam_ids")
@@ -528,38 +562,60 @@ def _enc_StateSummary(x: StateSummary, cov_bits: int = 32) -> pb.StateSummary:
 
 
 def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
-    """Fast path for a well-formed summary: all float64 fields checked for finiteness in
-    one pass over one buffer. Anything unexpected goes to the field-by-field decoder,
+    """Fast path for a well-formed summary. A summary arrives alone every 0.5 s, so it
+    meets cold caches: each numpy call avoided is worth microseconds. So the checks read
+    the bytes, not arrays; the message's arrays are views of one joined writable copy of
+    the 8-byte fields; the covariance stays the wire's bytes (:class:`_CovFactor`), to
+    be built on the first read of ``.covariance``. Anything unexpected goes to the field-by-field decoder,
     which raises the ProtocolError that names the field (or decodes it the same way)."""
     c = m.covariance
     t_b, ids_b = m.clone_t_ns, m.slam_ids
-    K, S = len(t_b) >> 3, len(ids_b) >> 3
-    dim = 15 + 6 * K + 3 * S
     imu, q, p, f, sd = m.imu_state, m.clone_q_ItoG, m.clone_p_IinG, m.slam_p_FinG, c.std
-    bits = c.corr_bits
-    tri_b = c.corr_chol
-    if (len(t_b) & 7 or len(ids_b) & 7 or c.dim != dim or bits not in (32, 64)
-            or len(tri_b) != (bits >> 3) * dim * (dim + 1) // 2 or len(imu) != 128 or len(q) != 32 * K
-            or len(p) != 24 * K or len(f) != 24 * S or len(sd) != 8 * dim):
+    tri_b, bits = c.corr_chol, c.corr_bits
+    K, S = len(t_b) >> 3, len(ids_b) >> 3
+    n = 15 + 6 * K + 3 * S
+    if (not _LITTLE_ENDIAN or len(t_b) & 7 or len(ids_b) & 7 or c.dim != n or bits not in (32, 64)
+            or len(tri_b) != (bits >> 3) * n * (n + 1) // 2 or len(imu) != 128 or len(q) != 32 * K
+            or len(p) != 24 * K or len(f) != 24 * S or len(sd) != 8 * n):
         return _dec_StateSummary_fields(m)
-    vals = np.frombuffer(b"".join((imu, q, p, f, sd)), "<f8")
-    tri = np.frombuffer(tri_b, "<f4" if bits == 32 else "<f8")
     o1, o2, o3 = 16 + 4 * K, 16 + 7 * K, 16 + 7 * K + 3 * S
-    std = vals[o3:]  # read-only view of our own immutable join: the factor keeps it
-    # std.min() is NaN (so not >= 0) if any std is: one reduction for both checks.
-    if not (np.isfinite(vals).all() and np.isfinite(tri).all() and std.min() >= 0.0):
+    # Clone times ns -> s with struct and Python floats (the same IEEE product as numpy's,
+    # without a ufunc call), then one bytearray for all: the message's writable buffer.
+    i8s, f8s = _ns_to_s_structs(K)
+    raw = bytearray().join((imu, q, p, f, f8s.pack(*[x * 1e-9 for x in i8s.unpack(t_b)]), ids_b))
+    # IEEE 754 on the little-endian bytes: an f8 is inf or NaN only if its exponent bits
+    # are all ones, so its last byte is 0x7F or 0xFF (an f4's 4th byte likewise); no such
+    # byte => all finite. Only |x| >= 2^1008 (f8), 2^127 (f4) also have one: those valid
+    # messages take the slow path, which accepts them. An f8 is >= 0 (and not NaN, -0.0)
+    # if its sign bit, the last byte's top bit, is clear: all last bytes ASCII.
+    hi, sd_hi, tri_hi = raw[7:8 * o3:8], sd[7::8], tri_b[3::4] if bits == 32 else tri_b[7::8]
+    if (b"\x7f" in hi or b"\xff" in hi or b"\x7f" in sd_hi or not sd_hi.isascii()
+            or b"\x7f" in tri_hi or b"\xff" in tri_hi):
         return _dec_StateSummary_fields(m)
-    mean = vals[:o3].astype(np.float64, copy=True)  # one writable copy; the fields slice it
-    return StateSummary(
-        agent_id=m.agent_id, seq=int(m.seq), t=_s(m.t_ns),
-        imu_state=mean[:16],
-        clone_t=np.frombuffer(t_b, "<i8") * 1e-9,
-        clone_q_ItoG=mean[16:o1].reshape(K, 4),
-        clone_p_IinG=mean[o1:o2].reshape(K, 3),
-        slam_ids=np.frombuffer(ids_b, "<i8").astype(np.int64, copy=True),
-        slam_p_FinG=mean[o2:o3].reshape(S, 3),
-        covariance=_CovFactor(dim, std, tri, bits),
+    # Each field one ndarray over ``raw`` (one call each: half the cold time of slicing
+    # and reshaping a frombuffer array); the dataclass's fields set directly (its
+    # __init__ and the covariance setter would cost as much again cold, to store this).
+    nd, F8 = np.ndarray, _F8
+    msg = _new_object(StateSummary)
+    msg.__dict__.update(
+        agent_id=m.agent_id, seq=m.seq, t=m.t_ns * 1e-9,
+        imu_state=nd(16, F8, raw),
+        clone_t=nd(K, F8, raw, 8 * o3),
+        clone_q_ItoG=nd((K, 4), F8, raw, 128),
+        clone_p_IinG=nd((K, 3), F8, raw, 8 * o1),
+        slam_ids=nd(S, _I8, raw, 8 * (o3 + K)),
+        slam_p_FinG=nd((S, 3), F8, raw, 8 * o2),
+        covariance=_CovFactor(n, sd, tri_b, bits),
     )
+    return msg
+
+
+_new_object = object.__new__
+
+
+@functools.lru_cache(maxsize=64)
+def _ns_to_s_structs(k: int) -> tuple[struct.Struct, struct.Struct]:
+    return struct.Struct(f"<{k}q"), struct.Struct(f"<{k}d")
 
 
 def _dec_StateSummary_fields(m: pb.StateSummary) -> StateSummary:
@@ -804,7 +860,7 @@ def encode(msg, *, cov_bits: int = 32) -> bytes:
     m = enc(msg, cov_bits) if kind == "StateSummary" else enc(msg)
     m.schema_version = SCHEMA_VERSION
     body = m.SerializeToString()
-    return body + _CRC_TAG + struct.pack("<I", zlib.crc32(body))
+    return b"".join((body, _CRC_TAG, struct.pack("<I", zlib.crc32(body))))  # one copy of the body
 
 
 def decode(kind: str, payload, *, max_bytes: int | None = None):
