@@ -5,7 +5,9 @@ the way hub.cm.solve_cm does (hessian_single) and times, in CPU seconds with
 single-threaded BLAS, for each candidate: the factorization (Schur: including the
 point elimination and S = Hkk - Lkf Lkfᵀ), nnz of the factor, and the right-hand-side
 work of K_jᵀK_j = A H⁻¹ Aᵀ (inv_quadratic_cols on R synthetic constraint rows, each on
-one feature's 3 columns and its anchor keyframe's pose, as in hub.problem).
+one feature's 3 columns and its anchor keyframe's pose, as in hub.problem) by dense
+solves over all of the factor (restricted=False: what the committed tables measured;
+CM now solves on the constraints' reach instead, compared in bench.reach_solve).
 --merged GRID: instead the merged BLS Hessian (hub.problem.hessian_merged; transforms
 from the 4-dof RANSAC on the cached initial maps: the same sparsity as the benchmark's)
 and one solve (the BLS uses one right-hand side per factorization).
@@ -59,7 +61,7 @@ def profile(m, kinds, modes, orderings, n_rows: int, log) -> list[dict]:
     out = []
     for kind, mode, ordering, f, factor_s in _factors(H, single_point_cols(m), kinds, modes, orderings):
         t1 = time.process_time()
-        for _ in f.inv_quadratic_cols(A):
+        for _ in f.inv_quadratic_cols(A, restricted=False):
             pass
         row = {"kind": kind, "mode": mode, "ordering": ordering, "factor_s": factor_s,
                "rhs_ms": 1e3 * (time.process_time() - t1) / n_rows, "factor_nnz": f.factor_nnz()}

@@ -30,6 +30,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from hub.bls import GaussNewtonOptions
+from hub.sparse_chol import ORDERINGS
 from hub.merge import MergeOptions, prepare, run_solves
 
 
@@ -108,7 +109,8 @@ def run(args) -> dict:
             cache.parent.mkdir(parents=True, exist_ok=True)
             with open(cache, "wb") as fh:
                 pickle.dump((maps, common, truth, pinfo), fh, protocol=pickle.HIGHEST_PROTOCOL)
-    opts = MergeOptions(gn=GaussNewtonOptions(factor=args.factor), cm_keep_factors=False)
+    opts = MergeOptions(gn=GaussNewtonOptions(factor=args.factor, bls_ordering=args.bls_ordering),
+                        cm_keep_factors=False)
     t0 = time.perf_counter()
     prep = prepare(maps, common, opts, progress=log)
     pinfo["prepare_s"] = time.perf_counter() - t0
@@ -201,6 +203,8 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="*", default=["cm", "cm-keep", "bls"])
     p.add_argument("--factor", choices=["auto", "schur", "sparse"], default="auto",
                    help="G_j of the single maps and CM (hub.bls.GaussNewtonOptions.factor; default auto)")
+    p.add_argument("--bls-ordering", default=None, choices=list(ORDERINGS),
+                   help="the merged BLS's CHOLMOD ordering (default: as CM's, METIS; 'default' = CHOLMOD's rule)")
     p.add_argument("--cache", default=None, help="directory keeping the prepared problem")
     p.add_argument("--rebuild", action="store_true", help="ignore a cached problem")
     p.add_argument("--out", default=None, help="markdown file for the table (and .json beside it)")
@@ -223,6 +227,9 @@ def main(argv=None) -> int:
         init = rep["initialization"]
         import os
 
+        bls_ord = {None: "METIS, as CM (its fastest: bench/results/factor_profile_synth1500_merged.md)",
+                   "default": "CHOLMOD's own rule (AMD unless its fill is extreme: a stock CHOLMOD BLS)"}.get(
+            args.bls_ordering, args.bls_ordering)
         head = (f"# Merge benchmark ({pr['source']}: {pr['agents']} agents, keyframes {pr['keyframes_per_agent']}, "
                 f"paths {', '.join(f'{x:.0f}' for x in pr['path_length_m'])} m)\n\n"
                 f"Command: `OMP_NUM_THREADS=1 {cmd}`\n\n"
@@ -240,9 +247,8 @@ def main(argv=None) -> int:
                 "second back-substitution and its K_jᵀK_j written to one as computed, then KᵀK (packed, "
                 "RFP) summed from those files, so that KᵀK is never in memory with a factorization; "
                 "\"all G_j kept\": factors in "
-                "memory, KᵀK dense. BLS: one CHOLMOD factor (METIS, CHOLMOD's mode choice: "
-                "supernodal) of the merged Hessian (its fastest setting: bench/results/"
-                "factor_profile_synth1500_merged.md). Both assemble H from chunks of rows. Same constraints, same "
+                "memory, KᵀK dense. BLS: one CHOLMOD factor of the merged Hessian, CHOLMOD's mode "
+                f"choice (supernodal), ordering {bls_ord}. Both assemble H from chunks of rows. Same constraints, same "
                 "convergence test. Memory: RSS peak of a fresh process per solve above its baseline "
                 "after loading the problem (and the BLAS/CHOLMOD runtime).\n\n")
         out.write_text(head + md + "\n")

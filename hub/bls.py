@@ -26,10 +26,11 @@ class GaussNewtonOptions:
     sparse Cholesky of the pose system: hub.sparse_chol.SchurCholesky) | "sparse" (one
     sparse Cholesky of the whole Hessian) | "auto" (per Hessian the one with the
     smaller predicted CPU cost, factorization + its right-hand-side solves, measured on
-    the same solve's earlier factorizations: FactorChooser. Schur's reduced system has
-    the cheaper solves, the whole Hessian the cheaper factorization (one synth1500
-    agent: 4.7 against 6.9 s, 9.6 against 7.0 ms per right-hand side), so a coarse grid
-    (few constraint rows per agent) wants "sparse" and the exact CM "schur").
+    the same solve's earlier factorizations: FactorChooser. With K_jᵀK_j solved on the
+    constraints' etree reach (hub.reach_solve), the whole Hessian's factor made the
+    cheaper CM iteration at low overlap (synth900, 794 common features: 17.7 against
+    21.0 CPU s) and Schur's at exact CM with dense overlap (synth900, m = 9375: 39.1
+    against 43.7 s), in-process, one run each).
     Default "schur": "auto" pays for trying each kind once per solve, which on small
     merges (the hub's periodic ones; the 200-keyframe budget problem at a 32 m grid)
     cost more than it saved (2.91 against 2.26 CPU s/iter, 66 against 52 MB peak); the
@@ -41,9 +42,11 @@ class GaussNewtonOptions:
     CHOLMOD's choice from its symbolic analysis; a supernodal factor is converted to
     simplicial before many right-hand sides: SparseCholesky.prepare_many_solves).
     ordering: CHOLMOD's fill-reducing ordering (hub.sparse_chol.ORDERINGS; default
-    "metis", 1/4-1/3 of AMD's factor time on one agent's Hessian). Each method gets the
-    factorization that is fastest for it (bench/results/merge_building_*.md). Block
-    times are CPU seconds (time.process_time)."""
+    "metis", 1/4-1/3 of AMD's factor time on one agent's Hessian); bls_ordering: the
+    merged BLS's, None = the same ("default" = CHOLMOD's own rule, what a stock CHOLMOD
+    BLS does: bench.merge_building --bls-ordering). Each method gets the factorization
+    that is fastest for it (bench/results/merge_building_*.md). Block times are CPU
+    seconds (time.process_time)."""
 
     max_iterations: int = 20
     tol_per_dim: float = 1e-5
@@ -53,6 +56,7 @@ class GaussNewtonOptions:
     bls_factor: str = "sparse"
     bls_chol_mode: str = "auto"
     ordering: str = DEFAULT_ORDERING
+    bls_ordering: str | None = None
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
@@ -67,8 +71,10 @@ class GaussNewtonOptions:
             if getattr(self, name) not in MODES:
                 raise ValueError(f"GaussNewtonOptions.{name}: expected simplicial|supernodal|auto, "
                                  f"got {getattr(self, name)!r}")
-        if self.ordering not in ORDERINGS:
-            raise ValueError(f"GaussNewtonOptions.ordering: expected one of {ORDERINGS}, got {self.ordering!r}")
+        for name in ("ordering", "bls_ordering"):
+            value = getattr(self, name)
+            if value not in ORDERINGS and not (name == "bls_ordering" and value is None):
+                raise ValueError(f"GaussNewtonOptions.{name}: expected one of {ORDERINGS}, got {value!r}")
 
 
 FACTOR_KINDS = ("sparse", "schur")
@@ -114,11 +120,12 @@ def factor_hessian(H: sp.spmatrix, point_cols: np.ndarray, opts: GaussNewtonOpti
     opts.factor (a FactorChooser's pick; factor="auto" without one: "sparse")."""
     mode = opts.bls_chol_mode if merged else opts.chol_mode
     kind = opts.bls_factor if merged else (kind or opts.factor)
+    ordering = (opts.bls_ordering or opts.ordering) if merged else opts.ordering
     if kind == "auto":
         kind = FACTOR_KINDS[0]
     if kind == "schur":
-        return SchurCholesky(H, point_cols, opts.backend, mode, opts.ordering)
-    return SparseCholesky(H, opts.backend, mode, opts.ordering)
+        return SchurCholesky(H, point_cols, opts.backend, mode, ordering)
+    return SparseCholesky(H, opts.backend, mode, ordering)
 
 
 def single_point_cols(m: AgentMap) -> np.ndarray:

@@ -24,7 +24,9 @@ from scipy.linalg.blas import dtrsm as _dtrsm
 
 def etree_parent(L: sp.csc_matrix) -> np.ndarray:
     """Elimination-tree parent of each column of L (n,): the row of its first
-    subdiagonal nonzero, -1 for a root. L: lower triangular CSC with sorted indices."""
+    subdiagonal entry, -1 for a root. L: lower triangular CSC with sorted indices and its
+    whole symbolic pattern (CHOLMOD and qdldl keep structural zeros), so that every entry
+    below the diagonal of column j is in a row that is an etree ancestor of j."""
     n = L.shape[0]
     counts = np.diff(L.indptr)
     parent = np.full(n, -1, dtype=np.int64)

@@ -201,8 +201,9 @@ class SparseCholesky:
         """Yield (column slice, (A H⁻¹ Aᵀ)[:, slice]) for sparse A (m, n), column blocks,
         so G⁻¹Aᵀ is never stored (see SchurCholesky). restricted: both triangular solves
         on the etree reach of A's columns only (hub.reach_solve: blocked Level-3 BLAS;
-        faster than CHOLMOD's solves over all of L even when the reach is all of it,
-        bench/results/reach_solve.md); False: dense (n, block) CHOLMOD solves. timer:
+        4.8-8.4x CHOLMOD's dense solves on the merge problems, bench/results/reach_solve.md,
+        and faster even when the reach is all of L: one 900-keyframe agent, 256 right-hand
+        sides, 0.54 against 1.30 CPU s); False: dense (n, block) CHOLMOD solves. timer:
         optional dict accumulating CPU seconds of "solve" and "product"."""
         import time
 
