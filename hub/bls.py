@@ -149,6 +149,7 @@ class SolveInfo:
     # memory-lean CM: the process's RSS (bytes) just before the packed KᵀK is allocated
     # (every G_j spilled), max over iterations; 0 otherwise (hub.budget's P_K)
     rss_before_KtK: int = 0
+    factors_reused: int = 0  # CM: single-map factors G_j used in the first iteration (§V-C4)
 
     def add_block(self, name: str, dt: float) -> None:
         self.blocks_s[name] = self.blocks_s.get(name, 0.0) + dt

@@ -287,7 +287,8 @@ def solve_cm(
 
     maps: the single-map estimates; common: the constraints kept (all = exact CM, a
     subset = sparse CM); tau: initial transforms (§V-B); G0: the single-map factors,
-    reused in the first iteration (§V-C4).
+    reused in the first iteration (§V-C4); spilled ones (SparseCholesky.spill_inplace) are
+    read back one at a time.
 
     Per iteration, one agent after another: linearize C_j, factor G_j G_jᵀ = H_j (38),
     add K_jᵀK_j = A_j H_j⁻¹ A_jᵀ (39-40: K_j = G_j⁻¹A_jᵀ is formed only in column blocks
@@ -341,6 +342,10 @@ def solve_cm(
             reused = it == 0 and G0 is not None and G0[j] is not None
             if reused:
                 G = G0[j]
+                info.factors_reused += 1
+                if getattr(G, "_spill", None) is not None:  # handed over in a file (hub.merge)
+                    G = copy.deepcopy(G)  # the caller's stays spilled
+                    G.restore_inplace()
             else:
                 last_G = None
                 kinds[j] = chooser.pick(len(rows)) if chooser else None

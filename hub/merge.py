@@ -4,6 +4,7 @@ process (peak RSS above that process's baseline after loading the problem).
 """
 from __future__ import annotations
 
+import copy
 import multiprocessing as mp
 import os
 import pickle
@@ -108,7 +109,7 @@ def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> 
     from threadpoolctl import threadpool_limits
 
     with open(path, "rb") as fh:
-        maps, common, tau = pickle.load(fh)
+        maps, common, tau, G0 = pickle.load(fh)
     import gc
 
     _warm_up_libraries()
@@ -121,7 +122,7 @@ def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> 
         t0 = time.perf_counter()
         resident_ktk = None
         if method == "cm":
-            out_maps, out_tau, info, F = solve_cm(maps, common, tau, None, gn, keep_factors=keep)
+            out_maps, out_tau, info, F = solve_cm(maps, common, tau, G0, gn, keep_factors=keep)
             k_bytes = info.K_bytes
             if info.rss_before_KtK:  # memory-lean: what is held while KᵀK is summed
                 resident_ktk = int(max(0, info.rss_before_KtK - base))
@@ -137,20 +138,40 @@ def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> 
         "cpu_per_iter_s": info.cpu_per_iter_s,
         "blocks_s": {k: v / max(1, info.iterations) for k, v in info.blocks_s.items()},
         "peak_rss_bytes": int(max(0, peak - base)), "total_s": total, "K_bytes": k_bytes,
-        "resident_before_KtK_bytes": resident_ktk,
+        "resident_before_KtK_bytes": resident_ktk, "factors_reused": info.factors_reused,
         "yaw": out_tau.yaw, "t": out_tau.t,
     })
     conn.close()
 
 
+def _spilled_copies(G0: list, directory: str) -> list:
+    """Shallow copies of the single-map factors, each moved whole to a file in directory
+    (the caller's factors stay in memory): what a solve process restores one at a time."""
+    out = []
+    for j, G in enumerate(G0):
+        if G is None or not hasattr(G, "spill_inplace"):
+            out.append(None)
+            continue
+        G = copy.copy(G)
+        G.spill_inplace(os.path.join(directory, f"G0_{j}.npz"))
+        out.append(G)
+    return out
+
+
 def solve_in_fresh_process(maps, common, tau, method: str, gn: GaussNewtonOptions,
-                           keep_factors: bool = False) -> dict:
-    """Run one CM ("cm") or BLS ("bls") solve in a spawned process; returns its stats."""
+                           keep_factors: bool = False, G0: list | None = None) -> dict:
+    """Run one CM ("cm") or BLS ("bls") solve in a spawned process; returns its stats.
+
+    G0: the single-map factors for CM's first iteration (§V-C4), handed over as files
+    (written before the process starts, outside its timing; it reads each back when
+    it reaches that agent, so they never share its memory)."""
     ctx = mp.get_context("spawn")
     fd, path = tempfile.mkstemp(suffix=".pkl", prefix="zv_merge_")
+    g0_dir = tempfile.TemporaryDirectory(prefix="zv_G0_") if (G0 is not None and method == "cm") else None
     try:
+        G0s = _spilled_copies(G0, g0_dir.name) if g0_dir is not None else None
         with os.fdopen(fd, "wb") as fh:
-            pickle.dump((maps, common, tau), fh, protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump((maps, common, tau, G0s), fh, protocol=pickle.HIGHEST_PROTOCOL)
         parent, child = ctx.Pipe(duplex=False)
         # the child inherits these at spawn: single-threaded BLAS, and a fixed glibc mmap
         # threshold so that large freed arrays go back to the OS (RSS then measures what
@@ -176,6 +197,8 @@ def solve_in_fresh_process(maps, common, tau, method: str, gn: GaussNewtonOption
         return out
     finally:
         os.unlink(path)
+        if g0_dir is not None:
+            g0_dir.cleanup()
 
 
 # ------------------------------------------------------------------ the merge
@@ -245,7 +268,8 @@ def run_solves(
                     stats = {"iterations": 0, "time_per_iter_s": 0.0, "cpu_per_iter_s": 0.0, "blocks_s": {},
                              "peak_rss_bytes": 0, "positions": pos, "converged": True}
                 elif fresh_process:
-                    stats = solve_in_fresh_process(cmaps, kept, tau, method, opts.gn, keep)
+                    stats = solve_in_fresh_process(cmaps, kept, tau, method, opts.gn, keep,
+                                                   G0=[prep.factors[a] for a in comp])
                 else:
                     if method == "cm":
                         om, ot, info, _ = solve_cm(cmaps, kept, tau, [prep.factors[a] for a in comp], opts.gn,

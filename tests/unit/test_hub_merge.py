@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 
 from bench.merge_synth import make_problem
-from hub.merge import MergeOptions, load_problem, prepare, run_solves, save_problem
+from hub.bls import GaussNewtonOptions
+from hub.cm import solve_cm
+from hub.merge import (
+    MergeOptions, component_constraints, load_problem, positions_in_root, prepare, run_solves, save_problem,
+    solve_in_fresh_process,
+)
 
 
 @pytest.fixture(scope="module")
@@ -87,3 +92,24 @@ def test_merge_cli_writes_report(problem, tmp_path):
     with pytest.raises(ValueError, match="--grid"):
         bad = parser.parse_args(["merge", str(tmp_path / "p"), "--grid", "-2", "--report", str(out)])
         bad.func(bad)
+
+
+@pytest.mark.parametrize("factor", ["schur", "sparse"])
+def test_fresh_process_cm_reuses_the_spilled_single_map_factors(problem, factor):
+    """The solve process reads the single-map factors back from files (§V-C4 reuse) and
+    reaches the in-process solve's result; the caller's factors stay in memory."""
+    maps, common, _, _ = problem
+    opts = MergeOptions(gn=GaussNewtonOptions(factor=factor))
+    prep = prepare(maps, common, opts)
+    ci = max(range(len(prep.init.components)), key=lambda i: len(prep.init.components[i]))
+    comp = prep.init.components[ci]
+    cmaps, kept, tau, _ = component_constraints(prep, ci, "exact", opts)
+    G0 = [prep.factors[a] for a in comp]
+    fresh = solve_in_fresh_process(cmaps, kept, tau, "cm", opts.gn, False, G0=G0)
+    inproc = run_solves(prep, ["exact"], ("cm",), opts, fresh_process=False)[0]
+    assert fresh["converged"] and fresh["iterations"] == inproc["iterations"]
+    assert fresh["factors_reused"] == len(comp)
+    om, ot, _, _ = solve_cm(cmaps, kept, tau, G0, opts.gn, keep_factors=False)
+    np.testing.assert_allclose(fresh["positions"], positions_in_root(om, ot), atol=1e-9)
+    assert all(getattr(g, "_spill", None) is None for g in G0)  # still usable in memory
+    assert np.isfinite(np.asarray(G0[0].solve(np.ones(G0[0].n)))).all()
