@@ -353,34 +353,41 @@ def solve_cm(
             nnz_H = H.nnz
             del H
             c1 = time.process_time()
+            x = np.asarray(G.solve(g)).ravel()  # H_j⁻¹ g_j = G_j⁻ᵀ y1_j (CHOLMOD's, before a spill)
+            Kty[rows] += Aj @ x
+            c_solve = time.process_time()
+            lean = not keep_factors and hasattr(G, "spill_inplace")
+            if lean:
+                # memory-lean: the factor goes to a temporary file until the second
+                # back-substitution (only one G_j is ever in memory); its L stays for
+                # K_jᵀK_j, so that CHOLMOD's factor and a copy of L are never held with it
+                if G is (G0[j] if G0 is not None else None):
+                    G = copy.copy(G)  # do not spill the caller's single-map factor
+                G.spill_inplace(os.path.join(spill_dir.name, f"G{j}.npz"), keep_lower=True)
+            c_spill = time.process_time()
             if keep_factors:
                 _add_inv_quadratic_inplace(KtK, G, rows, Aj, kt)  # (39)-(40)
             else:  # K_jᵀK_j to a file now, summed into KᵀK after the last G_j is gone
                 path = os.path.join(spill_dir.name, f"KtK{j}.bin")
                 with open(path, "wb") as fh:
                     written.append((path, _write_inv_quadratic(fh, G, rows, Aj, kt)))
-            x = np.asarray(G.solve(g)).ravel()  # H_j⁻¹ g_j = G_j⁻ᵀ y1_j
-            Kty[rows] += Aj @ x
+            if lean:
+                G.release_inplace()
+                spilled[j] = G
             c2 = time.process_time()
             if chooser and not reused:
-                chooser.record(kinds[j], nnz_H, c1 - b, c2 - c1, len(rows))
+                chooser.record(kinds[j], nnz_H, (c1 - b) + (c_spill - c_solve),
+                               (c_solve - c1) + (c2 - c_spill), len(rows))
             hg.append(x)
             rows_A.append((rows, Aj))
             if keep_factors:
                 Gs.append(G)
-            elif hasattr(G, "spill_inplace"):
-                # memory-lean: the factor goes to a temporary file until the second
-                # back-substitution (only one G_j is ever in memory)
-                if G is (G0[j] if G0 is not None else None):
-                    G = copy.copy(G)  # do not spill the caller's single-map factor
-                G.spill_inplace(os.path.join(spill_dir.name, f"G{j}.npz"))
-                spilled[j] = G
-            else:  # no spill support: only the last agent's factor survives into phase 2
+            elif not lean:  # no spill support: only the last agent's factor survives into phase 2
                 last_G = G if j == len(maps) - 1 else None
             del G, g
             t_lin += b - a
-            t_G += c1 - b
-            t_K += c2 - c1
+            t_G += (c1 - b) + (c_spill - c_solve)
+            t_K += (c_solve - c1) + (c2 - c_spill)
         if not keep_factors:  # KᵀK (packed, half of m x m) summed from the written K_jᵀK_j
             info.rss_before_KtK = max(info.rss_before_KtK, _rss_bytes())
             a = time.process_time()

@@ -62,36 +62,44 @@ class ReachSolver:
         n = L.shape[0]
         self.R = reach(etree_parent(L), rows)
         r = len(self.R)
-        pos = np.full(n, -1, dtype=np.int64)  # row of L -> row of L_RR (-1: outside R)
-        pos[self.R] = np.arange(r)
-        # L_RR as (row, column, value) triplets in column order, cut into blocks below
-        LR = L[:, self.R]
-        rr = pos[LR.indices]
-        keep = rr >= 0
-        rows_all = rr[keep]
-        cols_all = np.repeat(np.arange(r), np.diff(LR.indptr))[keep]
-        vals_all = LR.data[keep]
-        del LR, rr, keep
-        self.nnz = len(vals_all)
-        start = np.searchsorted(cols_all, np.arange(0, r + block, block).clip(max=r))
+        pos = np.full(n, -1, dtype=np.int32)  # row of L -> row of L_RR (-1: outside R)
+        pos[self.R] = np.arange(r, dtype=np.int32)
+        self.nnz = 0
         self._blocks = []  # (c0, c1, dense diagonal block, rows below it reached, their rows)
-        for b, c0 in enumerate(range(0, r, block)):
-            c1 = min(r, c0 + block)
-            e = slice(start[b], start[b + 1])
-            ri, ci, v = rows_all[e], cols_all[e] - c0, vals_all[e]
-            diag = ri < c1
-            D = np.zeros((c1 - c0, c1 - c0), order="F")
-            D[ri[diag] - c0, ci[diag]] = v[diag]
-            hit, inv = np.unique(ri[~diag], return_inverse=True)
-            W = None
-            if len(hit):
-                nb = np.count_nonzero(~diag)
-                if nb >= DENSE_MIN_FILL * len(hit) * (c1 - c0):
-                    W = np.zeros((len(hit), c1 - c0))
-                    W[inv, ci[~diag]] = v[~diag]
-                else:
-                    W = sp.csr_matrix((v[~diag], (inv, ci[~diag])), shape=(len(hit), c1 - c0))
-            self._blocks.append((c0, c1, D, hit, W))
+        span = 16 * block  # columns of L cut at a time: the temporaries stay small next to L
+        for s0 in range(0, r, span):
+            s1 = min(r, s0 + span)
+            LR = L[:, self.R[s0:s1]]
+            rr = pos[LR.indices]
+            keep = rr >= 0
+            rows_c = rr[keep]  # L_RR's (row, column, value) triplets of these columns, column order
+            cols_c = np.repeat(np.arange(s0, s1, dtype=np.int32), np.diff(LR.indptr))[keep]
+            vals_c = LR.data[keep]
+            del LR, rr, keep
+            self.nnz += len(vals_c)
+            start = np.searchsorted(cols_c, np.arange(s0, s1 + block, block).clip(max=s1))
+            for b, c0 in enumerate(range(s0, s1, block)):
+                c1 = min(s1, c0 + block)
+                e = slice(start[b], start[b + 1])
+                self._blocks.append(self._block(c0, c1, rows_c[e], cols_c[e] - c0, vals_c[e]))
+
+    @staticmethod
+    def _block(c0: int, c1: int, ri: np.ndarray, ci: np.ndarray, v: np.ndarray) -> tuple:
+        """(c0, c1, D, hit, W) of columns c0:c1 of L_RR from their triplets (rows ri,
+        columns ci - c0, values v)."""
+        diag = ri < c1
+        D = np.zeros((c1 - c0, c1 - c0), order="F")
+        D[ri[diag] - c0, ci[diag]] = v[diag]
+        hit, inv = np.unique(ri[~diag], return_inverse=True)
+        W = None
+        if len(hit):
+            nb = np.count_nonzero(~diag)
+            if nb >= DENSE_MIN_FILL * len(hit) * (c1 - c0):
+                W = np.zeros((len(hit), c1 - c0))
+                W[inv, ci[~diag]] = v[~diag]
+            else:
+                W = sp.csr_matrix((v[~diag], (inv, ci[~diag])), shape=(len(hit), c1 - c0))
+        return c0, c1, D, hit.astype(np.intp), W
 
     def nbytes(self) -> int:
         """Memory of the blocks (bytes)."""

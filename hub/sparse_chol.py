@@ -127,21 +127,36 @@ class SparseCholesky:
             return int(self._tri[0].nnz)
         return int(self._f.L().nnz) if self.backend == "cholmod" else int(self._L.nnz)
 
-    def spill_inplace(self, path: str) -> None:
+    def spill_inplace(self, path: str, keep_lower: bool = False) -> None:
         """Move the factor (L (n, n) lower CSC and the permutation P, P S H S Pᵀ = L Lᵀ) to
         the file ``path`` (.npz) and drop it from memory (CHOLMOD's own factor too: it
         cannot be rebuilt from L, so ``restore_inplace`` gives triangular solves with the
-        read-back L instead: the same G⁻¹, G⁻ᵀ, slower for many right-hand sides)."""
+        read-back L instead: the same G⁻¹, G⁻ᵀ, slower for many right-hand sides).
+        keep_lower: keep the L just written (triangular solves, CHOLMOD's factor still
+        dropped) until ``release_inplace``: the memory-lean CM forms K_jᵀK_j from it without
+        holding CHOLMOD's factor and a copy of L at once."""
         if self._tri is not None:
             L, P = self._tri[0], self._tri[1]
         elif self.backend == "cholmod":
-            L, P = self._f.L(), self._f.P()
+            L, P = sp.csc_matrix(self._f.L()), self._f.P()
         else:
             L, P = sp.csc_matrix(self._L), self._P
         np.savez(path, data=L.data, indices=L.indices, indptr=L.indptr, n=np.array(self.n), P=P)
-        del L
         self._f = self._L = self._P = self._Pinv = self._tri = None
-        self._spill = path
+        if keep_lower:
+            self._tri = (L, P, np.argsort(P))
+            self._written = path
+        else:
+            self._spill = path
+        del L
+
+    _written = None  # the file already holding the in-memory L (spill_inplace(keep_lower=True))
+
+    def release_inplace(self) -> None:
+        """After spill_inplace(keep_lower=True): drop the kept L, leaving the factor spilled."""
+        if self._written is not None:
+            self._tri = None
+            self._spill, self._written = self._written, None
 
     def restore_inplace(self) -> None:
         """Read back what spill_inplace moved to its file (then the file may be removed)."""
@@ -356,20 +371,34 @@ class SchurCholesky:
         self._S = SparseCholesky(Sred, backend, mode, ordering) if nk else None
         self.backend = self._S.backend if self._S is not None else (backend or default_backend())
 
-    def spill_inplace(self, path: str) -> None:
+    def spill_inplace(self, path: str, keep_lower: bool = False) -> None:
         """Move the whole factor to files and drop it from memory: the point-pose block
         (Lkf) and the point blocks to ``path`` (.npz), the pose-system factor to
         ``path`` + ".S.npz" (SparseCholesky.spill_inplace: after ``restore_inplace`` its
         solves are triangular solves with the read-back L). Lets the memory-lean CM keep
         every G_j for the second back-substitution (one right-hand side each) without
-        holding any of them while KᵀK is in memory."""
+        holding any of them while KᵀK is in memory. keep_lower: as SparseCholesky's (the
+        blocks stay too) until ``release_inplace``."""
         np.savez(path, data=self._Lkf.data, indices=self._Lkf.indices, indptr=self._Lkf.indptr,
                  shape=np.array(self._Lkf.shape), Linv=self._Linv)
-        self._spill = path
-        self._Lkf = self._Linv = None
+        if keep_lower:
+            self._written = path
+        else:
+            self._spill = path
+            self._Lkf = self._Linv = None
         if self._S is not None:
             self._S = copy.copy(self._S)  # a shallow copy: a caller's factor stays intact
-            self._S.spill_inplace(path + ".S.npz")
+            self._S.spill_inplace(path + ".S.npz", keep_lower=keep_lower)
+
+    _written = None
+
+    def release_inplace(self) -> None:
+        """After spill_inplace(keep_lower=True): drop what was kept, leaving it spilled."""
+        if self._written is not None:
+            self._Lkf = self._Linv = None
+            self._spill, self._written = self._written, None
+            if self._S is not None:
+                self._S.release_inplace()
 
     def restore_inplace(self) -> None:
         """Read back what spill_inplace moved to its file (then the file may be removed)."""
