@@ -9,8 +9,9 @@ with the factorization (38): G_j G_jᵀ = H_j, G_j K_j = A_jᵀ (39), T11 T11ᵀ
 T11 T21ᵀ = Aτ (41), T22 T22ᵀ = T21 T21ᵀ (42), then two block back-substitutions.
 
 solve_cm never stores K_j: K_jᵀK_j = A_j H_j⁻¹ A_jᵀ and K_jᵀ y1_j = A_j H_j⁻¹ g_j are
-accumulated from column blocks of H_j⁻¹ A_jᵀ (with either factor of hub.sparse_chol; Schur:
-only (pose dim x block) dense solves), and the second back-substitution is
+accumulated from column blocks of H_j⁻¹ A_jᵀ (with either factor of hub.sparse_chol), the
+triangular solves restricted to the constraints' elimination-tree reach in G_j
+(hub.reach_solve: L_RR⁻ᵀ L_RR⁻¹ is all K_jᵀK_j needs), and the second back-substitution is
 G_j⁻ᵀ(y1_j - K_j λ) = H_j⁻¹(g_j - A_jᵀ λ). The memory-lean mode keeps KᵀK in packed
 (RFP) form, half of a dense m x m. cm_factor / cm_solve keep the explicit-K form (39)
 for small problems and checks.
@@ -298,8 +299,9 @@ def solve_cm(
     in memory for that and KᵀK dense; False (memory-lean) holds at most one G_j, and KᵀK
     packed never together with one: each G_j goes whole to a temporary file until the
     second back-substitution (a factor without spill support is re-factored instead),
-    each K_jᵀK_j is written to a temporary file as it is computed, and KᵀK is summed
-    from those files after the last G_j is gone.
+    right after H_j⁻¹ g_j and before K_jᵀK_j, which is formed from the L just written
+    (CHOLMOD's own factor already gone); each K_jᵀK_j is written to a temporary file as
+    it is computed, and KᵀK is summed from those files after the last G_j is gone.
     Returns (maps, tau, info, the last iteration's CMFactors or None if not kept).
     """
     from hub.bls import FactorChooser, factor_hessian, single_point_cols

@@ -280,7 +280,7 @@ def run_solves(
                              "cpu_per_iter_s": info.cpu_per_iter_s,
                              "blocks_s": {k: v / info.iterations for k, v in info.blocks_s.items()},
                              "peak_rss_bytes": None, "positions": positions_in_root(om, ot),
-                             "converged": info.converged}
+                             "converged": info.converged, "factors_reused": info.factors_reused}
                 if grid == "exact" and method == "cm" and exact_pos is None:
                     exact_pos = stats["positions"]
                 row = {
@@ -295,6 +295,7 @@ def run_solves(
                     | {k: v for k, v in stats["blocks_s"].items() if k not in ("G", "K", "KtK", "T11")},
                     "peak_rss_bytes": stats["peak_rss_bytes"],
                     "K_bytes": stats.get("K_bytes", 0),
+                    "factors_reused": stats.get("factors_reused", 0),
                     "rmsd_vs_exact_m": rmsd(stats["positions"], exact_pos) if exact_pos is not None else None,
                     "rmsd_vs_truth_m": (rmsd(stats["positions"], truth_positions[ci])
                                         if truth_positions is not None else None),

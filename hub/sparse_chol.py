@@ -226,30 +226,20 @@ class SparseCholesky:
         m = A.shape[0]
         if restricted and m:
             t0 = time.process_time()
-            rs, BR = self.reach_solver(A)  # A H⁻¹ Aᵀ = B_R L_RR⁻ᵀ L_RR⁻¹ B_Rᵀ
+            rs, rhs = self.reach_solver(A)  # A H⁻¹ Aᵀ = B_R L_RR⁻ᵀ L_RR⁻¹ B_Rᵀ
             if timer is not None:
                 timer["solve"] = timer.get("solve", 0.0) + time.process_time() - t0
-            block = block or _rhs_block(len(rs.R))
-            for s0 in range(0, m, block):
-                sl = slice(s0, min(m, s0 + block))
-                t0 = time.process_time()
-                X = rs.solve_Lt(rs.solve_L(BR[sl].T.toarray()))
-                t1 = time.process_time()
-                out = BR @ X
-                if timer is not None:
-                    timer["solve"] = timer.get("solve", 0.0) + t1 - t0
-                    timer["product"] = timer.get("product", 0.0) + time.process_time() - t1
-                yield sl, out
-            return
-        At = sp.csc_matrix(A.T)
-        self.prepare_many_solves()
-        block = block or _rhs_block(self.n)
+            solve, rows = (lambda b: rs.solve_Lt(rs.solve_L(b))), len(rs.R)
+        else:
+            self.prepare_many_solves()
+            rhs, solve, rows = A, (lambda b: np.asarray(self.solve(b))), self.n
+        block = block or _rhs_block(rows)
         for s0 in range(0, m, block):
             sl = slice(s0, min(m, s0 + block))
             t0 = time.process_time()
-            X = np.asarray(self.solve(At[:, sl].toarray()))
+            X = solve(rhs[sl].T.toarray())
             t1 = time.process_time()
-            out = A @ X
+            out = rhs @ X
             if timer is not None:
                 timer["solve"] = timer.get("solve", 0.0) + t1 - t0
                 timer["product"] = timer.get("product", 0.0) + time.process_time() - t1
