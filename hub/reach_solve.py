@@ -82,6 +82,8 @@ class ReachSolver:
                 c1 = min(s1, c0 + block)
                 e = slice(start[b], start[b + 1])
                 self._blocks.append(self._block(c0, c1, rows_c[e], cols_c[e] - c0, vals_c[e]))
+        # the tallest work array a solve needs: rows below a block, or a block's own rows
+        self._tall = max([len(hit) for _, _, _, hit, _ in self._blocks] + [block] + [1])
 
     @staticmethod
     def _block(c0: int, c1: int, ri: np.ndarray, ci: np.ndarray, v: np.ndarray) -> tuple:
@@ -110,11 +112,10 @@ class ReachSolver:
         return int(sum(D.nbytes + hit.nbytes + size(W) for _, _, D, hit, W in self._blocks))
 
     def _workspace(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Two (max rows below a block, k) buffers: the solves allocate nothing per block
+        """Two (rows below a block or in it, at most, k) buffers: the solves allocate nothing per block
         (in a process that maps every large allocation fresh from the OS, per-block
         temporaries cost more than the arithmetic)."""
-        rows = max([len(hit) for _, _, _, hit, _ in self._blocks] + [1])
-        return np.empty((rows, k)), np.empty((rows, k))
+        return np.empty((self._tall, k)), np.empty((self._tall, k))
 
     def solve_L(self, b: np.ndarray) -> np.ndarray:
         """L_RR⁻¹ b for b (r, k) (a new array)."""
@@ -138,8 +139,7 @@ class ReachSolver:
         """L_RR⁻ᵀ y for y (r, k) (a new array)."""
         x = np.array(y, dtype=float, order="C", copy=True)
         k = x.shape[1]
-        _, rows = self._workspace(k)
-        acc = np.empty((max([c1 - c0 for c0, c1, _, _, _ in self._blocks] + [1]), k))
+        acc, rows = self._workspace(k)
         for c0, c1, D, hit, W in reversed(self._blocks):
             xb = x[c0:c1]
             if W is not None:

@@ -135,12 +135,7 @@ class SparseCholesky:
         keep_lower: keep the L just written (triangular solves, CHOLMOD's factor still
         dropped) until ``release_inplace``: the memory-lean CM forms K_jᵀK_j from it without
         holding CHOLMOD's factor and a copy of L at once."""
-        if self._tri is not None:
-            L, P = self._tri[0], self._tri[1]
-        elif self.backend == "cholmod":
-            L, P = sp.csc_matrix(self._f.L()), self._f.P()
-        else:
-            L, P = sp.csc_matrix(self._L), self._P
+        L, P = self._lower_factor()
         np.savez(path, data=L.data, indices=L.indices, indptr=L.indptr, n=np.array(self.n), P=P)
         self._f = self._L = self._P = self._Pinv = self._tri = None
         if keep_lower:

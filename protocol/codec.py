@@ -598,7 +598,7 @@ def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
     nd, F8 = np.ndarray, _F8
     msg = _new_object(StateSummary)
     msg.__dict__.update(
-        agent_id=m.agent_id, seq=m.seq, t=m.t_ns * 1e-9,
+        agent_id=m.agent_id, seq=m.seq, t=_s(m.t_ns),
         imu_state=nd(16, F8, raw),
         clone_t=nd(K, F8, raw, 8 * o3),
         clone_q_ItoG=nd((K, 4), F8, raw, 128),
