@@ -28,7 +28,8 @@ if [ ! -x "$venv/bin/python" ]; then
   "$py" -m venv "$venv"
 fi
 stamp="$venv/.zenvio-installed"
-want="$(sha256sum "$root/pyproject.toml" | cut -d' ' -f1)"
+# Re-install when the dependencies or the compiled module change.
+want="$(cat "$root/pyproject.toml" "$root/setup.py" "$root"/protocol/*.pyx | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "[setup] installing zenvio and its dependencies into $venv (first run takes a few minutes)" >&2
   "$venv/bin/python" -m pip install -q --upgrade pip >&2

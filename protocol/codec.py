@@ -13,6 +13,10 @@ semi-definite by construction, whatever the bytes said. A decoded StateSummary k
 that (checked, finite) factor and builds P = D L L^T D on the first read of
 ``.covariance`` (then caches it), so a receiver that only needs the means, or drops the
 message, does not pay the O(n^3) product; re-encoding an unread one reuses the factor.
+
+A well-formed StateSummary (the message that arrives every 0.5 s, on cold caches) is
+decoded by one compiled call, protocol/_summary_fast.pyx; whatever it does not take
+goes through upb and the field-by-field decoder, which it agrees with (tests).
 """
 from __future__ import annotations
 
@@ -20,14 +24,22 @@ import functools
 import math
 import struct
 import sys
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
 from google.protobuf.message import DecodeError
+# zlib's CRC-32 (same polynomial, same bits), computed with ISA-L's carry-less multiply
+# kernels: 18 kB in ~2 µs instead of zlib's ~9 (a StateSummary's CRC was a quarter of its
+# cold decode).
+from isal.isal_zlib import crc32
 from scipy.linalg.lapack import dpotrf
 
 from protocol import messages_pb2 as pb
+
+try:  # compiled by deploy/setup.sh (setup.py); the pure-Python decoders give the same results
+    from protocol._summary_fast import decode_state_summary as _fast_state_summary
+except ImportError:  # pragma: no cover - a checkout that was never built
+    _fast_state_summary = None
 from protocol.sensors import (DESCRIPTOR_BYTES, CameraFrame, CameraModel, Calibration, ImuData, ImuNoise,
                               InitialState)
 
@@ -296,6 +308,11 @@ def _ns_array(t: np.ndarray) -> bytes:
     return np.round(np.asarray(t, dtype=np.float64) * 1e9).astype("<i8").tobytes()
 
 
+@functools.lru_cache(maxsize=64)
+def _i8_struct(k: int) -> struct.Struct:
+    return struct.Struct(f"<{k}q")
+
+
 def _ns_bytes_short(t) -> bytes:
     """As :func:`_ns_array` for a few times (a window's clones): the same products and
     round-half-even in Python floats and struct, without four numpy calls; anything
@@ -304,7 +321,7 @@ def _ns_bytes_short(t) -> bytes:
     if v is None or len(v) > 64:
         return _ns_array(t)
     try:
-        return _ns_to_s_structs(len(v))[0].pack(*[round(x * 1e9) for x in v])
+        return _i8_struct(len(v)).pack(*[round(x * 1e9) for x in v])
     except (ValueError, OverflowError, struct.error):  # NaN, inf, beyond int64
         return _ns_array(t)
 
@@ -316,7 +333,10 @@ _LITTLE_ENDIAN = sys.byteorder == "little"  # wire order = native: fast paths vi
 _WIRE_DT = {c: np.dtype(c) if _LITTLE_ENDIAN else np.dtype(c).newbyteorder("<")
             for c in ("f8", "f4", "i8", "i4", "u2", "u1")}
 _NATIVE_DT = {c: np.dtype(c) for c in _WIRE_DT}
-_F8, _F4, _I8 = _WIRE_DT["f8"], _WIRE_DT["f4"], _WIRE_DT["i8"]
+_F8, _F4 = _WIRE_DT["f8"], _WIRE_DT["f4"]
+# StateSummary's compiled fast path (protocol/_summary_fast.pyx) copies the wire's bytes
+# into native arrays: only where those are the same.
+FAST_STATE_DECODER = _fast_state_summary is not None and _LITTLE_ENDIAN
 
 
 def _pack(arr, dtype: str, shape_tail: tuple[int, ...], name: str) -> bytes:
@@ -562,63 +582,8 @@ def _enc_StateSummary(x: StateSummary, cov_bits: int = 32) -> pb.StateSummary:
 
 
 def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
-    """Fast path for a well-formed summary. A summary arrives alone every 0.5 s, so it
-    meets cold caches: each numpy call avoided is worth microseconds. So the checks read
-    the bytes, not arrays; the message's arrays are views of one joined writable copy of
-    the 8-byte fields; the covariance stays the wire's bytes (:class:`_CovFactor`), to
-    be built on the first read of ``.covariance``. Anything unexpected goes to the field-by-field decoder,
-    which raises the ProtocolError that names the field (or decodes it the same way)."""
-    c = m.covariance
-    t_b, ids_b = m.clone_t_ns, m.slam_ids
-    imu, q, p, f, sd = m.imu_state, m.clone_q_ItoG, m.clone_p_IinG, m.slam_p_FinG, c.std
-    tri_b, bits = c.corr_chol, c.corr_bits
-    K, S = len(t_b) >> 3, len(ids_b) >> 3
-    n = 15 + 6 * K + 3 * S
-    if (not _LITTLE_ENDIAN or len(t_b) & 7 or len(ids_b) & 7 or c.dim != n or bits not in (32, 64)
-            or len(tri_b) != (bits >> 3) * n * (n + 1) // 2 or len(imu) != 128 or len(q) != 32 * K
-            or len(p) != 24 * K or len(f) != 24 * S or len(sd) != 8 * n):
-        return _dec_StateSummary_fields(m)
-    o1, o2, o3 = 16 + 4 * K, 16 + 7 * K, 16 + 7 * K + 3 * S
-    # Clone times ns -> s with struct and Python floats (the same IEEE product as numpy's,
-    # without a ufunc call), then one bytearray for all: the message's writable buffer.
-    i8s, f8s = _ns_to_s_structs(K)
-    raw = bytearray().join((imu, q, p, f, f8s.pack(*[x * 1e-9 for x in i8s.unpack(t_b)]), ids_b))
-    # IEEE 754 on the little-endian bytes: an f8 is inf or NaN only if its exponent bits
-    # are all ones, so its last byte is 0x7F or 0xFF (an f4's 4th byte likewise); no such
-    # byte => all finite. Only |x| >= 2^1008 (f8), 2^127 (f4) also have one: those valid
-    # messages take the slow path, which accepts them. An f8 is >= 0 (and not NaN, -0.0)
-    # if its sign bit, the last byte's top bit, is clear: all last bytes ASCII.
-    hi, sd_hi, tri_hi = raw[7:8 * o3:8], sd[7::8], tri_b[3::4] if bits == 32 else tri_b[7::8]
-    if (b"\x7f" in hi or b"\xff" in hi or b"\x7f" in sd_hi or not sd_hi.isascii()
-            or b"\x7f" in tri_hi or b"\xff" in tri_hi):
-        return _dec_StateSummary_fields(m)
-    # Each field one ndarray over ``raw`` (one call each: half the cold time of slicing
-    # and reshaping a frombuffer array); the dataclass's fields set directly (its
-    # __init__ and the covariance setter would cost as much again cold, to store this).
-    nd, F8 = np.ndarray, _F8
-    msg = _new_object(StateSummary)
-    msg.__dict__.update(
-        agent_id=m.agent_id, seq=m.seq, t=_s(m.t_ns),
-        imu_state=nd(16, F8, raw),
-        clone_t=nd(K, F8, raw, 8 * o3),
-        clone_q_ItoG=nd((K, 4), F8, raw, 128),
-        clone_p_IinG=nd((K, 3), F8, raw, 8 * o1),
-        slam_ids=nd(S, _I8, raw, 8 * (o3 + K)),
-        slam_p_FinG=nd((S, 3), F8, raw, 8 * o2),
-        covariance=_CovFactor(n, sd, tri_b, bits),
-    )
-    return msg
-
-
-_new_object = object.__new__
-
-
-@functools.lru_cache(maxsize=64)
-def _ns_to_s_structs(k: int) -> tuple[struct.Struct, struct.Struct]:
-    return struct.Struct(f"<{k}q"), struct.Struct(f"<{k}d")
-
-
-def _dec_StateSummary_fields(m: pb.StateSummary) -> StateSummary:
+    """Field by field: the reference for protocol/_summary_fast.pyx, and what decodes
+    (or names the field of) any summary that its fast path leaves alone."""
     clone_t = _unpack(m.clone_t_ns, "i8", (), "clone_t_ns") * 1e-9
     K = len(clone_t)
     slam_ids = _unpack(m.slam_ids, "i8", (), "slam_ids")
@@ -860,7 +825,7 @@ def encode(msg, *, cov_bits: int = 32) -> bytes:
     m = enc(msg, cov_bits) if kind == "StateSummary" else enc(msg)
     m.schema_version = SCHEMA_VERSION
     body = m.SerializeToString()
-    return b"".join((body, _CRC_TAG, struct.pack("<I", zlib.crc32(body))))  # one copy of the body
+    return b"".join((body, _CRC_TAG, struct.pack("<I", crc32(body))))  # one copy of the body
 
 
 def decode(kind: str, payload, *, max_bytes: int | None = None):
@@ -878,8 +843,12 @@ def decode(kind: str, payload, *, max_bytes: int | None = None):
     if len(data) < _CRC_LEN or data[-_CRC_LEN:-4] != _CRC_TAG:
         raise ProtocolError(f"{kind}: missing trailing crc32 (truncated or not a zenvio message)", reason="crc")
     body = memoryview(data)[:-_CRC_LEN]  # no copy of the payload
-    if zlib.crc32(body) != struct.unpack("<I", data[-4:])[0]:
+    if crc32(body) != struct.unpack("<I", data[-4:])[0]:
         raise ProtocolError(f"{kind}: crc32 mismatch (corrupted or truncated)", reason="crc")
+    if kind == "StateSummary" and FAST_STATE_DECODER:
+        msg = _fast_state_summary(data, len(data) - _CRC_LEN, SCHEMA_VERSION, StateSummary, _CovFactor)
+        if msg is not None:
+            return msg
     _, pbcls, _, dec = _TYPES[kind]
     m = pbcls()
     try:

@@ -259,7 +259,7 @@ def test_lazy_state_covariance_behaves_like_a_plain_field(K, S):
         assert codec.encode(back, cov_bits=bits) == data  # relay without reading P
         m = codec.pb.StateSummary()
         m.ParseFromString(data[:-codec._CRC_LEN])
-        ref = codec._dec_StateSummary_fields(m)
+        ref = codec._dec_StateSummary(m)
         assert_same(ref, back)
         P = back.covariance
         assert P is back.covariance and P.flags.writeable and P.shape == (msg.dim, msg.dim)
@@ -374,13 +374,45 @@ def _outcome(fn):
         return exc.reason, None
 
 
+def _reference_outcome(data, monkeypatch):
+    """What codec.decode gives without its compiled fast path: upb + the field decoder."""
+    with monkeypatch.context() as mp:
+        mp.setattr(codec, "FAST_STATE_DECODER", False)
+        return _outcome(lambda: codec.decode("StateSummary", data))
+
+
+def _assert_same_outcome(got, want):
+    assert got[0] == want[0]
+    if got[0] == "ok":
+        g, w = (vars(x)["covariance"] for x in (got[1], want[1]))  # the unbuilt factors
+        assert (g.n, g.std, g.tri, g.bits) == (w.n, w.std, w.tri, w.bits)
+        for name in codec.StateSummary.__dataclass_fields__:
+            if name != "covariance":
+                x, y = getattr(got[1], name), getattr(want[1], name)
+                assert type(x) is type(y) and np.array_equal(x, y), name
+                if isinstance(x, np.ndarray):
+                    assert (x.dtype, x.shape, x.flags.writeable) == (y.dtype, y.shape, True), name
+
+
+def _with_crc(body):
+    import struct
+    import zlib
+    return body + codec._CRC_TAG + struct.pack("<I", zlib.crc32(body))
+
+
+@pytest.mark.skipif(not np.little_endian, reason="the compiled path runs on little-endian hosts only")
+def test_compiled_state_decoder_is_built():
+    """deploy/setup.sh builds protocol/_summary_fast; without it summaries decode ~4x slower cold."""
+    assert codec.FAST_STATE_DECODER
+
+
 @SETTINGS
 @given(st.sampled_from(_F8_FIELDS + ["corr_chol"]), st.sampled_from(_SPECIAL), st.integers(0, 10**6),
        st.sampled_from([32, 64]))
 def test_fast_state_decoder_agrees_with_the_field_decoder_on_special_values(field, value, i, bits):
-    """The byte-level checks (exponent and sign bytes) refuse exactly what the
-    field-by-field decoder refuses and decode the rest to the same message: NaN of either
-    sign, inf, -0.0, subnormal and huge values in every float field, f4 and f8 factors."""
+    """The compiled checks refuse exactly what the field-by-field decoder refuses and
+    decode the rest to the same message: NaN of either sign, inf, -0.0, subnormal and
+    huge values in every float field, f4 and f8 factors."""
     m = codec._enc_StateSummary(_state(_rng(i % 7), K=3, S=2), bits)
     if field == "corr_chol":
         dt = "<f4" if bits == 32 else "<f8"
@@ -391,31 +423,56 @@ def test_fast_state_decoder_agrees_with_the_field_decoder_on_special_values(fiel
     else:
         _set_f8(m, field, i, value)
     data = _reframe(m)
-    ref = codec.pb.StateSummary()
-    ref.ParseFromString(data[:-codec._CRC_LEN])
-    got, want = _outcome(lambda: codec.decode("StateSummary", data)), _outcome(lambda: codec._dec_StateSummary_fields(ref))
-    assert got[0] == want[0]
-    if got[0] == "ok":
-        g, w = (vars(x).pop("covariance") for x in (got[1], want[1]))  # the unbuilt factors
-        assert (g.n, g.std, g.tri, g.bits) == (w.n, w.std, w.tri, w.bits)
-        got[1].covariance = want[1].covariance = None
-        assert_same(want[1], got[1])
+    with pytest.MonkeyPatch.context() as mp:
+        _assert_same_outcome(_outcome(lambda: codec.decode("StateSummary", data)), _reference_outcome(data, mp))
 
 
-def test_fast_state_decoder_takes_well_formed_summaries_and_declines_the_unusual(monkeypatch):
-    """A plain summary never reaches the field-by-field decoder; a -0.0 standard deviation
-    (valid, but its sign bit is set) is left to it, which accepts it."""
+@SETTINGS
+@given(st.integers(0, 10**6), st.integers(0, 4), st.integers(0, 3),
+       st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), min_size=1, max_size=3),
+       st.sampled_from(["set", "insert", "delete"]))
+def test_fast_state_decoder_agrees_with_upb_on_altered_bodies(seed, K, S, edits, how):
+    """Bytes changed, inserted or deleted anywhere in a summary's protobuf body (CRC made
+    valid again): the compiled scanner gives what upb and the field decoder give, the
+    same message or the same refusal (tags, lengths, varints, nested covariance)."""
+    body = bytearray(codec._enc_StateSummary(_state(_rng(seed), K, S), 32).SerializeToString())
+    body[0:0] = b"\x08" + bytes([codec.SCHEMA_VERSION])  # schema_version first, as encode sets it
+    for pos, byte in edits:
+        pos %= len(body) + (how == "insert")
+        if how == "set":
+            body[pos % len(body)] = byte
+        elif how == "insert":
+            body[pos:pos] = bytes([byte])
+        elif len(body) > 1:
+            del body[pos % len(body)]
+    data = _with_crc(bytes(body))
+    with pytest.MonkeyPatch.context() as mp:
+        _assert_same_outcome(_outcome(lambda: codec.decode("StateSummary", data)), _reference_outcome(data, mp))
+
+
+def test_fast_state_decoder_takes_well_formed_summaries_and_leaves_the_unusual_to_upb(monkeypatch):
+    """A plain summary never reaches the field-by-field decoder. Valid protobuf that the
+    compiled path does not read (an unknown field, a repeated scalar where the last one
+    wins, a uint32 varint beyond 32 bits that upb truncates) goes to it and decodes the
+    same way."""
     calls = []
-    fields = codec._dec_StateSummary_fields
-    monkeypatch.setattr(codec, "_dec_StateSummary_fields", lambda m: calls.append(1) or fields(m))
+    ref = codec._dec_StateSummary
+    monkeypatch.setitem(codec._TYPES, "StateSummary", codec._TYPES["StateSummary"][:3]
+                        + (lambda m: calls.append(1) or ref(m),))
     msg = _state(_rng(3), K=11, S=3)
-    back = codec.decode("StateSummary", codec.encode(msg))
+    data = codec.encode(msg)
+    back = codec.decode("StateSummary", data)
     assert calls == [] and back.clone_t.flags.writeable and back.slam_ids.dtype == np.int64
     np.testing.assert_array_equal(back.slam_ids, msg.slam_ids)
-    m = codec._enc_StateSummary(msg, 32)
-    _set_f8(m, "covariance.std", 0, -0.0)
-    codec.decode("StateSummary", _reframe(m))
-    assert calls == [1]
+    body = data[:-codec._CRC_LEN]
+    seq = codec.pb.StateSummary(seq=msg.seq + 7).SerializeToString()
+    big = b"\x5a\x06\x20\xa0\x80\x80\x80\x10"  # covariance again (upb merges it): corr_bits 32 + 2^32
+    for extra in (b"\x60\x01", seq, big):
+        calls.clear()
+        got = codec.decode("StateSummary", _with_crc(body + extra))
+        assert calls == [1]
+        _assert_same_outcome(("ok", got), _reference_outcome(_with_crc(body + extra), monkeypatch))
+    assert codec.decode("StateSummary", _with_crc(body + seq)).seq == msg.seq + 7
 
 
 @pytest.mark.skipif(np.little_endian is False, reason="the identity holds on little-endian hosts")
