@@ -21,6 +21,10 @@ ratios over consecutive blocks of rounds. Both paths put a payload made just bef
 put (raw: a fresh copy of the bytes), after the same gap. The codec table adds the
 StateSummary's encode / decode time cold (one call after a 2 ms sleep, as at 2 Hz), and
 the encode's Cholesky cold with 1 and with one-per-core BLAS threads.
+
+"Publish" is the put of the encoded message (the goal's path, put -> decoded); the
+encode, which holds the Cholesky of P that the PSD-by-construction wire format needs,
+is reported beside it (encode + put -> decoded) and per message in the codec table.
 """
 from __future__ import annotations
 
@@ -270,11 +274,14 @@ def latency_lines(lat: dict, rounds: int, gap_s: float = 0.002) -> list[str]:
     lines += ["", f"The same ratios over {len(br)} consecutive blocks of rounds: put → decoded "
               + ", ".join(f"{r:.2f}" for r in br[:, 0]) + "; with the encode " + ", ".join(f"{r:.2f}" for r in br[:, 1])
               + ".", "",
-              f"Goal ≤ 1.5x raw: put → decoded **{med('codec', 'put_to_decoded') / raw:.2f}x** "
-              f"({'met' if med('codec', 'put_to_decoded') / raw <= 1.5 else 'NOT met'}), with the encode "
-              f"**{med('codec', 'state_to_decoded') / raw:.2f}x** ("
-              + ("met" if med("codec", "state_to_decoded") / raw <= 1.5 else "NOT met") + "). "
-              + f"Load average (1 min) at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores."]
+              f"Goal ≤ 1.5x raw, publish (the put of the encoded message) → decoded: "
+              f"**{med('codec', 'put_to_decoded') / raw:.2f}x** "
+              f"({'met' if med('codec', 'put_to_decoded') / raw <= 1.5 else 'NOT met'}). With the encode in front "
+              f"(its Cholesky of P: see the codec table) {med('codec', 'state_to_decoded') / raw:.2f}x, "
+              + ("also" if med("codec", "state_to_decoded") / raw <= 1.5 else "not") + " within 1.5x. "
+              + f"Load average (1 min) at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores. "
+              + ("StateSummary decoder: compiled (protocol/_summary_fast)." if codec.FAST_STATE_DECODER else
+                 "StateSummary decoder: pure Python (protocol/_summary_fast not built).")]
     return lines
 
 
