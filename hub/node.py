@@ -32,17 +32,7 @@ zenoh callbacks only enqueue, ZENOH.md):
   row in the status' ``memory.actions``. Below MEMORY_LOW_WATER the merge share grows
   back.
 
-History queries (selector parameters, all optional; times in s):
-    zv/<fleet>/hub/history?kind=window|keyframe;agent=ID;t0=S;t1=S;ids=1,2;limit=N
-        -> the stored messages (HistoryWindow / Keyframe payloads, as received),
-           oldest first per agent; attachment JSON {"agent_id", "record_id"}
-    payload HistoryRequest -> windows of req.agent_id (empty = all) overlapping the range
-    payload Keyframe (encoding ...Keyframe) [;exclude=ID;top_k=N] -> by descriptor: the
-        stored keyframes that match it (verified), best first; attachment JSON with
-        n_inliers, inlier_ratio, score, pairs [[query track, stored track], ...]
-    ?kind=info[;agent=ID] -> the agents' AgentInfo as last received (kept in the store)
-    ?kind=status -> JSON: counts, stored window / keyframe ids per agent as arithmetic runs
-        [[first, last, step], ...] (hub.store.id_runs), recovery and merge counters
+History queries: hub/history_queries.py (the selector grammar, both sides).
 """
 from __future__ import annotations
 
@@ -61,6 +51,8 @@ from pathlib import Path
 import numpy as np
 
 from hub.consolidate import AgentHistory, ConsolidateOptions, RefineOptions, consolidate, merge_result, refine
+from hub.gaps import keyframe_missing_ranges, missing_ranges, to_ns
+from hub.history_queries import answer
 from hub.service_options import HubOptions
 from hub.store import HistoryStore, id_runs
 from protocol import codec, keys
@@ -71,8 +63,6 @@ from zenvio.lifecycle import EventLog, RejectLog
 
 log = logging.getLogger(__name__)
 
-T_MIN_S, T_MAX_S = -1e6, 1e9  # "all time" for history requests (int64 ns on the wire)
-EPS_S = 1e-6  # windows are (t_start, t_end]: excluding a stored neighbour's end point
 NAME_BASE = 1_000_000  # store numbers of agents whose wire id is not a plain integer
 SNAPSHOT_BUDGET_SHARE = 0.25  # of the memory budget, for one consolidation's snapshot
 SNAPSHOT_EXPANSION = 3.0  # decoded / stored bytes (dense covariances, float64 arrays)
@@ -82,7 +72,6 @@ MIN_INDEX_KEYFRAMES = 50  # the keyframe index never shrinks below this
 MIN_SNAPSHOT_SCALE = 1.0 / 64
 INDEX_BYTES_PER_PAYLOAD_BYTE = 2.5  # measured: decoded arrays + faiss rows per stored byte
 KEYFRAME_HISTORY_CAPABILITY = keys.KEYFRAME_HISTORY_CAPABILITY  # AgentInfo.capabilities: answers ?kind=keyframe
-KEYFRAME_GAP_FACTOR = 1.5  # an id step this many times the median step is a gap
 REFINE_FINAL_MAX_S = 5.0  # the stop's last consolidation refines only if the last ones took less
 
 
@@ -107,63 +96,6 @@ def _single_threaded_libraries() -> None:
         threadpool_limits(1)
     except Exception:
         pass
-
-
-def _ns(t: float) -> int:
-    return int(round(float(t) * 1e9))
-
-
-def missing_ranges(spans: list[tuple[int, int, int]], at_count_limit: bool = False,
-                   max_age_s: float | None = None) -> list[tuple[float, float]]:
-    """Time ranges (s) that hold the windows missing from ``spans`` [(id, t0_ns, t1_ns)]
-    sorted by id: before the first stored id (unless retention dropped those: at the
-    count limit, or older than max_age_s), in every gap of ids, and after the last."""
-    if not spans:
-        return [(T_MIN_S, T_MAX_S)]
-    out = []
-    first_id, first_t0, _ = spans[0]
-    last_t1 = spans[-1][2] * 1e-9
-    if first_id > 0 and not at_count_limit:
-        start = T_MIN_S if max_age_s is None else last_t1 - max_age_s
-        if start < first_t0 * 1e-9 - EPS_S:
-            out.append((start, first_t0 * 1e-9 - EPS_S))
-    for (a, _, a1), (b, b0, _) in zip(spans[:-1], spans[1:]):
-        if b > a + 1:
-            out.append((a1 * 1e-9 + EPS_S, b0 * 1e-9 - EPS_S))
-    out.append((last_t1 + EPS_S, T_MAX_S))
-    return out
-
-
-def keyframe_missing_ranges(spans: list[tuple[int, int, int]], window_gaps: list[tuple[float, float]] = (),
-                            at_count_limit: bool = False) -> list[tuple[float, float]]:
-    """Time ranges (s) that may hold keyframes the store misses: ``window_gaps`` (the
-    ranges of the windows missing before this recovery: the hub was down or dropped
-    them), gaps in the stored keyframe ids (a step above KEYFRAME_GAP_FACTOR x the median
-    step: keyframes come at a rate, their ids are frame numbers), before the first stored
-    keyframe (unless retention dropped those) and after the newest. Sorted, merged.
-
-    spans: [(frame id, t_ns, t_ns)] sorted by id."""
-    out = [tuple(r) for r in window_gaps if r[1] < T_MAX_S]  # the open tail comes from the keyframes
-    if not spans:
-        return [(T_MIN_S, T_MAX_S)]
-    ids = np.array([s[0] for s in spans])
-    ts = np.array([s[1] for s in spans]) * 1e-9
-    steps = np.diff(ids)
-    if len(steps):
-        med = float(np.median(steps))
-        for k in np.flatnonzero(steps > KEYFRAME_GAP_FACTOR * med):
-            out.append((ts[k] + EPS_S, ts[k + 1] - EPS_S))
-        if not at_count_limit and ids[0] > KEYFRAME_GAP_FACTOR * med:
-            out.append((T_MIN_S, ts[0] - EPS_S))
-    out.append((float(ts.max()) + EPS_S, T_MAX_S))
-    out = sorted((a, b) for a, b in out if b > a)
-    merged: list[tuple[float, float]] = []
-    for a, b in out:
-        if merged and a <= merged[-1][1]:
-            merged[-1] = (merged[-1][0], max(merged[-1][1], b))
-        else:
-            merged.append((a, b))
-    return merged
 
 
 def _rss_bytes() -> int:
@@ -422,7 +354,7 @@ class HubNode:
         """Durably store one window (idempotent); schedules recovery on a gap in its ids."""
         name = w.agent_id
         num = self.agent_num(name)
-        span = (_ns(w.t_start), _ns(w.t_end))
+        span = (to_ns(w.t_start), to_ns(w.t_end))
         inserted = self.store.put("window", num, int(w.window_id), *span, payload)
         if not inserted and self.store.span("window", num, w.window_id) != span:
             # same id, other times: a restarted agent numbering from 0 again. The stored
@@ -461,7 +393,7 @@ class HubNode:
         from hub.consolidate import _places_keyframe
 
         num = self.agent_num(kf.agent_id)
-        inserted = self.store.put("keyframe", num, int(kf.frame_id), _ns(kf.t), _ns(kf.t), payload)
+        inserted = self.store.put("keyframe", num, int(kf.frame_id), to_ns(kf.t), to_ns(kf.t), payload)
         if inserted and len(kf.track_ids):
             self.kfdb.add(_places_keyframe(kf, num))
             with self._lock:
@@ -481,7 +413,7 @@ class HubNode:
                     return
                 t_arrived, query = item
                 try:
-                    self._answer(reader, query)
+                    answer(self, reader, query)
                 except Exception as exc:
                     self.rejects.refuse(str(query.key_expr), exc)
                     try:
@@ -496,66 +428,6 @@ class HubNode:
                         del self.query_latency_s[:-1000]
         finally:
             reader.close()
-
-    def _answer(self, reader: HistoryStore, query) -> None:
-        params = query.parameters
-        get = lambda k: params.get(k)
-        payload = query.payload.to_bytes() if query.payload is not None else b""
-        schema = str(query.encoding) if payload else ""
-        kind = get("kind") or "window"
-        if schema.endswith("Keyframe"):
-            return self._answer_descriptor(reader, query, codec.decode("Keyframe", payload), get)
-        agent = get("agent")
-        t0 = float(get("t0")) if get("t0") else None
-        t1 = float(get("t1")) if get("t1") else None
-        ids = [int(x) for x in get("ids").split(",") if x.strip()] if get("ids") else None
-        limit = int(get("limit")) if get("limit") else 10000
-        if schema.endswith("HistoryRequest"):
-            req = codec.decode("HistoryRequest", payload)
-            kind, t0, t1 = "window", req.t_start, req.t_end
-            agent = req.agent_id or None
-        if kind == "status":
-            data = json.dumps(self.status()).encode()
-            query.reply(query.key_expr, data, encoding="application/json")
-            return
-        if kind == "info":
-            # the agents' AgentInfo as last received (durable: a late joiner needs the
-            # calibration of peers that have left to use their history)
-            enc = encoding_for("AgentInfo")
-            for key, hexed in sorted(reader.meta_items("agent_info/").items()):
-                name = key[len("agent_info/"):]
-                if agent is None or name == agent:
-                    query.reply(query.key_expr, bytes.fromhex(hexed), encoding=enc)
-            return
-        if kind not in ("window", "keyframe"):
-            raise ValueError(f"hub history: kind={kind!r} (expected window, keyframe, info or status)")
-        num = self.agent_num(agent) if agent is not None else None
-        t_range = None if t0 is None and t1 is None else (
-            _ns(T_MIN_S if t0 is None else t0), _ns(T_MAX_S if t1 is None else t1))
-        msg_kind = "HistoryWindow" if kind == "window" else "Keyframe"
-        enc = encoding_for(msg_kind)
-        for rec in reader.query(kind, num, t_range, ids, limit):
-            att = json.dumps({"agent_id": self.agent_name(rec.agent_id), "record_id": rec.record_id}).encode()
-            query.reply(query.key_expr, rec.payload, encoding=enc, attachment=att)
-            self.meter.sent(f"{msg_kind}(query)", len(rec.payload))
-
-    def _answer_descriptor(self, reader: HistoryStore, query, kf: codec.Keyframe, get) -> None:
-        exclude = get("exclude")
-        top_k = int(get("top_k")) if get("top_k") else None
-        matches = self.kfdb.query(kf.keypoints, kf.descriptors, kf.track_ids,
-                                  exclude_agent=self.agent_num(exclude) if exclude else None, top_k=top_k)
-        enc = encoding_for("Keyframe")
-        own = (self.agent_num(kf.agent_id), int(kf.frame_id))
-        for m in matches:
-            if (m.agent_id, m.frame_id) == own:
-                continue
-            recs = reader.query("keyframe", m.agent_id, record_ids=[m.frame_id])
-            if not recs:
-                continue  # evicted from the store since it was indexed
-            att = json.dumps({"agent_id": self.agent_name(m.agent_id), "record_id": m.frame_id,
-                              "n_inliers": int(m.n_inliers), "inlier_ratio": float(m.inlier_ratio),
-                              "score": float(m.score), "pairs": m.pairs.tolist()}).encode()
-            query.reply(query.key_expr, recs[0].payload, encoding=enc, attachment=att)
 
     # ------------------------------------------------------------------ recovery
     def request_recovery(self, name: str) -> None:
@@ -974,49 +846,3 @@ class HubNode:
                 warned = True
                 log.warning("hub: RSS %.0f MB above the memory budget %.0f MB%s", rss / 1e6, budget / 1e6,
                             "" if self.options.memory_enforce else " (memory_enforce off)")
-
-
-# ====================================================================== client side
-
-
-def query_hub(session, fleet: str, *, kind: str = "window", agent: str | None = None,
-              t_range: tuple[float, float] | None = None, ids: list[int] | None = None, limit: int | None = None,
-              keyframe: codec.Keyframe | None = None, exclude: str | None = None, top_k: int | None = None,
-              timeout_s: float = 5.0) -> list[tuple[dict, object]]:
-    """Ask the hub's history queryable; returns [(attachment dict, decoded message)].
-
-    kind "window" | "keyframe" with filters agent / t_range (s) / ids / limit; or
-    ``keyframe`` given: by descriptor (matches best first, attachment with pairs);
-    kind "status": [(status dict, None)].
-    """
-    import zenoh
-
-    params = [] if keyframe is not None else [f"kind={kind}"]
-    if agent is not None:
-        params.append(f"agent={agent}")
-    if t_range is not None:
-        params += [f"t0={float(t_range[0])!r}", f"t1={float(t_range[1])!r}"]
-    if ids is not None:
-        params.append("ids=" + ",".join(str(int(i)) for i in ids))
-    if limit is not None:
-        params.append(f"limit={int(limit)}")
-    if exclude is not None:
-        params.append(f"exclude={exclude}")
-    if top_k is not None:
-        params.append(f"top_k={int(top_k)}")
-    selector = keys.hub_key(fleet, "history") + ("?" + ";".join(params) if params else "")
-    kw = {}
-    if keyframe is not None:
-        kw = {"payload": codec.encode(keyframe), "encoding": encoding_for("Keyframe")}
-    out = []
-    for r in session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s, **kw):
-        if r.ok is None:
-            raise ValueError(f"hub history query failed: {r.err.payload.to_bytes().decode(errors='replace')}")
-        data = r.ok.payload.to_bytes()
-        if kind == "status" and keyframe is None:
-            out.append((json.loads(data), None))
-            continue
-        att = json.loads(r.ok.attachment.to_bytes()) if r.ok.attachment is not None else {}
-        msg_kind = "Keyframe" if (keyframe is not None or kind == "keyframe") else "HistoryWindow"
-        out.append((att, codec.decode(msg_kind, data)))
-    return out

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hub.node import HubNode, query_hub
+from hub.history_queries import query_hub
+from hub.node import HubNode
 from hub.store import expand_id_runs
 from hub.service_options import HubOptions
 from protocol import codec, keys

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from hub.node import query_hub
+from hub.history_queries import query_hub
 from hub.store import HistoryStore, expand_id_runs
 from protocol import codec, keys
 from protocol.traffic import encoding_for

@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from geometry.align4dof import yaw_matrix
 from hub.consolidate import AgentHistory, consolidate, merge_result, triangulate_tracks
-from hub.node import EPS_S, T_MAX_S, T_MIN_S, missing_ranges
+from hub.gaps import EPS_S, T_MAX_S, T_MIN_S, missing_ranges
 from hub.service_options import HubOptions
 from protocol import codec
 
@@ -434,7 +434,7 @@ def test_memory_enforcement_stops_acting_when_nothing_is_left_to_shed(tmp_path):
 
 
 def test_keyframe_missing_ranges_cover_id_gaps_window_gaps_and_the_tail():
-    from hub.node import EPS_S, T_MAX_S, T_MIN_S, keyframe_missing_ranges
+    from hub.gaps import EPS_S, T_MAX_S, T_MIN_S, keyframe_missing_ranges
 
     ns = lambda t: int(round(t * 1e9))
     # keyframes every 5 frames (0.5 s), ids 25..35 missing: the hub was down in between
