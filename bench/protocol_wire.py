@@ -191,6 +191,19 @@ def cold_times(fns: dict, rounds: int = 300, gap_s: float = 0.002) -> dict:
     return {k: float(np.median(v)) * 1e-9 for k, v in out.items()}
 
 
+def crc_line(data: bytes) -> str:
+    """The envelope's CRC-32 over ``data``: the codec's (ISA-L) against zlib's, hot and cold."""
+    import zlib
+
+    body = memoryview(data)[:-codec._CRC_LEN]
+    fns = {"isal": lambda: codec.crc32(body), "zlib": lambda: zlib.crc32(body)}
+    assert fns["isal"]() == fns["zlib"](), "the codec's CRC must be zlib's CRC-32"
+    hot = {k: min(timeit.repeat(f, number=500, repeat=5)) / 500 for k, f in fns.items()}
+    cold = cold_times(fns)
+    return (f"The envelope CRC-32 over {len(body)} B (same bits as zlib's), hot / cold µs: ISA-L (the codec's) "
+            f"{hot['isal'] * 1e6:.1f} / {cold['isal'] * 1e6:.1f}, zlib {hot['zlib'] * 1e6:.1f} / {cold['zlib'] * 1e6:.1f}.")
+
+
 def cold_dpotrf_by_threads(P: np.ndarray, many: int, rounds: int = 300, gap_s: float = 0.002) -> dict:
     """Median seconds of the encode's Cholesky (LAPACK dpotrf of P) called alone after a
     ``gap_s`` sleep, with 1 BLAS thread and with ``many`` (OpenBLAS's default: one per
@@ -316,6 +329,7 @@ def main(argv=None) -> int:
                 cold = cold_times({"enc": lambda: codec.encode(msg), "dec": lambda: codec.decode(kind, data)})
                 lines.append(f"| StateSummary, cold (one call after a 2 ms sleep, median) | {len(data)} | "
                              f"{cold['enc'] * 1e6:.1f} | {cold['dec'] * 1e6:.1f} |")
+        lines += ["", crc_line(codec.encode(msgs["StateSummary"]))]
         uplink = {"StateSummary": sizes["StateSummary"] * STATE_HZ, "Keyframe": sizes["Keyframe"] * KEYFRAME_HZ,
                   "HistoryWindow": sizes["HistoryWindow"] / WINDOW_S}
         total = sum(uplink.values())
