@@ -85,21 +85,17 @@ cdef int _scan(const unsigned char* b, Py_ssize_t i, Py_ssize_t end, int nmax, c
     return 0
 
 
-cdef inline bint _finite_f8(const unsigned char* p, Py_ssize_t count) noexcept:
+cdef inline bint _finite(const unsigned char* p, Py_ssize_t count, int width) noexcept:
+    """True if none of the ``count`` floats of ``width`` bytes (8 or 4) at p is inf or NaN."""
     cdef double x
+    cdef float y
     cdef Py_ssize_t k
     for k in range(count):
-        memcpy(&x, p + 8 * k, 8)
-        if not isfinite(x):
-            return False
-    return True
-
-
-cdef inline bint _finite_f4(const unsigned char* p, Py_ssize_t count) noexcept:
-    cdef float x
-    cdef Py_ssize_t k
-    for k in range(count):
-        memcpy(&x, p + 4 * k, 4)
+        if width == 8:
+            memcpy(&x, p + 8 * k, 8)
+        else:
+            memcpy(&y, p + 4 * k, 4)
+            x = y
         if not isfinite(x):
             return False
     return True
@@ -162,14 +158,14 @@ def decode_state_summary(bytes data, Py_ssize_t end, uint64_t version, cls, fact
     cdef const unsigned char* tri = b + coff[3]
     cdef Py_ssize_t k, ntri = n * (n + 1) // 2
     cdef double x
-    if not (_finite_f8(b + off[5], 16) and _finite_f8(b + off[7], 4 * K) and _finite_f8(b + off[8], 3 * K)
-            and _finite_f8(b + off[10], 3 * S)):
+    if not (_finite(b + off[5], 16, 8) and _finite(b + off[7], 4 * K, 8) and _finite(b + off[8], 3 * K, 8)
+            and _finite(b + off[10], 3 * S, 8)):
         return None
     for k in range(n):
         memcpy(&x, sd + 8 * k, 8)
         if not (isfinite(x) and x >= 0.0):
             return None
-    if not (_finite_f4(tri, ntri) if bits == 32 else _finite_f8(tri, ntri)):
+    if not _finite(tri, ntri, <int>(bits >> 3)):
         return None
     try:
         agent_id = PyUnicode_DecodeUTF8(<const char*>(b + off[2]), <Py_ssize_t>val[2], NULL)
