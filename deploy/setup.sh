@@ -12,6 +12,9 @@ need_apt=()
 [ -f /usr/include/suitesparse/cholmod.h ] || need_apt+=(libsuitesparse-dev)
 command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
 "$py" -c "import venv, ensurepip" >/dev/null 2>&1 || need_apt+=(python3-venv)
+# Python.h: scikit-sparse and protocol/_summary_fast.pyx are compiled against it.
+"$py" -c "import os, sysconfig; raise SystemExit(not os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h')))" \
+  || need_apt+=("$(basename "$(command -v "$py")")-dev")
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "[setup] apt-get install ${need_apt[*]}" >&2
