@@ -35,13 +35,13 @@ from isal.isal_zlib import crc32
 from scipy.linalg.lapack import dpotrf
 
 from protocol import messages_pb2 as pb
+from protocol.sensors import (DESCRIPTOR_BYTES, CameraFrame, CameraModel, Calibration, ImuData, ImuNoise,
+                              InitialState)
 
 try:  # compiled by deploy/setup.sh (setup.py); the pure-Python decoders give the same results
     from protocol._summary_fast import decode_state_summary as _fast_state_summary
 except ImportError:  # pragma: no cover - a checkout that was never built
     _fast_state_summary = None
-from protocol.sensors import (DESCRIPTOR_BYTES, CameraFrame, CameraModel, Calibration, ImuData, ImuNoise,
-                              InitialState)
 
 # 2: compact arrays — HistoryWindow observations (u2 clone index, i4 track id offsets,
 #    f4 xy: 14 instead of 32 bytes each) and IMU (f4), Keyframe keypoints (f4 xy, i4 track

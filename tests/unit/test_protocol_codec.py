@@ -189,10 +189,7 @@ def test_wrong_version_and_oversize_are_refused_with_reason():
     msg = codec.HistoryRequest("a", 1, 0.0, 1.0)
     m = codec._enc_HistoryRequest(msg)
     m.schema_version = codec.SCHEMA_VERSION + 1
-    body = m.SerializeToString()
-    import struct
-    import zlib
-    payload = body + codec._CRC_TAG + struct.pack("<I", zlib.crc32(body))
+    payload = _with_crc(m.SerializeToString())
     with pytest.raises(ProtocolError, match=f"schema_version {codec.SCHEMA_VERSION + 1}") as err:
         codec.decode("HistoryRequest", payload)
     assert err.value.reason == "version"
@@ -236,13 +233,17 @@ def _state(rng, K=3, S=2):
                               rng.normal(size=(S, 3)), _psd(rng, dim))
 
 
-def _reframe(m) -> bytes:
-    """Serialize a (tampered) protobuf message with a valid schema version and CRC."""
+def _with_crc(body: bytes) -> bytes:
+    """A protobuf body framed as the codec frames it, with zlib's CRC-32 (the wire's)."""
     import struct
     import zlib
-    m.schema_version = codec.SCHEMA_VERSION
-    body = m.SerializeToString()
     return body + codec._CRC_TAG + struct.pack("<I", zlib.crc32(body))
+
+
+def _reframe(m) -> bytes:
+    """Serialize a (tampered) protobuf message with a valid schema version and CRC."""
+    m.schema_version = codec.SCHEMA_VERSION
+    return _with_crc(m.SerializeToString())
 
 
 @pytest.mark.parametrize("K,S", [(0, 0), (3, 2), (11, 3)])
@@ -392,12 +393,6 @@ def _assert_same_outcome(got, want):
                 assert type(x) is type(y) and np.array_equal(x, y), name
                 if isinstance(x, np.ndarray):
                     assert (x.dtype, x.shape, x.flags.writeable) == (y.dtype, y.shape, True), name
-
-
-def _with_crc(body):
-    import struct
-    import zlib
-    return body + codec._CRC_TAG + struct.pack("<I", zlib.crc32(body))
 
 
 @pytest.mark.skipif(not np.little_endian, reason="the compiled path runs on little-endian hosts only")
