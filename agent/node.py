@@ -7,7 +7,7 @@ Zenoh wiring only, no estimation math. Threads:
   same stepping as ``zenvio run``, so trajectories are identical), publishes state
   summaries, keyframes and non-overlapping history windows at configured rates;
 * worker thread: everything that arrives — the zenoh callbacks only enqueue (no zenoh
-  calls inside callbacks, ZENOH.md) — decoded here, handed to the :class:`PeerSink`,
+  calls inside callbacks, ARCHITECTURE.md "Zenoh") — decoded here, handed to the :class:`PeerSink`,
   membership updated from liveliness, history / feature-history queries answered.
 
 Malformed payloads are refused, counted per (sender key, reason), logged once.
@@ -19,17 +19,23 @@ import logging
 import queue
 import threading
 import time
+import zlib
 from collections import defaultdict, deque
 from dataclasses import dataclass
 from typing import Protocol
 
+import cv2
 import numpy as np
+import zenoh
+from scipy.spatial.transform import Rotation
 
-from protocol import codec, keys
-from protocol.codec import ProtocolError
-from protocol.traffic import BandwidthMeter, encoding_for
-from protocol.zenoh_config import ZenohOptions, build_config
+from zenvio.agent.pipeline import AgentPipeline, AgentRun, imu_slices
 from zenvio.lifecycle import EventLog, RejectLog
+from zenvio.protocol import codec, keys, messages
+from zenvio.protocol.codec import ProtocolError
+from zenvio.protocol.traffic import BandwidthMeter, encoding_for
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config
+from zenvio.sensors import ImuData
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +55,7 @@ class NodeOptions:
     first use; max_lead_s: lockstep, at most this far ahead (sensor time) of the live
     peers (0 = off), waiting at most lead_timeout_s (wall) for a silent peer;
     hub_history_s: dc-full-history asks the hub for matching history this often (sensor
-    time, 0 = never; agent.node_fusion.HubHistoryClient); serve_keyframe_history: keep
+    time, 0 = never; zenvio.agent.node_fusion.HubHistoryClient); serve_keyframe_history: keep
     the published keyframes (max_history_windows of them) and answer ``?kind=keyframe``
     history queries (capability keys.KEYFRAME_HISTORY_CAPABILITY: the hub recovers the
     keyframes it missed while down)."""
@@ -69,7 +75,7 @@ class NodeOptions:
     publish_sensors: bool = False
     sensors_from_zenoh: bool = False
     idle_timeout_s: float = 2.0
-    # Cooperative variants (agent.fusion): see run_cooperative_source.
+    # Cooperative variants (zenvio.agent.fusion): see run_cooperative_source.
     share_hz: float = 1.4
     drop_prob: float = 0.0
     delay_ms: float = 0.0
@@ -95,11 +101,11 @@ class NodeOptions:
 class PeerSink(Protocol):
     """What the fusion layer receives from other agents (and the hub)."""
 
-    def on_state(self, msg: codec.StateSummary) -> None: ...
-    def on_keyframe(self, msg: codec.Keyframe) -> None: ...
-    def on_window(self, msg: codec.HistoryWindow) -> None: ...
-    def on_info(self, msg: codec.AgentInfo) -> None: ...
-    def on_merge(self, msg: codec.MergeResult) -> None: ...
+    def on_state(self, msg: messages.StateSummary) -> None: ...
+    def on_keyframe(self, msg: messages.Keyframe) -> None: ...
+    def on_window(self, msg: messages.HistoryWindow) -> None: ...
+    def on_info(self, msg: messages.AgentInfo) -> None: ...
+    def on_merge(self, msg: messages.MergeResult) -> None: ...
     def on_membership(self, role: str, member_id: str, joined: bool) -> None: ...
 
 
@@ -144,8 +150,6 @@ class Impairment:
     KINDS = ("StateSummary", "Keyframe", "HistoryWindow")
 
     def __init__(self, p: float, seed: int, receiver: str):
-        import zlib
-
         self.p, self.seed, self._crc = float(p), int(seed), zlib.crc32
         self.receiver = self._crc(str(receiver).encode())
         self._n: dict[tuple[str, str], int] = defaultdict(int)
@@ -178,7 +182,7 @@ class AgentNode:
     """The Zenoh side of one agent. Use as a context manager (the session is always closed)."""
 
     def __init__(self, options: NodeOptions, zenoh_options: ZenohOptions, sink: PeerSink | None = None,
-                 events: EventLog | None = None, info: codec.AgentInfo | None = None):
+                 events: EventLog | None = None, info: messages.AgentInfo | None = None):
         self.options = options
         self.zenoh_options = zenoh_options
         self.sink = sink if sink is not None else PeerInbox()
@@ -187,12 +191,12 @@ class AgentNode:
         self.rejects = RejectLog(log, f"agent {options.agent_id}")
         self.members: dict[tuple[str, str], float] = {}  # (role, id) -> monotonic join time
         self.members_lock = threading.Condition()
-        self.info = info or codec.AgentInfo(options.agent_id, "agent", options.software_version,
+        self.info = info or messages.AgentInfo(options.agent_id, "agent", options.software_version,
                                             ["state", "keyframe", "window", "history"], None, options.variant)
         if options.serve_keyframe_history and keys.KEYFRAME_HISTORY_CAPABILITY not in self.info.capabilities:
             self.info.capabilities.append(keys.KEYFRAME_HISTORY_CAPABILITY)
-        self.history: deque[codec.HistoryWindow] = deque(maxlen=options.max_history_windows)
-        self.keyframe_history: deque[codec.Keyframe] = deque(maxlen=options.max_history_windows)
+        self.history: deque[messages.HistoryWindow] = deque(maxlen=options.max_history_windows)
+        self.keyframe_history: deque[messages.Keyframe] = deque(maxlen=options.max_history_windows)
         self.history_lock = threading.Lock()
         self._inbox: queue.Queue = queue.Queue(maxsize=10000)
         self.sensor_inbox: queue.Queue = queue.Queue()  # unbounded: sensor data is never dropped
@@ -202,7 +206,7 @@ class AgentNode:
         self._worker: threading.Thread | None = None
         self._publishers: dict[str, object] = {}
         self._want_info = threading.Event()
-        self.last_merge: codec.MergeResult | None = None  # the hub's latest (hub/node.py)
+        self.last_merge: messages.MergeResult | None = None  # the hub's latest (hub/service/merge_trigger.py)
         self.last_pose: tuple | None = None  # (t, q_ItoG, p_IinG) of the latest frame
         self.impairment = Impairment(options.drop_prob, options.impair_seed, options.agent_id)
 
@@ -215,8 +219,6 @@ class AgentNode:
         self.close()
 
     def start(self) -> None:
-        import zenoh
-
         o = self.options
         self._session = zenoh.open(build_config(self.zenoh_options))
         s = self._session
@@ -271,8 +273,6 @@ class AgentNode:
         self.sensor_inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_liveliness(self, sample) -> None:
-        import zenoh
-
         self._enqueue(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
     def _on_query(self, query) -> None:
@@ -371,11 +371,11 @@ class AgentNode:
             query.drop()
 
     # ------------------------------------------------------------------ history served to peers
-    def windows_between(self, t_start: float, t_end: float) -> list[codec.HistoryWindow]:
+    def windows_between(self, t_start: float, t_end: float) -> list[messages.HistoryWindow]:
         with self.history_lock:
             return [w for w in self.history if w.t_end >= t_start and w.t_start <= t_end]
 
-    def feature_history(self, req: codec.FeatureHistoryRequest) -> codec.FeatureHistoryResponse:
+    def feature_history(self, req: messages.FeatureHistoryRequest) -> messages.FeatureHistoryResponse:
         """Observations of ``req.track_ids`` (all if empty) at times in [t_start, t_end],
         from the history windows kept (max_history_windows)."""
         ts, ids, uvs = [], [], []
@@ -388,7 +388,7 @@ class AgentNode:
                 mask &= np.isin(w.obs_track_ids, req.track_ids)
             ts.append(t[mask]); ids.append(w.obs_track_ids[mask]); uvs.append(w.obs_uv[mask])
         cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)
-        return codec.FeatureHistoryResponse(self.options.agent_id, req.request_id, cat(ts, (0,)),
+        return messages.FeatureHistoryResponse(self.options.agent_id, req.request_id, cat(ts, (0,)),
                                             cat(ids, (0,)).astype(np.int64), cat(uvs, (0, 2)))
 
     # ------------------------------------------------------------------ publishing (main thread)
@@ -405,7 +405,7 @@ class AgentNode:
                 self.keyframe_history.append(msg)
         return len(data)
 
-    def add_history_window(self, window: codec.HistoryWindow, observations=()) -> None:
+    def add_history_window(self, window: messages.HistoryWindow, observations=()) -> None:
         """Keep ``window`` for history / feature-history queries (oldest dropped beyond
         max_history_windows). ``observations`` is accepted for compatibility and unused:
         the window holds them."""
@@ -437,7 +437,7 @@ class AgentNode:
                 self.members_lock.wait(min(left, 0.1))
         return True
 
-    def query_feature_history(self, agent_id: str, req: codec.FeatureHistoryRequest, timeout_s: float = 2.0):
+    def query_feature_history(self, agent_id: str, req: messages.FeatureHistoryRequest, timeout_s: float = 2.0):
         """Ask another agent's history queryable (main / user thread only)."""
         key = keys.agent_history_key(self.options.fleet, agent_id)
         replies = self._session.get(key, payload=codec.encode(req), encoding=encoding_for("FeatureHistoryRequest"),
@@ -448,9 +448,8 @@ class AgentNode:
                 out.append(codec.decode("FeatureHistoryResponse", r.ok.payload.to_bytes()))
         return out
 
-    def query_history(self, agent_id: str, req: codec.HistoryRequest, timeout_s: float = 2.0):
+    def query_history(self, agent_id: str, req: messages.HistoryRequest, timeout_s: float = 2.0):
         key = keys.agent_history_key(self.options.fleet, agent_id)
-        import zenoh
 
         # every reply comes on the same key: the default consolidation would keep only the last
         replies = self._session.get(key, payload=codec.encode(req), encoding=encoding_for("HistoryRequest"),
@@ -480,8 +479,6 @@ class AgentNode:
                 out.update(merged=True, q_AtoRoot=tr.q_AtoRoot.tolist(), p_AinRoot=tr.p_AinRoot.tolist(),
                            std=np.sqrt(np.clip(np.diag(tr.covariance), 0, None)).tolist())
                 if self.last_pose is not None:  # the latest pose in the common (root) frame
-                    from scipy.spatial.transform import Rotation
-
                     t, q, p = self.last_pose
                     R = Rotation.from_quat(tr.q_AtoRoot)
                     out.update(t=t, p_IinRoot=(R.apply(p) + tr.p_AinRoot).tolist(),
@@ -516,7 +513,6 @@ class Pacer:
 
 def normalized_keypoints(calibration, uv: np.ndarray) -> np.ndarray:
     """Distorted pixels (M, 2) -> undistorted normalized image coordinates (M, 2)."""
-    import cv2
 
     if len(uv) == 0:
         return np.zeros((0, 2))
@@ -540,7 +536,7 @@ class _Rate:
         return False
 
 
-def state_summary_from(pipeline, agent_id: str, seq: int) -> codec.StateSummary:
+def state_summary_from(pipeline, agent_id: str, seq: int) -> messages.StateSummary:
     """The estimator's current state as a StateSummary (read only, nothing changed).
 
     Uses ``estimator.state_summary()`` if the estimator provides one (a dict of the
@@ -549,11 +545,10 @@ def state_summary_from(pipeline, agent_id: str, seq: int) -> codec.StateSummary:
     taking the rows/columns of those variables in StateSummary order, which drops any
     calibration variables); falls back to the latest pose with its 6x6 covariance.
     """
-    from scipy.spatial.transform import Rotation
 
     est = pipeline.estimator
     if hasattr(est, "state_summary"):
-        return codec.StateSummary(agent_id=agent_id, seq=seq, **dict(est.state_summary()))
+        return messages.StateSummary(agent_id=agent_id, seq=seq, **dict(est.state_summary()))
     st = getattr(est, "st", None)
     if st is not None and hasattr(st, "cols") and getattr(st, "P", None) is not None:
         clones = list(st.clones.values())
@@ -562,7 +557,7 @@ def state_summary_from(pipeline, agent_id: str, seq: int) -> codec.StateSummary:
         idx = st.cols(order)
         im = st.imu
         quat = lambda R: Rotation.from_matrix(R).as_quat()
-        return codec.StateSummary(
+        return messages.StateSummary(
             agent_id, seq, float(st.t), np.r_[quat(im.R_ItoG), im.p_IinG, im.v_IinG, im.bg, im.ba],
             np.array([c.t for c in clones], float),
             np.array([quat(c.R_ItoG) for c in clones]).reshape(-1, 4),
@@ -573,7 +568,7 @@ def state_summary_from(pipeline, agent_id: str, seq: int) -> codec.StateSummary:
     t, q, p, cov = est.pose()
     P = np.diag(np.full(15, 1e6))
     P[:6, :6] = cov
-    return codec.StateSummary(agent_id, seq, float(t), np.r_[q, p, np.zeros(9)], np.zeros(0), np.zeros((0, 4)),
+    return messages.StateSummary(agent_id, seq, float(t), np.r_[q, p, np.zeros(9)], np.zeros(0), np.zeros((0, 4)),
                               np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), P)
 
 
@@ -605,7 +600,7 @@ class _Outputs:
             node.publish(state_summary_from(pipeline, o.agent_id, self.seq))
             self.seq += 1
         if self.kf_rate.due(frame.t):
-            node.publish(codec.Keyframe(o.agent_id, k, float(t), q, p, cov, np.asarray(frame.track_ids, np.int64),
+            node.publish(messages.Keyframe(o.agent_id, k, float(t), q, p, cov, np.asarray(frame.track_ids, np.int64),
                                         uv_n, np.asarray(frame.descriptors, np.uint8)))
         if o.window_s > 0 and (frame.t - self.win_start >= o.window_s - 1e-9 or last):
             self.flush_window(float(frame.t))
@@ -627,7 +622,6 @@ def run_source(node: AgentNode, sensors, stop: threading.Event, progress=None) -
 
     Returns {"run": AgentRun, "seconds": sensor time covered, "frames_done", "frames_total"}.
     """
-    from agent.pipeline import AgentPipeline, AgentRun, imu_slices
 
     o = node.options
     aid = o.agent_id
@@ -637,15 +631,15 @@ def run_source(node: AgentNode, sensors, stop: threading.Event, progress=None) -
     pacer = Pacer(o.speed, stop)
     out = _Outputs(node, pipeline, sensors.calibration)
     if o.publish_sensors:
-        node.publish(codec.SensorInit(aid, sensors.calibration, sensors.initial, sensors.frame_mode))
+        node.publish(messages.SensorInit(aid, sensors.calibration, sensors.initial, sensors.frame_mode))
     wall0 = time.perf_counter()
     done = 0
     for k, (imu, frame) in enumerate(zip(imu_slices(sensors.imu, frame_times), frames)):
         if not pacer.wait_until(frame.t):
             break
         if o.publish_sensors:
-            node.publish(codec.ImuSamples(aid, k, imu))
-            node.publish(codec.CameraObservations(aid, k, frame))
+            node.publish(messages.ImuSamples(aid, k, imu))
+            node.publish(messages.CameraObservations(aid, k, frame))
         pipeline.process_frame(imu, frame)
         done = k + 1
         out.after_frame(k, imu, frame, last=k == len(frames) - 1)
@@ -665,8 +659,6 @@ def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> d
     up to and at its time, publish as configured. Ends ``idle_timeout_s`` after the last
     sensor message (or on ``stop``); waits at most ``wait_timeout_s`` for the first one.
     """
-    from agent.pipeline import AgentPipeline, AgentRun
-    from protocol.sensors import ImuData
 
     o = node.options
     pipeline = out = calibration = None
@@ -694,19 +686,19 @@ def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> d
         if msg is None:
             continue
         node.meter.received(kind, len(payload))
-        if isinstance(msg, codec.SensorInit):
+        if isinstance(msg, messages.SensorInit):
             if pipeline is None:
                 calibration = msg.calibration
                 pipeline = AgentPipeline(o.variant, msg.calibration, msg.initial)
                 out = _Outputs(node, pipeline, calibration)
-                node.info = codec.AgentInfo(o.agent_id, "agent", o.software_version, node.info.capabilities,
+                node.info = messages.AgentInfo(o.agent_id, "agent", o.software_version, node.info.capabilities,
                                             calibration, o.variant, msg.frame_mode)
-        elif isinstance(msg, codec.ImuSamples):
+        elif isinstance(msg, messages.ImuSamples):
             imu = msg.imu
             pend_t = np.concatenate([pend_t, imu.t])
             pend_g = np.concatenate([pend_g, imu.gyro])
             pend_a = np.concatenate([pend_a, imu.accel])
-        elif isinstance(msg, codec.CameraObservations):
+        elif isinstance(msg, messages.CameraObservations):
             if pipeline is None:
                 node.rejects.refuse(key, ProtocolError("camera frame before SensorInit", reason="order"))
                 continue
@@ -736,7 +728,7 @@ def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> d
     return {"run": run, "seconds": covered, "frames_done": done, "frames_total": done}
 
 
-def _window(agent_id, window_id, t_start, t_end, pipeline, frame_idx, imus, observations) -> codec.HistoryWindow:
+def _window(agent_id, window_id, t_start, t_end, pipeline, frame_idx, imus, observations) -> messages.HistoryWindow:
     K = len(frame_idx)
     poses = [pipeline.pose_at(k) for k in frame_idx]
     cov = np.zeros((6 * K, 6 * K))
@@ -744,7 +736,7 @@ def _window(agent_id, window_id, t_start, t_end, pipeline, frame_idx, imus, obse
         cov[6 * i:6 * i + 6, 6 * i:6 * i + 6] = pose[3]
     obs_clone = np.concatenate([np.full(len(o[1]), i) for i, o in enumerate(observations)]) if observations else np.zeros(0)
     cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)
-    return codec.HistoryWindow(
+    return messages.HistoryWindow(
         agent_id, window_id, t_start, t_end,
         np.array([pose[0] for pose in poses]), np.array([pose[1] for pose in poses]).reshape(-1, 4),
         np.array([pose[2] for pose in poses]).reshape(-1, 3), cov,
@@ -774,7 +766,7 @@ def run_synthetic(node: AgentNode, duration_s: float, stop: threading.Event, rat
         p = p + rng.normal(scale=0.01, size=3)
         if state_rate.due(t):
             P = np.eye(15) * 1e-4
-            node.publish(codec.StateSummary(o.agent_id, seq, t, np.r_[q, p, np.zeros(9)], np.zeros(0),
+            node.publish(messages.StateSummary(o.agent_id, seq, t, np.r_[q, p, np.zeros(9)], np.zeros(0),
                                             np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0, np.int64),
                                             np.zeros((0, 3)), P))
             seq += 1
@@ -783,11 +775,11 @@ def run_synthetic(node: AgentNode, duration_s: float, stop: threading.Event, rat
         win_obs.append((t, np.arange(k, k + M, dtype=np.int64), uv))
         win_poses.append(p.copy())
         if kf_rate.due(t):
-            node.publish(codec.Keyframe(o.agent_id, k, t, q, p, np.eye(6) * 1e-4, np.arange(k, k + M),
+            node.publish(messages.Keyframe(o.agent_id, k, t, q, p, np.eye(6) * 1e-4, np.arange(k, k + M),
                                         uv, rng.integers(0, 256, (M, 32), dtype=np.uint8)))
         if o.window_s > 0 and (t - win_start >= o.window_s - 1e-9 or k == n - 1):
             K = len(win_obs)
-            w = codec.HistoryWindow(
+            w = messages.HistoryWindow(
                 o.agent_id, window_id, win_start, t, np.array([x[0] for x in win_obs]), np.tile(q, (K, 1)),
                 np.array(win_poses), np.eye(6 * K) * 1e-4, np.zeros(0, np.int64), np.zeros((0, 3)),
                 np.repeat(np.arange(K), M), np.concatenate([x[1] for x in win_obs]),

@@ -1,6 +1,7 @@
-"""``zenvio agent``: one agent as a long-running Zenoh process (see agent/node.py).
+"""``zenvio agent``: one agent as a long-running Zenoh process (agent/node.py).
 
-Registered by agent/cli.py (``from agent.node_cli import register as register_agent``).
+``register`` adds the subcommand (zenvio.cli.main); ``python -m zenvio.agent.node_cli ARGS``
+runs it alone, as fleets start their agents.
 """
 from __future__ import annotations
 
@@ -11,8 +12,16 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.zenoh_config import add_zenoh_args, zenoh_options_from_args
-from zenvio.lifecycle import EventLog, add_exit_with_parent_arg, stop_event
+from zenvio.agent.fusion.options import CLI_WEIGHTS, FusionOptions
+from zenvio.agent.node import AgentNode, NodeOptions, run_source, run_synthetic, run_zenoh_source
+from zenvio.agent.node_fusion import ShareAssembler, run_cooperative_source
+from zenvio.agent.variants import DISTRIBUTED, SINGLE_AGENT, check_variant, is_distributed
+from zenvio.lifecycle import EventLog, add_exit_with_parent_arg, run_one, stop_event
+from zenvio.protocol.messages import AgentInfo
+from zenvio.protocol.recording import read_sensors
+from zenvio.protocol.zenoh_config import add_zenoh_args, zenoh_options_from_args
+from zenvio.sim.cli import add_source_args, config_from_args
+from zenvio.sim.simulate import simulate
 
 log = logging.getLogger(__name__)
 
@@ -28,16 +37,11 @@ def _speed(args) -> float | None:
 def load_agent_sensors(args):
     """The AgentSensors for --agent from --input FILE.mcap, or from the live simulator."""
     if args.input:
-        from protocol.recording import read_sensors
-
         path = Path(args.input)
         if not path.is_file():
             raise FileNotFoundError(f"--input: no such recording: {path}")
         sensors = read_sensors(path)
     else:
-        from sim.cli import config_from_args
-        from sim.simulate import simulate
-
         sensors = simulate(config_from_args(args), int(getattr(args, "seed", 0) or 0)).sensors
     for s in sensors:
         if int(s.agent_id) == int(args.agent):
@@ -52,9 +56,7 @@ def write_estimates(path, run) -> None:
 
 
 def main(args) -> int:
-    from agent.node import AgentNode, NodeOptions, run_source, run_synthetic, run_zenoh_source
-    from agent.node_fusion import ShareAssembler, is_cooperative, run_cooperative_source
-
+    check_variant(args.variant, SINGLE_AGENT + DISTRIBUTED, "--variant")
     agent_id = args.id if args.id is not None else str(args.agent)
     options = NodeOptions(fleet=args.fleet, agent_id=agent_id, variant=args.variant, speed=_speed(args),
                           state_hz=args.state_hz, keyframe_hz=args.keyframe_hz, window_s=args.window_s,
@@ -66,7 +68,7 @@ def main(args) -> int:
                           serve_keyframe_history=not args.no_keyframe_history)
     if args.sensors_from_zenoh and (args.input or args.synthetic is not None):
         raise ValueError("--sensors-from-zenoh takes the sensors from Zenoh: drop --input / --synthetic")
-    cooperative = is_cooperative(options.variant)
+    cooperative = is_distributed(options.variant)
     if cooperative and (args.sensors_from_zenoh or args.synthetic is not None or args.publish_sensors):
         raise ValueError(f"--variant {options.variant}: cooperative variants run on --input or the simulator "
                          "(not --sensors-from-zenoh, --synthetic or --publish-sensors)")
@@ -76,8 +78,6 @@ def main(args) -> int:
     events = EventLog(args.events)
     info = None
     if sensors is not None:
-        from protocol.codec import AgentInfo
-
         info = AgentInfo(agent_id, "agent", options.software_version, ["state", "keyframe", "window", "history"],
                          sensors.calibration, options.variant, sensors.frame_mode)
     last_progress = [0.0]
@@ -107,8 +107,6 @@ def main(args) -> int:
         elif sensors is None:
             result = run_synthetic(node, args.synthetic, stop, progress=progress)
         elif cooperative:
-            from agent.fusion.options import FusionOptions
-
             result = run_cooperative_source(node, sensors, stop, progress=progress,
                                             fusion_options=FusionOptions(weights=args.ci_weights))
         else:
@@ -142,8 +140,6 @@ def main(args) -> int:
 
 
 def register(subparsers) -> None:
-    from agent.fusion.options import CLI_WEIGHTS
-
     p = subparsers.add_parser(
         "agent", help="one agent as a long-running Zenoh process",
         description="Read one agent's sensors (a `zenvio sim` MCAP or the live simulator), run the estimator, "
@@ -154,12 +150,7 @@ def register(subparsers) -> None:
     src.add_argument("--agent", type=int, default=0, help="which agent of the source (its agent_id)")
     src.add_argument("--synthetic", type=float, metavar="SECONDS",
                      help="no estimator: publish a synthetic random-walk stream (wiring tests)")
-    try:
-        from sim.cli import add_source_args
-
-        add_source_args(p)
-    except ModuleNotFoundError:
-        pass
+    add_source_args(p)
     src.add_argument("--sensors-from-zenoh", action="store_true",
                      help="take the sensors from zv/<fleet>/agent/<id>/sensors/* (a live device or `zenvio replay`)")
     src.add_argument("--idle-timeout", type=float, default=2.0,
@@ -207,8 +198,7 @@ def register(subparsers) -> None:
 
 
 def standalone(argv=None) -> int:
-    """``python -m agent.node_cli ARGS`` = ``zenvio agent ARGS`` (how launchers and tests start it)."""
-    from zenvio.cli import run_one
+    """``python -m zenvio.agent.node_cli ARGS`` = ``zenvio agent ARGS`` (how launchers and tests start it)."""
 
     return run_one(register, "agent", argv)
 

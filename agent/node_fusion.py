@@ -2,27 +2,34 @@
 
 The other half of agent/node.py (which holds the Zenoh node, the non-cooperative
 sources and the pacing); this module holds what only the cooperative variants
-(agent.fusion) need: the share assembler, the network impairment used by tests, the
+(zenvio.agent.fusion) need: the share assembler, the network impairment used by tests, the
 non-overlapping windows a cooperative node publishes, the history a late joiner
 fetches from the hub, and the cooperative run loop.
 """
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import defaultdict, deque
 
 import numpy as np
+import zenoh
 
-from agent.node import AgentNode, Pacer, _Rate
-from protocol import codec
+from zenvio.agent.fusion.cooperative import CooperativeAgent
+from zenvio.agent.fusion.exchange import AgentShare
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.agent.node import AgentNode, Pacer, _Rate
+from zenvio.agent.pipeline import AgentRun, imu_slices
+from zenvio.protocol import codec, keys, messages
+from zenvio.protocol.traffic import encoding_for
 
 # ====================================================================== cooperative variants
 #
-# A cooperative agent (agent.fusion: dc-cmsckf, dc-cmsckf-cslam, dc-full-window, ... —
-# every name in agent.fusion.inprocess.COOPERATIVE_VARIANTS, read at run time) runs a
+# A cooperative agent (zenvio.agent.fusion: dc-cmsckf, dc-cmsckf-cslam, dc-full-window, ... —
+# every name in zenvio.agent.fusion.inprocess.COOPERATIVE_VARIANTS, read at run time) runs a
 # CooperativeAgent instead of the AgentPipeline. At ``share_hz`` (sensor time) it sends
-# its share (agent.fusion.exchange.AgentShare) as three messages on the usual keys, all
+# its share (zenvio.agent.fusion.exchange.AgentShare) as three messages on the usual keys, all
 # carrying the share's seq (= the agent's frame index):
 #
 #   window   (HistoryWindow, window_id = seq): only the clones NEW since the previous
@@ -34,7 +41,7 @@ from protocol import codec
 #
 # The receiver (ShareAssembler, on the node's worker thread, never in a zenoh callback)
 # keeps each peer's observations per clone time from the windows, and on a summary
-# rebuilds the full AgentShare exactly as agent.fusion.exchange.make_share builds it:
+# rebuilds the full AgentShare exactly as zenvio.agent.fusion.exchange.make_share builds it:
 # clones and their covariance block from the summary, the observations at those clones
 # from the windows received. Incomplete shares:
 #   * summary lost: nothing of that seq is handed over (its observations stay cached and
@@ -54,7 +61,7 @@ def _ns(t) -> np.ndarray:
     return np.rint(np.asarray(t, float) * 1e9).astype(np.int64)
 
 
-def new_clones_window(window: codec.HistoryWindow, after_t: float | None, seq: int) -> codec.HistoryWindow:
+def new_clones_window(window: messages.HistoryWindow, after_t: float | None, seq: int) -> messages.HistoryWindow:
     """The part of a share's sliding window with clones newer than ``after_t`` (all if
     None): those clones, their (6k, 6k) covariance block, their observations (re-indexed),
     window_id = seq; the non-overlapping window a cooperative node publishes."""
@@ -65,7 +72,7 @@ def new_clones_window(window: codec.HistoryWindow, after_t: float | None, seq: i
     keep = remap[window.obs_clone] >= 0 if len(window.obs_clone) else np.zeros(0, bool)
     cols = (6 * new[:, None] + np.arange(6)[None, :]).ravel()
     t_start = float(after_t) if after_t is not None else (float(window.clone_t[0]) - 1e-9 if len(ct) else window.t_start)
-    return codec.HistoryWindow(
+    return messages.HistoryWindow(
         window.agent_id, int(seq), t_start, float(window.clone_t[-1]) if len(ct) else window.t_end,
         window.clone_t[new], window.clone_q_ItoG[new], window.clone_p_IinG[new],
         window.clone_covariance[np.ix_(cols, cols)], window.slam_ids, window.slam_p_FinG,
@@ -91,7 +98,7 @@ class ShareAssembler:
         self.stats: dict[str, int] = defaultdict(int)
         self._calibrations: dict[int, object] = {}
         self._obs: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = defaultdict(dict)  # clone ns -> (ids, xy)
-        self._kf: dict[int, dict[int, codec.Keyframe]] = defaultdict(dict)
+        self._kf: dict[int, dict[int, messages.Keyframe]] = defaultdict(dict)
         self._ready: dict[int, deque] = defaultdict(deque)
         self._last_seq: dict[int, int] = {}
         self.progress: dict[str, float] = {}  # agent id -> latest sensor time heard from it
@@ -103,7 +110,7 @@ class ShareAssembler:
             self.progress[agent] = float(t)
         self.cond.notify_all()
 
-    def on_info(self, msg: codec.AgentInfo) -> None:
+    def on_info(self, msg: messages.AgentInfo) -> None:
         with self.cond:
             self.counts[msg.agent_id]["AgentInfo"] += 1
             if msg.role == "agent" and msg.calibration is not None:
@@ -121,7 +128,7 @@ class ShareAssembler:
             with self.cond:
                 self.cond.notify_all()  # a waiting estimator thread stops waiting for it
 
-    def on_window(self, w: codec.HistoryWindow) -> None:
+    def on_window(self, w: messages.HistoryWindow) -> None:
         a = int(w.agent_id)
         with self.cond:
             self._heard(w.agent_id, "HistoryWindow", w.t_end)
@@ -135,7 +142,7 @@ class ShareAssembler:
                 for t in [t for t in obs if t < old]:
                     del obs[t]
 
-    def on_keyframe(self, kf: codec.Keyframe) -> None:
+    def on_keyframe(self, kf: messages.Keyframe) -> None:
         a = int(kf.agent_id)
         with self.cond:
             self._heard(kf.agent_id, "Keyframe", kf.t)
@@ -144,9 +151,7 @@ class ShareAssembler:
             else:
                 self.stats["late_keyframes"] += 1  # after its summary: that share went without it
 
-    def on_state(self, s: codec.StateSummary) -> None:
-        from agent.fusion.exchange import AgentShare
-
+    def on_state(self, s: messages.StateSummary) -> None:
         a = int(s.agent_id)
         with self.cond:
             self._heard(s.agent_id, "StateSummary", s.t)
@@ -165,7 +170,7 @@ class ShareAssembler:
                     continue
                 oc.append(np.full(len(got[0]), k, np.int64)); oi.append(got[0]); ox.append(got[1])
             P = s.covariance  # built from the wire factor here, off the estimator thread
-            window = codec.HistoryWindow(
+            window = messages.HistoryWindow(
                 s.agent_id, int(s.seq), float(s.clone_t[0]) if K else s.t, float(s.clone_t[-1]) if K else s.t,
                 s.clone_t, s.clone_q_ItoG, s.clone_p_IinG, P[15:15 + 6 * K, 15:15 + 6 * K],
                 s.slam_ids, s.slam_p_FinG,
@@ -225,26 +230,9 @@ class ShareAssembler:
             return dict(self.stats)
 
 
-def cooperative_variants() -> tuple[str, ...]:
-    """Names of the cooperative variants, read from agent.fusion at run time."""
-    from agent.fusion.inprocess import COOPERATIVE_VARIANTS
-
-    return tuple(COOPERATIVE_VARIANTS)
-
-
-def is_cooperative(variant: str) -> bool:
-    try:
-        return variant in cooperative_variants()
-    except ModuleNotFoundError:
-        return False
-
-
 def _fusion_for_frame_mode(fusion_options, sensors):
     """FusionOptions with ``frames`` = the sensors' frame mode (defaults if None); an
     explicit frames setting that contradicts the source raises."""
-    import dataclasses
-
-    from agent.fusion.options import FusionOptions
 
     fo = fusion_options or FusionOptions()
     if sensors.frame_mode not in ("shared", "own"):
@@ -268,14 +256,13 @@ def run_cooperative_source(node: AgentNode, sensors, stop: threading.Event, prog
     peers' lag in sensor time stays bounded even when processes run at different speeds.
     Returns as run_source.
     """
-    from agent.fusion.cooperative import CooperativeAgent
 
     o = node.options
     sink = node.sink
     if not isinstance(sink, ShareAssembler):
         raise ValueError(f"variant {o.variant}: the node needs a ShareAssembler sink")
     # The frame mode comes from the source (a recording stores it per agent): an own-frame
-    # agent estimates the transform to each peer before fusing it (agent.fusion.peer_frames).
+    # agent estimates the transform to each peer before fusing it (zenvio.agent.fusion.peer_frames).
     fusion_options = _fusion_for_frame_mode(fusion_options, sensors)
     me = int(sensors.agent_id)
     calibrations = {me: sensors.calibration}  # filled from the peers' AgentInfo on this thread only
@@ -292,8 +279,6 @@ def run_cooperative_source(node: AgentNode, sensors, stop: threading.Event, prog
 
 
 def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_history) -> dict:
-    from agent.pipeline import AgentRun, imu_slices
-
     o, sink = node.options, node.sink
     me = int(sensors.agent_id)
     frames = sensors.frames
@@ -414,7 +399,7 @@ class HubHistoryClient:
         with self.node.members_lock:
             return any(role == "hub" for role, _ in self.node.members)
 
-    def offer(self, t: float, keyframe: codec.Keyframe | None) -> None:
+    def offer(self, t: float, keyframe: messages.Keyframe | None) -> None:
         """Estimator thread: queue ``keyframe`` for a hub query if one is due (never blocks)."""
         if keyframe is None or t - self._last_t < self.period_s or not self.hub_present():
             return
@@ -455,16 +440,11 @@ class HubHistoryClient:
                 self.stats["last_error"] = str(exc)[:200]
 
     def _get(self, selector: str, **kw):
-        import zenoh
-
         # every reply comes on the same key: the default consolidation would keep only one
         return self.node._session.get(selector, consolidation=zenoh.ConsolidationMode.NONE,
                                       timeout=self.timeout_s, **kw)
 
-    def _fetch(self, kf: codec.Keyframe) -> None:
-        from protocol import keys
-        from protocol.traffic import encoding_for
-
+    def _fetch(self, kf: messages.Keyframe) -> None:
         o = self.node.options
         key = keys.hub_key(o.fleet, "history")
         t0 = time.perf_counter()

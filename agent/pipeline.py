@@ -10,7 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.sensors import AgentSensors, Calibration, CameraFrame, ImuData, InitialState, PoseEstimates
+from zenvio.agent.variants import make_estimator
+from zenvio.sensors import AgentSensors, Calibration, CameraFrame, ImuData, InitialState, PoseEstimates
 
 
 @dataclass
@@ -34,8 +35,6 @@ class AgentPipeline:
     """Feeds IMU samples and camera frames to one estimator and keeps its pose history."""
 
     def __init__(self, variant: str, calibration: Calibration, initial: InitialState, options=None):
-        from agent.variants import make_estimator  # estimator import is heavy; keep it lazy
-
         self.variant = variant
         self.estimator = make_estimator(variant, calibration, initial, options)
         self._t: list[float] = []

@@ -8,9 +8,8 @@ median and p95) and the real-time factor = simulated time / wall time of the est
 """
 from __future__ import annotations
 
-import os
-
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -18,10 +17,10 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from agent.estimator import EstimatorOptions
-from agent.variants import make_estimator
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.variants import make_estimator
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 CASES = (
     # (label, scenario, overrides, max_slam)

@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from agent.estimator import EstimatorOptions
-from agent.pipeline import run_agent
-from eval.harness import parse_seeds
-from eval.metrics import ate, nees, path_length
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.pipeline import run_agent
+from zenvio.cli.run import parse_seeds
+from zenvio.eval.metrics import ate, nees, path_length
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

@@ -1,14 +1,14 @@
 """Where one agent's G_j time goes: factorization kinds x CHOLMOD modes x orderings.
 
 Loads a problem cached by bench.merge_building (--cache DIR), builds agent j's Hessian
-the way hub.cm.solve_cm does (hessian_single) and times, in CPU seconds with
+the way zenvio.hub.solver.cm.solve_cm does (hessian_single) and times, in CPU seconds with
 single-threaded BLAS, for each candidate: the factorization (Schur: including the
 point elimination and S = Hkk - Lkf Lkfᵀ), nnz of the factor, and the right-hand-side
 work of K_jᵀK_j = A H⁻¹ Aᵀ (inv_quadratic_cols on R synthetic constraint rows, each on
-one feature's 3 columns and its anchor keyframe's pose, as in hub.problem) by dense
+one feature's 3 columns and its anchor keyframe's pose, as in zenvio.hub.solver.problem) by dense
 solves over all of the factor (restricted=False: what the committed tables measured;
 CM now solves on the constraints' reach instead, compared in bench.reach_solve).
---merged GRID: instead the merged BLS Hessian (hub.problem.hessian_merged; transforms
+--merged GRID: instead the merged BLS Hessian (zenvio.hub.solver.problem.hessian_merged; transforms
 from the 4-dof RANSAC on the cached initial maps: the same sparsity as the benchmark's)
 and one solve (the BLS uses one right-hand side per factorization).
 
@@ -28,9 +28,11 @@ import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
-from hub.bls import single_point_cols
-from hub.problem import KF_DIM, hessian_single
-from hub.sparse_chol import SchurCholesky, SparseCholesky
+from zenvio.hub.solver.bls import single_point_cols
+from zenvio.hub.solver.problem import KF_DIM, hessian_merged, hessian_single
+from zenvio.hub.solver.spanning_tree import component_problem, initialize_transforms
+from zenvio.hub.solver.sparse_chol import SchurCholesky, SparseCholesky
+from zenvio.hub.solver.sparsify import sparsify
 
 
 def constraint_like_rows(m, n_rows: int, rng) -> sp.csr_matrix:
@@ -73,10 +75,6 @@ def profile(m, kinds, modes, orderings, n_rows: int, log) -> list[dict]:
 
 
 def profile_merged(maps, common, grid, kinds, modes, orderings, log) -> list[dict]:
-    from hub.common import component_problem, initialize_transforms
-    from hub.problem import hessian_merged
-    from hub.sparsify import sparsify
-
     init = initialize_transforms(maps, common, np.random.default_rng(0))
     cmaps, cc = component_problem(maps, init.common, init.components[0])
     kept, _ = sparsify(cmaps, cc, init.tau[0], None if grid == "exact" else float(grid), np.random.default_rng(0))

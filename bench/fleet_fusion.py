@@ -1,5 +1,5 @@
 """Cooperative fusion over Zenoh (`zenvio fleet`, one process per agent) against the same
-fleet in one process (agent.fusion.inprocess.run_fleet_inprocess), on ar_table.
+fleet in one process (zenvio.agent.fusion.inprocess.run_fleet_inprocess), on ar_table.
 
 Per seed, side by side on the same recording: indp-slam (in process, the floor), the
 variant in process (its defaults: a share every frame, delivered one frame later; and,
@@ -35,6 +35,16 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from zenvio.agent.fusion.inprocess import run_fleet_inprocess
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.agent.pipeline import run_agent
+from zenvio.cli.fleet import FleetOptions, run_fleet
+from zenvio.cli.run import parse_seeds
+from zenvio.eval.report import evaluate_agent
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
+
 ROOT = Path(__file__).resolve().parent
 CACHE = ROOT / "cache" / "fleet_fusion"
 RESULTS = ROOT / "results" / "fleet_fusion.md"
@@ -56,8 +66,6 @@ def _cached(name: str, kw: dict, fn):
 
 
 def _rows_inprocess(runs, truths, n_agents) -> dict:
-    from eval.report import evaluate_agent
-
     rows = []
     for run, truth in zip(runs, truths):
         row = evaluate_agent(run.estimates, truth, frame_times_s=run.frame_time_s,
@@ -91,13 +99,6 @@ def _rows_fleet(report) -> dict:
 
 def run_seed(variant: str, seed: int, duration: float, features: int, drop: float, delay_ms: float,
              share_hz: float, max_lead: float) -> dict:
-    from agent.fusion.inprocess import run_fleet_inprocess
-    from agent.fusion.options import FusionOptions
-    from agent.pipeline import run_agent
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-    from zenvio.fleet import FleetOptions, run_fleet
 
     res = simulate(load_scenario("ar_table", duration_s=duration, camera__max_features=features), seed)
     sensors, truths = res.sensors, res.truth
@@ -139,10 +140,6 @@ def run_seed(variant: str, seed: int, duration: float, features: int, drop: floa
 
 def default_uplink(variant: str, seed: int, duration: float, share_hz: float, max_lead: float) -> dict:
     """The uplink per message type over Zenoh on the default scenario (25 features)."""
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-    from zenvio.fleet import FleetOptions, run_fleet
 
     def go():
         with tempfile.TemporaryDirectory(prefix="zenvio-bench-fleet-") as tmp:
@@ -162,8 +159,6 @@ def _mean(rows, key):
 
 
 def main(argv=None) -> int:
-    from eval.harness import parse_seeds
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--variant", default="dc-full-window", help="a cooperative variant (dc-full-history once it exists)")
     p.add_argument("--seeds", default="0-2")

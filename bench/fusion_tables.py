@@ -28,19 +28,28 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import time
 from pathlib import Path
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from agent.fusion.ci import (OtherRobot, ci_ekf_update, combined_projection, feature_constraint, fixed_weights,
-                             split_projection)
-from agent.fusion.inprocess import CooperativeFleet
-from agent.fusion.options import FusionOptions
-from agent.pipeline import run_agent
-from eval.harness import parse_seeds
-from eval.metrics import ate, nees, path_length
+from zenvio.agent.fusion.ci import (
+    OtherRobot,
+    ci_ekf_update,
+    combined_projection,
+    feature_constraint,
+    fixed_weights,
+    split_projection,
+)
+from zenvio.agent.fusion.inprocess import CooperativeFleet
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.agent.pipeline import run_agent
+from zenvio.cli.run import parse_seeds
+from zenvio.eval.metrics import ate, nees, path_length
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 ROOT = Path(__file__).resolve().parent
 CACHE = ROOT / "cache"
@@ -76,7 +85,6 @@ SHARE_ROWS = ("indp-slam", "dc-full-window", "dc-full-history", "dc-full-window@
 
 def scenario(name: str, duration: float, features: int, frames: str = "shared"):
     """The ScenarioConfig of one table: ar_table, or room around the Machine Hall paths."""
-    from sim.scenario import load_scenario
 
     kw = {}
     if name == "room":
@@ -101,8 +109,6 @@ def agent_row(run, truth) -> dict:
 
 
 def run_one(scen: str, row: str, seed: int, duration: float, features: int, frames: str = "shared") -> dict:
-    from sim.simulate import simulate
-
     key = _cache_key(scen, row, seed, duration, features, frames)
     if key.exists():
         return json.loads(key.read_text())
@@ -291,8 +297,6 @@ def run_jobs(jobs: list, n_jobs: int, tables: dict, label=lambda job: "") -> Non
               flush=True)
 
     if n_jobs > 1:
-        import multiprocessing as mp
-
         with mp.get_context("spawn").Pool(n_jobs) as pool:
             for k, (job, out) in enumerate(pool.imap_unordered(_run_job, jobs), start=1):
                 tables[job[5]][job[:3]] = out

@@ -28,10 +28,14 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from agent.fusion.centralized import CentralizedFleet
-from agent.fusion.inprocess import CooperativeFleet
 from bench.fusion_tables import agent_row
-from eval.harness import parse_seeds
+from zenvio.agent.estimator import state as sh
+from zenvio.agent.fusion.centralized import CentralizedFleet
+from zenvio.agent.fusion.inprocess import CooperativeFleet
+from zenvio.agent.pipeline import run_agent
+from zenvio.cli.run import parse_seeds
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 ROOT = Path(__file__).resolve().parent
 CACHE = ROOT / "cache"
@@ -104,7 +108,6 @@ def time_fleet(kind: str, sensors) -> dict:
     """Run one fleet; per agent-frame means of propagate + update ms, the part of it spent
     in covariance operations (the state module's functions, the CI-EKF update of the
     distributed agent, the joint updates of the centralized one), and the whole frame."""
-    from agent.estimator import state as sh
 
     fleet = CentralizedFleet("ce-cmsckf", sensors) if kind == "ce" else CooperativeFleet("dc-cmsckf", sensors)
     filt = [_instrument(a) for a in fleet.agents]
@@ -135,9 +138,6 @@ def time_fleet(kind: str, sensors) -> dict:
 
 
 def timing_table(agent_counts, duration: float, seed: int, features: int = FEATURES) -> list[str]:
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-
     lines = ["| agents | dc-cmsckf ms | ce-cmsckf ms | ce / dc | covariance ms dc / ce | cov ce / dc | "
              "frame ms dc / ce | joint dim | common features dc / ce |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -160,9 +160,6 @@ ACCURACY_ROWS = ("indp-slam", "dc-cmsckf", "ce-cmsckf", "dc-cmsckf-cslam", "ce-c
 
 def run_row(row: str, seed: int, duration: float) -> dict:
     """One (variant, seed) on the 3-agent ar_table, cached in bench/cache (resumable)."""
-    from agent.pipeline import run_agent
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     key = CACHE / f"fusion_timing_{row}_s{seed}_{duration:g}s_{FEATURES}f.json"
     if key.exists():

@@ -8,7 +8,7 @@ ar_table (150 tracked features, frames = "shared"); agents 0 and 1 move from t =
   their motion (it was not listening before), so what they shared until then — and while
   it starts up — reaches it only through the hub: a descriptor query with its keyframe
   about once a second, then the matched agents' windows around the match and their
-  AgentInfo (calibration), agent.node_fusion.HubHistoryClient; from then on it also hears
+  AgentInfo (calibration), zenvio.agent.node_fusion.HubHistoryClient; from then on it also hears
   them live;
 - hearing everyone (the reference): the in-process fleet, where agent 2 receives every
   share agents 0 and 1 made, from their start — at the same share rate as the Zenoh run
@@ -34,8 +34,21 @@ import time
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from tests.integration.procs import stop_process_groups, wait_for
+from zenvio.agent.fusion.inprocess import run_fleet_inprocess
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.agent.node import NodeOptions
+from zenvio.agent.pipeline import run_agent
+from zenvio.cli.run import parse_seeds
+from zenvio.eval.metrics import ate, nees
+from zenvio.protocol.recording import read_sensors
+from zenvio.protocol.zenoh_config import free_tcp_port, loopback_endpoint
+from zenvio.sensors import PoseEstimates
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import read_truth, write_recording
 
 REPO = Path(__file__).resolve().parents[1]
 VARIANT = "dc-full-history"
@@ -44,9 +57,8 @@ LATE_ID = 2
 
 def _agent_cmd(rec: Path, aid: int, fleet: str, port: int, connect: list[int], work: Path, peers: int,
                speed: float, share_hz: float) -> list[str]:
-    from protocol.zenoh_config import loopback_endpoint
 
-    cmd = [sys.executable, "-m", "agent.node_cli", "--input", str(rec), "--agent", str(aid), "--fleet", fleet,
+    cmd = [sys.executable, "-m", "zenvio.agent.node_cli", "--input", str(rec), "--agent", str(aid), "--fleet", fleet,
            "--variant", VARIANT, "--speed", str(speed), "--listen", loopback_endpoint(port),
            "--wait-peers", str(peers), "--share-hz", str(share_hz)]
     for c in connect:
@@ -60,19 +72,6 @@ def run_late_joiner(work: Path, seed: int = 1, duration_s: float = 30.0, late_s:
     """Run the three cases of the module docstring in ``work``; returns ATE / NEES of the
     late agent per case ("hub", "ref", "indp") and its counters with the hub.
     share_hz: the agents' share rate (None: the node's default)."""
-    from agent.fusion.options import FusionOptions
-    from agent.node import NodeOptions
-    from threadpoolctl import threadpool_limits
-
-    from agent.fusion.inprocess import run_fleet_inprocess
-    from agent.pipeline import run_agent
-    from eval.metrics import ate, nees
-    from protocol.recording import read_sensors
-    from protocol.sensors import PoseEstimates
-    from protocol.zenoh_config import free_tcp_port, loopback_endpoint
-    from sim.recording import read_truth, write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     work.mkdir(parents=True, exist_ok=True)
     rec = work / "sim.mcap"
@@ -92,7 +91,7 @@ def run_late_joiner(work: Path, seed: int = 1, duration_s: float = 30.0, late_s:
     fleet = f"lj{os.getpid()}s{seed}"
     ports = [free_tcp_port() for _ in range(4)]
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-    hub_cmd = [sys.executable, "-m", "hub.cli", "--fleet", fleet, "--data-dir", str(work / "hub"),
+    hub_cmd = [sys.executable, "-m", "zenvio.hub.service.cli", "--fleet", fleet, "--data-dir", str(work / "hub"),
                "--listen", loopback_endpoint(ports[0]), "--events", str(work / "hub.jsonl"),
                "--consolidation-period", "5", "--exit-with-parent", str(os.getpid())]
     log_path = work / "procs.log"
@@ -134,7 +133,6 @@ def main(argv=None) -> int:
     p.add_argument("--share-hz", type=float, default=None, help="agents' share rate (default: the node's)")
     p.add_argument("--out", default=str(REPO / "bench" / "results" / "late_joiner.md"))
     args = p.parse_args(argv)
-    from eval.harness import parse_seeds
 
     rows = []
     for seed in parse_seeds(args.seeds):

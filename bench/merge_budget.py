@@ -18,9 +18,8 @@ from pathlib import Path
 from threadpoolctl import threadpool_limits
 
 from bench.merge_synth import make_problem
-from hub.merge import (
-    MergeOptions, choose_grid, component_constraints, prepare, solve_in_fresh_process,
-)
+from zenvio.hub.batch.fresh_process import solve_in_fresh_process
+from zenvio.hub.batch.merge import MergeOptions, choose_grid, component_constraints, prepare
 
 
 def main(argv=None) -> int:

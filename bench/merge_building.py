@@ -12,7 +12,7 @@ process (the machine is shared: wall time also counts waiting for a core).
 
 --source sim: the simulator's `building` world (4 agents in their own frames) written to
 an MCAP recording and merged exactly as `zenvio merge FILE.mcap` does: each agent's
-estimator (indp-slam) gives the initial keyframe states (hub.merge.problem_from_recording).
+estimator (indp-slam) gives the initial keyframe states (zenvio.hub.batch.recording_problem.problem_from_recording).
 --source synth: bench.merge_synth's dense-overlap layout (Keller-Hall-like, thousands of
 common features) with perturbed-truth initial values (no sensor stream to run an
 estimator on). --cache DIR keeps the prepared problem to re-run the solves.
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pickle
 import sys
 import time
@@ -29,9 +30,14 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from hub.bls import GaussNewtonOptions
-from hub.sparse_chol import ORDERINGS
-from hub.merge import MergeOptions, prepare, run_solves
+from bench.merge_synth import make_problem
+from zenvio.hub.batch.merge import MergeOptions, prepare, run_solves
+from zenvio.hub.batch.recording_problem import problem_from_recording
+from zenvio.hub.solver.bls import GaussNewtonOptions
+from zenvio.hub.solver.sparse_chol import ORDERINGS
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
 
 
 def _rz(y):
@@ -65,11 +71,6 @@ def build_problem(args, log):
     """(maps, common, truth_fn(prep) -> per-component truth positions, problem info)."""
     t0 = time.perf_counter()
     if args.source == "sim":
-        from hub.merge import problem_from_recording
-        from sim.recording import write_recording
-        from sim.scenario import load_scenario
-        from sim.simulate import simulate
-
         cfg = load_scenario("building", duration_s=args.duration, frames="own", agents__count=args.agents)
         result = simulate(cfg, args.seed, progress=log)
         rec = Path(args.cache or "/tmp") / f"merge_building_sim_{args.seed}_{args.duration:g}.mcap"
@@ -81,8 +82,6 @@ def build_problem(args, log):
         paths = [float(np.sum(np.linalg.norm(np.diff(tr.p_IinG, axis=0), axis=1))) for tr in result.truth]
         extra = dict(extra, simulate_s=t_sim, recording=str(rec))
     else:
-        from bench.merge_synth import make_problem
-
         maps, common, st, _ = make_problem(
             args.seed, n_agents=args.agents, n_kf=args.kf, n_landmarks=args.landmarks,
             radius=args.radius, layout="building", center_dist=args.center_dist)
@@ -202,7 +201,7 @@ def main(argv=None) -> int:
     p.add_argument("--grids", nargs="*", default=["8", "4", "1"])
     p.add_argument("--methods", nargs="*", default=["cm", "cm-keep", "bls"])
     p.add_argument("--factor", choices=["auto", "schur", "sparse"], default="auto",
-                   help="G_j of the single maps and CM (hub.bls.GaussNewtonOptions.factor; default auto)")
+                   help="G_j of the single maps and CM (zenvio.hub.solver.bls.GaussNewtonOptions.factor; default auto)")
     p.add_argument("--bls-ordering", default=None, choices=list(ORDERINGS),
                    help="the merged BLS's CHOLMOD ordering (default: as CM's, METIS; 'default' = CHOLMOD's rule)")
     p.add_argument("--cache", default=None, help="directory keeping the prepared problem")
@@ -225,7 +224,6 @@ def main(argv=None) -> int:
         cmd = ".venv/bin/python -m bench.merge_building " + " ".join(argv if argv is not None else sys.argv[1:])
         pr = rep["problem"]
         init = rep["initialization"]
-        import os
 
         bls_ord = {None: "METIS, as CM (its fastest: bench/results/factor_profile_synth1500_merged.md)",
                    "default": "CHOLMOD's own rule (AMD unless its fill is extreme: a stock CHOLMOD BLS)"}.get(
@@ -238,14 +236,14 @@ def main(argv=None) -> int:
                 f"{init['components']}; generate {pr['generate_s']:.0f} s, single maps + initialization "
                 f"{pr['prepare_s']:.0f} s. Load average at the end: {os.getloadavg()[0]:.1f} on 2 cores "
                 f"(shared machine: compare CPU times).\n\n"
-                "CM: hub.cm.solve_cm, the first iteration on the single-map factors (§V-C4: written to "
+                "CM: zenvio.hub.solver.cm.solve_cm, the first iteration on the single-map factors (§V-C4: written to "
                 "files before the solve process starts, each read back when its agent comes), then G_j "
                 "per agent the cheaper (measured cost of factoring + its "
-                "constraint rows' solves: hub.bls.FactorChooser) of the Schur factor (points first, then "
+                "constraint rows' solves: zenvio.hub.solver.bls.FactorChooser) of the Schur factor (points first, then "
                 "the pose system) and one factor of the whole H_j; CHOLMOD METIS ordering, its own "
                 "supernodal/simplicial choice (supernodal converted to simplicial for the solves); "
                 "KᵀK = Σ A_j H_j⁻¹ A_jᵀ in column blocks by triangular solves on the constraints' etree "
-                "reach (hub.reach_solve; K_j never stored). \"One G_j "
+                "reach (zenvio.hub.solver.reach_solve; K_j never stored). \"One G_j "
                 "alive\" (the default): each agent's factor spilled whole to a temporary file until the "
                 "second back-substitution and its K_jᵀK_j written to one as computed, then KᵀK (packed, "
                 "RFP) summed from those files, so that KᵀK is never in memory with a factorization; "

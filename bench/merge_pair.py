@@ -2,7 +2,7 @@
 
 Loads a problem cached by bench.merge_building (--cache DIR), prepares it once (single
 maps, 4-dof initialization), then runs CM, BLS, CM, BLS, ... each in a fresh process
-exactly as bench.merge_building does (hub.merge.run_solves: CM's first iteration on the
+exactly as bench.merge_building does (zenvio.hub.batch.merge.run_solves: CM's first iteration on the
 single-map factors, one G_j alive) and prints every solve's CPU seconds per iteration,
 each adjacent CM/BLS pair's ratio and the ratio of the medians. --bls-ordering also adds
 a stock-CHOLMOD BLS ("default": CHOLMOD's own ordering rule) to each round.
@@ -22,9 +22,9 @@ from pathlib import Path
 
 from threadpoolctl import threadpool_limits
 
-from hub.bls import GaussNewtonOptions
-from hub.merge import MergeOptions, parse_grid, prepare, run_solves
-from hub.sparse_chol import ORDERINGS
+from zenvio.hub.batch.merge import MergeOptions, parse_grid, prepare, run_solves
+from zenvio.hub.solver.bls import GaussNewtonOptions
+from zenvio.hub.solver.sparse_chol import ORDERINGS
 
 
 def main(argv=None) -> int:
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
         cmd = ".venv/bin/python -m bench.merge_pair " + " ".join(argv if argv is not None else sys.argv[1:])
         head = (f"# CM against BLS, interleaved ({len(maps)} agents, keyframes {[m.n_kf for m in maps]}, "
                 f"grid {args.grid})\n\nCommand: `OMP_NUM_THREADS=1 {cmd}`\n\nEach solve in a fresh process "
-                "(hub.merge.run_solves, as bench.merge_building); CPU seconds per Gauss-Newton iteration of "
+                "(zenvio.hub.batch.merge.run_solves, as bench.merge_building); CPU seconds per Gauss-Newton iteration of "
                 f"the solving process. Load average at the end: {os.getloadavg()[0]:.1f} on 2 cores.\n\n")
         Path(args.out).write_text(head + md)
     return 0

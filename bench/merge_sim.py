@@ -1,4 +1,4 @@
-"""Merge problems from the simulator (sim.simulate) for tests and benchmarks.
+"""Merge problems from the simulator (zenvio.sim.simulate) for tests and benchmarks.
 
 Initial keyframe states: ground truth at the keyframe times plus noise -- the documented
 stand-in (``truth_keyframe_init``) for the agents' estimator output; only bench/tests
@@ -8,12 +8,18 @@ triangulated features, robust single-map BLS, descriptor matching, RANSAC + MST.
 from __future__ import annotations
 
 import numpy as np
-
-from hub.bls import GaussNewtonOptions
-from hub.ingest import IngestOptions, KeyframeInit, build_agent_map, keyframe_times, robust_single_map
-from geometry.so3 import exp_so3
-from hub.matching import MatchOptions, match_agents
 from scipy.spatial.transform import Rotation
+
+from zenvio.geometry.so3 import exp_so3
+from zenvio.hub.batch.recording_problem import (
+    IngestOptions,
+    KeyframeInit,
+    build_agent_map,
+    keyframe_times,
+    robust_single_map,
+)
+from zenvio.hub.solver.bls import GaussNewtonOptions
+from zenvio.hub.solver.common_features import MatchOptions, match_agents
 
 
 def truth_keyframe_init(truth, t_kf: np.ndarray, rng: np.random.Generator, sigma_p: float = 0.02,

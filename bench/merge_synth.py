@@ -1,4 +1,4 @@
-"""Synthetic merge problems built straight into hub.problem.AgentMap (no simulator).
+"""Synthetic merge problems built straight into zenvio.hub.solver.problem.AgentMap (no simulator).
 
 Agents walk circles (with wiggles) through one volume of random points, each in its own
 gravity-aligned frame (random yaw + translation from the world). IMU is generated so that
@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hub.imu_preint import preintegrate
-from geometry.so3 import exp_so3
-from hub.problem import AgentMap, CommonFeatures
-from protocol.sensors import ImuNoise
+from zenvio.geometry.so3 import exp_so3
+from zenvio.hub.solver.imu_preint import preintegrate
+from zenvio.hub.solver.problem import AgentMap, CommonFeatures
+from zenvio.sensors import ImuNoise
 
 G = 9.81
 
@@ -213,7 +213,7 @@ def truth_tau(truth: SynthTruth):
 if __name__ == "__main__":
     import argparse
 
-    from hub.merge import save_problem
+    from zenvio.hub.batch.problem_files import save_problem
 
     ap = argparse.ArgumentParser(description="write a synthetic merge problem directory")
     ap.add_argument("--out", required=True)

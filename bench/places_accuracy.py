@@ -18,7 +18,7 @@ import faiss
 from threadpoolctl import threadpool_limits
 
 from bench.places_scene import rejection_trials
-from places import PlacesOptions
+from zenvio.places import PlacesOptions
 
 RESULTS = Path(__file__).resolve().parent / "results" / "places_accuracy.md"
 GATES = [(15, 0.5), (10, 0.3), (8, 0.2)]  # (min_inliers, min_inlier_ratio); first = default

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from zenvio.places import KeyframeDatabase, PlaceKeyframe
+
 FOCAL_PX = 458.0  # EuRoC-like camera: 752 x 480 px
 HALF_WIDTH = 376.0 / FOCAL_PX
 HALF_HEIGHT = 240.0 / FOCAL_PX
@@ -153,7 +155,6 @@ def rejection_trials(n_trials: int, options, seed: int = 5000, n_places: int = 8
     features per view. Returns counts:
     accepted, wrong, absent_trials, absent_accepts, present, hits, pairs, wrong_pairs.
     """
-    from places import Keyframe, KeyframeDatabase  # bench helper; places is the subject
 
     c = dict.fromkeys(("accepted", "wrong", "absent_trials", "absent_accepts", "present",
                        "hits", "pairs", "wrong_pairs"), 0)
@@ -167,14 +168,14 @@ def rejection_trials(n_trials: int, options, seed: int = 5000, n_places: int = 8
         for p in range(n_places):
             if p != place or include_true:
                 views[p] = make_view(rng, world, p, max_features=max_features)
-                db.add(Keyframe(1, p, float(p), views[p].xy_n, views[p].descriptors,
+                db.add(PlaceKeyframe(1, p, float(p), views[p].xy_n, views[p].descriptors,
                                 views[p].track_ids))
         fake = shuffled_geometry(rng, make_view(rng, world, place, max_features=max_features))
-        db.add(Keyframe(2, 100, 0.0, fake.xy_n, fake.descriptors, fake.track_ids))
+        db.add(PlaceKeyframe(2, 100, 0.0, fake.xy_n, fake.descriptors, fake.track_ids))
         same = make_view(rng, world, place, max_features=max_features)
         other = make_view(rng, world, (place + 3) % n_places, max_features=max_features)
         m = min(len(same.track_ids), len(other.track_ids))
-        db.add(Keyframe(2, 101, 0.0, other.xy_n[:m], same.descriptors[:m], same.track_ids[:m]))
+        db.add(PlaceKeyframe(2, 101, 0.0, other.xy_n[:m], same.descriptors[:m], same.track_ids[:m]))
         q = make_view(rng, world, place, max_features=max_features)
         matches = db.query(q.xy_n, q.descriptors, q.track_ids)
         c["absent_trials"] += not include_true

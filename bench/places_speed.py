@@ -24,7 +24,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bench.places_scene import make_view, make_world
-from places import Keyframe, KeyframeDatabase, PlacesOptions
+from zenvio.places import KeyframeDatabase, PlaceKeyframe, PlacesOptions
 
 KINDS = ("flat", "hash", "multihash")
 RESULTS = Path(__file__).resolve().parent / "results" / "places_speed.md"
@@ -42,7 +42,7 @@ def _run(sizes: list[int], n_queries: int, flips: list[float], seed: int) -> lis
             db = KeyframeDatabase(PlacesOptions(index=kind, max_keyframes=0))
             t0 = time.perf_counter()
             for p, v in enumerate(stored):
-                db.add(Keyframe(1, p, float(p), v.xy_n, v.descriptors, v.track_ids))
+                db.add(PlaceKeyframe(1, p, float(p), v.xy_n, v.descriptors, v.track_ids))
             dbs[kind] = (db, time.perf_counter() - t0)
         for flip in flips:
             queries = [(int(p), make_view(rng, world, int(p), flip_prob=flip)) for p in places]

@@ -29,16 +29,27 @@ is reported beside it (encode + put -> decoded) and per message in the codec tab
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import struct
 import subprocess
 import sys
+import tempfile
 import time
 import timeit
+import zlib
 from pathlib import Path
 
 import numpy as np
-from protocol import codec
+import zenoh
+from scipy.linalg.lapack import dpotrf
+from threadpoolctl import ThreadpoolController, threadpool_limits
+
+from zenvio.protocol import codec, messages
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
 
 STATE_HZ, KEYFRAME_HZ, WINDOW_S = 2.0, 2.0, 1.0  # agent/node.py NodeOptions defaults
 IMU_HZ, CAM_HZ, K_CLONES, S_SLAM, M_FEATS = 400.0, 10.0, 11, 3, 25
@@ -53,27 +64,27 @@ def default_messages(seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     dim = 15 + 6 * K_CLONES + 3 * S_SLAM
     A = rng.normal(size=(dim, dim)) * 0.01
-    state = codec.StateSummary("0", 1, 12.3, np.r_[_quat(rng, 1)[0], rng.normal(size=12)],
+    state = messages.StateSummary("0", 1, 12.3, np.r_[_quat(rng, 1)[0], rng.normal(size=12)],
                                np.linspace(11.2, 12.3, K_CLONES), _quat(rng, K_CLONES), rng.normal(size=(K_CLONES, 3)),
                                rng.integers(0, 10**6, S_SLAM), rng.normal(size=(S_SLAM, 3)), A @ A.T + 1e-6 * np.eye(dim))
     B = rng.normal(size=(6, 6)) * 0.01
-    kf = codec.Keyframe("0", 123, 12.3, _quat(rng, 1)[0], rng.normal(size=3), B @ B.T, rng.integers(0, 10**6, M_FEATS),
+    kf = messages.Keyframe("0", 123, 12.3, _quat(rng, 1)[0], rng.normal(size=3), B @ B.T, rng.integers(0, 10**6, M_FEATS),
                         rng.normal(size=(M_FEATS, 2)), rng.integers(0, 256, (M_FEATS, 32), dtype=np.uint8))
     K = int(CAM_HZ * WINDOW_S)
     L = int(IMU_HZ * WINDOW_S)
     N = K * M_FEATS
     C = np.kron(np.eye(K), B @ B.T)
-    win = codec.HistoryWindow("0", 7, 11.3, 12.3, np.linspace(11.4, 12.3, K), _quat(rng, K), rng.normal(size=(K, 3)), C,
+    win = messages.HistoryWindow("0", 7, 11.3, 12.3, np.linspace(11.4, 12.3, K), _quat(rng, K), rng.normal(size=(K, 3)), C,
                               rng.integers(0, 10**6, S_SLAM), rng.normal(size=(S_SLAM, 3)), np.repeat(np.arange(K), M_FEATS),
                               rng.integers(0, 10**6, N), rng.normal(size=(N, 2)), np.linspace(11.3, 12.3, L),
                               rng.normal(size=(L, 3)), rng.normal(size=(L, 3)))
-    merge = codec.MergeResult("hub", 1, 12.3, "0", [codec.AgentTransform(str(i), _quat(rng, 1)[0], rng.normal(size=3), B @ B.T)
+    merge = messages.MergeResult("hub", 1, 12.3, "0", [messages.AgentTransform(str(i), _quat(rng, 1)[0], rng.normal(size=3), B @ B.T)
                                                     for i in range(4)], 12, 600, 150, 0.8, {"rmsd_m": 0.05})
-    info = codec.AgentInfo("0", "agent", "0.1.0", ["state", "keyframe", "window", "history"], None, "indp-slam", "own")
-    freq = codec.FeatureHistoryRequest("1", 3, rng.integers(0, 10**6, 20), 10.0, 12.0)
-    fres = codec.FeatureHistoryResponse("0", 3, np.repeat(np.linspace(10, 12, 20), 20), rng.integers(0, 10**6, 400),
+    info = messages.AgentInfo("0", "agent", "0.1.0", ["state", "keyframe", "window", "history"], None, "indp-slam", "own")
+    freq = messages.FeatureHistoryRequest("1", 3, rng.integers(0, 10**6, 20), 10.0, 12.0)
+    fres = messages.FeatureHistoryResponse("0", 3, np.repeat(np.linspace(10, 12, 20), 20), rng.integers(0, 10**6, 400),
                                         rng.normal(size=(400, 2)))
-    hreq = codec.HistoryRequest("1", 4, 0.0, 10.0)
+    hreq = messages.HistoryRequest("1", 4, 0.0, 10.0)
     return {m.__class__.__name__: m for m in (info, state, kf, win, merge, freq, fres, hreq)}
 
 
@@ -88,12 +99,7 @@ def echo_main(port: int) -> int:
     """Peer that receives `bench/ping/{raw,codec,codecP}`, stamps arrival, payload copy and
     decode (codec: decode; codecP: decode and read the covariance; raw: nothing), acks each
     with a 1-byte `bench/pong`, and at `bench/ping/stop` sends back its stamps as JSON."""
-    import json
 
-    import zenoh
-    from threadpoolctl import threadpool_limits
-
-    from protocol.zenoh_config import ZenohOptions, build_config, loopback_endpoint
 
     threadpool_limits(1)  # single-threaded BLAS on both sides, like the parent
     clock = time.perf_counter_ns  # CLOCK_MONOTONIC: one clock for every process on the host
@@ -129,11 +135,7 @@ def latency(rounds: int, payload_msg, gap_s: float = 0.002) -> dict:
     alternate the mode order and are paced ``gap_s`` apart (a summary stream is sparse:
     2 Hz, so each message finds cold caches, as in the node). Rows stay in send order
     (round i of every mode at index i), so blocks of rounds can be compared."""
-    import json
 
-    import zenoh
-
-    from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
 
     clock = time.perf_counter_ns
     port = free_tcp_port()
@@ -193,7 +195,6 @@ def cold_times(fns: dict, rounds: int = 300, gap_s: float = 0.002) -> dict:
 
 def crc_line(data: bytes) -> str:
     """The envelope's CRC-32 over ``data``: the codec's (ISA-L) against zlib's, hot and cold."""
-    import zlib
 
     body = memoryview(data)[:-codec._CRC_LEN]
     fns = {"isal": lambda: codec.crc32(body), "zlib": lambda: zlib.crc32(body)}
@@ -208,8 +209,6 @@ def cold_dpotrf_by_threads(P: np.ndarray, many: int, rounds: int = 300, gap_s: f
     """Median seconds of the encode's Cholesky (LAPACK dpotrf of P) called alone after a
     ``gap_s`` sleep, with 1 BLAS thread and with ``many`` (OpenBLAS's default: one per
     core), interleaved."""
-    from scipy.linalg.lapack import dpotrf
-    from threadpoolctl import ThreadpoolController
 
     ctl = ThreadpoolController()
     out = {1: [], many: []}
@@ -227,19 +226,14 @@ def cold_dpotrf_by_threads(P: np.ndarray, many: int, rounds: int = 300, gap_s: f
 
 def measured_uplink(scenario: str, duration: float) -> dict | None:
     """Simulate ``scenario``, run it with ``zenvio fleet --fast``, read the per-agent bandwidth."""
-    import json
-    import tempfile
 
     if not scenario:
         return None
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     with tempfile.TemporaryDirectory() as d:
         rec, rep = Path(d) / "sim.mcap", Path(d) / "report.json"
         write_recording(rec, simulate(load_scenario(scenario, duration_s=duration), 0))
-        subprocess.run([sys.executable, "-m", "zenvio.fleet", "--input", str(rec), "--variant", "indp-slam", "--fast",
+        subprocess.run([sys.executable, "-m", "zenvio.cli.fleet", "--input", str(rec), "--variant", "indp-slam", "--fast",
                         "-q", "--report", str(rep), "--workdir", str(Path(d) / "work")], check=True,
                        capture_output=True)
         report = json.loads(rep.read_text())
@@ -308,7 +302,6 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.echo:
         return echo_main(args.echo)
-    from threadpoolctl import threadpool_limits
 
     lines = [f"Command: `.venv/bin/python -m bench.protocol_wire --rounds {args.rounds} --scenario {args.scenario} "
              f"--duration {args.duration:g}`", ""]

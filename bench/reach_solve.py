@@ -1,5 +1,5 @@
 """K_jᵀK_j = A_j H_j⁻¹ A_jᵀ (CM eqs 39-40) by solves on the constraints' etree reach
-(hub.reach_solve) against dense CHOLMOD solves over the whole factor, same run.
+(zenvio.hub.solver.reach_solve) against dense CHOLMOD solves over the whole factor, same run.
 
 Loads a problem cached by bench.merge_building (--cache DIR), takes the real common-
 feature constraints of the first component (4-dof RANSAC initialization on the cached
@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from hub.cm import _constraint_rows
-from hub.common import component_problem, initialize_transforms
-from hub.problem import hessian_single, linearize_constraints, tau_columns
-from hub.sparse_chol import SparseCholesky
-from hub.sparsify import sparsify
+from zenvio.hub.solver.cm import _constraint_rows
+from zenvio.hub.solver.problem import hessian_single, linearize_constraints, tau_columns
+from zenvio.hub.solver.spanning_tree import component_problem, initialize_transforms
+from zenvio.hub.solver.sparse_chol import SparseCholesky
+from zenvio.hub.solver.sparsify import sparsify
 
 
 def _quadratic(f: SparseCholesky, A, restricted: bool) -> tuple[np.ndarray, float]:
@@ -100,9 +100,9 @@ def main(argv=None) -> int:
                 f"Command: `OMP_NUM_THREADS=1 {cmd}`\n\n"
                 "Per agent of the largest component: CPU seconds of K_jᵀK_j = A_j H_j⁻¹ A_jᵀ by dense "
                 "CHOLMOD solves over all of L (forward and back, 4 MB right-hand-side blocks) and by "
-                "hub.reach_solve (both triangular solves on the reach R only, blocked), same factor "
+                "zenvio.hub.solver.reach_solve (both triangular solves on the reach R only, blocked), same factor "
                 "(whole Hessian, METIS), same process. factor MB: 12 bytes per nonzero of L; blocks MB: "
-                "what the reach solver holds while K_j is formed (hub.reach_solve.ReachSolver.nbytes).\n\n")
+                "what the reach solver holds while K_j is formed (zenvio.hub.solver.reach_solve.ReachSolver.nbytes).\n\n")
         Path(args.out).write_text(head + md + "\n")
     return 0
 

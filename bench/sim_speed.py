@@ -22,6 +22,10 @@ from pathlib import Path
 
 from threadpoolctl import threadpool_limits
 
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
+
 CASES = (
     ("ar_table (Table I: 400 Hz IMU, 10 Hz cam, 25 feats)", "ar_table", {}),
     ("ar_table, openvins landmarks", "ar_table", {"world": {"landmarks": "openvins"}}),
@@ -37,9 +41,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--agents", type=int, default=3)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "sim_speed.md"))
     args = ap.parse_args(argv)
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     rows = []
     with threadpool_limits(limits=1), tempfile.TemporaryDirectory() as tmp:

@@ -21,12 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-try:  # the one-namespace layout
-    from zenvio.cli.run import simulated_seed_runs
-    from zenvio.sim.scenario import load_scenario
-except ImportError:  # before the move (kept only to record the "before" column)
-    from eval.harness import simulated_seed_runs
-    from sim.scenario import load_scenario
+from zenvio.cli.run import simulated_seed_runs
+from zenvio.sim.scenario import load_scenario
 
 VARIANTS = ("imu-only", "indp", "indp-slam", "dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window",
             "dc-full-history", "ce-cmsckf", "ce-cmsckf-cslam")

@@ -36,6 +36,7 @@ want="$(cat "$root/pyproject.toml" "$root/setup.py" "$root"/protocol/*.pyx | sha
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "[setup] installing zenvio and its dependencies into $venv (first run takes a few minutes)" >&2
   "$venv/bin/python" -m pip install -q --upgrade pip >&2
-  "$venv/bin/python" -m pip install -q -e "$root[dev]" --config-settings editable_mode=compat >&2
+  # Default (lenient) editable mode: its import finder maps zenvio.<pkg> to the folders (setup.py).
+  "$venv/bin/python" -m pip install -q -e "$root[dev]" >&2
   echo "$want" > "$stamp"
 fi

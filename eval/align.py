@@ -2,7 +2,7 @@
 
 Both return the transform that maps the *estimate* onto the ground truth:
 ``p_gt ≈ R @ p_est + t``. Only used when an evaluation asks for alignment
-(DESIGN.md "Metrics": none by default in both frame modes). This is the evaluation-only
+(ARCHITECTURE.md "Metrics": none by default in both frame modes). This is the evaluation-only
 closed form on associated positions; the robust 4-dof solver between agents'
 frames (CM paper §V-B, quartic + RANSAC) lives in geometry/.
 """

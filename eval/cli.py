@@ -11,8 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
-from eval import metrics
-from eval.tum import read_trajectory
+from zenvio.eval import metrics
+from zenvio.eval.plots import plot_trajectories
+from zenvio.eval.report import evaluate_agent, run_report, write_json
+from zenvio.eval.tum import read_trajectory
+from zenvio.sensors import PoseEstimates
+from zenvio.sim.types import AgentTruth
 
 CLI_MAX_DT = 0.01  # s
 
@@ -20,8 +24,6 @@ CLI_MAX_DT = 0.01  # s
 def trajectories_from_tum(est_path, gt_path):
     """(PoseEstimates with NaN covariance, AgentTruth with id 0) from two trajectory files
     (TUM; a ``.csv`` is read as EuRoC ASL ground truth)."""
-    from protocol.sensors import PoseEstimates
-    from sim.types import AgentTruth
 
     te, pe, qe = read_trajectory(est_path)
     tg, pg, qg = read_trajectory(gt_path)
@@ -65,8 +67,6 @@ def format_summary(row: dict, est_name: str, gt_name: str, max_dt: float) -> str
 
 
 def main(args: argparse.Namespace) -> int:
-    from eval.report import evaluate_agent, run_report, write_json
-
     if args.max_dt <= 0:
         raise ValueError(f"--max-dt must be > 0 s, got {args.max_dt}")
     est, truth = trajectories_from_tum(args.est, args.gt)
@@ -79,8 +79,6 @@ def main(args: argparse.Namespace) -> int:
         write_json(args.report, report)
         print(f"report -> {args.report}")
     if args.plot:
-        from eval.plots import plot_trajectories
-
         plot_trajectories(args.plot, [est], [truth],
                           title=f"{Path(args.est).name} vs {Path(args.gt).name} (top view)",
                           align=args.align, max_dt=args.max_dt)

@@ -1,4 +1,4 @@
-"""ATE, RPE and NEES of an estimated trajectory against ground truth (DESIGN.md "Metrics").
+"""ATE, RPE and NEES of an estimated trajectory against ground truth (ARCHITECTURE.md "Metrics").
 
 Pure functions on numpy arrays, evo style. Conventions:
 
@@ -9,7 +9,7 @@ Pure functions on numpy arrays, evo style. Conventions:
   counted (``n_unmatched``). Truth is not interpolated: the simulator's truth
   is at IMU rate, which holds every camera time, so nearest matching is exact there, and
   for files it gives the same numbers as evo.
-- Orientation error is a LEFT (global) perturbation (protocol/sensors.py):
+- Orientation error is a LEFT (global) perturbation (zenvio.sensors, core/sensors.py):
   ``e_theta = Log(R_true R_est^T)``, position error ``e_p = p_true - p_est``; the pose
   covariance (N, 6, 6) is ordered [dtheta, dp].
 - ATE (per run): RMSE over all associated poses of ||e_p|| (m) and of the rotation angle
@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from eval.align import align_4dof, align_se3, yaw_matrix
+from zenvio.eval.align import align_4dof, align_se3, yaw_matrix
 
 DEFAULT_MAX_DT = 1e-3  # s
 RPE_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5)

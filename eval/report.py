@@ -1,4 +1,4 @@
-"""Run reports (DESIGN.md "Reports"): one agent's metrics, averages over agents and seeds.
+"""Run reports (ARCHITECTURE.md "Reports"): one agent's metrics, averages over agents and seeds.
 
 Fixed keys, per agent and averaged: ``ate_pos_m``, ``ate_rot_deg``, ``rpe`` (by segment
 length, see ``eval.metrics``), ``nees_pos``, ``nees_ori``, ``frame_time_ms``
@@ -19,8 +19,13 @@ from numbers import Integral, Real
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from eval import metrics
+from zenvio.eval import metrics
+from zenvio.eval.metrics import ate
+from zenvio.sensors import PoseEstimates
+from zenvio.sim.simulation_file import read_truth
+from zenvio.sim.types import AgentTruth
 
 NAN = float("nan")
 
@@ -53,7 +58,7 @@ def evaluate_agent(est, truth, *, frame_times_s=None, sim_duration_s=None, wall_
     {"sent_Bps", "received_Bps", "by_type": {...}} measured by the caller.
     -> dict with "id" (truth.agent_id), the fixed metric keys, "path_length_m" (true path
     over the estimated time span), "duration_s", "n_poses", "n_unmatched", "align".
-    No alignment by default (DESIGN.md "Metrics"). An empty estimate gives NaN metrics.
+    No alignment by default (ARCHITECTURE.md "Metrics"). An empty estimate gives NaN metrics.
     """
     row: dict = {"id": int(truth.agent_id), "align": align}
     n = len(est.t)
@@ -187,7 +192,6 @@ def evaluate_recording(recording, variant: str, results: dict[int, dict]) -> dic
     results: {agent id: {"estimates": PoseEstimates, "frame_time_s", "sim_duration_s",
     "wall_s", "bandwidth"}}. Agents missing from the recording's truth raise ValueError.
     """
-    from sim.recording import read_truth
 
     truths, _ = read_truth(recording)
     by_id = {int(t.agent_id): t for t in truths}
@@ -209,7 +213,7 @@ def evaluate_recording(recording, variant: str, results: dict[int, dict]) -> dic
 
 
 def merged_frame_metrics(recording, results: dict[int, dict], merge: dict) -> dict[int, dict]:
-    """Per agent: ATE in the merge's root frame, with no per-agent alignment (DESIGN.md).
+    """Per agent: ATE in the merge's root frame, with no per-agent alignment (ARCHITECTURE.md).
 
     merge: the hub's last merge summary ({"root": id, "transforms": {id: {"q_AtoRoot",
     "p_AinRoot"}}}); results as in ``evaluate_recording``. The estimate is carried into the
@@ -217,7 +221,6 @@ def merged_frame_metrics(recording, results: dict[int, dict], merge: dict) -> di
     (agent frame -> world -> root agent's frame). Agents the merge did not place get
     {"merged": False}.
     """
-    from sim.recording import read_truth
 
     truths, _ = read_truth(recording)
     return merged_frame_metrics_from_truth(truths, results, merge, where=str(recording))
@@ -226,11 +229,6 @@ def merged_frame_metrics(recording, results: dict[int, dict], merge: dict) -> di
 def merged_frame_metrics_from_truth(truths: list, results: dict[int, dict], merge: dict,
                                     where: str = "truth") -> dict[int, dict]:
     """``merged_frame_metrics`` on truths already loaded (list[AgentTruth])."""
-    from scipy.spatial.transform import Rotation
-
-    from eval.metrics import ate
-    from protocol.sensors import PoseEstimates
-    from sim.types import AgentTruth
 
     by_id = {int(t.agent_id): t for t in truths}
     root = int(merge["root"])

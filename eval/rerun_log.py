@@ -7,7 +7,7 @@ viewer and stream to it), ``connect`` (stream to a running viewer or ``rerun
 connect to, ``rerun rerun+http://127.0.0.1:<port>/proxy``). With a live mode, a ``path``
 also tees everything into that ``.rrd`` file.
 
-Entity layout (timeline ``sim_time``, a duration in seconds; frames as DESIGN.md):
+Entity layout (timeline ``sim_time``, a duration in seconds; frames as ARCHITECTURE.md):
 
 ==================================  =======================================================
 ``world``                           ``ViewCoordinates`` right-handed, z up (static)
@@ -47,16 +47,21 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import socket
 import sys
 import threading
 import uuid
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun.chunk import McapReader, RrdReader
 from scipy.spatial.transform import Rotation
 
-# eval.metrics and eval.plots (scipy.stats, matplotlib) are imported where used: the
-# subcommands that offer --rerun import this module when the CLI starts.
+from zenvio.eval import metrics
+from zenvio.eval.plots import _colors, _dark
 
 _log = logging.getLogger(__name__)
 
@@ -67,12 +72,6 @@ DEFAULT_URL = f"rerun+http://127.0.0.1:{DEFAULT_PORT}/proxy"
 _AXIS_LENGTH_M = 0.15
 _PATH_RADIUS = 0.01
 _TRUTH_RADIUS = 0.006
-
-
-def _rr():
-    import rerun as rr  # imported lazily: the CLI stays fast when no recording is asked for
-
-    return rr
 
 
 def agent_path(agent_id, *parts: str) -> str:
@@ -147,7 +146,7 @@ def growing_path(t: np.ndarray, p: np.ndarray, period_s: float, max_vertices: in
 
 def _cov_ellipsoids(cov: np.ndarray, sigma: float):
     """Position ellipsoids in G from (N, 6, 6) covariances over [dtheta, dp] (the dp
-    block is global, protocol.sensors). -> half_sizes (N, 3), quaternions xyzw (N, 4)."""
+    block is global, zenvio.sensors). -> half_sizes (N, 3), quaternions xyzw (N, 4)."""
     P = cov[:, 3:6, 3:6]
     P = 0.5 * (P + np.swapaxes(P, 1, 2))
     w, V = np.linalg.eigh(P)
@@ -159,8 +158,6 @@ def _cov_ellipsoids(cov: np.ndarray, sigma: float):
 def _check_listening(url: str, timeout_s: float = 1.0) -> None:
     """ValueError now, rather than a run that ends in ~10 s of failed gRPC flushes, when
     nothing listens at a ``rerun+http://host:port/proxy`` url."""
-    import socket
-    from urllib.parse import urlsplit
 
     parts = urlsplit(url)
     if not parts.scheme.startswith("rerun") or parts.path != "/proxy" or not parts.hostname:
@@ -176,7 +173,6 @@ def _check_listening(url: str, timeout_s: float = 1.0) -> None:
 
 def default_blueprint():
     """The viewer layout: the 3D world beside error time series over merge events."""
-    import rerun.blueprint as rrb
 
     return rrb.Blueprint(rrb.Horizontal(
         rrb.Spatial3DView(origin="world", name="world"),
@@ -208,7 +204,6 @@ class RunVisualizer:
             raise ValueError("rerun mode 'save' needs a path for the .rrd file")
         if trail_period_s < 0 or max_trail_vertices < 2:
             raise ValueError("trail_period_s must be >= 0 and max_trail_vertices >= 2")
-        rr = _rr()
         self.mode = mode
         self.path = None if path is None else Path(path)
         if self.path is not None:
@@ -249,25 +244,22 @@ class RunVisualizer:
 
     # -- helpers ---------------------------------------------------------------------
     def agent_color(self, agent_id) -> list[int]:
-        """RGB (3,) uint8-valued list: tab10 in order of first appearance (eval.plots)."""
+        """RGB (3,) uint8-valued list: tab10 in order of first appearance (zenvio.eval.plots)."""
         k = self._order.setdefault(int(agent_id), len(self._order))
-        from eval.plots import _colors
 
         return _rgb(_colors(k + 1)[k])
 
     def _truth_color(self, agent_id) -> list[int]:
         k = self._order.setdefault(int(agent_id), len(self._order))
-        from eval.plots import _colors, _dark
 
         return _rgb(_dark(_colors(k + 1)[k]))
 
     def _axes(self, entity: str) -> None:
         if entity not in self._static_axes:
             self._static_axes.add(entity)
-            self._rec.log(entity, _rr().TransformAxes3D(axis_length=_AXIS_LENGTH_M), static=True)
+            self._rec.log(entity, rr.TransformAxes3D(axis_length=_AXIS_LENGTH_M), static=True)
 
     def _send_path(self, entity: str, t, p, color, radius) -> None:
-        rr = _rr()
         times, strips = growing_path(t, p, self.trail_period_s, self.max_trail_vertices,
                                      self.trail_rate_hz)
         if not strips:
@@ -277,7 +269,6 @@ class RunVisualizer:
                                columns=rr.LineStrips3D.columns(strips=strips))
 
     def _send_body(self, entity: str, t, p, q) -> None:
-        rr = _rr()
         self._axes(entity)
         self._rec.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, duration=t)],
                                columns=rr.Transform3D.columns(translation=p, quaternion=q))
@@ -303,7 +294,6 @@ class RunVisualizer:
         t, p, q = _trajectory(t, p, q, "estimate")
         if len(t) == 0:
             return
-        rr = _rr()
         color = self.agent_color(agent_id)
         self._send_path(agent_path(agent_id, "estimate"), t, p, color, _PATH_RADIUS)
         self._send_body(agent_path(agent_id, "estimate", "body"), t, p, q)
@@ -323,7 +313,6 @@ class RunVisualizer:
     def log_errors(self, agent_id, t, pos_err_m=None, rot_err_deg=None) -> None:
         """Error time series (t (N,) s; pos_err_m, rot_err_deg (N,)) on
         ``metrics/agent/<id>/pos_err_m`` and ``.../rot_err_deg`` (Scalars)."""
-        rr = _rr()
         t = _arr("errors t", t, (-1,))
         color = self.agent_color(agent_id)
         for name, v in (("pos_err_m", pos_err_m), ("rot_err_deg", rot_err_deg)):
@@ -347,7 +336,6 @@ class RunVisualizer:
             self._log_pose(int(agent_id), float(t), p, q)
 
     def _log_pose(self, aid: int, t: float, p: np.ndarray, q: np.ndarray) -> None:
-        rr = _rr()
         body = agent_path(aid, "pose", "body")
         self._axes(body)
         self._rec.set_time(TIMELINE, duration=t)
@@ -370,7 +358,6 @@ class RunVisualizer:
     def log_keyframe(self, agent_id, frame_id, t: float, p, q=None) -> None:
         """A new keyframe: frame_id int, t s, p (3,) m (q (4,) accepted, not drawn). The
         ``.../keyframes`` entity gets a row with all the agent's keyframes so far."""
-        rr = _rr()
         p = _arr("keyframe p", p, (3,))
         aid = int(agent_id)
         with self._lock:
@@ -396,7 +383,6 @@ class RunVisualizer:
     def set_agent_frame(self, agent_id, T_ownToWorld, t: float = 0.0) -> None:
         """Place agent ``agent_id``'s frame in the viewer world from sim_time t on:
         T_ownToWorld (4, 4)."""
-        rr = _rr()
         T = _arr("T_ownToWorld", T_ownToWorld, (4, 4))
         if not np.allclose(T, np.eye(4)):
             self._placed.add(int(agent_id))
@@ -407,7 +393,6 @@ class RunVisualizer:
                       t: float | None = None) -> None:
         """Map points (L, 3) m in the world frame; colors (L, 3) or (3,) uint8 or None;
         static unless t (s) is given (a map that changes over the run)."""
-        rr = _rr()
         pts = _arr("landmarks", points, (-1, 3))
         arch = rr.Points3D(pts, colors=[[150, 150, 150]] if colors is None else colors, radii=[0.02])
         if t is None:
@@ -422,7 +407,6 @@ class RunVisualizer:
         Live (no truth placement) the merge root's frame is the viewer world, so T =
         T_agentToRoot; where the root was placed with set_agent_frame, pass
         T_rootToWorld @ T_agentToRoot."""
-        rr = _rr()
         self._rec.set_time(TIMELINE, duration=float(t))
         self._rec.log("events/merge", rr.TextLog(str(text), level=rr.TextLogLevel.INFO))
         for aid, T in (transforms or {}).items():
@@ -463,9 +447,8 @@ def write_run_rrd(path, ests, truths, landmarks=None, *, keyframes=None, merges=
     keyframes: {agent_id: iterable of (frame_id, t, p (3,), q (4,))}; merges: iterable
     of (t, text, {agent_id: T (4, 4)} | None), T as in ``log_merge_event``. Own-frame
     agents are placed in the world by their truth's T_ownToWorld. Errors against the truth (no alignment, poses
-    matched within max_dt s, as eval.metrics) go to ``metrics/agent/<id>/...``.
+    matched within max_dt s, as zenvio.eval.metrics) go to ``metrics/agent/<id>/...``.
     """
-    from eval import metrics
 
     if max_dt is None:
         max_dt = metrics.DEFAULT_MAX_DT
@@ -499,8 +482,6 @@ def write_run_rrd(path, ests, truths, landmarks=None, *, keyframes=None, merges=
 
 # -- reading back (tests, and checking a report folder) --------------------------------
 def _chunks(path):
-    from rerun.chunk import RrdReader
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no such .rrd file: {path}")
@@ -559,7 +540,6 @@ def mcap_to_rrd(mcap_path, rrd_path, application_id: str = "zenvio") -> Path:
     """A sensor / traffic MCAP recording converted by rerun's own MCAP reader (protobuf
     messages decoded into columns, timeline = MCAP log_time as a duration) into .rrd.
     The viewer also opens .mcap directly (``rerun FILE.mcap``)."""
-    from rerun.chunk import McapReader
 
     mcap_path, rrd_path = Path(mcap_path), Path(rrd_path)
     if not mcap_path.exists():

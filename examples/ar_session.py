@@ -20,6 +20,11 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from zenvio.cli.fleet import FleetOptions, run_fleet
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
+
 
 @dataclass
 class ArSessionConfig:
@@ -31,10 +36,6 @@ class ArSessionConfig:
 
 def run(config: ArSessionConfig, out: Path) -> dict[str, dict]:
     """Simulate, then run the fleet once per variant; {variant: fleet report}."""
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-    from zenvio.fleet import FleetOptions, run_fleet
 
     scenario = load_scenario("ar_session", duration_s=config.duration_s, frames="own")
     recording = out / "ar_session.mcap"
@@ -77,7 +78,6 @@ def main(config: ArSessionConfig) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--duration", type=float, default=30.0, help="seconds of motion per device (default 30)")
     p.add_argument("--seed", type=int, default=0)

@@ -23,6 +23,12 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from zenvio.cli.demo import fleet_table
+from zenvio.cli.fleet import FleetOptions, run_fleet
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
+
 
 @dataclass
 class BuildingHubConfig:
@@ -35,10 +41,6 @@ class BuildingHubConfig:
 
 def run(config: BuildingHubConfig, out: Path) -> dict:
     """Simulate the building in own frames, run agents + hub as processes; the fleet report."""
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-    from zenvio.fleet import FleetOptions, run_fleet
 
     scenario = load_scenario("building", duration_s=config.duration_s, frames="own", agents__count=config.agents)
     recording = out / "building.mcap"
@@ -57,8 +59,6 @@ def run(config: BuildingHubConfig, out: Path) -> dict:
 
 
 def main(config: BuildingHubConfig) -> int:
-    from zenvio.demo import fleet_table
-
     # --out keeps the folder; otherwise a temporary one, removed at the end
     keep = contextlib.nullcontext(config.out) if config.out else None
     with keep or tempfile.TemporaryDirectory(prefix="zenvio-building-") as d:
@@ -68,7 +68,6 @@ def main(config: BuildingHubConfig) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--agents", type=int, default=3)
     p.add_argument("--duration", type=float, default=120.0, help="seconds of walking per agent (default 120)")

@@ -22,6 +22,13 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from zenvio.hub.batch.merge import MergeOptions, choose_grid, prepare, run_solves
+from zenvio.hub.batch.recording_problem import problem_from_recording
+from zenvio.hub.solver.budget import parse_size
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
+
 
 @dataclass
 class ConsolidationConfig:
@@ -34,11 +41,6 @@ class ConsolidationConfig:
 
 def run(config: ConsolidationConfig, workdir: Path) -> dict:
     """{"init": initialization report, "rows": solve rows, "budgets": per-component choices}."""
-    from hub.budget import parse_size
-    from hub.merge import MergeOptions, choose_grid, prepare, problem_from_recording, run_solves
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     show = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     scenario = load_scenario("building", duration_s=config.duration_s, frames="own", agents__count=config.agents)
@@ -87,7 +89,6 @@ def main(config: ConsolidationConfig) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--agents", type=int, default=3)
     p.add_argument("--duration", type=float, default=120.0, help="seconds of walking per agent (default 120)")

@@ -1,11 +1,12 @@
 """SO(3) helpers shared by the estimator, fusion and hub (vectorized over leading axes).
 
 Rotation matrices; the orientation error is the project's LEFT/global perturbation
-R_ItoG = Exp(dtheta) @ R_ItoG_hat (protocol/sensors.py).
+R_ItoG = Exp(dtheta) @ R_ItoG_hat (zenvio.sensors, core/sensors.py).
 """
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 _EPS = 1e-7
 
@@ -44,7 +45,6 @@ def exp_so3(phi: np.ndarray) -> np.ndarray:
 
 def log_so3(R: np.ndarray) -> np.ndarray:
     """(...,3,3) rotation matrix -> (...,3) rotation vector (angle in [0, pi])."""
-    from scipy.spatial.transform import Rotation
 
     R = np.asarray(R, dtype=float)
     flat = R.reshape(-1, 3, 3)
@@ -80,7 +80,6 @@ def gamma2_so3(phi: np.ndarray) -> np.ndarray:
 
 def quat_to_rot(q_xyzw: np.ndarray) -> np.ndarray:
     """Hamilton xyzw (scipy) -> rotation matrix."""
-    from scipy.spatial.transform import Rotation
 
     return Rotation.from_quat(np.asarray(q_xyzw, dtype=float)).as_matrix()
 

@@ -3,20 +3,20 @@
 One implementation for the agents' cooperative fusion (queries against the other
 agents' keyframes, CI-VIO §IV-C.2 / Fig. 1) and the hub's history queries.
 """
-from places.database import KeyframeDatabase
-from places.keyframe import (
-    Keyframe,
+from zenvio.places.database import KeyframeDatabase
+from zenvio.places.keyframe import (
+    PlaceKeyframe,
     PlaceMatch,
     keyframe_from_frame,
     normalize_pixels,
     pixels_to_normalized,
 )
-from places.matching import match_descriptors
-from places.options import PlacesOptions, load_places_options
-from places.verify import Verification, verify_two_view
+from zenvio.places.matching import match_descriptors
+from zenvio.places.options import PlacesOptions, load_places_options
+from zenvio.places.verify import Verification, verify_two_view
 
 __all__ = [
-    "Keyframe",
+    "PlaceKeyframe",
     "KeyframeDatabase",
     "PlaceMatch",
     "PlacesOptions",

@@ -11,8 +11,8 @@ Query pipeline:
    index, one per agent, so excluding an agent costs nothing) within ``max_hamming``
    vote once for their keyframe;
 2. the best-voted keyframes (``candidates``, at least ``min_votes``) are matched one to
-   one (ratio test + mutual best, places.matching);
-3. the matches are verified with RANSAC on normalized keypoints (places.verify) and
+   one (ratio test + mutual best, zenvio.places.matching);
+3. the matches are verified with RANSAC on normalized keypoints (zenvio.places.verify) and
    accepted by inlier count and inlier ratio; the inliers' track ids are the result.
 """
 from __future__ import annotations
@@ -24,11 +24,11 @@ from collections import Counter
 
 import numpy as np
 
-from places.index import DescriptorIndex
-from places.keyframe import Keyframe, PlaceMatch, _as_features
-from places.matching import match_descriptors
-from places.options import PlacesOptions
-from places.verify import iterations_needed, verify_two_view
+from zenvio.places.index import DescriptorIndex
+from zenvio.places.keyframe import PlaceKeyframe, PlaceMatch, _as_features
+from zenvio.places.matching import match_descriptors
+from zenvio.places.options import PlacesOptions
+from zenvio.places.verify import iterations_needed, verify_two_view
 
 
 def _locked(method):
@@ -55,7 +55,7 @@ class KeyframeDatabase:
     def __init__(self, options: PlacesOptions | None = None) -> None:
         self.options = options if options is not None else PlacesOptions()
         self._lock = threading.RLock()
-        self._kf: dict[int, Keyframe] = {}  # serial -> keyframe (live only)
+        self._kf: dict[int, PlaceKeyframe] = {}  # serial -> keyframe (live only)
         self._by_key: dict[tuple[int, int], int] = {}
         self._index: dict[int, DescriptorIndex] = {}  # agent -> its descriptor index
         self._heap: dict[int, list[tuple[float, int]]] = {}  # agent -> (t, serial), lazy
@@ -84,7 +84,7 @@ class KeyframeDatabase:
         return tuple(key) in self._by_key
 
     @_locked
-    def get(self, agent_id: int, frame_id: int) -> Keyframe | None:
+    def get(self, agent_id: int, frame_id: int) -> PlaceKeyframe | None:
         serial = self._by_key.get((int(agent_id), int(frame_id)))
         return None if serial is None else self._kf[serial]
 
@@ -96,7 +96,7 @@ class KeyframeDatabase:
     @_locked
     def keyframes(
         self, agent_id: int | None = None, t_range: tuple[float, float] | None = None
-    ) -> list[Keyframe]:
+    ) -> list[PlaceKeyframe]:
         """Stored keyframes (of one agent, with t_range[0] <= t <= t_range[1]), by t."""
         out = [
             kf for kf in self._kf.values()
@@ -106,10 +106,10 @@ class KeyframeDatabase:
         return sorted(out, key=lambda kf: (kf.t, kf.agent_id, kf.frame_id))
 
     @_locked
-    def add(self, kf: Keyframe) -> list[Keyframe]:
+    def add(self, kf: PlaceKeyframe) -> list[PlaceKeyframe]:
         """Store kf; returns the keyframes evicted by retention (oldest first)."""
-        if not isinstance(kf, Keyframe):
-            raise TypeError(f"KeyframeDatabase.add: expected a Keyframe, got {type(kf).__name__}")
+        if not isinstance(kf, PlaceKeyframe):
+            raise TypeError(f"KeyframeDatabase.add: expected a PlaceKeyframe, got {type(kf).__name__}")
         if kf.key in self._by_key:
             self.remove(*kf.key)
         serial = self._next_serial
@@ -154,7 +154,7 @@ class KeyframeDatabase:
         self._count.pop(agent_id, None)
         return len(serials)
 
-    def _drop(self, serial: int) -> Keyframe:
+    def _drop(self, serial: int) -> PlaceKeyframe:
         kf = self._kf.pop(serial)
         self._by_key.pop(kf.key, None)
         self._alive[serial] = False
@@ -178,13 +178,13 @@ class KeyframeDatabase:
                 best = heap[0]
         return None if best is None else best[1]
 
-    def _evict(self, serial: int, evicted: list[Keyframe]) -> None:
+    def _evict(self, serial: int, evicted: list[PlaceKeyframe]) -> None:
         evicted.append(self._drop(serial))
         self.stats["evicted"] += 1
 
-    def _enforce_retention(self) -> list[Keyframe]:
+    def _enforce_retention(self) -> list[PlaceKeyframe]:
         o = self.options
-        evicted: list[Keyframe] = []
+        evicted: list[PlaceKeyframe] = []
         if o.max_age_s > 0:
             while (s := self._oldest(None)) is not None and self._t_of[s] < self._t_newest - o.max_age_s:
                 self._evict(s, evicted)
@@ -199,8 +199,8 @@ class KeyframeDatabase:
 
     # ------------------------------------------------------------------ queries
 
-    def query_keyframe(self, kf: Keyframe, **kwargs) -> list[PlaceMatch]:
-        """query() with a Keyframe's features; never returns kf itself."""
+    def query_keyframe(self, kf: PlaceKeyframe, **kwargs) -> list[PlaceMatch]:
+        """query() with a PlaceKeyframe's features; never returns kf itself."""
         matches = self.query(kf.xy_n, kf.descriptors, kf.track_ids, **kwargs)
         return [m for m in matches if m.keyframe.key != kf.key]
 
@@ -287,7 +287,7 @@ class KeyframeDatabase:
         self.stats["accepted"] += len(results[:top_k])
         return results[:top_k]
 
-    def _verify(self, kf: Keyframe, n_votes: int, xy_n, descriptors, track_ids) -> PlaceMatch | None:
+    def _verify(self, kf: PlaceKeyframe, n_votes: int, xy_n, descriptors, track_ids) -> PlaceMatch | None:
         o = self.options
         qi, kj = match_descriptors(descriptors, kf.descriptors, o.max_hamming, o.ratio)
         if len(qi) < o.min_matches:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import faiss
 import numpy as np
 
-from places.matching import HAMMING_BITS
-from places.options import PlacesOptions
+from zenvio.places.matching import HAMMING_BITS
+from zenvio.places.options import PlacesOptions
 
 
 def make_binary_index(opts: PlacesOptions) -> faiss.IndexBinary:
@@ -26,7 +26,7 @@ def make_binary_index(opts: PlacesOptions) -> faiss.IndexBinary:
         index = faiss.IndexBinaryMultiHash(HAMMING_BITS, opts.hash_tables, opts.hash_bits)
         index.nflip = opts.multihash_flips
         return index
-    raise ValueError(f"places.index: unknown kind {opts.index!r}")
+    raise ValueError(f"zenvio.places.index: unknown kind {opts.index!r}")
 
 
 class _Grow:

@@ -1,4 +1,4 @@
-"""What the keyframe database stores (Keyframe) and what a query returns (PlaceMatch)."""
+"""What the keyframe database stores (PlaceKeyframe) and what a query returns (PlaceMatch)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from protocol.sensors import DESCRIPTOR_BYTES, CameraFrame, CameraModel
+from zenvio.sensors import DESCRIPTOR_BYTES, CameraFrame, CameraModel
 
 
 def _as_features(xy_n, descriptors, track_ids, where: str):
@@ -28,7 +28,7 @@ def _as_features(xy_n, descriptors, track_ids, where: str):
 
 
 @dataclass
-class Keyframe:
+class PlaceKeyframe:
     """One stored keyframe.
 
     agent_id, frame_id identify it ((agent_id, frame_id) is unique in a database);
@@ -83,7 +83,7 @@ class PlaceMatch:
     (x_K = R_QtoK x_Q + s p_QinK_unit, scale s unknown); None with verify="fundamental".
     """
 
-    keyframe: Keyframe
+    keyframe: PlaceKeyframe
     n_votes: int
     n_matches: int
     n_inliers: int
@@ -137,9 +137,9 @@ def keyframe_from_frame(
     camera: CameraModel,
     q_ItoG: np.ndarray | None = None,
     p_IinG: np.ndarray | None = None,
-) -> Keyframe:
-    """A Keyframe from one CameraFrame (undistorting its pixel observations)."""
-    return Keyframe(
+) -> PlaceKeyframe:
+    """A PlaceKeyframe from one CameraFrame (undistorting its pixel observations)."""
+    return PlaceKeyframe(
         agent_id=agent_id,
         frame_id=frame_id,
         t=frame.t,

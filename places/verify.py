@@ -93,4 +93,4 @@ def verify_two_view(
         if F is None or mask is None:
             return none
         return Verification(mask.reshape(-1).astype(bool))
-    raise ValueError(f"places.verify: unknown model {model!r}")
+    raise ValueError(f"zenvio.places.verify: unknown model {model!r}")

@@ -5,23 +5,18 @@ import sys
 import threading
 import time
 
-from protocol.zenoh_config import add_zenoh_args
+import zenoh
+
 from zenvio.lifecycle import stop_event
+from zenvio.protocol.traffic import record, replay
+from zenvio.protocol.zenoh_config import add_zenoh_args, build_config, zenoh_options_from_args
 
 
 def _session(args):
-    import zenoh
-
-    from protocol.zenoh_config import build_config, zenoh_options_from_args
-
     return zenoh.open(build_config(zenoh_options_from_args(args)))
 
 
 def record_main(args) -> int:
-    import zenoh
-
-    from protocol.traffic import record
-
     for k in args.keyexpr:
         zenoh.KeyExpr(k)  # raises ZError for an invalid key expression
     stop = stop_event(name="zenvio record/replay")
@@ -35,13 +30,11 @@ def record_main(args) -> int:
 
 
 def replay_main(args) -> int:
-    from protocol.traffic import replay
-
     if args.speed is not None and not args.speed > 0:
         raise ValueError(f"--speed {args.speed}: must be > 0")
     stop = stop_event(name="zenvio record/replay")
     with _session(args) as s:
-        time.sleep(args.wait)  # let subscribers be discovered: earlier puts are dropped (ZENOH.md)
+        time.sleep(args.wait)  # let subscribers be discovered: earlier puts are dropped (ARCHITECTURE.md "Zenoh")
         n = replay(s, args.file, speed=None if args.fast else (args.speed or 1.0), stop=stop)
     print(f"replayed {n} messages from {args.file}", file=sys.stderr)
     return 0

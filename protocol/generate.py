@@ -1,6 +1,6 @@
 """Regenerate the Python protobuf modules from ``protocol/proto/*.proto``.
 
-Run ``python -m protocol.generate`` after editing a schema; the generated
+Run ``python -m zenvio.protocol.generate`` after editing a schema; the generated
 ``protocol/<name>_pb2.py`` files are committed, so users need no compiler.
 Each .proto is self-contained (no imports between them) so the generated modules
 import nothing but the protobuf runtime.
@@ -10,13 +10,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from grpc_tools import protoc
+
 PROTO_DIR = Path(__file__).resolve().parent / "proto"
 OUT_DIR = Path(__file__).resolve().parent
 
 
 def generate(out_dir: Path = OUT_DIR) -> list[Path]:
     """Compile every schema into ``out_dir``; returns the written files."""
-    from grpc_tools import protoc  # dev dependency, only needed to regenerate
 
     written = []
     for proto in sorted(PROTO_DIR.glob("*.proto")):

@@ -1,4 +1,4 @@
-"""Every Zenoh key expression zenvio uses, built in one place (DESIGN.md "Wire protocol").
+"""Every Zenoh key expression zenvio uses, built in one place (ARCHITECTURE.md "Wire protocol").
 
     zv/<fleet>/agent/<id>/{state,keyframe,window,info}   publications (message per key)
     zv/<fleet>/agent/<id>/history                         queryable (HistoryRequest,
@@ -8,7 +8,7 @@
     zv/<fleet>/alive/{agent,hub}/<id>                     liveliness tokens (join / leave)
 
 Fleet names and ids are single key chunks: letters, digits, '-', '_', '.', not starting
-with '@' (reserved by zenoh) and never containing '/', '*', '$', '#', '?' (ZENOH.md).
+with '@' (reserved by zenoh) and never containing '/', '*', '$', '#', '?' (ARCHITECTURE.md "Zenoh").
 """
 from __future__ import annotations
 

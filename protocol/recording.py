@@ -12,10 +12,12 @@ from pathlib import Path
 from typing import Iterable
 
 import numpy as np
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.writer import Writer
 
-from protocol import sensors_pb2 as pb
-from protocol.sensors import (AgentSensors, Calibration, CameraFrame, CameraModel, ImuData,
-                              ImuNoise, InitialState)
+from zenvio.protocol import sensors_pb2 as pb
+from zenvio.sensors import AgentSensors, Calibration, CameraFrame, CameraModel, ImuData, ImuNoise, InitialState
 
 SCHEMA_VERSION = 1
 IMU_BATCH_S = 0.1  # IMU samples per message: ~0.1 s
@@ -130,7 +132,6 @@ def write_sensors(writer, sensors: list[AgentSensors]) -> int:
 
 def write_sensors_file(path: str | Path, sensors: list[AgentSensors]) -> int:
     """A sensors-only recording (no ground truth) at ``path``; returns messages written."""
-    from mcap_protobuf.writer import Writer
 
     path = Path(path)
     if not path.parent.exists():
@@ -174,8 +175,6 @@ def decode_frame(m: pb.CameraFrame) -> CameraFrame:
 
 def iter_decoded(path: str | Path, topics: list[str] | None = None):
     """(topic, log_time_ns, message) for the recording's protobuf messages."""
-    from mcap.reader import make_reader
-    from mcap_protobuf.decoder import DecoderFactory
 
     path = Path(path)
     if not path.is_file():
@@ -193,7 +192,6 @@ def iter_decoded(path: str | Path, topics: list[str] | None = None):
 
 def list_topics(path: str | Path) -> list[str]:
     """Sorted channel topics of a recording (from its summary)."""
-    from mcap.reader import make_reader
 
     path = Path(path)
     if not path.is_file():

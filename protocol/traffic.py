@@ -16,6 +16,15 @@ from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
+import zenoh
+from google.protobuf import descriptor_pb2
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from zenvio.protocol import messages_pb2
+from zenvio.protocol.codec import schema_name
+from zenvio.protocol.keys import message_type_for_key
+
 log = logging.getLogger(__name__)
 
 PROTOBUF_ENCODING_PREFIX = "application/protobuf"
@@ -66,9 +75,6 @@ class BandwidthMeter:
 
 def file_descriptor_set() -> bytes:
     """Serialized FileDescriptorSet of messages.proto (self-contained, no imports)."""
-    from google.protobuf import descriptor_pb2
-
-    from protocol import messages_pb2
 
     fds = descriptor_pb2.FileDescriptorSet()
     messages_pb2.DESCRIPTOR.CopyToProto(fds.file.add())
@@ -77,9 +83,6 @@ def file_descriptor_set() -> bytes:
 
 def encoding_for(kind: str):
     """zenoh Encoding 'application/protobuf;zenvio.v1.<kind>' for a message type."""
-    import zenoh
-
-    from protocol.codec import schema_name
 
     return zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(schema_name(kind))
 
@@ -109,10 +112,6 @@ def record(session, keyexprs: list[str], out: str | Path, stop: threading.Event,
     Samples are taken from a FIFO channel in this thread (no work inside zenoh callbacks).
     log_time is the receive time, ns since the epoch.
     """
-    import zenoh
-    from mcap.writer import Writer
-
-    from protocol.keys import message_type_for_key
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -161,7 +160,6 @@ def record(session, keyexprs: list[str], out: str | Path, stop: threading.Event,
 
 def read_recorded(path: str | Path):
     """Yield (key, schema_name or None, log_time_ns, payload bytes) from a recorded MCAP."""
-    from mcap.reader import make_reader
 
     path = Path(path)
     if not path.is_file():
@@ -177,7 +175,6 @@ def replay(session, path: str | Path, speed: float | None = 1.0, stop: threading
 
     Returns the number of messages put.
     """
-    import zenoh
 
     n = 0
     t0_rec = t0_wall = None

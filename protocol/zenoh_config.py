@@ -1,8 +1,7 @@
 """Build a ``zenoh.Config`` from a few typed options (peer on loopback, client, router).
 
-Multicast scouting is off unless asked for (ZENOH.md: it fails silently in containers
-and lets parallel test runs meet). ``zenoh`` is imported lazily so that the codec side of
-``protocol`` needs only numpy + protobuf.
+Multicast scouting is off unless asked for (ARCHITECTURE.md "Zenoh": it fails silently in
+containers and lets parallel test runs meet).
 """
 from __future__ import annotations
 
@@ -10,6 +9,8 @@ import json
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import zenoh
 
 MODES = ("peer", "client", "router")
 
@@ -51,7 +52,6 @@ def loopback_endpoint(port: int) -> str:
 
 def build_config(options: ZenohOptions):
     """A zenoh.Config for ``options``."""
-    import zenoh
 
     if options.config_file:
         path = Path(options.config_file)
@@ -65,7 +65,7 @@ def build_config(options: ZenohOptions):
         conf.insert_json5("listen", json.dumps({"endpoints": list(options.listen)}))
     if options.connect:
         conf.insert_json5("connect", json.dumps({"endpoints": list(options.connect)}))
-    # Insert whole objects: inserting a sub-key under a null parent fails (ZENOH.md).
+    # Insert whole objects: inserting a sub-key under a null parent fails (ARCHITECTURE.md "Zenoh").
     conf.insert_json5(
         "scouting",
         json.dumps({"multicast": {"enabled": bool(options.multicast_scouting)},

@@ -1,4 +1,4 @@
-"""``zenvio sim``: simulate a scenario and write the recording (DESIGN.md CLI table).
+"""``zenvio sim``: simulate a scenario and write the recording (README "Commands").
 
 ``add_source_args(parser)`` / ``config_from_args(args)`` are reused by ``zenvio run``
 and ``zenvio fleet`` so every command takes the same simulated-source flags.
@@ -8,6 +8,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
+
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
 
 
 def add_source_args(parser: argparse.ArgumentParser, require_scenario: bool = False) -> None:
@@ -32,7 +37,6 @@ def add_source_args(parser: argparse.ArgumentParser, require_scenario: bool = Fa
 
 def config_from_args(args: argparse.Namespace):
     """ScenarioConfig from the source flags (raises ValueError naming the flag/key)."""
-    from sim.scenario import load_scenario
 
     trajs = list(getattr(args, "trajectory", None) or [])
     imus = list(getattr(args, "imu", None) or [])
@@ -63,11 +67,6 @@ def config_from_args(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
-    from sim.recording import write_recording
-    from sim.simulate import simulate
-
-    from pathlib import Path
-
     out_dir = Path(args.out).resolve().parent
     if not out_dir.is_dir():  # fail before a long simulation, not after
         raise FileNotFoundError(f"--out: directory does not exist: {out_dir}")

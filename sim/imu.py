@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.scenario import ImuConfig
-from sim.trajectory import SplineTrajectory, parse_time_ns
+from zenvio.sim.scenario import ImuConfig
+from zenvio.sim.trajectory import SplineTrajectory, parse_time_ns
 
 
 @dataclass

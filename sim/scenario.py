@@ -1,7 +1,7 @@
 """Typed scenario configuration, composed per subsystem and loaded from TOML.
 
 A scenario fixes the world, agents, trajectories, sensors, noise, frame mode and
-duration (DESIGN.md "Scenarios"); a seed fixes every random draw. Built-in scenarios
+duration (ARCHITECTURE.md "Scenarios"); a seed fixes every random draw. Built-in scenarios
 live in ``sim/scenarios/*.toml``; any TOML file can be given by path.
 
 Bad input raises ``ValueError`` naming the file and the key, e.g.
@@ -15,6 +15,8 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from zenvio.config import coerce
 
@@ -56,7 +58,7 @@ class WorldConfig:
     room_depth_m: float = 4.0
     rooms_per_side: int = 5
     door_width_m: float = 1.0
-    # room (fitted around trajectories, DESIGN.md "Scenarios")
+    # room (fitted around trajectories, ARCHITECTURE.md "Scenarios")
     margin_m: float = 2.0
     floor_below_m: float = 0.5
     ceiling_above_m: float = 1.5
@@ -211,7 +213,7 @@ class InitConfig:
 
 @dataclass
 class ScenarioConfig:
-    """One whole scenario. frames: "shared" or "own" (DESIGN.md "Frames")."""
+    """One whole scenario. frames: "shared" or "own" (ARCHITECTURE.md "Frames, time and ground truth")."""
 
     name: str = "ar_table"
     frames: str = "shared"
@@ -393,7 +395,6 @@ def validate(cfg: ScenarioConfig, src: str = "scenario") -> None:
         need(abs(ratio - round(ratio)) < 1e-9, "camera.fps",
              f"a divisor of imu.rate_hz ({i.rate_hz}) so frames lie on the IMU grid")
     need(len(c.R_CtoI) == 3 and all(len(r) == 3 for r in c.R_CtoI), "camera.R_CtoI", "a 3x3 matrix")
-    import numpy as np
 
     R = np.asarray(c.R_CtoI)
     need(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0, "camera.R_CtoI",

@@ -3,7 +3,7 @@
 Per agent: a continuous-time spline trajectory (procedural or from a file), IMU samples
 on a uniform grid (synthesized as exact spline derivatives plus Table-I noise, or a
 real recording replayed: then the trajectory is the recorded ground truth itself,
-interpolated, see sim.trajectory.SampledTrajectory, the estimator gets the imu.real_*
+interpolated, see zenvio.sim.trajectory.SampledTrajectory, the estimator gets the imu.real_*
 noise and, for pose-only files, an honest bias prior, see _unknown_bias_prior), camera frames on the IMU grid (every rate/fps-th sample)
 with tracks, noisy distorted pixels, ORB-like descriptors and outliers.
 
@@ -19,24 +19,25 @@ from the run seed. Same (config, seed) -> identical result.
 Initial state (AgentSensors.initial): the true state at the first frame with prior
 covariance diag(sigma_theta^2 I3, sigma_p^2 I3, sigma_v^2 I3, sigma_bg^2 I3, sigma_ba^2 I3)
 (defaults 1e-4 rad, 1 mm, 1 cm/s, 1e-3 rad/s, 1e-2 m/s^2); ``init.perturb`` draws the
-estimate from that covariance (left perturbation, protocol.sensors).
+estimate from that covariance (left perturbation, zenvio.sensors).
 """
 from __future__ import annotations
 
+import dataclasses as dc
 from dataclasses import dataclass, field
 from typing import Callable
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from protocol.sensors import (AgentSensors, Calibration, CameraFrame, ImuData, ImuNoise,
-                              InitialState)
-from sim import camera as camsim
-from sim import imu as imusim
-from sim import trajectory as tr
-from sim import world as worlds
-from sim.scenario import ScenarioConfig, validate
-from sim.types import AgentTruth, Landmarks
+from zenvio.sensors import AgentSensors, Calibration, CameraFrame, ImuData, ImuNoise, InitialState
+from zenvio.sim import camera_synthesis as camsim
+from zenvio.sim import imu as imusim
+from zenvio.sim import trajectory as tr
+from zenvio.sim import world as worlds
+from zenvio.sim.scenario import ScenarioConfig, validate
+from zenvio.sim.types import AgentTruth, Landmarks
 
 
 @dataclass
@@ -203,13 +204,12 @@ def _room_loop(rng: np.random.Generator, height: float, length_m: float) -> np.n
 
 def _dense_enough_room(cfg: ScenarioConfig, rng_w: np.random.Generator, motions: list[_Motion],
                        paths: list[np.ndarray], R_CtoI: np.ndarray, p_CinI: np.ndarray) -> worlds.World:
-    """Room world whose density gives the tracked-feature count (DESIGN.md "Scenarios").
+    """Room world whose density gives the tracked-feature count (ARCHITECTURE.md "Scenarios").
 
     Builds with the configured densities, counts visible landmarks on ~40 sample
     frames, and rebuilds with scaled densities (at most twice, up to 4x each) while
     the 10th percentile is below twice camera.max_features.
     """
-    import dataclasses as dc
 
     w = cfg.world
     samples = []
@@ -294,7 +294,6 @@ def _own_frame(q_ItoG0: np.ndarray, p0: np.ndarray) -> np.ndarray:
 def _spawn_openvins_inplace(world: worlds.World, sim: camsim.CameraSim, rng: np.random.Generator,
                             R_CtoG: np.ndarray, p_CinG: np.ndarray, n: int, cfg: ScenarioConfig) -> None:
     """OpenVINS-style: n new points at spawn_range_m along rays through random pixels."""
-    import cv2
 
     c = cfg.camera
     b = c.border_px + 1

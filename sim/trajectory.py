@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import make_interp_spline
+from scipy.interpolate import CubicSpline, make_interp_spline
 from scipy.ndimage import gaussian_filter1d
-from scipy.spatial.transform import Rotation, RotationSpline
+from scipy.spatial.transform import Rotation, RotationSpline, Slerp
 
 
 class SplineTrajectory:
@@ -192,9 +192,6 @@ class SampledTrajectory:
     """
 
     def __init__(self, t: np.ndarray, p: np.ndarray, q_xyzw: np.ndarray, v: np.ndarray | None = None):
-        from scipy.interpolate import CubicSpline
-        from scipy.spatial.transform import Slerp
-
         t = np.asarray(t, dtype=float)
         self.t_start, self.t_end = float(t[0]), float(t[-1])
         self._t = t

@@ -1,4 +1,4 @@
-"""Ground-truth types. Only ``sim/`` and ``eval/`` may use them (DESIGN.md)."""
+"""Ground-truth types. Only ``sim/`` and ``eval/`` may use them (ARCHITECTURE.md)."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -11,8 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from sim.scenario import DescriptorConfig, WorldConfig
+from zenvio.sim.scenario import DescriptorConfig, WorldConfig
 
 SURFACE_OFFSET_M = 0.01  # surface landmarks sit 1 cm in front of their surface
 
@@ -231,14 +232,13 @@ def build_ar_table(rng: np.random.Generator, w: WorldConfig, d: DescriptorConfig
 
 def build_room(rng: np.random.Generator, w: WorldConfig, d: DescriptorConfig,
                paths: list[np.ndarray]) -> World:
-    """Box around the given paths (DESIGN.md "Scenarios").
+    """Box around the given paths (ARCHITECTURE.md "Scenarios").
 
     Bounding box + margin_m horizontally, floor floor_below_m below the lowest pose,
     ceiling ceiling_above_m above the highest; landmarks on walls, floor and ceiling
     (wall_density) and clutter (clutter_density per m^3) at least clutter_clearance_m
     from every path sample.
     """
-    from scipy.spatial import cKDTree
 
     allp = np.vstack(paths)
     lo = allp.min(axis=0) - np.array([w.margin_m, w.margin_m, w.floor_below_m])

@@ -1,7 +1,7 @@
 """MSCKF visual-inertial estimator with FEJ SLAM features (CI-VIO paper §III, §IV-A/B).
 
 Design notes (one place):
-- Orientation error: LEFT/global, R_ItoG = Exp(dtheta) R_ItoG_hat (protocol/sensors.py);
+- Orientation error: LEFT/global, R_ItoG = Exp(dtheta) R_ItoG_hat (zenvio.sensors, core/sensors.py);
   R_ItoG is stored; pose covariance out is [dtheta_global, dp] directly (no conversion).
   The paper's JPL equations were re-derived for this convention (features.py,
   propagator.py docstrings).
@@ -24,8 +24,8 @@ Design notes (one place):
   full-window track gives a well-conditioned first estimate (the weakness of XYZ at low
   parallax is avoided by that delay).
 """
-from agent.estimator.estimator import Estimator, FrameResult
-from agent.estimator.options import EstimatorOptions
-from agent.estimator.state import CovarianceError
+from zenvio.agent.estimator.estimator import Estimator, FrameResult
+from zenvio.agent.estimator.options import EstimatorOptions
+from zenvio.agent.estimator.state import CovarianceError
 
 __all__ = ["Estimator", "EstimatorOptions", "FrameResult", "CovarianceError"]

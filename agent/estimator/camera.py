@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from protocol.sensors import CameraModel
+from zenvio.sensors import CameraModel
 
 # Default OpenCV undistortion stops after 5 iterations without checking convergence;
 # with EuRoC-like distortion (k1 = -0.28) that leaves ~0.1 px error at the corners.

@@ -12,15 +12,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.estimator import state as sh
-from agent.estimator.batched import msckf_update_batch_inplace, slam_update_batch_inplace
-from agent.estimator.camera import undistort, whitening
-from agent.estimator.options import EstimatorOptions
-from agent.estimator.propagator import imu_segment, integrate
-from geometry.so3 import quat_to_rot, rot_to_quat
-from agent.estimator.static_init import static_initialize
-from agent.estimator.updaters import Track, chi2_threshold, slam_initialize_inplace
-from protocol.sensors import Calibration, CameraFrame, InitialState
+from zenvio.agent.estimator import state as sh
+from zenvio.agent.estimator.camera import undistort, whitening
+from zenvio.agent.estimator.options import EstimatorOptions
+from zenvio.agent.estimator.propagator import imu_segment, integrate
+from zenvio.agent.estimator.slam_init import slam_initialize_inplace
+from zenvio.agent.estimator.static_init import static_initialize
+from zenvio.agent.estimator.updaters import Track, chi2_threshold, msckf_update_inplace, slam_update_inplace
+from zenvio.geometry.so3 import quat_to_rot, rot_to_quat
+from zenvio.sensors import Calibration, CameraFrame, InitialState
 
 
 @dataclass
@@ -263,7 +263,7 @@ class Estimator:
             self._refresh_tracks_inplace(msckf)
         if self.msckf_hook is not None and msckf:
             msckf = self.msckf_hook(msckf, stats)
-        res.msckf_used = len(msckf_update_batch_inplace(st, msckf, o, stats))
+        res.msckf_used = len(msckf_update_inplace(st, msckf, o, stats))
         for tid in lost:
             self.tracks.pop(tid, None)
         for tid in full:
@@ -273,7 +273,7 @@ class Estimator:
         if slam_obs:
             if intr:
                 self._refresh_tracks_inplace(slam_obs)
-            rejected = set(slam_update_batch_inplace(st, slam_obs, o, stats))
+            rejected = set(slam_update_inplace(st, slam_obs, o, stats))
             for tid in slam_obs:
                 f = st.slam[tid]
                 f.last_seen = t_cam

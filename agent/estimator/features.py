@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry.so3 import skew
+from zenvio.geometry.so3 import skew
 
 
 def project_jacobian(p_FinC: np.ndarray) -> np.ndarray:

@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from zenvio.config import from_mapping
 
 INIT_MODES = ("given", "static")
 
@@ -96,27 +98,9 @@ class EstimatorOptions:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "estimator") -> "EstimatorOptions":
-        """Build from a mapping; an unknown key or a wrongly typed value raises ValueError."""
-        known = {f.name: f for f in fields(cls)}
-        kwargs: dict[str, Any] = {}
-        for key, value in data.items():
-            if key not in known:
-                raise ValueError(f"[{where}] unknown option {key!r}; known: {sorted(known)}")
-            default = getattr(cls(), key)
-            if isinstance(default, bool):
-                if not isinstance(value, bool):
-                    raise ValueError(f"[{where}] option {key!r} must be true/false")
-            elif isinstance(default, int):
-                if isinstance(value, bool) or not isinstance(value, int):
-                    raise ValueError(f"[{where}] option {key!r} must be an integer")
-            elif isinstance(default, float):
-                if isinstance(value, bool) or not isinstance(value, (int, float)):
-                    raise ValueError(f"[{where}] option {key!r} must be a number")
-                value = float(value)
-            elif isinstance(default, str) and not isinstance(value, str):
-                raise ValueError(f"[{where}] option {key!r} must be a string")
-            kwargs[key] = value
-        return cls(**kwargs)
+        """Build from a mapping (zenvio.config): an unknown key or a wrongly typed value
+        raises ValueError naming ``where.key``."""
+        return from_mapping(cls, data, where)
 
     @classmethod
     def from_toml(cls, path: str | Path, section: str = "estimator") -> "EstimatorOptions":

@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry.so3 import _EPS, prefix_product, skew
-from protocol.sensors import ImuNoise
+from zenvio.geometry.so3 import _EPS, prefix_product, skew
+from zenvio.sensors import ImuNoise
 
 
 def exp_jl_gamma2(phi: np.ndarray):
-    """geometry.so3's exp_so3, jl_so3 and gamma2_so3 of phi (N,3) in one pass: the same
+    """zenvio.geometry.so3's exp_so3, jl_so3 and gamma2_so3 of phi (N,3) in one pass: the same
     expressions (so the same values), with the angle, its sine and cosine, [phi]x and
     [phi]x^2 formed once instead of once per function. Returns three (N,3,3)."""
     th2 = np.sum(phi * phi, axis=-1)

@@ -5,7 +5,7 @@ the error state.  Updaters hand over ``(H_order, H, r, R)``; only the functions 
 ``P``: propagation (eq 9), EKF update, clone augmentation, marginalization, and
 invertible feature initialization.  P is kept symmetric and a failed PSD check raises.
 
-Error convention (protocol/sensors.py): orientation LEFT/global,
+Error convention (zenvio.sensors, core/sensors.py): orientation LEFT/global,
 R_ItoG = Exp(dtheta) R_ItoG_hat; IMU block [dtheta, dp, dv, dbg, dba] (15);
 clone [dtheta, dp] (6); SLAM feature global XYZ dp_F (3); extrinsics
 R_CtoI = Exp(dphi) R_CtoI_hat (phi in I), dp_CinI (6); time offset dt_d (1);
@@ -17,9 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
-from agent.estimator.camera import camera_from_intrinsics, intrinsics_vector
-from geometry.so3 import exp_so3
+from zenvio.agent.estimator.camera import camera_from_intrinsics, intrinsics_vector
+from zenvio.geometry.so3 import exp_so3
 
 
 class CovarianceError(RuntimeError):
@@ -99,7 +100,7 @@ class State:
     slam: dict = field(default_factory=dict)          # track_id -> SlamFeature
     variables: list = field(default_factory=list)
     P: np.ndarray = None
-    # Centralized fusion (agent.fusion.centralized_state.JointCovariance): when set, P is a
+    # Centralized fusion (zenvio.agent.fusion.centralized_state.JointCovariance): when set, P is a
     # view of this agent's block of a joint covariance over several agents, and the
     # covariance functions below hand their work to that owner (None: single agent).
     joint: object = None
@@ -224,7 +225,6 @@ def ekf_factors(P: np.ndarray, cols: np.ndarray, H: np.ndarray, r: np.ndarray,
     ``cols``, r (m,), R (m, m) or None for unit (whitened) noise, as A (m, n) and
     dx (n,): with S = H P H^T + R = L L^T and A = L^-1 (P H^T)^T, the update is
     P <- P - A^T A and x <- x + dx (dx = A^T L^-1 r = K r). P is not changed here."""
-    from scipy.linalg import solve_triangular
 
     PHt = P[:, cols] @ H.T                       # (n, m)
     S = H @ PHt[cols, :]

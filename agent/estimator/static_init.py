@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 
 
-
 def gravity_aligned_rotation(accel_mean: np.ndarray) -> np.ndarray:
     """R_ItoG with yaw 0 such that R_ItoG @ accel_mean points along +z (specific force)."""
     z = accel_mean / np.linalg.norm(accel_mean)          # G's z axis expressed in I

@@ -2,7 +2,7 @@
 
 One joint EKF over every agent of the fleet, in one process: the joint state is all the
 agents' estimator states (IMU, clones, SLAM features) with ONE covariance including the
-cross-covariances (agent.fusion.centralized_state.JointCovariance). Each agent keeps its
+cross-covariances (zenvio.agent.fusion.centralized_state.JointCovariance). Each agent keeps its
 own Estimator (indp-slam: propagation eq 9, MSCKF eqs 15-17, FEJ SLAM §IV-B), but every
 covariance operation of it acts on the joint covariance, so an update on agent i's rows
 also corrects the agents correlated with it (§IV intro: "for the centralized case
@@ -30,7 +30,7 @@ All common features of one MSCKF step go into one joint update, before the agent
 MSCKF update (all clones are still in the state: the estimator's ``msckf_hook``).
 
 Public: CENTRALIZED_VARIANTS, CentralizedFleet, run_centralized (same shape as
-agent.fusion.inprocess.run_fleet_inprocess).
+zenvio.agent.fusion.inprocess.run_fleet_inprocess).
 """
 from __future__ import annotations
 
@@ -41,17 +41,18 @@ from typing import Callable
 import numpy as np
 from scipy.stats import chi2
 
-from agent.estimator.state import State
-from agent.estimator.updaters import chi2_threshold, compress
-from agent.fusion.centralized_state import JointCovariance
-from agent.fusion.common import View, chi2_of, pad_cols, robust_triangulate_views_batch, view_systems
-from agent.fusion.cooperative import CooperativeAgent
-from agent.fusion.inprocess import Lockstep, check_fleet_sensors
-from agent.fusion.options import FusionOptions
-from agent.pipeline import AgentRun
-from protocol.sensors import AgentSensors
+from zenvio.agent.estimator.state import State
+from zenvio.agent.estimator.updaters import chi2_threshold, compress
+from zenvio.agent.fusion.centralized_state import JointCovariance
+from zenvio.agent.fusion.cooperative import CooperativeAgent
+from zenvio.agent.fusion.inprocess import Lockstep, check_fleet_sensors, split_options
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.agent.fusion.views import View, chi2_of, pad_cols, robust_triangulate_views_batch, view_systems
+from zenvio.agent.pipeline import AgentRun
+from zenvio.agent.variants import CENTRALIZED, check_variant
+from zenvio.sensors import AgentSensors
 
-CENTRALIZED_VARIANTS: tuple[str, ...] = ("ce-cmsckf", "ce-cmsckf-cslam")
+CENTRALIZED_VARIANTS = CENTRALIZED  # the names live in zenvio.agent.variants
 
 
 class CentralizedAgent(CooperativeAgent):
@@ -97,8 +98,7 @@ class CentralizedFleet:
 
     def __init__(self, variant: str, sensors: list[AgentSensors], options: FusionOptions | None = None,
                  estimator_options=None):
-        if variant not in CENTRALIZED_VARIANTS:
-            raise ValueError(f"unknown centralized variant {variant!r}; valid: {', '.join(CENTRALIZED_VARIANTS)}")
+        check_variant(variant, CENTRALIZED, "centralized variant")
         check_fleet_sensors(variant, sensors)
         self.variant = variant
         self.cslam = variant == "ce-cmsckf-cslam"
@@ -366,7 +366,6 @@ def run_centralized(variant: str, sensors: list[AgentSensors], options=None, pro
     options: FusionOptions (association and delays, as the distributed fleet), or a dict
     {"fusion": FusionOptions | dict, "estimator": EstimatorOptions}, or None.
     """
-    from agent.fusion.inprocess import split_options
 
     fusion, estimator = split_options(options)
     return CentralizedFleet(variant, sensors, fusion, estimator).run(progress)

@@ -13,7 +13,7 @@ rows). Padding rows are zero, so full-width products leave them zero.
 
 Each attached State gets ``st.joint = self`` and ``st.P`` = a VIEW of its diagonal block,
 so every read the estimator does (gating, pose covariance, shares) sees the joint
-marginal; agent.estimator.state hands each covariance operation on such a State to the
+marginal; zenvio.agent.estimator.state hands each covariance operation on such a State to the
 method of the same name here:
 
 - propagation (eq 9) acts on the agent's IMU rows across ALL columns (P_Ix <- Phi P_Ix
@@ -22,15 +22,15 @@ method of the same name here:
   correlated agent (x_j <- x_j (+) dx_j);
 - cloning and invertible feature initialization add rows correlated with everything the
   agent is correlated with; marginalization deletes rows (the exact marginal).
-Error conventions are the State's (protocol/sensors.py: left/global rotation error).
+Error conventions are the State's (core/sensors.py: left/global rotation error).
 P is kept exactly symmetric by construction (mirror-image row/column writes).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from agent.estimator import state as sh
-from agent.estimator.state import Clone, State, Var
+from zenvio.agent.estimator import state as sh
+from zenvio.agent.estimator.state import Clone, State, Var
 
 
 class JointCovariance:

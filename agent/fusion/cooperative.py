@@ -15,7 +15,7 @@ window, adds the common-feature information of §IV-D:
   w_o = 0.001 (§V) or the optimal ones.
 
 Variant ``dc-full-history`` (§IV-F) adds loop closures to the others' past: every agent
-keeps their non-overlapping windows and 1 Hz keyframes (agent.fusion.history), queries
+keeps their non-overlapping windows and 1 Hz keyframes (zenvio.agent.fusion.history), queries
 the current frame against that history database too, and a consumed track linked to an
 old track of another agent uses that track's stored observations; each stored window
 involved is its own CI component (weight w_other), so the update stays consistent
@@ -29,7 +29,7 @@ Frames (FusionOptions.frames): with "shared" every agent estimates in the one wo
 and a peer's shares are used as received. With "own" each agent estimates in its own
 gravity-aligned frame; ``raw_latest`` keeps the peers' shares as sent (their frames) and
 ``latest`` only those of aligned peers, mapped into this frame with the peer's current
-4-dof transform and its covariance (agent.fusion.peer_frames); stored history windows are
+4-dof transform and its covariance (zenvio.agent.fusion.peer_frames); stored history windows are
 mapped at use time the same way (``_hwindow``). Keyframe association runs for every peer
 (descriptors are frame-free); the consumed linked tracks feed each peer's PeerFrame
 (``_align_peers``); nothing of a peer is fused before it is aligned. Every read of a
@@ -48,22 +48,29 @@ from collections import Counter, deque
 import numpy as np
 from scipy.stats import chi2
 
-from agent.estimator import state as sh
-from agent.estimator.camera import undistort, whitening
-from geometry.so3 import quat_to_rot
-from agent.fusion.ci import (OtherRobot, ci_ekf_update, feature_constraint, fixed_weights, naive_ekf_update,
-                             optimal_weights, split_projection_joint_many)
-from agent.fusion.common import (View, chi2_of, pad_cols, robust_triangulate_views_batch, view_system,
-                                 view_systems)
-from agent.fusion.exchange import AgentShare, make_share
-from agent.fusion.history import HistoryStore
-from agent.fusion.options import FusionOptions
-from agent.fusion.own_frames import OwnFramesMixin
-from agent.fusion.peer_frames import PeerFrame
-from places import Keyframe as PlacesKeyframe
-from places import KeyframeDatabase
-from protocol.codec import HistoryWindow, Keyframe as WireKeyframe
-from protocol.sensors import Calibration, CameraFrame, ImuData, InitialState, PoseEstimates
+from zenvio.agent.estimator import state as sh
+from zenvio.agent.estimator.camera import undistort, whitening
+from zenvio.agent.fusion.ci import (
+    OtherRobot,
+    ci_ekf_update,
+    feature_constraint,
+    fixed_weights,
+    naive_ekf_update,
+    optimal_weights,
+    split_projection_joint_many,
+)
+from zenvio.agent.fusion.exchange import AgentShare, make_share
+from zenvio.agent.fusion.history import PeerHistory
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.agent.fusion.own_frames import OwnFramesMixin
+from zenvio.agent.fusion.peer_frames import PeerFrame
+from zenvio.agent.fusion.views import View, chi2_of, pad_cols, robust_triangulate_views_batch, view_system, view_systems
+from zenvio.agent.variants import make_estimator
+from zenvio.geometry.so3 import quat_to_rot
+from zenvio.places import KeyframeDatabase, PlaceKeyframe
+from zenvio.protocol.messages import HistoryWindow
+from zenvio.protocol.messages import Keyframe as WireKeyframe
+from zenvio.sensors import Calibration, CameraFrame, ImuData, InitialState, PoseEstimates
 
 
 class CooperativeAgent(OwnFramesMixin):
@@ -81,7 +88,6 @@ class CooperativeAgent(OwnFramesMixin):
     def __init__(self, agent_id: int, calibration: Calibration, initial: InitialState,
                  calibrations: dict[int, Calibration], options: FusionOptions | None = None,
                  estimator_options=None, variant: str = "dc-cmsckf"):
-        from agent.variants import make_estimator
 
         self.agent_id = int(agent_id)
         self.calib = calibration
@@ -94,7 +100,7 @@ class CooperativeAgent(OwnFramesMixin):
         self.slam_common = variant in ("dc-cmsckf-cslam", "dc-full-window", "dc-full-history")
         self.slam_constraint = variant in ("dc-full-window", "dc-full-history")
         o = self.opts
-        self.history = (HistoryStore(o.places.replace(max_keyframes=o.history_max_keyframes, max_age_s=0.0),
+        self.history = (PeerHistory(o.places.replace(max_keyframes=o.history_max_keyframes, max_age_s=0.0),
                                      o.history_max_windows, o.history_keyframe_period_s)
                         if variant == "dc-full-history" else None)
         self.hassoc: dict[int, dict[int, int]] = {}      # my track -> {agent: their historical track}
@@ -109,7 +115,7 @@ class CooperativeAgent(OwnFramesMixin):
         self.db = KeyframeDatabase(self.opts.places)
         # Peers' shares as used (in this agent's frame) and as received (in theirs): the
         # same dict with frames = "shared"; with "own", latest holds only aligned peers,
-        # mapped with the peer's current transform (agent.fusion.peer_frames).
+        # mapped with the peer's current transform (zenvio.agent.fusion.peer_frames).
         self.latest: dict[int, AgentShare] = {}
         self.own_frames = self.opts.frames == "own"
         self.raw_latest: dict[int, AgentShare] = {} if self.own_frames else self.latest
@@ -144,7 +150,7 @@ class CooperativeAgent(OwnFramesMixin):
             self._map_peer(share.agent_id)
         kf = share.keyframe
         if kf is not None and len(kf.track_ids):
-            self.db.add(PlacesKeyframe(int(kf.agent_id), kf.frame_id, kf.t, kf.keypoints,
+            self.db.add(PlaceKeyframe(int(kf.agent_id), kf.frame_id, kf.t, kf.keypoints,
                                        kf.descriptors, kf.track_ids))
         if self.history is not None:
             self.history.add_window(share.window, in_order=True)

@@ -1,4 +1,4 @@
-"""What an agent shares after each frame, in the wire dataclasses of protocol/codec.py.
+"""What an agent shares after each frame, in the wire dataclasses of zenvio.protocol.messages.
 
 In-process the fleet hands these objects over directly; the Zenoh node can carry the same
 objects unchanged (keys ``zv/<fleet>/agent/<id>/{state,keyframe,window}``):
@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry.so3 import rot_to_quat
-from protocol.codec import HistoryWindow, Keyframe, StateSummary
+from zenvio.geometry.so3 import rot_to_quat
+from zenvio.protocol.messages import HistoryWindow, Keyframe, StateSummary
 
 
 @dataclass

@@ -25,9 +25,9 @@ from collections import OrderedDict, defaultdict
 
 import numpy as np
 
-from places import Keyframe as PlacesKeyframe
-from places import KeyframeDatabase, PlacesOptions
-from protocol.codec import HistoryWindow, Keyframe as WireKeyframe
+from zenvio.places import KeyframeDatabase, PlaceKeyframe, PlacesOptions
+from zenvio.protocol.messages import HistoryWindow
+from zenvio.protocol.messages import Keyframe as WireKeyframe
 
 
 def trim_window(w: HistoryWindow, keep: np.ndarray) -> HistoryWindow:
@@ -52,7 +52,7 @@ def trim_window(w: HistoryWindow, keep: np.ndarray) -> HistoryWindow:
     )
 
 
-class HistoryStore:
+class PeerHistory:
     """Per other agent: stored non-overlapping windows and 1 Hz keyframes (see module doc).
 
     max_windows: windows kept per agent (oldest evicted first); keyframe_period_s: at most
@@ -197,6 +197,6 @@ class HistoryStore:
         if not force and kf.t < last + self.keyframe_period_s - 1e-6:
             return False
         self._last_kf_t[a] = max(last, float(kf.t))
-        self.db.add(PlacesKeyframe(a, int(kf.frame_id), float(kf.t), kf.keypoints, kf.descriptors, kf.track_ids))
+        self.db.add(PlaceKeyframe(a, int(kf.frame_id), float(kf.t), kf.keypoints, kf.descriptors, kf.track_ids))
         self.stats["keyframes_stored"] += 1
         return True

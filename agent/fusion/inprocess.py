@@ -1,7 +1,7 @@
 """The cooperative fleet in one process, in lockstep by camera time (``zenvio run``).
 
 Every agent's frames are processed in (time, agent order) order; after each frame the
-agent shares what the Zenoh node would publish (agent.fusion.exchange.AgentShare), and
+agent shares what the Zenoh node would publish (zenvio.agent.fusion.exchange.AgentShare), and
 the others receive it ``delay_frames`` camera periods later (an agent shares after every
 ``share_every``-th frame of its own) (0: before their own frame
 at the same time, if they come later in the order). Same input, same run.
@@ -13,20 +13,23 @@ from typing import Callable
 
 import numpy as np
 
-from agent.fusion.cooperative import CooperativeAgent
-from agent.fusion.exchange import AgentShare
-from agent.fusion.options import FusionOptions
-from agent.pipeline import AgentRun, imu_slices
-from protocol.sensors import AgentSensors
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.fusion.cooperative import CooperativeAgent
+from zenvio.agent.fusion.exchange import AgentShare
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.agent.pipeline import AgentRun, imu_slices
+from zenvio.agent.variants import DISTRIBUTED, check_variant
+from zenvio.protocol import codec
+from zenvio.sensors import AgentSensors
 
-COOPERATIVE_VARIANTS: tuple[str, ...] = ("dc-cmsckf", "dc-cmsckf-cslam", "dc-full-window", "dc-full-history")
+COOPERATIVE_VARIANTS = DISTRIBUTED  # the names live in zenvio.agent.variants
 
 
 def check_fleet_sensors(variant: str, sensors: list[AgentSensors], frames: str = "shared") -> None:
     """A fleet run needs unique agent ids and every agent's sensors in the frame mode the
     fusion is set up for: ``frames`` = "shared" (one world frame; the default, and the only
     mode the centralized references accept) or "own" (FusionOptions.frames = "own": each agent in its
-    own frame, the transforms between them estimated by agent.fusion.peer_frames)."""
+    own frame, the transforms between them estimated by zenvio.agent.fusion.peer_frames)."""
     ids = [s.agent_id for s in sensors]
     if len(set(ids)) != len(ids):
         raise ValueError(f"agent ids must be unique, got {ids}")
@@ -89,7 +92,7 @@ class CooperativeFleet:
     no common update (the side-by-side baseline). tamper: optional
     callable(share, recipient_id) -> AgentShare | None applied to every delivery (tests
     inject wrong keyframes or drop messages with it). measure_bandwidth: encode every
-    share with protocol.codec (what Zenoh would carry, one copy per recipient) and count
+    share with zenvio.protocol.codec (what Zenoh would carry, one copy per recipient) and count
     the bytes into the runs' counters ``sent_bytes`` / ``received_bytes`` and
     ``bytes_by_type``.
     """
@@ -98,8 +101,7 @@ class CooperativeFleet:
                  estimator_options=None,
                  tamper: Callable[[AgentShare, int], AgentShare | None] | None = None,
                  measure_bandwidth: bool = False):
-        if variant not in COOPERATIVE_VARIANTS + ("indp-slam",):
-            raise ValueError(f"unknown cooperative variant {variant!r}; valid: {', '.join(COOPERATIVE_VARIANTS)}")
+        check_variant(variant, DISTRIBUTED + ("indp-slam",), "cooperative variant")
         self.options = options or FusionOptions()
         check_fleet_sensors(variant, sensors, self.options.frames)
         self.variant = variant
@@ -151,10 +153,7 @@ class CooperativeFleet:
                                  sim_duration_s=duration, counters=counters))
         return runs
 
-
     def _count_bytes(self, k: int, share: AgentShare, copies: int) -> None:
-        from protocol import codec
-
         for msg in (share.summary, share.keyframe, share.window):
             if msg is None:
                 continue
@@ -169,7 +168,7 @@ def run_fleet_inprocess(variant: str, sensors: list[AgentSensors], options=None,
     options: FusionOptions, or a dict {"fusion": FusionOptions | dict, "estimator":
     EstimatorOptions} (what a scenario's TOML tables give), or None for the defaults
     (with frames = "own" when the sensors are all in their own frames).
-    measure_bandwidth: also encode every share with protocol.codec and put the bytes into
+    measure_bandwidth: also encode every share with zenvio.protocol.codec and put the bytes into
     each run's counters (sent_bytes, received_bytes, sent_Bps, received_Bps,
     sent_bytes_<message kind>) — what the Zenoh fleet would carry.
     """
@@ -188,8 +187,6 @@ def fusion_for_sensors(fusion: FusionOptions | None, sensors: list[AgentSensors]
 
 
 def split_options(options):
-    from agent.estimator import EstimatorOptions
-
     if options is None:
         return None, None
     if isinstance(options, FusionOptions):

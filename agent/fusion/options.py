@@ -3,8 +3,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from places import PlacesOptions
+from zenvio.agent.fusion.peer_frames import PeerFrameOptions
 from zenvio.config import from_mapping
+from zenvio.places import PlacesOptions
 
 WEIGHTS = ("fixed", "trace", "det", "naive")
 # what --ci-weights offers (naive ignores the cross-correlations: comparisons only)
@@ -23,7 +24,7 @@ class FusionOptions:
     """w_other: fixed CI weight of each other robot (paper §V: 0.001); weights: "fixed", the
     optimal "trace" / "det" criterion ([24]: per update, the weights that minimize the
     trace / log-determinant of the posterior, searched from the fixed ones and never worse
-    than them; agent.fusion.ci.optimal_weights), or "naive" (plain EKF ignoring the unknown
+    than them; zenvio.agent.fusion.ci.optimal_weights), or "naive" (plain EKF ignoring the unknown
     cross-correlations: inconsistent, for comparison only); w_other_constraint and
     constraint_sigma_m: CI weight and synthetic noise (m) of the SLAM-feature constraint
     update of dc-full-window (paper §V: 0.005, 2 cm); delay_frames: frames between an agent
@@ -37,7 +38,7 @@ class FusionOptions:
 
     frames: "shared" (every agent in one world frame: the peers' data are used as sent) or
     "own" (each agent in its own gravity-aligned frame: the 4-dof transform to each peer
-    is estimated from common features first, agent.fusion.peer_frames, and a peer is fused
+    is estimated from common features first, zenvio.agent.fusion.peer_frames, and a peer is fused
     only once aligned). align_*: that estimator's settings (PeerFrameOptions without the
     prefix: max_pairs, every, min_inliers, inlier_threshold_m, max_yaw_sigma_deg,
     max_pos_sigma_m, max_point_sigma_m); unused with frames = "shared".
@@ -109,8 +110,7 @@ class FusionOptions:
             raise ValueError(f"fusion option gate_prob must be in (0, 1), got {self.gate_prob}")
 
     def peer_frame_options(self):
-        """The align_* settings as agent.fusion.peer_frames.PeerFrameOptions."""
-        from agent.fusion.peer_frames import PeerFrameOptions
+        """The align_* settings as zenvio.agent.fusion.peer_frames.PeerFrameOptions."""
 
         return PeerFrameOptions(max_pairs=self.align_max_pairs, every=self.align_every,
                                 min_inliers=self.align_min_inliers,

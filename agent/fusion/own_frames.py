@@ -1,8 +1,8 @@
 """frames = "own" for CooperativeAgent: the peers' transforms and mapping their data.
 
-Mixed into agent.fusion.cooperative.CooperativeAgent (it reads and sets that agent's
+Mixed into zenvio.agent.fusion.cooperative.CooperativeAgent (it reads and sets that agent's
 ``raw_latest``, ``latest``, ``peer_frames``, ``history``, ``est`` …; see its docstring,
-"Frames"): per peer a PeerFrame (agent.fusion.peer_frames) is fed pairs of the common
+"Frames"): per peer a PeerFrame (zenvio.agent.fusion.peer_frames) is fed pairs of the common
 features triangulated separately in both frames, and once aligned the peer's shares and
 stored windows are mapped into this agent's frame with the transform's covariance.
 """
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.fusion.common import View
-from agent.fusion.peer_frames import PeerFrame, transform_share, transform_window, view_point
+from zenvio.agent.fusion.peer_frames import PeerFrame, transform_share, transform_window, view_point
+from zenvio.agent.fusion.views import View
 
 
 class OwnFramesMixin:

@@ -1,6 +1,6 @@
 """Own-frame fusion (``frames = "own"``): the 4-dof transform to each peer, and its use.
 
-Every agent estimates in its own gravity-aligned frame G_i (DESIGN.md "Frames"), so a
+Every agent estimates in its own gravity-aligned frame G_i (ARCHITECTURE.md "Frames, time and ground truth"), so a
 peer j's shared clone poses, SLAM features and covariance are in G_j. Before fusing them
 the agent estimates T_GjtoGi — yaw psi and translation t, x_Gi = R_z(psi) x_Gj + t (CM
 paper §V-B, eq 26; the solver is geometry/align4dof, shared with the hub) — from the
@@ -16,7 +16,7 @@ features both have seen:
   (same own clones, same peer window) have the exact joint covariance B_k P_cc B_l^T
   (B = A H_x), pairs of different frames an unknown correlation, so Σ_T takes the exact
   group terms and a covariance-intersection bound across groups (grouped_common_bound;
-  without group data, a per-point bound in geometry.align4dof.align_4dof_wls) — the
+  without group data, a per-point bound in zenvio.geometry.align4dof.align_4dof_wls) — the
   drift is never divided by the number of points. Assumed: the two agents' pose errors
   within one pair are uncorrelated (true before they fuse each other; later estimates are
   only taken when tighter, see PeerFrame.update).
@@ -30,7 +30,7 @@ features both have seen:
 - At use time the peer's data are mapped into G_i with the current T:
   R' = R_z R, p' = R_z p + t, v' = R_z v, biases unchanged, SLAM features like p, and
   P' = J_x P J_x^T + J_T Σ_T J_T^T (left/global perturbation R = Exp(dθ) R_hat of
-  protocol/sensors.py: dθ' = R_z dθ + e_z dpsi, dp' = R_z dp + e_z x (R_z p) dpsi + dt).
+  core/sensors.py: dθ' = R_z dθ + e_z dpsi, dp' = R_z dp + e_z x (R_z p) dpsi + dt).
   One J_T Σ_T J_T^T spans the whole transformed block: every clone and feature moves with
   the same T, so their T errors are fully correlated. The result enters the CI update
   unchanged as the "other robot" component, which is conservative about the unknown
@@ -44,9 +44,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.fusion.common import View, pad_cols, robust_triangulate_views, view_system
-from geometry.align4dof import Align4DofOptions, align_4dof_wls, ransac_align_4dof, yaw_matrix
-from geometry.so3 import quat_to_rot, rot_to_quat
+from zenvio.agent.fusion.views import View, pad_cols, robust_triangulate_views, view_system
+from zenvio.geometry.align4dof import Align4DofOptions, align_4dof_wls, ransac_align_4dof, yaw_matrix
+from zenvio.geometry.so3 import quat_to_rot, rot_to_quat
 
 _EZ = np.array([0.0, 0.0, 1.0])
 
@@ -164,7 +164,7 @@ def _map_points(x: np.ndarray, T: FrameTransform) -> np.ndarray:
 
 
 def transform_window(w, T: FrameTransform):
-    """A HistoryWindow (protocol/codec) with clones, their covariance and SLAM features in G_i."""
+    """A HistoryWindow (zenvio.protocol.messages) with clones, their covariance and SLAM features in G_i."""
     q, p = _map_poses(w.clone_q_ItoG, w.clone_p_IinG, T)
     kinds, vecs = _clones_layout(w.clone_p_IinG)
     cov = transform_covariance(w.clone_covariance, kinds, vecs, T) if len(kinds) else np.asarray(w.clone_covariance)
@@ -173,7 +173,7 @@ def transform_window(w, T: FrameTransform):
 
 
 def transform_summary(s, T: FrameTransform):
-    """A StateSummary (protocol/codec) in G_i: IMU pose and velocity, clones, SLAM features,
+    """A StateSummary (zenvio.protocol.messages) in G_i: IMU pose and velocity, clones, SLAM features,
     covariance (15 + 6K + 3S) with Σ_T."""
     kinds, vecs = _summary_layout(s)
     imu = np.asarray(s.imu_state, float).copy()

@@ -13,17 +13,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
-from protocol import codec, keys
-from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
 from tests.integration.procs import read_events, stop_process_groups, wait_for
+from zenvio.protocol import codec, keys, messages
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
 
 REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
 
 
 def spawn(tmp: Path, agent_id: str, fleet: str, listen: int, connect: list[int], *extra: str) -> subprocess.Popen:
-    cmd = [PY, "-m", "agent.node_cli", "--synthetic", "120", "--id", agent_id, "--fleet", fleet,
+    cmd = [PY, "-m", "zenvio.agent.node_cli", "--synthetic", "120", "--id", agent_id, "--fleet", fleet,
            "--listen", loopback_endpoint(listen), "--events", str(tmp / f"{agent_id}.jsonl"),
            "--report", str(tmp / f"{agent_id}.json"), "--state-hz", "5", "--keyframe-hz", "5", *extra]
     for c in connect:
@@ -102,8 +103,6 @@ def test_three_agents_exchange_see_joins_and_leaves_and_survive_sigkill(tmp_path
 
 @pytest.mark.timeout(60)
 def test_bad_payloads_are_refused_counted_logged_once_and_history_is_served(tmp_path):
-    import zenoh
-
     fleet = f"g{os.getpid()}"
     port, my_port = free_tcp_port(), free_tcp_port()
     proc = spawn(tmp_path, "a", fleet, port, [], "--window-s", "0.5")
@@ -113,7 +112,7 @@ def test_bad_payloads_are_refused_counted_logged_once_and_history_is_served(tmp_
             token = s.liveliness().declare_token(keys.alive_key(fleet, "agent", "evil"))  # noqa: F841 (kept alive)
             wait_for(lambda: membership_events(tmp_path, "a", "join", "evil"), what="a sees the test peer")
             time.sleep(0.3)
-            good = codec.encode(codec.StateSummary("evil", 0, 1.0, np.r_[0, 0, 0, 1.0, np.zeros(12)], np.zeros(0),
+            good = codec.encode(messages.StateSummary("evil", 0, 1.0, np.r_[0, 0, 0, 1.0, np.zeros(12)], np.zeros(0),
                                                    np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0, np.int64),
                                                    np.zeros((0, 3)), np.eye(15)))
             # A well-formed payload from a future schema version (valid CRC).
@@ -131,7 +130,7 @@ def test_bad_payloads_are_refused_counted_logged_once_and_history_is_served(tmp_
             s.put(key, good)
             time.sleep(1.0)
             # History served by the queryable: windows and feature history of given tracks.
-            req = codec.HistoryRequest("evil", 1, 0.0, 1e9)
+            req = messages.HistoryRequest("evil", 1, 0.0, 1e9)
             windows = [codec.decode("HistoryWindow", r.ok.payload.to_bytes())
                        for r in s.get(keys.agent_history_key(fleet, "a"), payload=codec.encode(req),
                                       encoding=zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("zenvio.v1.HistoryRequest"),
@@ -140,7 +139,7 @@ def test_bad_payloads_are_refused_counted_logged_once_and_history_is_served(tmp_
             ends = [w.t_end for w in windows]
             assert all(w2.t_start >= w1.t_end - 1e-9 for w1, w2 in zip(windows, windows[1:])), "windows overlap"
             tracks = windows[0].obs_track_ids[:3]
-            freq = codec.FeatureHistoryRequest("evil", 2, tracks, 0.0, ends[-1])
+            freq = messages.FeatureHistoryRequest("evil", 2, tracks, 0.0, ends[-1])
             replies = [codec.decode("FeatureHistoryResponse", r.ok.payload.to_bytes())
                        for r in s.get(keys.agent_history_key(fleet, "a"), payload=codec.encode(freq),
                                       encoding=zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(

@@ -6,19 +6,32 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import psutil
 import pytest
+import zenoh
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
 from threadpoolctl import threadpool_limits
+
+from zenvio.agent.pipeline import run_agent
+from zenvio.protocol import codec
+from zenvio.protocol.recording import read_sensors
+from zenvio.protocol.traffic import read_recorded, replay
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def _fleet_cmd(tmp: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "zenvio.fleet", "--report", str(tmp / "report.json"), "--workdir",
+    return [sys.executable, "-m", "zenvio.cli.fleet", "--report", str(tmp / "report.json"), "--workdir",
             str(tmp / "work"), "--fleet", f"f{os.getpid()}", "-q", *extra]
 
 
@@ -32,7 +45,7 @@ def test_fleet_signal_stops_every_agent_no_orphans(tmp_path, sig):
     deadline = time.monotonic() + 30
     agents = []
     while time.monotonic() < deadline:
-        agents = [c for c in parent.children(recursive=True) if "agent.node_cli" in " ".join(c.cmdline())]
+        agents = [c for c in parent.children(recursive=True) if "zenvio.agent.node_cli" in " ".join(c.cmdline())]
         started = [p for p in (tmp_path / "work").glob("agent_*.jsonl") if '"start"' in p.read_text()]
         if len(agents) == 3 and len(started) == 3:
             break
@@ -58,7 +71,7 @@ def test_agents_stop_when_the_fleet_process_is_killed_outright(tmp_path):
     deadline = time.monotonic() + 30
     agents = []
     while time.monotonic() < deadline and len(agents) < 2:
-        agents = [c for c in parent.children(recursive=True) if "agent.node_cli" in " ".join(c.cmdline())]
+        agents = [c for c in parent.children(recursive=True) if "zenvio.agent.node_cli" in " ".join(c.cmdline())]
         time.sleep(0.1)
     assert len(agents) == 2
     proc.kill()  # no chance to clean up
@@ -71,8 +84,6 @@ def test_agents_stop_when_the_fleet_process_is_killed_outright(tmp_path):
 
 @pytest.mark.timeout(120)
 def test_fleet_records_traffic_with_schemas_and_replay_reproduces_it(tmp_path):
-    from mcap.reader import make_reader
-
     rec = tmp_path / "traffic.mcap"
     env = dict(os.environ, OMP_NUM_THREADS="1")
     out = subprocess.run(_fleet_cmd(tmp_path, "--synthetic-agents", "2", "--synthetic", "3", "--speed", "2",
@@ -93,10 +104,6 @@ def test_fleet_records_traffic_with_schemas_and_replay_reproduces_it(tmp_path):
     assert {"zv/f%d/agent/0/state" % os.getpid(), "zv/f%d/agent/1/keyframe" % os.getpid()} <= topics
 
     # The schema in the file alone decodes the messages (what Foxglove / mcap tools do).
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-    from protocol import codec
-    from protocol.traffic import read_recorded, replay
 
     sch = next(s for s in summary.schemas.values() if s.name == "zenvio.v1.StateSummary")
     fds = descriptor_pb2.FileDescriptorSet.FromString(sch.data)
@@ -109,11 +116,7 @@ def test_fleet_records_traffic_with_schemas_and_replay_reproduces_it(tmp_path):
     assert state and cls.FromString(state[0]).schema_version == codec.SCHEMA_VERSION
 
     # Replay into a fresh session: the same payloads arrive, byte for byte, in order per key.
-    import threading
 
-    import zenoh
-
-    from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
 
     port = free_tcp_port()
     with zenoh.open(build_config(ZenohOptions(listen=[loopback_endpoint(port)]))) as rx, \
@@ -138,27 +141,9 @@ def test_fleet_records_traffic_with_schemas_and_replay_reproduces_it(tmp_path):
     assert sorted(got) == sorted((k, d) for k, s, t, d in recorded)
 
 
-def _have_estimator_stack() -> bool:
-    try:
-        import agent.variants  # noqa: F401
-        import protocol.recording  # noqa: F401
-        import sim.recording  # noqa: F401
-        import sim.simulate  # noqa: F401
-    except ModuleNotFoundError:
-        return False
-    return True
-
-
 @pytest.mark.timeout(200)
-@pytest.mark.skipif(not _have_estimator_stack(), reason="needs sim.simulate, sim.recording, agent.variants")
 @pytest.mark.parametrize("variant", ["indp", "indp-slam"])
 def test_fleet_trajectories_identical_to_run(tmp_path, variant):
-    from agent.pipeline import run_agent
-    from protocol.recording import read_sensors
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-
     rec = tmp_path / "sim.mcap"
     write_recording(rec, simulate(load_scenario("ar_table", duration_s=4.0), 1))
     env = dict(os.environ, OMP_NUM_THREADS="1")

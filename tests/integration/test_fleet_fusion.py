@@ -20,13 +20,23 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
+from zenvio.agent.node import Impairment
+from zenvio.agent.node_fusion import ShareAssembler, new_clones_window
+from zenvio.agent.pipeline import run_agent
+from zenvio.eval.metrics import ate
+from zenvio.protocol import codec, messages
+from zenvio.protocol.recording import read_sensors
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import read_truth, write_recording
+
 REPO = Path(__file__).resolve().parents[2]
 SEED, DURATION_S, FEATURES = 0, 10.0, 150
 
 
 def _fleet(tmp: Path, rec: Path, name: str, *extra: str) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "zenvio.fleet", "--input", str(rec), "--variant", "dc-full-window", "--fast",
+    cmd = [sys.executable, "-m", "zenvio.cli.fleet", "--input", str(rec), "--variant", "dc-full-window", "--fast",
            "--report", str(tmp / f"{name}.json"), "--workdir", str(tmp / name), "--fleet", f"ff{os.getpid()}{name}",
            "-q", *extra]
     out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, timeout=120)
@@ -36,13 +46,6 @@ def _fleet(tmp: Path, rec: Path, name: str, *extra: str) -> dict:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    from agent.pipeline import run_agent
-    from eval.metrics import ate
-    from protocol.recording import read_sensors
-    from sim.recording import read_truth, write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-
     tmp = tmp_path_factory.mktemp("fleet_fusion")
     rec = tmp / "sim.mcap"
     write_recording(rec, simulate(load_scenario("ar_table", duration_s=DURATION_S, camera__max_features=FEATURES),
@@ -103,10 +106,6 @@ def test_drops_and_delay_are_applied_and_estimates_stay_consistent(runs):
 
 @pytest.mark.timeout(120)
 def test_uplink_per_agent_within_budget_on_the_default_scenario(tmp_path):
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-
     rec = tmp_path / "sim25.mcap"
     write_recording(rec, simulate(load_scenario("ar_table", duration_s=5.0), SEED))
     rep = _fleet(tmp_path, rec, "default")
@@ -121,7 +120,6 @@ def test_uplink_per_agent_within_budget_on_the_default_scenario(tmp_path):
 
 def _share_parts(seq: int, clone_t, rng, slam: int = 1):
     """A sliding window as an agent would share it: (summary, full window, keyframe)."""
-    from protocol import codec
 
     K = len(clone_t)
     n = 15 + 6 * K + 3 * slam
@@ -138,18 +136,16 @@ def _share_parts(seq: int, clone_t, rng, slam: int = 1):
     slam_ids = np.arange(100, 100 + slam, dtype=np.int64)
     slam_p = rng.normal(size=(slam, 3))
     t = float(clone_t[-1])
-    summary = codec.StateSummary("1", seq, t, np.r_[0, 0, 0, 1.0, np.zeros(12)], np.asarray(clone_t, float), q, p,
+    summary = messages.StateSummary("1", seq, t, np.r_[0, 0, 0, 1.0, np.zeros(12)], np.asarray(clone_t, float), q, p,
                                  slam_ids, slam_p, P)
-    window = codec.HistoryWindow("1", seq, float(clone_t[0]), t, np.asarray(clone_t, float), q, p,
+    window = messages.HistoryWindow("1", seq, float(clone_t[0]), t, np.asarray(clone_t, float), q, p,
                                  P[15:15 + 6 * K, 15:15 + 6 * K], slam_ids, slam_p, oc, ids, uv,
                                  np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
-    kf = codec.Keyframe("1", seq, t, q[-1], p[-1], np.eye(6), ids[:4], uv[:4], np.zeros((4, 32), np.uint8))
+    kf = messages.Keyframe("1", seq, t, q[-1], p[-1], np.eye(6), ids[:4], uv[:4], np.zeros((4, 32), np.uint8))
     return summary, window, kf
 
 
 def _wire(msg):
-    from protocol import codec
-
     return codec.decode(codec.kind_of(msg), codec.encode(msg))
 
 
@@ -158,8 +154,6 @@ def _obs_set(w):
 
 
 def test_new_clone_windows_rebuild_the_shared_sliding_window():
-    from agent.node_fusion import ShareAssembler, new_clones_window
-
     rng = np.random.default_rng(0)
     asm = ShareAssembler("0")
     last = None
@@ -182,8 +176,6 @@ def test_new_clone_windows_rebuild_the_shared_sliding_window():
 
 
 def test_incomplete_shares_follow_the_documented_policy():
-    from agent.node_fusion import ShareAssembler, new_clones_window
-
     rng = np.random.default_rng(1)
     asm = ShareAssembler("0")
     times = np.round(np.arange(0, 2.0, 0.1), 6)
@@ -212,8 +204,6 @@ def test_incomplete_shares_follow_the_documented_policy():
 
 
 def test_impairment_drops_are_seeded_and_near_the_rate():
-    from agent.node import Impairment
-
     def draws(seed):
         imp = Impairment(0.1, seed, "2")
         return [imp.drops(s, k) for s in ("0", "1") for k in Impairment.KINDS for _ in range(400)]

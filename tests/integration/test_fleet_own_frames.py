@@ -16,20 +16,20 @@ from pathlib import Path
 
 import pytest
 
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
+
 REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.timeout(240)
 def test_own_frame_fleet_aligns_every_peer_then_fuses_consistently(tmp_path):
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-
     rec = tmp_path / "own.mcap"
     cfg = load_scenario("ar_table", duration_s=10.0, camera__max_features=150, frames="own")
     write_recording(rec, simulate(cfg, 0))
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "zenvio.fleet", "--input", str(rec), "--variant", "dc-full-window", "--fast",
+    cmd = [sys.executable, "-m", "zenvio.cli.fleet", "--input", str(rec), "--variant", "dc-full-window", "--fast",
            "--report", str(tmp_path / "r.json"), "--workdir", str(tmp_path / "w"), "--fleet", f"own{os.getpid()}",
            "-q"]
     out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, timeout=200)

@@ -15,9 +15,12 @@ import sys
 from pathlib import Path
 
 import pytest
+import zenoh
 
-from protocol.zenoh_config import free_tcp_port
 from tests.integration.procs import stop_process_groups, wait_for
+from zenvio.cli.main import build_parser
+from zenvio.hub.service.store import HistoryStore
+from zenvio.protocol.zenoh_config import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -48,8 +51,6 @@ def readme_commands() -> list[list[str]]:
 
 
 def test_every_zenvio_command_in_deploy_parses_and_names_shipped_files():
-    from zenvio.cli import build_parser
-
     parser = build_parser()
     units = {u.name: exec_lines(u) for u in UNITS}
     assert {"zenvio-router.service", "zenvio-router-python.service", "zenvio-hub.service",
@@ -75,8 +76,6 @@ def test_every_zenvio_command_in_deploy_parses_and_names_shipped_files():
 
 
 def test_the_zenoh_configs_load():
-    import zenoh
-
     for path in sorted((DEPLOY / "zenoh").glob("*.json5")):
         zenoh.Config.from_file(str(path))  # raises on a key zenoh does not know
 
@@ -139,8 +138,6 @@ def _read(path: Path) -> str:
 
 
 def _hub_windows(db: Path) -> int:
-    from hub.store import HistoryStore
-
     if not db.exists():
         return 0
     with HistoryStore(db) as s:

@@ -9,7 +9,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import read_truth, write_recording
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -17,7 +23,7 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.mark.timeout(90)
 def test_fleet_with_hub_stores_every_window_and_reports_the_merge(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "zenvio.fleet", "--report", str(tmp_path / "report.json"), "--workdir",
+    cmd = [sys.executable, "-m", "zenvio.cli.fleet", "--report", str(tmp_path / "report.json"), "--workdir",
            str(tmp_path / "work"), "--fleet", f"fh{os.getpid()}", "-q", "--synthetic-agents", "2",
            "--synthetic", "6", "--speed", "2", "--window-s", "0.5", "--hub", "--hub-consolidation", "0.5"]
     out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, timeout=80)
@@ -47,18 +53,12 @@ def test_fleet_with_hub_on_simulated_agents_in_own_frames_merges_them(tmp_path):
     frame: the hub's Initialization-level merge finds the transform between the frames,
     and the fleet report puts each agent's final pose in the root's frame (scored here
     against the simulation's truth)."""
-    import numpy as np
-    from scipy.spatial.transform import Rotation
-
-    from sim.recording import read_truth, write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     rec = tmp_path / "ar.mcap"
     cfg = load_scenario("ar_table", duration_s=10.0, frames="own", agents__count=2, camera__max_features=150)
     write_recording(rec, simulate(cfg, 2))
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "zenvio.fleet", "--input", str(rec), "--variant", "indp-slam", "--fast", "--hub",
+    cmd = [sys.executable, "-m", "zenvio.cli.fleet", "--input", str(rec), "--variant", "indp-slam", "--fast", "--hub",
            "--hub-consolidation", "0.5",
            "--report", str(tmp_path / "report.json"), "--workdir", str(tmp_path / "work"), "--fleet",
            f"fr{os.getpid()}", "-q"]

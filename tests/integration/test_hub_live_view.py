@@ -7,29 +7,30 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from scipy.spatial.transform import Rotation
 
-from eval.rerun_log import RunVisualizer, count_rows, read_column
-from protocol import codec, keys
-from protocol.traffic import encoding_for
-from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port
 from tests.integration.procs import wait_for
-from zenvio.demo import LiveFleetView, attach_live_view
+from zenvio.cli.demo import LiveFleetView, attach_live_view
+from zenvio.cli.fleet import FleetOptions, run_fleet
+from zenvio.eval.rerun_log import RunVisualizer, count_rows, read_column
+from zenvio.protocol import codec, keys, messages
+from zenvio.protocol.traffic import encoding_for
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port
 
 
-def _state(aid: str, seq: int, t: float, p) -> codec.StateSummary:
-    return codec.StateSummary(aid, seq, t, np.r_[0, 0, 0, 1.0, p, np.zeros(9)], np.zeros(0), np.zeros((0, 4)),
+def _state(aid: str, seq: int, t: float, p) -> messages.StateSummary:
+    return messages.StateSummary(aid, seq, t, np.r_[0, 0, 0, 1.0, p, np.zeros(9)], np.zeros(0), np.zeros((0, 4)),
                               np.zeros((0, 3)), np.arange(3), np.eye(3) + float(seq), np.eye(24) * 1e-4)
 
 
 @pytest.mark.timeout(60)
 def test_live_view_logs_poses_keyframes_and_merges_into_the_rrd(tmp_path):
-    import zenoh
-
     fleet = f"lv{free_tcp_port()}"
     live = LiveFleetView(RunVisualizer("t", "save", tmp_path / "live.rrd"), fleet)
     session = zenoh.open(build_config(ZenohOptions(connect=[live.endpoint])))
@@ -42,15 +43,15 @@ def test_live_view_logs_poses_keyframes_and_merges_into_the_rrd(tmp_path):
             for a in ("0", "1"):
                 pubs[(a, "state")].put(codec.encode(_state(a, k, 0.5 * k, [0.1 * k, int(a), 0.0])))
         for k in range(3):
-            kf = codec.Keyframe("1", 5 * k, 0.5 * k, np.array([0, 0, 0, 1.0]), np.array([k, 1.0, 0]), np.eye(6),
+            kf = messages.Keyframe("1", 5 * k, 0.5 * k, np.array([0, 0, 0, 1.0]), np.array([k, 1.0, 0]), np.eye(6),
                                 np.arange(4), np.zeros((4, 2)), np.zeros((4, 32), np.uint8))
             pubs[("1", "keyframe")].put(codec.encode(kf))
         wait_for(lambda: live.counts["StateSummary"] == 20 and live.counts["Keyframe"] == 3, 10,
                  f"the states and keyframes logged (got {live.counts})")
         q = Rotation.from_euler("z", 0.7).as_quat()
-        merge = codec.MergeResult("hub", 1, time.time(), "0", [
-            codec.AgentTransform("0", np.array([0, 0, 0, 1.0]), np.zeros(3), np.zeros((6, 6))),
-            codec.AgentTransform("1", q, np.array([2.0, -1.0, 0.5]), np.eye(6) * 1e-3)], common_features=42)
+        merge = messages.MergeResult("hub", 1, time.time(), "0", [
+            messages.AgentTransform("0", np.array([0, 0, 0, 1.0]), np.zeros(3), np.zeros((6, 6))),
+            messages.AgentTransform("1", q, np.array([2.0, -1.0, 0.5]), np.eye(6) * 1e-3)], common_features=42)
         pubs["merge"].put(codec.encode(merge))
         wait_for(lambda: live.counts == {"StateSummary": 20, "Keyframe": 3, "MergeResult": 1}, 10,
                  f"everything logged (got {live.counts})")
@@ -88,7 +89,6 @@ def test_live_view_serves_a_running_fleet_with_hub_to_a_late_viewer(tmp_path):
     """The demo's wiring (attach_live_view) on a real fleet: 2 agent processes and the hub
     connect to the view; it serves gRPC; a headless rerun client that connects after the
     fleet ended still receives every pose, and the tee'd .rrd holds the same."""
-    from zenvio.fleet import FleetOptions, run_fleet
 
     viz = RunVisualizer("t", "serve", tmp_path / "fleet.rrd", port=free_tcp_port())
     live = LiveFleetView(viz, f"ls{free_tcp_port()}")
@@ -128,8 +128,6 @@ def test_live_view_serves_a_running_fleet_with_hub_to_a_late_viewer(tmp_path):
 
 
 def _rows(path: Path) -> dict:
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:

@@ -8,24 +8,22 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 from scipy.spatial.transform import Rotation
 
-from hub.history_queries import query_hub
-from hub.node import HubNode
-from hub.store import expand_id_runs
-from hub.service_options import HubOptions
-from protocol import codec, keys
-from protocol.traffic import encoding_for
-from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
 from tests.unit.test_hub_service_consolidate import R_CtoI, make_agent, p_CinI, room_landmarks
+from zenvio.hub.service.history_queries import query_hub
+from zenvio.hub.service.node import HubNode
+from zenvio.hub.service.options import HubOptions
+from zenvio.hub.service.store import expand_id_runs
+from zenvio.protocol import codec, keys, messages
+from zenvio.protocol.traffic import encoding_for
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from zenvio.sensors import Calibration, CameraModel, ImuNoise
 
 
 @pytest.mark.timeout(60)
 def test_history_queries_and_merge_from_stored_history(tmp_path):
-    import zenoh
-
-    from protocol.sensors import Calibration, CameraModel, ImuNoise
-
     rng = np.random.default_rng(3)
     L, D = room_landmarks(rng)
     yaw, p = -0.9, np.array([0.5, 1.5, -0.2])
@@ -48,24 +46,24 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
         cam = CameraModel(640, 480, 450.0, 450.0, 320.0, 240.0)
         calib = Calibration(cam, R_CtoI, p_CinI, ImuNoise(1e-3, 1e-4, 1e-2, 1e-3))
         for aid in ("0", "1"):
-            info = codec.AgentInfo(aid, "agent", "test", [], calib)
-            hub._ingest(keys.agent_key(fleet, aid, "info"), codec.encode(info))
+            info = messages.AgentInfo(aid, "agent", "test", [], calib)
+            hub.ingest.ingest(keys.agent_key(fleet, aid, "info"), codec.encode(info))
         for w in w0 + w1:
-            assert hub.store_window(w, codec.encode(w), source="live")
+            assert hub.ingest.store_window(w, codec.encode(w), source="live")
         for kf in k0 + [k for k in k1 if k is not held_out]:
-            assert hub.store_keyframe(kf, codec.encode(kf))
-        assert not hub.store_window(w0[0], codec.encode(w0[0]), source="live"), "re-delivery stored twice"
-        clash = codec.HistoryWindow(**{**w0[2].__dict__, "t_start": 100.0, "t_end": 101.0})
-        assert not hub.store_window(clash, codec.encode(clash), source="live")
-        assert hub.conflicts == {"0": 1}
+            assert hub.ingest.store_keyframe(kf, codec.encode(kf))
+        assert not hub.ingest.store_window(w0[0], codec.encode(w0[0]), source="live"), "re-delivery stored twice"
+        clash = messages.HistoryWindow(**{**w0[2].__dict__, "t_start": 100.0, "t_end": 101.0})
+        assert not hub.ingest.store_window(clash, codec.encode(clash), source="live")
+        assert hub.ingest.conflicts == {"0": 1}
         # an agent whose wire id is not an integer gets a durable store number
-        named = codec.HistoryWindow(**{**w0[0].__dict__, "agent_id": "phone-a"})
-        assert hub.store_window(named, codec.encode(named), source="live")
+        named = messages.HistoryWindow(**{**w0[0].__dict__, "agent_id": "phone-a"})
+        assert hub.ingest.store_window(named, codec.encode(named), source="live")
         time.sleep(0.5)  # the client's subscription reaches the hub
 
         rows = query_hub(client, fleet, kind="window", agent="0")
         assert [a["record_id"] for a, _ in rows] == [w.window_id for w in w0]
-        assert all(isinstance(m, codec.HistoryWindow) and m.agent_id == "0" for _, m in rows)
+        assert all(isinstance(m, messages.HistoryWindow) and m.agent_id == "0" for _, m in rows)
         assert np.allclose(rows[3][1].clone_p_IinG, w0[3].clone_p_IinG)
         # time range: windows overlapping [3.05, 5.05] s
         rows = query_hub(client, fleet, kind="window", agent="1", t_range=(3.05, 5.05))
@@ -78,7 +76,7 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
         assert query_hub(client, fleet, kind="window", agent="0", limit=2)[1][0]["record_id"] == 1
         # the agents' own request type works against the hub too
         replies = client.get(keys.hub_key(fleet, "history"),
-                             payload=codec.encode(codec.HistoryRequest("c", 1, 0.0, 2.0, "0")),
+                             payload=codec.encode(messages.HistoryRequest("c", 1, 0.0, 2.0, "0")),
                              encoding=encoding_for("HistoryRequest"), consolidation=zenoh.ConsolidationMode.NONE,
                              timeout=5.0)
         got = sorted(codec.decode("HistoryWindow", r.ok.payload.to_bytes()).window_id for r in replies)
@@ -89,7 +87,7 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
         assert rows and all(a["agent_id"] == "0" for a, _ in rows)
         pairs = np.array(rows[0][0]["pairs"])
         assert len(pairs) >= 15 and np.mean(pairs[:, 0] - 10_000 == pairs[:, 1]) > 0.95
-        assert isinstance(rows[0][1], codec.Keyframe) and rows[0][1].agent_id == "0"
+        assert isinstance(rows[0][1], messages.Keyframe) and rows[0][1].agent_id == "0"
         with pytest.raises(ValueError, match="kind"):
             query_hub(client, fleet, kind="bogus")
         rows = query_hub(client, fleet, kind="window", agent="phone-a")
@@ -99,7 +97,7 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
         assert status["stored"]["keyframe"]["1"] == len(k1) - 1
 
         # consolidation from the stored history: the 4-dof transform of agent 1
-        msg = hub.consolidate_once()
+        msg = hub.merges.consolidate_once()
         deadline = time.monotonic() + 5
         while not merges and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -116,7 +114,7 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
     # the merge counter is durable: a new hub on the same data continues it
     again = HubNode(opts, ZenohOptions(listen=[loopback_endpoint(free_tcp_port())]))
     try:
-        assert again.merge_seq == 1
+        assert again.merges.seq == 1
         assert again.store.ids("window", 1) == {w.window_id for w in w1}
         num = again.agent_num("phone-a")
         assert num >= 1_000_000 and again.store.ids("window", num) == {0}

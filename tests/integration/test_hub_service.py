@@ -14,13 +14,14 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
-from hub.history_queries import query_hub
-from hub.store import HistoryStore, expand_id_runs
-from protocol import codec, keys
-from protocol.traffic import encoding_for
-from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
 from tests.integration.procs import read_events, stop_process_groups, wait_for
+from zenvio.hub.service.history_queries import query_hub
+from zenvio.hub.service.store import HistoryStore, expand_id_runs
+from zenvio.protocol import codec, keys, messages
+from zenvio.protocol.traffic import encoding_for
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
 
 REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -31,7 +32,7 @@ def spawn_agent(tmp: Path, aid: str, fleet: str, port: int, connect: list[int], 
                 keyframe_history: bool = False) -> subprocess.Popen:
     # keyframe_history=False plays an agent that does not serve keyframe history (older
     # builds, or --no-keyframe-history): the hub must say so rather than miscount.
-    entry = ["-m", "agent.node_cli"] + ([] if keyframe_history else ["--no-keyframe-history"])
+    entry = ["-m", "zenvio.agent.node_cli"] + ([] if keyframe_history else ["--no-keyframe-history"])
     cmd = [PY, *entry, "--synthetic", str(seconds), "--id", aid, "--fleet", fleet,
            "--listen", loopback_endpoint(port), "--window-s", "0.5", "--keyframe-hz", "2", "--speed", "1",
            "--stay", "--events", str(tmp / f"agent{aid}.jsonl"), "--report", str(tmp / f"agent{aid}.json")]
@@ -42,7 +43,7 @@ def spawn_agent(tmp: Path, aid: str, fleet: str, port: int, connect: list[int], 
 
 
 def spawn_hub(tmp: Path, fleet: str, port: int, connect: list[int], *extra: str) -> subprocess.Popen:
-    cmd = [PY, "-m", "hub.cli", "--fleet", fleet, "--data-dir", str(tmp / "hubdata"), "--listen",
+    cmd = [PY, "-m", "zenvio.hub.service.cli", "--fleet", fleet, "--data-dir", str(tmp / "hubdata"), "--listen",
            loopback_endpoint(port), "--events", str(tmp / "hub.jsonl"), "--report", str(tmp / "hub.json"), *extra]
     for c in connect:
         cmd += ["--connect", loopback_endpoint(c)]
@@ -55,9 +56,8 @@ stop = stop_process_groups
 
 def agent_window_ids(session, fleet: str, aid: str) -> set[int]:
     """What the agent itself holds (its history queryable): the truth to count against."""
-    import zenoh
 
-    req = codec.HistoryRequest("test", 1, -1e6, 1e9, aid)
+    req = messages.HistoryRequest("test", 1, -1e6, 1e9, aid)
     replies = session.get(keys.agent_history_key(fleet, aid), payload=codec.encode(req),
                           encoding=encoding_for("HistoryRequest"), consolidation=zenoh.ConsolidationMode.NONE,
                           timeout=5.0)
@@ -66,9 +66,8 @@ def agent_window_ids(session, fleet: str, aid: str) -> set[int]:
 
 def agent_keyframe_ids(session, fleet: str, aid: str) -> set[int]:
     """The keyframe ids an agent that serves keyframe history says it published."""
-    import zenoh
 
-    req = codec.HistoryRequest("test", 2, -1e6, 1e9, aid)
+    req = messages.HistoryRequest("test", 2, -1e6, 1e9, aid)
     replies = session.get(keys.agent_history_key(fleet, aid) + "?kind=keyframe", payload=codec.encode(req),
                           encoding=encoding_for("HistoryRequest"), consolidation=zenoh.ConsolidationMode.NONE,
                           timeout=5.0)
@@ -77,15 +76,13 @@ def agent_keyframe_ids(session, fleet: str, aid: str) -> set[int]:
 
 @pytest.mark.timeout(120)
 def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path):
-    import zenoh
-
     fleet = f"hk{os.getpid()}"
     pa, pb, ph, ph2, po = (free_tcp_port() for _ in range(5))
     agents = {"0": spawn_agent(tmp_path, "0", fleet, pa, [], 14.0),
               "1": spawn_agent(tmp_path, "1", fleet, pb, [pa], 14.0, keyframe_history=True)}
     hub_args = ["--consolidation-period", "0.7", "--recovery-interval", "2"]
     hub = spawn_hub(tmp_path, fleet, ph, [pa, pb], *hub_args)
-    merges: list[tuple[float, codec.MergeResult]] = []
+    merges: list[tuple[float, messages.MergeResult]] = []
     lock = threading.Lock()
 
     def on_merge(sample):
@@ -175,8 +172,6 @@ def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path)
 
 @pytest.mark.timeout(90)
 def test_stalled_consolidation_never_blocks_history_queries_or_ingest(tmp_path):
-    import zenoh
-
     fleet = f"hs{os.getpid()}"
     pa, ph, po = (free_tcp_port() for _ in range(3))
     stall_s = 6.0

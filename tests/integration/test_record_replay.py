@@ -11,24 +11,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
+from mcap.reader import make_reader
 
-from protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from zenvio.protocol.keys import fleet_all_key
+from zenvio.protocol.traffic import record, replay
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _have_stack() -> bool:
-    try:
-        import agent.variants  # noqa: F401
-        import sim.recording  # noqa: F401
-        import sim.simulate  # noqa: F401
-    except ModuleNotFoundError:
-        return False
-    return True
-
-
 def _agent(tmp: Path, name: str, fleet: str, listen: int, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "agent.node_cli", "--agent", "0", "--fleet", fleet, "--variant", "indp-slam",
+    cmd = [sys.executable, "-m", "zenvio.agent.node_cli", "--agent", "0", "--fleet", fleet, "--variant", "indp-slam",
            "--listen", loopback_endpoint(listen), "--estimates", str(tmp / f"{name}.npz"),
            "--report", str(tmp / f"{name}.json"), "--events", str(tmp / f"{name}.jsonl"), "--linger", "0", *extra]
     return subprocess.Popen(cmd, cwd=REPO, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL,
@@ -45,17 +42,7 @@ def _wait_event(tmp: Path, name: str, event: str, timeout: float = 30.0) -> None
 
 
 @pytest.mark.timeout(180)
-@pytest.mark.skipif(not _have_stack(), reason="needs sim.simulate, sim.recording, agent.variants")
 def test_replayed_traffic_gives_a_fresh_agent_the_live_estimate(tmp_path):
-    import zenoh
-    from mcap.reader import make_reader
-
-    from protocol.keys import fleet_all_key
-    from protocol.traffic import record, replay
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-
     sim_file, traffic = tmp_path / "sim.mcap", tmp_path / "traffic.mcap"
     write_recording(sim_file, simulate(load_scenario("ar_table", duration_s=4.0), 2))
     fleet = f"r{os.getpid()}"

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from agent.estimator import EstimatorOptions
-from agent.variants import make_estimator
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.variants import make_estimator
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 SEEDS = (0, 1)
 

@@ -13,11 +13,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from agent.estimator import EstimatorOptions
-from agent.estimator.camera import intrinsics_vector
-from agent.variants import make_estimator
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.estimator.camera import intrinsics_vector
+from zenvio.agent.variants import make_estimator
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 D0 = np.array([3.0, 0.0, -3.0, 0.0, 0.01, 0.0, 0.0, 0.0])   # injected zeta_wrong - zeta_true
 

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.estimator import EstimatorOptions
-from sim.scenario import load_scenario
-from sim.simulate import simulate
 from tests.sim.test_estimator_consistency import _run
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 MH04 = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "euroc" / "MH_04_difficult.csv"
 

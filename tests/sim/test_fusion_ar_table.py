@@ -16,12 +16,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agent.fusion.inprocess import CooperativeFleet
-from agent.fusion.options import FusionOptions
-from agent.pipeline import run_agent
-from eval.metrics import ate, nees
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.fusion.inprocess import CooperativeFleet
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.agent.pipeline import run_agent
+from zenvio.eval.metrics import ate, nees
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 SEEDS = (0, 1)
 DURATION_S = 20.0

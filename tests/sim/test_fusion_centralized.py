@@ -11,16 +11,18 @@ The truth (landmark ids) is read only here, to score the fused links.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from agent.estimator import state as sh
-from agent.fusion.centralized import CentralizedFleet, run_centralized
-from agent.fusion.centralized_state import JointCovariance
-from agent.pipeline import run_agent
-from eval.metrics import ate, nees
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.estimator import state as sh
+from zenvio.agent.fusion.centralized import CentralizedFleet, run_centralized
+from zenvio.agent.fusion.centralized_state import JointCovariance
+from zenvio.agent.pipeline import run_agent
+from zenvio.eval.metrics import ate, nees
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 
 # ---------------------------------------------------------------------- linear-Gaussian check
@@ -225,7 +227,6 @@ def test_joint_covariance_is_psd_with_cross_agent_blocks(sim_runs):
 
 def test_centralized_run_is_deterministic_and_causal(sim_runs):
     """Same input, same run: the first 30 frames again give exactly the full run's first poses."""
-    import dataclasses
 
     res, _, _, ce, _ = sim_runs
     short = [dataclasses.replace(s, frames=s.frames[:30]) for s in res.sensors]

@@ -5,10 +5,10 @@ import dataclasses
 
 import pytest
 
-from agent.fusion.inprocess import CooperativeFleet
-from agent.fusion.options import FusionOptions
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.fusion.inprocess import CooperativeFleet
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 
 @pytest.fixture(scope="module")

@@ -18,11 +18,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agent.fusion.inprocess import CooperativeFleet
-from agent.fusion.options import FusionOptions
-from eval.metrics import ate, nees
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.fusion.inprocess import CooperativeFleet
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.eval.metrics import ate, nees
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 SEED = 0
 DURATION_S = 24.0

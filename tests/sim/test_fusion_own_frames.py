@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.fusion.inprocess import CooperativeFleet, fusion_for_sensors
-from agent.pipeline import run_agent
-from eval.metrics import ate, nees
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.fusion.inprocess import CooperativeFleet, fusion_for_sensors
+from zenvio.agent.pipeline import run_agent
+from zenvio.eval.metrics import ate, nees
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 SEED, DURATION_S, FEATURES = 0, 20.0, 150
 

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 
 from bench.merge_sim import truth_positions_in_root
-from hub.merge import MergeOptions, prepare, problem_from_recording, run_solves
+from zenvio.hub.batch.merge import MergeOptions, prepare, run_solves
+from zenvio.hub.batch.recording_problem import problem_from_recording
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
 
 
 @pytest.fixture(scope="module")
 def merged(tmp_path_factory):
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
-
     cfg = load_scenario("building", duration_s=60.0, frames="own")
     result = simulate(cfg, 1)
     path = tmp_path_factory.mktemp("merge") / "building.mcap"

@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from places import Keyframe, KeyframeDatabase, PlacesOptions, keyframe_from_frame, normalize_pixels
+from zenvio.places import KeyframeDatabase, PlaceKeyframe, PlacesOptions, keyframe_from_frame, normalize_pixels
 
-sim_simulate = pytest.importorskip("sim.simulate")
-from sim.scenario import load_scenario  # noqa: E402
+sim_simulate = pytest.importorskip("zenvio.sim.simulate")
+from zenvio.sim.scenario import load_scenario  # noqa: E402
 
 INJECTED_AGENT = 9
 
@@ -40,7 +40,7 @@ def test_inter_agent_matches_are_right_and_injected_keyframes_rejected(session):
                 db.add(kf)
                 if k == 1 and j % 20 == 0:  # right descriptors, shuffled geometry
                     perm = rng.permutation(len(kf))
-                    db.add(Keyframe(INJECTED_AGENT, j, kf.t, kf.xy_n[perm], kf.descriptors,
+                    db.add(PlaceKeyframe(INJECTED_AGENT, j, kf.t, kf.xy_n[perm], kf.descriptors,
                                     kf.track_ids))
     q_agent = res.sensors[0]
     cam = q_agent.calibration.camera

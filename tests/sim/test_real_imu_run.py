@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import pytest
 
-from agent.estimator import EstimatorOptions
-from agent.pipeline import run_agent
-from eval.metrics import ate, nees
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.pipeline import run_agent
+from zenvio.eval.metrics import ate, nees
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.sim.camera_synthesis import CameraSim, observe_descriptors
+from zenvio.sim.scenario import DescriptorConfig, load_scenario
+from zenvio.sim.simulate import build_scene, simulate
+from zenvio.sim.world import World
 
 
 @pytest.fixture(scope="module")
@@ -78,10 +80,6 @@ def test_agents_share_landmarks_around_the_table(clean):
 
 
 def test_descriptor_flips_grow_with_viewpoint_change():
-    from sim.camera import observe_descriptors
-    from sim.scenario import DescriptorConfig
-    from sim.world import World
-
     rng = np.random.default_rng(0)
     d = DescriptorConfig()
     w = World(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.array([2.0]), np.ones(1, bool),
@@ -124,7 +122,6 @@ def test_lookalike_groups_and_outliers():
     moved = np.concatenate([np.linalg.norm(a.uv - b.uv, axis=1)
                             for a, b in zip(clean.sensors[0].frames, exact.sensors[0].frames)])
     assert np.all(moved[inl] == 0) and np.median(moved[out]) > 50 * sigma
-    from sim.simulate import build_scene
     world, _ = build_scene(cfg, 0)
     bits = np.unpackbits(world.descriptors, axis=1).astype(np.int16)
     # Some pairs of landmarks are near-identical (look-alike texture).
@@ -162,9 +159,6 @@ def test_descriptors_match_across_agents_but_not_trivially(clean):
 
 
 def test_batched_visibility_equals_per_frame(clean):
-    from sim.camera import CameraSim
-    from sim.simulate import build_scene
-
     world, motions = build_scene(clean.config, clean.config.layout_seed)
     sim = CameraSim(clean.config.camera, world)
     m = motions[0]

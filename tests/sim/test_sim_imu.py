@@ -8,8 +8,8 @@ from scipy.integrate import solve_ivp
 from scipy.interpolate import make_interp_spline
 from scipy.spatial.transform import Rotation
 
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 
 def _skew(w):

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.trajectory import read_pose_file, remove_position_steps
 
 
 def _strapdown(t, gyro, accel, q0, p0, v0, bg, ba, gravity):
@@ -86,7 +87,6 @@ def test_keep_clocks_models_visits_at_different_times(shared_data):
     assert [s.frames[0].t for s in rebased.sensors] == [0.0, 0.0]
     gap = kept.sensors[1].frames[0].t - kept.sensors[0].frames[0].t
     # MH_05's ground truth starts ~390.6 s after MH_04's (file clocks, ns).
-    from sim.trajectory import read_pose_file
     expected = (read_pose_file(files[1]).t_ns[0] - read_pose_file(files[0]).t_ns[0]) * 1e-9
     assert gap == pytest.approx(expected, abs=1.0 / 400 + 1e-9)
     # Same motion, at most one IMU sample (2.5 ms) apart after snapping to the grid.
@@ -128,7 +128,6 @@ def test_real_imu_clock_and_frames_match_the_truth(shared_data):
 def test_real_imu_truth_is_the_recorded_ground_truth_without_its_steps(shared_data):
     """Camera truth = the recorded poses (not a smoothed spline), with EuRoC's one-sample
     position steps (tens of m/s, not measured by the IMU) taken out."""
-    from sim.trajectory import read_pose_file, remove_position_steps
 
     d = shared_data / "euroc"
     res = _real_sim(d, "MH_04_difficult", "MH_04_difficult.csv", 50.0)
@@ -154,7 +153,6 @@ def test_real_imu_without_file_biases_gets_an_honest_prior(shared_data):
     init = res.sensors[0].initial
     sd = np.sqrt(np.diag(init.covariance))
     # Same ADIS16448 in MH_04/05, whose files give bg ~ (-0.002, 0.021, 0.077) rad/s.
-    from sim.trajectory import read_pose_file
     bg_ref = read_pose_file(d / "MH_04_difficult.csv").bg[0]
     assert np.abs(init.bg - bg_ref).max() < 3e-3
     assert np.all(np.abs(init.bg - bg_ref) < 3 * sd[9:12])

@@ -3,10 +3,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+from zenvio.cli.main import main
+from zenvio.protocol.recording import read_sensors
+from zenvio.sim.camera_synthesis import CameraSim
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import build_scene, simulate
 
 
 def test_same_seed_same_run_other_seed_other_noise():
@@ -104,7 +108,6 @@ def test_room_fits_around_trajectory_file(shared_data):
     # Box: trajectory bbox + 2 m horizontally, -0.5 m / +1.5 m vertically.
     assert lm[:, 2].min() < p[:, 2].min() - 0.4 and lm[:, 2].max() > p[:, 2].max() + 1.4
     assert lm[:, 0].min() < p[:, 0].min() - 1.9 and lm[:, 1].max() > p[:, 1].max() + 1.9
-    from scipy.spatial import cKDTree
     inside = np.all((lm > lm.min(axis=0) + 0.05) & (lm < lm.max(axis=0) - 0.05), axis=1)
     d, _ = cKDTree(p).query(lm[inside])
     assert inside.sum() > 10 and d.min() >= 0.99  # clutter keeps 1 m from the path
@@ -134,9 +137,6 @@ def test_openvins_mode_spawns_points_at_range_and_reuses_them():
 
 
 def test_cli_writes_recording(tmp_path, capsys):
-    from protocol.recording import read_sensors
-    from zenvio.cli import main
-
     out = tmp_path / "run.mcap"
     rc = main(["sim", "--scenario", "ar_table", "--agents", "2", "--duration", "2", "--seed", "3",
                "--frames", "own", "--out", str(out)])
@@ -149,9 +149,6 @@ def test_cli_writes_recording(tmp_path, capsys):
 
 
 def test_building_storey_prefilter_is_exact():
-    from sim.camera import CameraSim
-    from sim.simulate import build_scene
-
     cfg = load_scenario("building", duration_s=200.0)
     world, motions = build_scene(cfg, 0)
     sim = CameraSim(cfg.camera, world)

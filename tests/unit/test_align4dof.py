@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from geometry.align4dof import (
+from zenvio.geometry.align4dof import (
     Align4DofOptions,
     align_4dof_lsq,
     ransac_align_4dof,

@@ -5,20 +5,19 @@ from pathlib import Path
 
 import pytest
 
-from zenvio.cli import build_parser
+import zenvio.cli.run as run_job
+from zenvio.cli.fleet import Fleet, FleetOptions
+from zenvio.cli.main import build_parser, main
 
 
 def test_zenvio_run_passes_the_weights_to_the_cooperative_fleet(monkeypatch, tmp_path):
-    import agent.fusion.inprocess as inprocess
-    from zenvio.cli import main
-
     seen = {}
 
     def fake_fleet(variant, sensors, options=None, progress=None):
         seen["options"] = options
         raise RuntimeError("stop here")
 
-    monkeypatch.setattr(inprocess, "run_fleet_inprocess", fake_fleet)
+    monkeypatch.setattr(run_job, "run_fleet_inprocess", fake_fleet)  # where zenvio run looks it up
     with pytest.raises(RuntimeError, match="stop here"):
         main(["run", "--scenario", "ar_table", "--frames", "own", "--duration", "1", "--variant", "dc-full-history",
               "--ci-weights", "trace", "--report", str(tmp_path / "r.json"), "-q"])
@@ -27,8 +26,6 @@ def test_zenvio_run_passes_the_weights_to_the_cooperative_fleet(monkeypatch, tmp
 
 
 def test_zenvio_run_refuses_weights_for_a_single_agent_variant(tmp_path, capsys):
-    from zenvio.cli import main
-
     rc = main(["run", "--scenario", "ar_table", "--duration", "1", "--variant", "indp-slam",
                "--ci-weights", "trace", "--report", str(tmp_path / "r.json"), "-q"])
     assert rc != 0 and "--ci-weights applies to the distributed cooperative variants" in capsys.readouterr().err
@@ -36,8 +33,6 @@ def test_zenvio_run_refuses_weights_for_a_single_agent_variant(tmp_path, capsys)
 
 
 def test_fleet_hands_the_weights_to_every_agent_process(tmp_path):
-    from zenvio.fleet import Fleet, FleetOptions
-
     fleet = Fleet(Path(tmp_path / "rec.mcap"), [0, 1], FleetOptions(variant="dc-full-history", ci_weights="det"),
                   tmp_path)
     cmd = fleet.command(1, 1)

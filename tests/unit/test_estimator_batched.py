@@ -2,14 +2,26 @@
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from agent.estimator import EstimatorOptions
-from agent.estimator.batched import msckf_update_batch_inplace, slam_update_batch_inplace
-from agent.estimator.updaters import Track, msckf_update_inplace, slam_update_inplace
+from tests.unit.reference_updaters import reference_msckf_update_inplace, reference_slam_update_inplace
 from tests.unit.test_estimator_world import make_world, run
-from agent.estimator.camera import distort, whitening
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.estimator.camera import distort, whitening
+from zenvio.agent.estimator.updaters import (
+    Track,
+    _clone_arrays,
+    _pad,
+    _triangulate_once,
+    msckf_update_inplace,
+    slam_update_inplace,
+    triangulate_batch,
+)
+from zenvio.agent.variants import make_estimator
+from zenvio.sensors import CameraFrame
 
 
 def _state_with_tracks(seed=3):
@@ -50,8 +62,8 @@ def test_batched_msckf_matches_reference():
     a, b = copy.deepcopy(est.st), copy.deepcopy(est.st)
     sa = {"rejected_chi2": 0, "triangulation_failed": 0}
     sb = dict(sa)
-    ua = msckf_update_inplace(a, tracks, o, sa)
-    ub = msckf_update_batch_inplace(b, tracks, o, sb)
+    ua = reference_msckf_update_inplace(a, tracks, o, sa)
+    ub = msckf_update_inplace(b, tracks, o, sb)
     assert sorted(ua) == sorted(ub) and len(ua) >= 3
     assert np.allclose(a.P, b.P, atol=1e-12, rtol=1e-6)
     assert np.allclose(a.imu.p_IinG, b.imu.p_IinG, atol=1e-9)
@@ -74,8 +86,8 @@ def test_batched_slam_update_matches_reference():
     o = EstimatorOptions()
     a, b = copy.deepcopy(st), copy.deepcopy(st)
     s = {"rejected_chi2": 0, "triangulation_failed": 0}
-    ra = slam_update_inplace(a, obs, o, dict(s))
-    rb = slam_update_batch_inplace(b, obs, o, dict(s))
+    ra = reference_slam_update_inplace(a, obs, o, dict(s))
+    rb = slam_update_inplace(b, obs, o, dict(s))
     assert ra == rb
     assert np.allclose(a.P, b.P, atol=1e-12, rtol=1e-6)
     for tid in a.slam:
@@ -86,7 +98,6 @@ def test_static_init_mode_end_to_end():
     """init_mode='static': waits for a still interval, then runs gravity-aligned (yaw 0)."""
     w = make_world(duration=3.0, seed=6, n_landmarks=600)
     s = w.sensors
-    from agent.variants import make_estimator
 
     est = make_estimator("indp", s.calibration, None, EstimatorOptions(init_mode="static"))
     # 1.5 s of a still device (true tilt ~ world start), then the world's frames shifted.
@@ -97,7 +108,6 @@ def test_static_init_mode_end_to_end():
     acc = np.tile(Rt.T @ np.array([0, 0, 9.81]), (n, 1)) + rng.normal(0, 0.03, (n, 3))
     gyr = rng.normal(0, 0.003, (n, 3)) + 0.001
     est.feed_imu_batch(t_still[:200], gyr[:200], acc[:200])
-    from protocol.sensors import CameraFrame
 
     empty = CameraFrame(t_still[199], np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 32), np.uint8))
     assert est.feed_frame(empty).initialized is False          # only 0.5 s of data yet
@@ -105,7 +115,6 @@ def test_static_init_mode_end_to_end():
     empty.t = t_still[-1]
     assert est.feed_frame(empty).initialized is True
     t, q, p, cov = est.pose()
-    from scipy.spatial.transform import Rotation
 
     R = Rotation.from_quat(q).as_matrix()
     # Gravity aligned: the true 'up' expressed in I maps to +z.
@@ -117,9 +126,6 @@ def test_a_singular_feature_does_not_break_the_batch_triangulation():
     """Recorded from room seed 3 (dc-cmsckf, 60 s), where one feature's normal matrix went
     singular mid Gauss-Newton and numpy's stacked solve raised for the whole frame: now
     that feature alone is given up, the others triangulate exactly as they do alone."""
-    from pathlib import Path
-
-    from agent.estimator.batched import _triangulate_once
 
     z = np.load(Path(__file__).parent / "data" / "singular_triangulation.npz")
     o = EstimatorOptions(max_triangulation_iters=8, triangulation_min_depth_m=0.1, triangulation_max_depth_m=60.0,
@@ -137,7 +143,6 @@ def test_a_singular_feature_does_not_break_the_batch_triangulation():
 def test_drop_rounds_retriangulate_only_what_changed():
     """triangulate_batch re-solves only the features that lost an observation; the result
     equals solving every feature on its own (all rounds), with outliers forcing 0-2 drops."""
-    from agent.estimator.batched import _clone_arrays, _pad, triangulate_batch
 
     est, tracks = _state_with_tracks()
     rng = np.random.default_rng(5)

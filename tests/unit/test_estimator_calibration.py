@@ -6,8 +6,8 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from agent.estimator import EstimatorOptions
 from tests.unit.test_estimator_world import make_world, nees, run
+from zenvio.agent.estimator import EstimatorOptions
 
 
 def test_online_extrinsics_reduce_a_wrong_calibration():

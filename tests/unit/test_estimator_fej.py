@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.estimator import EstimatorOptions
-from geometry.so3 import skew
-from agent.estimator.updaters import feature_system, Track
-from agent.variants import make_estimator
 from tests.unit.test_estimator_world import make_world
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.estimator.slam_init import feature_system
+from zenvio.agent.estimator.updaters import Track
+from zenvio.agent.variants import make_estimator
+from zenvio.geometry.so3 import skew
 
 GHAT = np.array([0.0, 0.0, 1.0])
 

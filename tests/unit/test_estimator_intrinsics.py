@@ -8,17 +8,24 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from agent.estimator import EstimatorOptions
-from agent.estimator import state as sh
-from agent.estimator.batched import msckf_update_batch_inplace
-from agent.estimator.camera import (camera_from_intrinsics, distort, distort_jacobian_intrinsics,
-                                    intrinsics_vector, undistort, undistort_jacobian_intrinsics,
-                                    whitening)
-from agent.estimator.features import predict
-from agent.estimator.updaters import Track, feature_system, msckf_update_inplace
-from geometry.so3 import exp_so3
-from protocol.sensors import CameraModel
+from tests.unit.reference_updaters import reference_msckf_update_inplace
 from tests.unit.test_estimator_world import make_world, run
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.estimator import state as sh
+from zenvio.agent.estimator.camera import (
+    camera_from_intrinsics,
+    distort,
+    distort_jacobian_intrinsics,
+    intrinsics_vector,
+    undistort,
+    undistort_jacobian_intrinsics,
+    whitening,
+)
+from zenvio.agent.estimator.features import predict
+from zenvio.agent.estimator.slam_init import feature_system
+from zenvio.agent.estimator.updaters import Track, msckf_update_inplace
+from zenvio.geometry.so3 import exp_so3
+from zenvio.sensors import CameraModel
 
 EUROC = (-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05)
 
@@ -155,8 +162,8 @@ def test_batched_msckf_with_intrinsics_matches_reference():
     o = EstimatorOptions()
     a, b = copy.deepcopy(st), copy.deepcopy(st)
     s = {"rejected_chi2": 0, "triangulation_failed": 0}
-    ua = msckf_update_inplace(a, tracks, o, dict(s))
-    ub = msckf_update_batch_inplace(b, tracks, o, dict(s))
+    ua = reference_msckf_update_inplace(a, tracks, o, dict(s))
+    ub = msckf_update_inplace(b, tracks, o, dict(s))
     assert sorted(ua) == sorted(ub) and len(ua) >= 3
     assert np.allclose(a.P, b.P, atol=1e-12, rtol=1e-6)
     za, zb = intrinsics_vector(a.camera), intrinsics_vector(b.camera)

@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from agent.estimator.camera import distort, distort_jacobian, undistort
-from agent.estimator.features import jacobians, predict, project_jacobian
-from agent.estimator.propagator import integrate
-from geometry.so3 import exp_so3, gamma2_so3, jl_so3, log_so3, prefix_product
-from protocol.sensors import CameraModel, ImuNoise
+from zenvio.agent.estimator.camera import distort, distort_jacobian, undistort
+from zenvio.agent.estimator.features import jacobians, predict, project_jacobian
+from zenvio.agent.estimator.propagator import integrate
+from zenvio.agent.estimator.state import augment_clone_inplace, make_state
+from zenvio.geometry.so3 import exp_so3, gamma2_so3, jl_so3, log_so3, prefix_product, rot_to_quat
+from zenvio.sensors import CameraModel, ImuNoise
 
 GRAV = np.array([0.0, 0.0, -9.81])
 
@@ -43,7 +44,6 @@ def test_so3_closed_forms_match_quadrature():
     assert np.allclose(exp_so3(phi), Rotation.from_rotvec(phi).as_matrix(), atol=1e-12)
     small = np.array([1e-9, 2e-9, -1e-9])
     assert np.allclose(jl_so3(small), np.eye(3), atol=1e-8)
-    from geometry.so3 import rot_to_quat
 
     for rv in np.random.default_rng(7).normal(0, 1.5, (200, 3)):
         q_ref = Rotation.from_rotvec(rv).as_quat()
@@ -157,7 +157,6 @@ def test_distortion_jacobian_and_undistort_roundtrip(dist):
 
 def test_time_offset_clone_jacobian():
     """d(clone pose)/d t_d = [R_ItoG (w - bg), v] (global rotation error), numerically."""
-    from agent.estimator.state import augment_clone_inplace, make_state
 
     R0 = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
     v0 = np.array([0.4, -0.1, 0.2])

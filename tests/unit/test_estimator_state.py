@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from agent.estimator import EstimatorOptions
-from agent.estimator import state as sh
-from agent.estimator.static_init import static_initialize
-from agent.variants import VARIANTS, make_estimator
 from tests.unit.test_estimator_world import make_world, run
+from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.estimator import state as sh
+from zenvio.agent.estimator.static_init import static_initialize
+from zenvio.agent.variants import ALL, make_estimator
 
 
 def _state(rng, n_clones=3):
@@ -76,7 +76,6 @@ def test_clone_marginalize_and_invertible_init():
 
 def test_covariance_stays_symmetric_psd_through_a_run():
     w = make_world(duration=8.0, seed=5)
-    from agent.variants import make_estimator
 
     s = w.sensors
     est = make_estimator("indp-slam", s.calibration, s.initial)
@@ -108,7 +107,7 @@ def test_pose_output_convention():
 
 
 def test_options_and_variants_validation():
-    with pytest.raises(ValueError, match="unknown option 'num_clone'"):
+    with pytest.raises(ValueError, match=r"estimator\.num_clone: unknown key"):  # zenvio.config's format
         EstimatorOptions.from_dict({"num_clone": 4})
     with pytest.raises(ValueError, match="max_slam"):
         EstimatorOptions.from_dict({"max_slam": "five"})
@@ -119,7 +118,7 @@ def test_options_and_variants_validation():
     w = make_world(duration=0.5, n_landmarks=60)
     with pytest.raises(ValueError) as exc:
         make_estimator("indp-slamm", w.sensors.calibration, w.sensors.initial)
-    for name in VARIANTS:
+    for name in ALL:  # the error lists every variant, single-agent and cooperative
         assert name in str(exc.value)
 
 

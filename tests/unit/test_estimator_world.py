@@ -11,8 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from protocol.sensors import (AgentSensors, Calibration, CameraFrame, CameraModel, ImuData,
-                              ImuNoise, InitialState)
+from zenvio.agent.estimator.camera import distort
+from zenvio.agent.estimator.propagator import imu_segment, integrate
+from zenvio.agent.variants import make_estimator
+from zenvio.sensors import AgentSensors, Calibration, CameraFrame, CameraModel, ImuData, ImuNoise, InitialState
 
 G = 9.81
 
@@ -84,8 +86,6 @@ def make_world(duration=20.0, seed=0, imu_rate=400.0, cam_rate=10.0, n_feats=40,
     p_CinI = np.array([0.03, -0.01, 0.02])
     calib = Calibration(cam, R_CtoI, p_CinI, noise, pixel_sigma, imu_rate, cam_rate)
 
-    from agent.estimator.camera import distort
-
     step = int(round(imu_rate / cam_rate))
     frames = []
     active: dict[int, int] = {}          # landmark -> track id
@@ -137,7 +137,6 @@ def run(world: World, variant="indp", options=None, initial=None):
     """Run an estimator over the world; returns (results, est_poses list, estimator).
 
     IMU is fed up to each frame's time (as the brief's API contract says)."""
-    from agent.variants import make_estimator
 
     s = world.sensors
     est = make_estimator(variant, s.calibration, initial or s.initial, options)
@@ -176,7 +175,6 @@ def nees(world: World, poses):
 
 def test_world_imu_integrates_to_truth():
     """Noise-free IMU through the propagator reproduces the analytic trajectory."""
-    from agent.estimator.propagator import imu_segment, integrate
 
     w = make_world(duration=3.0, noisy=False, n_landmarks=60)
     t, g, a = w.sensors.imu.t, w.sensors.imu.gyro, w.sensors.imu.accel

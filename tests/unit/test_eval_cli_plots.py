@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from eval import metrics
-from eval.cli import trajectories_from_tum
-from eval.tum import read_tum, write_tum
-from protocol.sensors import PoseEstimates
-from sim.types import AgentTruth
+from zenvio.cli.main import main
+from zenvio.eval import metrics
+from zenvio.eval.cli import trajectories_from_tum
+from zenvio.eval.plots import plot_errors, plot_monte_carlo, plot_nees, plot_trajectories
+from zenvio.eval.tum import read_tum, write_tum
+from zenvio.sensors import PoseEstimates
+from zenvio.sim.types import AgentTruth
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +32,6 @@ def tum_pair(shared_data, tmp_path_factory):
 
 @pytest.mark.parametrize("align", ["none", "4dof"])
 def test_zenvio_eval_prints_ate_and_writes_json(tum_pair, tmp_path, capsys, align):
-    from zenvio.cli import main
-
     est, gt = tum_pair
     report = tmp_path / "r.json"
     rc = main(["eval", str(est), str(gt), "--align", align, "--report", str(report)])
@@ -54,8 +54,6 @@ def test_zenvio_eval_prints_ate_and_writes_json(tum_pair, tmp_path, capsys, alig
 
 
 def test_zenvio_eval_reports_bad_file_without_traceback(tum_pair, tmp_path, capsys):
-    from zenvio.cli import main
-
     bad = tmp_path / "bad.txt"
     bad.write_text("0 0 0 0 0 0 0 1\n1 0 0\n")
     rc = main(["eval", str(bad), str(tum_pair[1])])
@@ -78,8 +76,6 @@ def _agent(i, rng, n=300):
 
 
 def test_plots_write_pngs(tmp_path):
-    from eval.plots import plot_errors, plot_monte_carlo, plot_nees, plot_trajectories
-
     rng = np.random.default_rng(0)
     ests, truths = zip(*[_agent(i, rng) for i in range(3)])
     outs = [plot_trajectories(tmp_path / "traj.png", ests, truths, title="test"),

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from eval.report import merged_frame_metrics_from_truth
-from protocol.sensors import PoseEstimates
-from sim.types import AgentTruth
+from zenvio.eval.report import merged_frame_metrics_from_truth
+from zenvio.sensors import PoseEstimates
+from zenvio.sim.types import AgentTruth
 
 
 def _agent(agent_id, yaw_deg, offset, rng):

@@ -5,14 +5,18 @@ import copy
 
 import numpy as np
 import pytest
+from evo.core import metrics as em
+from evo.core import sync
+from evo.core.sync import matching_time_indices
+from evo.core.trajectory import PoseTrajectory3D
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from eval import metrics
-from eval.align import align_4dof, align_se3, yaw_matrix
-from eval.tum import read_tum
-from protocol.sensors import PoseEstimates
-from sim.types import AgentTruth
+from zenvio.eval import metrics
+from zenvio.eval.align import align_4dof, align_se3, yaw_matrix
+from zenvio.eval.tum import read_tum
+from zenvio.sensors import PoseEstimates
+from zenvio.sim.types import AgentTruth
 
 
 def _truth(t, p, q, agent_id=0):
@@ -37,10 +41,6 @@ def _perturbed(truth, rng, every=4, jitter=4e-4, sigma_p=0.05, sigma_r=0.02):
 
 
 def _evo_ape(est, truth, align, max_diff):
-    from evo.core import metrics as em
-    from evo.core import sync
-    from evo.core.trajectory import PoseTrajectory3D
-
     def traj(x):
         q = np.asarray(x.q_ItoG)
         return PoseTrajectory3D(positions_xyz=np.asarray(x.p_IinG),
@@ -74,8 +74,6 @@ def test_ate_equals_evo_on_real_trajectory(mh03, align):
 
 
 def test_associate_matches_evo_including_gaps_and_ties():
-    from evo.core.sync import matching_time_indices
-
     rng = np.random.default_rng(3)
     gt = np.sort(rng.uniform(0, 10, 400))
     gt = np.delete(gt, np.s_[100:140])  # a gap in the truth
@@ -170,8 +168,6 @@ def test_nees_swapped_convention_is_detected(mh03):
 
 def test_relative_pose_errors_equal_evo_rpe_on_the_same_pairs(mh03):
     """The per-pair error (angle and translation of (Q_k^-1 Q_j)^-1 (P_k^-1 P_j)) is evo's."""
-    from evo.core import metrics as em
-    from evo.core.trajectory import PoseTrajectory3D
 
     est = _perturbed(mh03, np.random.default_rng(2), every=8, jitter=0.0)
     i_e, i_g = metrics.associate(est.t, mh03.t)

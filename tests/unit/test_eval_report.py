@@ -1,4 +1,4 @@
-"""Run report JSON: fixed keys (DESIGN.md "Reports"), NaN-safe averages, strict JSON."""
+"""Run report JSON: fixed keys (ARCHITECTURE.md "Reports"), NaN-safe averages, strict JSON."""
 from __future__ import annotations
 
 import json
@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from eval import metrics
-from eval.report import evaluate_agent, mean_dicts, run_report, write_json
-from protocol.sensors import PoseEstimates
-from sim.types import AgentTruth
+from zenvio.eval import metrics
+from zenvio.eval.report import evaluate_agent, mean_dicts, run_report, write_json
+from zenvio.sensors import PoseEstimates
+from zenvio.sim.types import AgentTruth
 
 FIXED = ("ate_pos_m", "ate_rot_deg", "rpe", "nees_pos", "nees_ori", "frame_time_ms",
          "realtime_factor", "bandwidth", "path_length_m")

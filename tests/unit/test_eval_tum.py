@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eval.tum import read_euroc_csv, read_trajectory, read_tum, write_tum
+from zenvio.eval.tum import read_euroc_csv, read_trajectory, read_tum, write_tum
 
 
 def test_round_trip_keeps_nanosecond_times(tmp_path):

@@ -8,10 +8,15 @@ import types
 
 import numpy as np
 
-from agent.estimator.camera import whitening
-from agent.fusion.common import View, _drop_observations, _flatten
-from tests.unit.test_fusion_common import _view
-from tests.unit.test_fusion_common_batch import _feature_sets
+from tests.unit.test_fusion_views import _view
+from tests.unit.test_fusion_views_batch import _feature_sets
+from zenvio.agent.estimator.camera import whitening
+from zenvio.agent.estimator.propagator import exp_jl_gamma2
+from zenvio.agent.fusion.ci import OtherRobot, ci_ekf_update, innovation_covariance, split_projection_joint_many
+from zenvio.agent.fusion.cooperative import CooperativeAgent
+from zenvio.agent.fusion.views import View, _drop_observations, _flatten
+from zenvio.geometry.so3 import exp_so3, gamma2_so3, jl_so3
+from zenvio.sensors import Calibration, CameraModel
 
 
 def test_drop_observations_equals_flattening_the_rebuilt_views():
@@ -39,9 +44,6 @@ def test_drop_observations_equals_flattening_the_rebuilt_views():
 
 
 def test_exp_jl_gamma2_equals_the_so3_functions():
-    from agent.estimator.propagator import exp_jl_gamma2
-    from geometry.so3 import exp_so3, gamma2_so3, jl_so3
-
     rng = np.random.default_rng(1)
     phi = np.concatenate([rng.normal(scale=0.01, size=(40, 3)), rng.normal(scale=1e-9, size=(5, 3)),
                           np.zeros((1, 3)), rng.normal(size=(5, 3))])
@@ -52,8 +54,6 @@ def test_exp_jl_gamma2_equals_the_so3_functions():
 
 
 def test_ci_ekf_update_over_columns_equals_the_full_rows():
-    from agent.fusion.ci import OtherRobot, ci_ekf_update
-
     rng = np.random.default_rng(2)
     n, m = 40, 12
     A = rng.normal(size=(n, n))
@@ -74,8 +74,6 @@ def test_ci_ekf_update_over_columns_equals_the_full_rows():
 def test_whiten_views_equals_whitening_each_view():
     """CooperativeAgent._whiten_views: one call per camera over many views, the values of
     one call per view (two agents share a camera, one has its own)."""
-    from agent.fusion.cooperative import CooperativeAgent
-    from protocol.sensors import Calibration, CameraModel
 
     rng = np.random.default_rng(3)
     cam_a = CameraModel(640, 480, 400.0, 410.0, 320.0, 240.0, (0.1, -0.05, 0.001, 0.002))
@@ -98,7 +96,6 @@ def test_whiten_views_equals_whitening_each_view():
 def test_split_projection_joint_many_rows_match_one_feature_at_a_time():
     """The nullspace QR batched over features with the same robot count gives the rows of
     the feature processed alone."""
-    from agent.fusion.ci import split_projection_joint_many
 
     rng = np.random.default_rng(4)
     feats = []
@@ -118,7 +115,6 @@ def test_split_projection_joint_many_rows_match_one_feature_at_a_time():
 def test_innovation_covariance_with_row_sparse_others_equals_the_dense_sum():
     """An other robot's H_o is zero on the rows of features it did not see: its term is
     added on the block of its rows only, the same S as the dense products."""
-    from agent.fusion.ci import OtherRobot, innovation_covariance
 
     rng = np.random.default_rng(5)
     n, m = 30, 16

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from agent.fusion.ci import (
+from zenvio.agent.fusion.ci import (
     OtherRobot,
+    _WeightCost,
     ci_ekf_update,
     combined_projection,
     feature_constraint,
@@ -155,7 +156,6 @@ def test_feature_constraint_linearization():
 
 def test_weight_cost_matches_the_posterior_and_its_gradient():
     """The (m, m) trace / logdet formulas equal the (n, n) posterior's; gradient by finite differences."""
-    from agent.fusion.ci import _WeightCost
 
     rng = np.random.default_rng(7)
     n, m = 9, 5

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.estimator import state as sh
-from agent.fusion.exchange import make_share
-from protocol import codec
+from zenvio.agent.estimator import state as sh
+from zenvio.agent.fusion.exchange import make_share
+from zenvio.protocol import codec
 
 
 def _state():

@@ -9,9 +9,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agent.fusion.history import HistoryStore, trim_window
-from places import PlacesOptions
-from protocol.codec import HistoryWindow
+from zenvio.agent.fusion.cooperative import CooperativeAgent
+from zenvio.agent.fusion.history import PeerHistory, trim_window
+from zenvio.agent.fusion.inprocess import CooperativeFleet
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.places import PlacesOptions
+from zenvio.protocol.messages import HistoryWindow
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 DT = 0.1
 K = 11
@@ -36,7 +41,7 @@ def _window(agent: int, last: int, P_all: np.ndarray, n_clones: int = K) -> Hist
         imu_t=np.zeros(0), imu_gyro=np.zeros((0, 3)), imu_accel=np.zeros((0, 3)))
 
 
-def _stored_clones(store: HistoryStore, agent: int) -> list[np.ndarray]:
+def _stored_clones(store: PeerHistory, agent: int) -> list[np.ndarray]:
     return [np.round(w.clone_t / DT).astype(int) for w in store.windows.get(agent, {}).values()]
 
 
@@ -45,7 +50,7 @@ def test_windows_are_non_overlapping_and_gap_free(share_every):
     rng = np.random.default_rng(share_every)
     n = 120
     P_all = _cov(n, rng)
-    store = HistoryStore(PlacesOptions(), max_windows=1000)
+    store = PeerHistory(PlacesOptions(), max_windows=1000)
     for last in range(0, n, share_every):
         store.add_window(_window(1, last, P_all))
     clones = _stored_clones(store, 1)
@@ -64,7 +69,7 @@ def test_windows_are_non_overlapping_and_gap_free(share_every):
 
 def test_windows_are_bounded_oldest_evicted():
     P_all = _cov(200, np.random.default_rng(0))
-    store = HistoryStore(PlacesOptions(), max_windows=4)
+    store = PeerHistory(PlacesOptions(), max_windows=4)
     for last in range(0, 200):
         store.add_window(_window(2, last, P_all))
     assert store.n_windows(2) == 4
@@ -76,7 +81,7 @@ def test_windows_are_bounded_oldest_evicted():
 
 def test_out_of_order_window_stores_only_what_is_new():
     P_all = _cov(60, np.random.default_rng(1))
-    store = HistoryStore(PlacesOptions())
+    store = PeerHistory(PlacesOptions())
     store.add_window(_window(3, 40, P_all), in_order=False)      # clones 30..40
     store.add_window(_window(3, 35, P_all), in_order=False)      # 25..35: only 25..29 are new
     store.add_window(_window(3, 38, P_all), in_order=False)      # nothing new
@@ -88,7 +93,7 @@ def test_out_of_order_window_stores_only_what_is_new():
 
 def test_track_observations_skip_the_live_window_and_cap_windows():
     P_all = _cov(60, np.random.default_rng(2))
-    store = HistoryStore(PlacesOptions())
+    store = PeerHistory(PlacesOptions())
     for last in range(0, 60):
         store.add_window(_window(1, last, P_all))
     # Track 3 is seen at clones 21..27; clones >= 25 are in the (pretend) live window.
@@ -103,7 +108,7 @@ def test_trim_window_rejects_nothing_and_checks_shapes():
     w = _window(1, 15, P_all)
     t = trim_window(w, np.arange(K) % 2 == 0)
     assert len(t.clone_t) == 6 and t.clone_covariance.shape == (36, 36)
-    store = HistoryStore(PlacesOptions())
+    store = PeerHistory(PlacesOptions())
     with pytest.raises(ValueError, match="clone_covariance"):
         store.add_window(dataclasses.replace(w, clone_covariance=np.eye(6)))
 
@@ -111,10 +116,6 @@ def test_trim_window_rejects_nothing_and_checks_shapes():
 @pytest.fixture(scope="module")
 def fleet_history():
     """A 4 s three-agent dc-full-history run: its agents, shares and landmarks."""
-    from agent.fusion.inprocess import CooperativeFleet
-    from agent.fusion.options import FusionOptions
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     res = simulate(load_scenario("ar_table", duration_s=4.0, camera__max_features=150), 0)
     shares = []
@@ -130,8 +131,6 @@ def fleet_history():
 
 
 def test_public_api_feeds_the_same_store(fleet_history):
-    from agent.fusion.cooperative import CooperativeAgent
-
     res, fleet, shares = fleet_history
     me = fleet.agents[0]
     s0 = res.sensors[0]
@@ -177,10 +176,6 @@ def test_keyframe_of_another_place_is_not_matched(fleet_history):
 def test_fleet_shares_every_nth_frame():
     """FusionOptions.share_every: the in-process fleet delivers one share per N frames of
     each agent (what the network does), windows still stored without gaps."""
-    from agent.fusion.inprocess import CooperativeFleet
-    from agent.fusion.options import FusionOptions
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     res = simulate(load_scenario("ar_table", duration_s=3.0, camera__max_features=60, agents__count=2), 1)
     seen = []

@@ -1,15 +1,30 @@
 """Own-frame fusion: the 4-dof peer transform (agent/fusion/peer_frames.py) and its use."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from agent.fusion.inprocess import check_fleet_sensors
-from agent.fusion.options import FusionOptions
-from agent.fusion.peer_frames import (FrameTransform, PeerFrame, PeerFrameOptions, layout_jacobians,
-                                      transform_covariance, transform_share)
-from geometry.align4dof import align_4dof_wls, jacobian_4dof, residuals_4dof, yaw_matrix
+from zenvio.agent.fusion.cooperative import CooperativeAgent
+from zenvio.agent.fusion.exchange import AgentShare
+from zenvio.agent.fusion.inprocess import check_fleet_sensors, fusion_for_sensors
+from zenvio.agent.fusion.options import FusionOptions
+from zenvio.agent.fusion.peer_frames import (
+    FrameTransform,
+    PeerFrame,
+    PeerFrameOptions,
+    grouped_common_bound,
+    layout_jacobians,
+    transform_covariance,
+    transform_share,
+)
+from zenvio.agent.node_fusion import _fusion_for_frame_mode
+from zenvio.geometry.align4dof import align_4dof_wls, jacobian_4dof, residuals_4dof, yaw_matrix
+from zenvio.protocol.messages import HistoryWindow, StateSummary
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 
 def _pairs(rng, M=60, sigma=0.02, outliers=0.2, psi=1.1, t=(2.0, -1.0, 0.3), common=None):
@@ -143,9 +158,6 @@ def test_state_transform_jacobians_match_finite_differences():
 
 
 def _share():
-    from agent.fusion.exchange import AgentShare
-    from protocol.codec import HistoryWindow, StateSummary
-
     rng = np.random.default_rng(6)
     K, S = 3, 2
     D = 15 + 6 * K + 3 * S
@@ -162,8 +174,6 @@ def _share():
 
 
 def test_identity_transform_leaves_the_share_unchanged_and_shared_mode_does_not_map():
-    from agent.fusion.cooperative import CooperativeAgent
-
     share = _share()
     out = transform_share(share, FrameTransform.identity())
     for name in ("imu_state", "clone_p_IinG", "slam_p_FinG", "covariance"):
@@ -177,8 +187,6 @@ def test_identity_transform_leaves_the_share_unchanged_and_shared_mode_does_not_
     np.testing.assert_allclose(out.window.clone_covariance, out.summary.covariance[15:33, 15:33], atol=1e-12)
     np.testing.assert_allclose(out.summary.slam_p_FinG, share.summary.slam_p_FinG @ T.R.T + T.t)
     # frames = "shared": the peer's share is used as received (the very object: bit-identical path).
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     s = simulate(load_scenario("ar_table", duration_s=0.5), 0).sensors[0]
     agent = CooperativeAgent(0, s.calibration, s.initial, {0: s.calibration, 1: s.calibration}, FusionOptions())
@@ -191,14 +199,10 @@ def test_identity_transform_leaves_the_share_unchanged_and_shared_mode_does_not_
 
 
 def test_frame_mode_options_and_fleet_checks():
-    from dataclasses import replace
-
     with pytest.raises(ValueError, match="frames"):
         FusionOptions(frames="world")
     with pytest.raises(ValueError, match="align_min_inliers"):
         FusionOptions(align_min_inliers=1)
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     sensors = simulate(load_scenario("ar_table", duration_s=0.5), 0).sensors[:2]
     own = [replace(s, frame_mode="own") for s in sensors]
@@ -212,12 +216,6 @@ def test_frame_mode_options_and_fleet_checks():
 def test_frame_mode_is_taken_from_the_source():
     """zenvio run (fusion_for_sensors) and the Zenoh agent node (from the recording's sensors)
     fuse in the source's frame mode; an explicit contradicting setting is refused."""
-    from dataclasses import replace
-
-    from agent.fusion.inprocess import fusion_for_sensors
-    from agent.node_fusion import _fusion_for_frame_mode
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     s = simulate(load_scenario("ar_table", duration_s=0.5, frames="own"), 0).sensors
     assert fusion_for_sensors(None, s).frames == "own"
@@ -234,7 +232,6 @@ def test_grouped_pose_bound_is_exact_for_one_window_and_bounds_many():
     """Pairs seen from one window: their pose errors are x = B dx with dx ~ N(0, P): the bound
     is then the exact covariance of the estimate's error; with several windows (independent
     here, unknown to the bound) it stays above the truth."""
-    from agent.fusion.peer_frames import grouped_common_bound
 
     rng = np.random.default_rng(9)
     x_i, x_j, _ = _pairs(rng, M=30, outliers=0.0)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from geometry.so3 import exp_so3, jl_so3, log_so3, right_jacobian, right_jacobian_inv, skew
+from zenvio.geometry.so3 import exp_so3, jl_so3, log_so3, right_jacobian, right_jacobian_inv, skew
 
 
 def test_exp_log_match_scipy_batched():

@@ -2,15 +2,26 @@
 (Appendix C) against the inverse BLS Hessian, single-map BLS accuracy."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
+import scipy.linalg as sla
 
+import zenvio.hub.solver.cm as cm
 from bench.merge_synth import make_problem, truth_tau
-from hub.bls import GaussNewtonOptions, merged_hessian, solve_merged_bls, solve_single_map
-from hub.cm import cm_covariance, solve_cm
-from hub.common import component_problem, initialize_transforms
-from hub.problem import KF_DIM, tau_columns
-from hub.sparse_chol import SparseCholesky
+from zenvio.hub.solver.bls import (
+    FACTOR_KINDS,
+    FactorChooser,
+    GaussNewtonOptions,
+    merged_hessian,
+    solve_merged_bls,
+    solve_single_map,
+)
+from zenvio.hub.solver.cm import PackedLower, cm_covariance, rfp_index, solve_cm
+from zenvio.hub.solver.problem import KF_DIM, tau_columns
+from zenvio.hub.solver.spanning_tree import component_problem, initialize_transforms
+from zenvio.hub.solver.sparse_chol import SparseCholesky
 
 TIGHT = GaussNewtonOptions(tol_per_dim=1e-11, max_iterations=30)
 
@@ -104,9 +115,6 @@ def test_memory_lean_cm_equals_bls(merged):
 def test_packed_KtK_layout_and_factor(n):
     """KᵀK in rectangular full packed form (half the memory): the index map matches
     LAPACK's dtrttf, and its Cholesky solves equal the dense ones."""
-    import scipy.linalg as sla
-
-    from hub.cm import PackedLower, rfp_index
 
     rng = np.random.default_rng(n)
     X = rng.normal(size=(n + 3, n))
@@ -127,7 +135,6 @@ def test_packed_KtK_layout_and_factor(n):
 def test_written_KtK_parts_sum_to_the_in_place_accumulation(tmp_path, monkeypatch):
     """Memory-lean CM: K_jᵀK_j written block by block and read back in small row chunks
     adds the same RFP entries as the in-place accumulation (eqs 39-40)."""
-    import hub.cm as cm
 
     rng = np.random.default_rng(0)
     n = 37
@@ -161,7 +168,6 @@ def test_written_KtK_parts_sum_to_the_in_place_accumulation(tmp_path, monkeypatc
 def test_memory_lean_cm_equals_bls_for_every_factor_choice(merged, factor, mode, ordering):
     """Each G_j kind / CHOLMOD mode / ordering (supernodal: converted to simplicial before
     the K_jᵀK_j solves, spilled and restored) gives the BLS solution."""
-    from dataclasses import replace
 
     opts = replace(TIGHT, factor=factor, chol_mode=mode, ordering=ordering)
     cmaps, ctau, info, _ = solve_cm(merged["maps"], merged["common"], merged["init"].tau[0], None, opts,
@@ -174,8 +180,6 @@ def test_memory_lean_cm_equals_bls_for_every_factor_choice(merged, factor, mode,
 
 
 def test_factor_chooser_tries_each_kind_then_picks_the_cheaper_for_the_rhs_count():
-    from hub.bls import FACTOR_KINDS, FactorChooser
-
     c = FactorChooser()
     assert c.pick(100) == FACTOR_KINDS[0]
     c.record(FACTOR_KINDS[0], nnz=1000, factor_s=1.0, rhs_s=0.5, n_rhs=100)  # cheap factor, dear solves

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from hub.imu_preint import imu_residual, preintegrate
-from geometry.so3 import exp_so3
-from protocol.sensors import ImuNoise
+from zenvio.geometry.so3 import exp_so3
+from zenvio.hub.solver.imu_preint import imu_residual, preintegrate
+from zenvio.sensors import ImuNoise
 
 G = 9.81
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hub.matching import match_agents, match_pair
+from zenvio.hub.solver.common_features import match_agents, match_pair
 
 
 def _flip(rng, d, nbits):

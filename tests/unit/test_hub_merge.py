@@ -2,18 +2,20 @@
 the problem-file CLI path."""
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
 import pytest
 
 from bench.merge_synth import make_problem
-from hub.bls import GaussNewtonOptions
-from hub.cm import solve_cm
-from hub.merge import (
-    MergeOptions, component_constraints, load_problem, positions_in_root, prepare, run_solves, save_problem,
-    solve_in_fresh_process,
-)
+from zenvio.hub.batch import cli as merge_cli
+from zenvio.hub.batch.fresh_process import solve_in_fresh_process
+from zenvio.hub.batch.merge import MergeOptions, component_constraints, prepare, run_solves
+from zenvio.hub.batch.problem_files import load_problem, save_problem
+from zenvio.hub.solver.bls import GaussNewtonOptions
+from zenvio.hub.solver.cm import solve_cm
+from zenvio.hub.solver.problem import positions_in_root
 
 
 @pytest.fixture(scope="module")
@@ -65,9 +67,6 @@ def test_sparse_cm_is_close_to_exact_and_problem_roundtrip(problem, tmp_path):
 
 
 def test_merge_cli_writes_report(problem, tmp_path):
-    from hub import merge_cli
-    import argparse
-
     maps, common, _, _ = problem
     save_problem(tmp_path / "p", maps, common)
     parser = argparse.ArgumentParser()

@@ -1,12 +1,12 @@
-"""Restricted triangular solves (hub.reach_solve) against plain dense solves."""
+"""Restricted triangular solves (zenvio.hub.solver.reach_solve) against plain dense solves."""
 import numpy as np
 import pytest
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-import hub.reach_solve as reach_solve
-from hub.reach_solve import ReachSolver, etree_parent, reach
-from hub.sparse_chol import SchurCholesky, SparseCholesky
+import zenvio.hub.solver.reach_solve as reach_solve
+from zenvio.hub.solver.reach_solve import ReachSolver, etree_parent, reach
+from zenvio.hub.solver.sparse_chol import SchurCholesky, SparseCholesky
 
 
 def _chain_with_patches(n: int, seed: int) -> sp.csc_matrix:

@@ -2,15 +2,40 @@
 the small pure pieces of the service (recovery ranges, options)."""
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from geometry.align4dof import yaw_matrix
-from hub.consolidate import AgentHistory, consolidate, merge_result, triangulate_tracks
-from hub.gaps import EPS_S, T_MAX_S, T_MIN_S, missing_ranges
-from hub.service_options import HubOptions
-from protocol import codec
+from zenvio.geometry.align4dof import yaw_matrix
+from zenvio.hub.service import memory
+from zenvio.hub.service.consolidate import (
+    AgentHistory,
+    RefineOptions,
+    agent_map_from_windows,
+    compose_jacobians,
+    consolidate,
+    inverse_jacobian,
+    merge_result,
+    refine,
+    triangulate_tracks,
+)
+from zenvio.hub.service.gaps import EPS_S, T_MAX_S, T_MIN_S, keyframe_missing_ranges, missing_ranges
+from zenvio.hub.service.memory import MIN_SNAPSHOT_SCALE
+from zenvio.hub.service.memory import rss_bytes as _rss_bytes
+from zenvio.hub.service.merge_trigger import SNAPSHOT_BUDGET_SHARE, SNAPSHOT_EXPANSION
+from zenvio.hub.service.node import HubNode
+from zenvio.hub.service.options import HubOptions, load_hub_options
+from zenvio.protocol import codec, messages
+from zenvio.protocol.zenoh_config import ZenohOptions
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
 
 # camera looks along the IMU x axis: z_C = x_I, x_C = -y_I, y_C = -z_I
 R_CtoI = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -60,10 +85,10 @@ def make_agent(agent_id, landmarks, desc, rng, yaw_AinW=0.0, p_AinW=np.zeros(3),
         clones.append((t, q, p_IinA))
         obs.append((tracks, uv))
         if k % kf_every == 0:
-            keyframes.append(codec.Keyframe(agent_id, k, t, q, p_IinA, np.eye(6) * 1e-4, tracks, uv, d))
+            keyframes.append(messages.Keyframe(agent_id, k, t, q, p_IinA, np.eye(6) * 1e-4, tracks, uv, d))
         if t - w_start >= window_s - 1e-9 or k == n - 1:
             K = len(clones)
-            windows.append(codec.HistoryWindow(
+            windows.append(messages.HistoryWindow(
                 agent_id, len(windows), w_start, t, np.array([c[0] for c in clones]),
                 np.array([c[1] for c in clones]), np.array([c[2] for c in clones]), np.eye(6 * K) * 1e-4,
                 np.zeros(0, np.int64), np.zeros((0, 3)),
@@ -174,7 +199,6 @@ def test_hub_options_name_the_bad_field(tmp_path):
         HubOptions(fleet="a/b")
     with pytest.raises(ValueError, match="hub.places.ratio"):
         HubOptions(places={"ratio": 3.0})
-    from hub.service_options import load_hub_options
 
     f = tmp_path / "hub.toml"
     f.write_text("[hub]\nconsolidation_windows = 5\nbogus = 1\n")
@@ -193,8 +217,6 @@ def _err(R, t, R0, t0):
 
 
 def test_transform_covariance_jacobians_match_finite_differences():
-    from hub.consolidate import compose_jacobians, inverse_jacobian
-
     rng = np.random.default_rng(5)
     R_p, R_e = Rotation.random(2, random_state=3).as_matrix()
     t_p, t_e = rng.normal(size=3), rng.normal(size=3)
@@ -217,12 +239,8 @@ def test_transform_covariance_jacobians_match_finite_differences():
 
 
 def test_consolidation_snapshot_shrinks_to_fit_the_memory_budget(tmp_path, scene, monkeypatch):
-    import hub.node
-    from hub.node import SNAPSHOT_BUDGET_SHARE, SNAPSHOT_EXPANSION, HubNode
-    from protocol.zenoh_config import ZenohOptions
-
     # the budget's share, not this test process's RSS (which is above such a budget)
-    monkeypatch.setattr(hub.node, "_rss_bytes", lambda: 0)
+    monkeypatch.setattr(memory, "rss_bytes", lambda: 0)
 
     L, D, rng = scene
     w0, k0 = make_agent("0", L, D, rng, duration=8.0, window_s=0.5)
@@ -232,13 +250,13 @@ def test_consolidation_snapshot_shrinks_to_fit_the_memory_budget(tmp_path, scene
     hub = HubNode(HubOptions(data_dir=str(tmp_path), memory_budget_mb=budget_mb), ZenohOptions())
     try:
         for w, e in zip(w0, encoded):
-            hub.store_window(w, e, source="live")
-        snap = hub.snapshot(hub.store)
+            hub.ingest.store_window(w, e, source="live")
+        snap = hub.merges.snapshot(hub.store)
         n = len(snap[0].windows)
         assert 5 <= n <= 10 < len(w0)
         assert [w.window_id for w in snap[0].windows] == [w.window_id for w in w0[-n:]]  # the newest
         roomy = HubNode(HubOptions(data_dir=str(tmp_path), memory_budget_mb=512.0), ZenohOptions())
-        assert len(roomy.snapshot(roomy.store)[0].windows) == len(w0)
+        assert len(roomy.merges.snapshot(roomy.store)[0].windows) == len(w0)
         roomy.store.close()
     finally:
         hub.store.close()
@@ -250,12 +268,6 @@ def test_consolidation_snapshot_shrinks_to_fit_the_memory_budget(tmp_path, scene
 def fill_hub_child(data_dir: str, extra_mb: float, enforce: bool, n_kf: int, n_feat: int) -> None:
     """In a fresh process: a hub (no Zenoh session) with a budget of its baseline RSS +
     extra_mb, fed n_kf keyframes of n_feat features; prints JSON with the RSS figures."""
-    import json
-    import sys
-
-    from hub.node import HubNode, _rss_bytes
-    from hub.service_options import HubOptions
-    from protocol.zenoh_config import ZenohOptions
 
     rng = np.random.default_rng(0)
     node = HubNode(HubOptions(data_dir=data_dir, memory_enforce=enforce), ZenohOptions())
@@ -266,27 +278,21 @@ def fill_hub_child(data_dir: str, extra_mb: float, enforce: bool, n_kf: int, n_f
     peak = 0
     q, p, cov = np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(6) * 1e-4
     for i in range(n_kf):
-        kf = codec.Keyframe("0", 5 * i, 0.5 * i, q, p, cov, np.arange(i * n_feat, (i + 1) * n_feat),
+        kf = messages.Keyframe("0", 5 * i, 0.5 * i, q, p, cov, np.arange(i * n_feat, (i + 1) * n_feat),
                             rng.normal(size=(n_feat, 2)), rng.integers(0, 256, (n_feat, 32), dtype=np.uint8))
-        node.store_keyframe(kf, codec.encode(kf))
+        node.ingest.store_keyframe(kf, codec.encode(kf))
         if i % 100 == 99:
-            node.enforce_memory_budget()
+            node.memory.enforce()
             peak = max(peak, _rss_bytes())
-    st = node.memory_status()
+    st = node.memory.status()
     print(json.dumps({"baseline": base, "budget": budget_mb * 1e6, "peak": peak, "index": len(node.kfdb),
                       "stored": node.store.counts()["keyframe"].get(0, 0), "actions": st["actions_total"],
-                      "scale": node.snapshot_scale}))
+                      "scale": node.memory.snapshot_scale}))
     node.store.close()
     sys.stdout.flush()
 
 
 def _run_fill(tmp_path, name: str, enforce: bool) -> dict:
-    import json
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
     code = ("import sys; from tests.unit.test_hub_service_consolidate import fill_hub_child as f; "
             f"f(sys.argv[1], 30.0, {enforce}, 1500, 300)")
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path / name)], capture_output=True, timeout=120,
@@ -307,31 +313,28 @@ def test_hub_keeps_its_rss_within_the_memory_budget_by_shedding_the_keyframe_ind
 
 
 def test_memory_enforcement_sheds_then_relaxes_and_reports_it(tmp_path):
-    from hub.node import HubNode
-    from protocol.zenoh_config import ZenohOptions
-
     node = HubNode(HubOptions(data_dir=str(tmp_path), memory_budget_mb=100.0), ZenohOptions())
     rng = np.random.default_rng(1)
     try:
         for i in range(400):
-            kf = codec.Keyframe("3", i, 0.1 * i, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6), np.arange(40),
+            kf = messages.Keyframe("3", i, 0.1 * i, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6), np.arange(40),
                                 rng.normal(size=(40, 2)), rng.integers(0, 256, (40, 32), dtype=np.uint8))
-            node.store_keyframe(kf, codec.encode(kf))
-        assert node.enforce_memory_budget(rss_bytes=50e6) is None  # within: nothing to do
-        act = node.enforce_memory_budget(rss_bytes=150e6)  # 1.5x the budget
+            node.ingest.store_keyframe(kf, codec.encode(kf))
+        assert node.memory.enforce(rss=50e6) is None  # within: nothing to do
+        act = node.memory.enforce(rss=150e6)  # 1.5x the budget
         assert act["action"] == "shed" and act["index_evicted"] >= 100 and len(node.kfdb) == 400 - act["index_evicted"]
         # the oldest went first, and the lowered cap holds for new keyframes
         assert min(kf.t for kf in node.kfdb.keyframes()) > 0.1 * (act["index_evicted"] - 1)
         assert node.kfdb.options.max_keyframes == act["index_cap"] == len(node.kfdb)
-        node.snapshot_scale = 1.0
-        k1 = node.snapshot_limits(node.store, 1, rss_bytes=99e6)[1]
-        node.snapshot_scale = 0.5
-        k2 = node.snapshot_limits(node.store, 1, rss_bytes=99e6)[1]
+        node.memory.snapshot_scale = 1.0
+        k1 = node.merges.snapshot_limits(node.store, 1, rss_bytes=99e6)[1]
+        node.memory.snapshot_scale = 0.5
+        k2 = node.merges.snapshot_limits(node.store, 1, rss_bytes=99e6)[1]
         assert 1 < k2 < k1 < node.options.consolidation_max_keyframes  # a coarser merge at a lower scale
         # less headroom left above the RSS: the merge reads less as well
-        assert node.snapshot_limits(node.store, 1, rss_bytes=99.5e6)[1] < k2
-        relax = node.enforce_memory_budget(rss_bytes=10e6)
-        assert relax["action"] == "relax" and node.snapshot_scale == 1.0
+        assert node.merges.snapshot_limits(node.store, 1, rss_bytes=99.5e6)[1] < k2
+        relax = node.memory.enforce(rss=10e6)
+        assert relax["action"] == "relax" and node.memory.snapshot_scale == 1.0
         st = node.status()["memory"]
         assert st["actions_total"] == 2 and [a["action"] for a in st["actions"]] == ["shed", "relax"]
     finally:
@@ -346,10 +349,6 @@ def _sim_histories(seed: int, drift_m: float):
     1 s with every frame a clone (true pose + a random-walk drift of about drift_m, as an
     estimator's, with a covariance growing from ~0 at the start to drift_m²), the
     recorded IMU and the frames' normalized observations; keyframes at 2 Hz. -> (AgentHistory list, {agent_id: T_ownToWorld})."""
-    import cv2
-
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     cfg = load_scenario("ar_table", duration_s=6.0, frames="own", agents__count=2, camera__max_features=150)
     res = simulate(cfg, seed)
@@ -372,7 +371,7 @@ def _sim_histories(seed: int, drift_m: float):
                 continue
             imu = (sens.imu.t > (ft[ks[0] - 1] if ks[0] else -1.0)) & (sens.imu.t <= ft[ks[-1]])
             obs = [(j, sens.frames[k]) for j, k in enumerate(ks)]
-            windows.append(codec.HistoryWindow(
+            windows.append(messages.HistoryWindow(
                 aid, w_id, a, b, ft[ks], q[ks], p[ks], np.diag(np.repeat(1e-8 + drift_m ** 2 * ft[ks] / ft[-1], 6)),
                 np.zeros(0, np.int64),
                 np.zeros((0, 3)), np.concatenate([np.full(len(f.track_ids), j) for j, f in obs]),
@@ -381,7 +380,7 @@ def _sim_histories(seed: int, drift_m: float):
                 sens.imu.accel[imu]))
         for k in range(0, len(ft), 5):
             f = sens.frames[k]
-            kfs.append(codec.Keyframe(aid, k, ft[k], q[k], p[k], np.eye(6) * 1e-4, np.asarray(f.track_ids, np.int64),
+            kfs.append(messages.Keyframe(aid, k, ft[k], q[k], p[k], np.eye(6) * 1e-4, np.asarray(f.track_ids, np.int64),
                                       norm(f.uv), np.asarray(f.descriptors, np.uint8)))
         out.append(AgentHistory(aid, int(aid), windows, kfs, np.asarray(cal.R_CtoI), np.asarray(cal.p_CinI), cal))
     return out, T
@@ -400,7 +399,6 @@ def test_cm_refinement_on_stored_windows_improves_the_4dof_initialization(seed):
     in yaw; the CM solve on the windows (IMU + reprojection + common-point constraints)
     brings the yaw between the frames to a fraction of it, and the position within what
     6 s of monocular VIO gives (a batch solve from the true poses moves them ~6 cm)."""
-    from hub.consolidate import RefineOptions, agent_map_from_windows, refine
 
     agents, T = _sim_histories(seed, drift_m=0.03)
     res = consolidate(agents, np.random.default_rng(0))
@@ -420,22 +418,17 @@ def test_cm_refinement_on_stored_windows_improves_the_4dof_initialization(seed):
 
 
 def test_memory_enforcement_stops_acting_when_nothing_is_left_to_shed(tmp_path):
-    from hub.node import MIN_SNAPSHOT_SCALE, HubNode
-    from protocol.zenoh_config import ZenohOptions
-
     node = HubNode(HubOptions(data_dir=str(tmp_path), memory_budget_mb=100.0), ZenohOptions())
     try:
-        acts = [node.enforce_memory_budget(rss_bytes=500e6) for _ in range(12)]
+        acts = [node.memory.enforce(rss=500e6) for _ in range(12)]
         done = [a for a in acts if a is not None]
-        assert node.snapshot_scale == MIN_SNAPSHOT_SCALE and acts[-1] is None  # no action every second
-        assert len(done) == node.memory_status()["actions_total"] < 12
+        assert node.memory.snapshot_scale == MIN_SNAPSHOT_SCALE and acts[-1] is None  # no action every second
+        assert len(done) == node.memory.status()["actions_total"] < 12
     finally:
         node.store.close()
 
 
 def test_keyframe_missing_ranges_cover_id_gaps_window_gaps_and_the_tail():
-    from hub.gaps import EPS_S, T_MAX_S, T_MIN_S, keyframe_missing_ranges
-
     ns = lambda t: int(round(t * 1e9))
     # keyframes every 5 frames (0.5 s), ids 25..35 missing: the hub was down in between
     spans = [(i, ns(0.1 * i), ns(0.1 * i)) for i in (0, 5, 10, 15, 20, 40, 45)]

@@ -1,11 +1,13 @@
 """The sparse Cholesky interface: both backends give G Gᵀ = H and the same solves."""
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from hub.sparse_chol import NotPositiveDefinite, SparseCholesky
+from zenvio.hub.solver.sparse_chol import NotPositiveDefinite, SchurCholesky, SparseCholesky
 
 
 @pytest.mark.parametrize("backend", ["cholmod", "qdldl"])
@@ -53,8 +55,6 @@ def _ba_like_hessian(rng, n_pose=24, n_pts=15):
 
 @pytest.mark.parametrize("backend", ["cholmod", "qdldl"])
 def test_schur_factor_is_a_cholesky_factor_of_H(backend):
-    from hub.sparse_chol import SchurCholesky
-
     rng = np.random.default_rng(3)
     H, pc = _ba_like_hessian(rng)
     n = H.shape[0]
@@ -79,8 +79,6 @@ def test_schur_factor_is_a_cholesky_factor_of_H(backend):
 
 
 def test_schur_factor_rejects_coupled_points():
-    from hub.sparse_chol import SchurCholesky
-
     H, pc = _ba_like_hessian(np.random.default_rng(5))
     Hd = H.toarray()
     a, b = pc[0], pc[1]
@@ -94,9 +92,6 @@ def test_spilled_factor_reads_back_to_the_same_solves(backend, tmp_path):
     """spill_inplace drops the whole factor (the pose-system factor too); after
     restore_inplace the solves (triangular, with the read-back L) equal the original's,
     and a shallow copy's spill leaves the original factor in memory and usable."""
-    import copy
-
-    from hub.sparse_chol import SchurCholesky
 
     rng = np.random.default_rng(5)
     H, pc = _ba_like_hessian(rng)
@@ -121,7 +116,6 @@ def test_modes_and_orderings_give_the_same_solves(ordering, tmp_path):
     """simplicial / supernodal / auto with each ordering: the same H⁻¹ and G⁻¹ (G Gᵀ = H);
     a supernodal factor converted to simplicial for many right-hand sides
     (prepare_many_solves) solves the same, and spills and restores like the others."""
-    from hub.sparse_chol import SchurCholesky
 
     rng = np.random.default_rng(8)
     H, pc = _ba_like_hessian(rng, n_pose=90, n_pts=60)

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hub.budget import CostModel, choose, parse_size
-from hub.problem import CommonFeatures, Transforms
-from hub.sparsify import find_floors, sparsify
+from zenvio.hub.solver.budget import CostModel, choose, parse_size
+from zenvio.hub.solver.problem import CommonFeatures, Transforms
+from zenvio.hub.solver.sparsify import find_floors, sparsify
 
 
 def test_find_floors_separates_levels_by_height_gaps():

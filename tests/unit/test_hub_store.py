@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from hub.store import HistoryStore, StoreOptions, expand_id_runs, id_runs
+from zenvio.hub.service.store import HistoryStore, StoreOptions, expand_id_runs, id_runs
 
 
 def test_put_is_idempotent_and_queries_filter(tmp_path):
@@ -55,7 +55,7 @@ def test_committed_records_survive_sigkill(tmp_path):
     code = textwrap.dedent(
         f"""
         import pathlib, time
-        from hub.store import HistoryStore
+        from zenvio.hub.service.store import HistoryStore
         store = HistoryStore({str(db)!r})
         for k in range(200):
             store.put("window", 7, k, k, k + 1, b"w" * 1000)

@@ -12,11 +12,11 @@ from bench.places_scene import (
     rejection_trials,
     shuffled_geometry,
 )
-from places import Keyframe, KeyframeDatabase, PlacesOptions, verify_two_view
+from zenvio.places import KeyframeDatabase, PlaceKeyframe, PlacesOptions, match_descriptors, verify_two_view
 
 
 def _kf(agent, frame, t, view):
-    return Keyframe(agent, frame, t, view.xy_n, view.descriptors, view.track_ids)
+    return PlaceKeyframe(agent, frame, t, view.xy_n, view.descriptors, view.track_ids)
 
 
 @pytest.fixture(scope="module")
@@ -166,7 +166,6 @@ def test_verification_rejects_random_geometry_and_keeps_true_geometry(scene):
     world, stored, queries, _ = scene
     rng = np.random.default_rng(11)
     q, k = queries[2], stored[2]
-    from places import match_descriptors
 
     qi, kj = match_descriptors(q.descriptors, k.descriptors, 64, 0.8)
     true = verify_two_view(q.xy_n[qi], k.xy_n[kj])

@@ -5,18 +5,18 @@ import cv2
 import numpy as np
 import pytest
 
-from places import (
-    Keyframe,
+from zenvio.places import (
     KeyframeDatabase,
+    PlaceKeyframe,
     PlacesOptions,
     keyframe_from_frame,
     load_places_options,
 )
-from protocol.sensors import CameraFrame, CameraModel
+from zenvio.sensors import CameraFrame, CameraModel
 
 
 def _random_kf(rng, agent, frame, t, m=40):
-    return Keyframe(
+    return PlaceKeyframe(
         agent, frame, t,
         xy_n=rng.uniform(-0.5, 0.5, (m, 2)),
         descriptors=rng.integers(0, 256, (m, 32), dtype=np.uint8),
@@ -79,9 +79,9 @@ def test_re_adding_a_key_replaces_it_and_remove_agent_forgets_it():
 
 def test_bad_keyframe_and_options_are_reported_by_field(tmp_path):
     with pytest.raises(ValueError, match="descriptors"):
-        Keyframe(0, 0, 0.0, np.zeros((3, 2)), np.zeros((3, 16), np.uint8), np.arange(3))
+        PlaceKeyframe(0, 0, 0.0, np.zeros((3, 2)), np.zeros((3, 16), np.uint8), np.arange(3))
     with pytest.raises(ValueError, match="xy_n"):
-        Keyframe(0, 0, 0.0, np.zeros((2, 2)), np.zeros((3, 32), np.uint8), np.arange(3))
+        PlaceKeyframe(0, 0, 0.0, np.zeros((2, 2)), np.zeros((3, 32), np.uint8), np.arange(3))
     with pytest.raises(ValueError, match="places.ratio"):
         PlacesOptions(ratio=1.5)
     with pytest.raises(ValueError, match="places.index"):

@@ -1,14 +1,17 @@
 """Codec: property-based round trips for every message; malformed payloads are refused."""
 from __future__ import annotations
 
+import struct
+import zlib
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocol import codec
-from protocol.codec import ProtocolError
-from protocol.sensors import Calibration, CameraFrame, CameraModel, ImuData, ImuNoise, InitialState
+from zenvio.protocol import codec, messages
+from zenvio.protocol.codec import ProtocolError
+from zenvio.sensors import Calibration, CameraFrame, CameraModel, ImuData, ImuNoise, InitialState
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -41,7 +44,7 @@ def _calibration(rng):
 
 
 @st.composite
-def messages(draw):
+def any_message(draw):
     """One random message of a random type, built from a seeded generator."""
     kind = draw(st.sampled_from(codec.MESSAGE_TYPES))
     rng = _rng(draw(st.integers(0, 2**31)))
@@ -49,48 +52,48 @@ def messages(draw):
     t = draw(times)
     K, S, M = draw(st.integers(0, 6)), draw(st.integers(0, 4)), draw(st.integers(0, 30))
     if kind == "AgentInfo":
-        return codec.AgentInfo(aid, draw(st.sampled_from(["agent", "hub"])), "0.1.0",
+        return messages.AgentInfo(aid, draw(st.sampled_from(["agent", "hub"])), "0.1.0",
                                draw(st.lists(names, max_size=4)),
                                _calibration(rng) if draw(st.booleans()) else None, "indp", "own")
     if kind == "StateSummary":
         dim = 15 + 6 * K + 3 * S
-        return codec.StateSummary(aid, draw(st.integers(0, 2**40)), t,
+        return messages.StateSummary(aid, draw(st.integers(0, 2**40)), t,
                                   np.concatenate([_quat(rng), rng.normal(size=12)]),
                                   np.sort(rng.uniform(0, 100, K)), _quat(rng, K), rng.normal(size=(K, 3)),
                                   rng.integers(0, 10**9, S), rng.normal(size=(S, 3)),
                                   _psd(rng, dim, draw(st.sampled_from([None, max(1, dim // 2)]))))
     if kind == "Keyframe":
-        return codec.Keyframe(aid, draw(st.integers(0, 2**40)), t, _quat(rng), rng.normal(size=3), _psd(rng, 6),
+        return messages.Keyframe(aid, draw(st.integers(0, 2**40)), t, _quat(rng), rng.normal(size=3), _psd(rng, 6),
                               rng.integers(0, 10**9, M), rng.normal(size=(M, 2)),
                               rng.integers(0, 256, (M, 32), dtype=np.uint8))
     if kind == "HistoryWindow":
         N, L = M, draw(st.integers(0, 50))
-        return codec.HistoryWindow(aid, draw(st.integers(0, 1000)), t, t + 1.0, np.sort(rng.uniform(t, t + 1, K)),
+        return messages.HistoryWindow(aid, draw(st.integers(0, 1000)), t, t + 1.0, np.sort(rng.uniform(t, t + 1, K)),
                                    _quat(rng, K), rng.normal(size=(K, 3)), _psd(rng, 6 * K),
                                    rng.integers(0, 10**6, S), rng.normal(size=(S, 3)),
                                    rng.integers(0, max(K, 1), N) if K else np.zeros(0, np.int64),
                                    rng.integers(0, 10**6, N if K else 0), rng.normal(size=(N if K else 0, 2)),
                                    np.sort(rng.uniform(t, t + 1, L)), rng.normal(size=(L, 3)), rng.normal(size=(L, 3)))
     if kind == "MergeResult":
-        trs = [codec.AgentTransform(f"a{i}", _quat(rng), rng.normal(size=3), _psd(rng, 6, 4)) for i in range(K)]
-        return codec.MergeResult("hub", 3, t, "a0", trs, 7, 120, 33, 0.25, {"rmsd_m": float(rng.uniform())})
+        trs = [messages.AgentTransform(f"a{i}", _quat(rng), rng.normal(size=3), _psd(rng, 6, 4)) for i in range(K)]
+        return messages.MergeResult("hub", 3, t, "a0", trs, 7, 120, 33, 0.25, {"rmsd_m": float(rng.uniform())})
     if kind == "FeatureHistoryRequest":
-        return codec.FeatureHistoryRequest(aid, 5, rng.integers(0, 10**9, M), t, t + 2.0)
+        return messages.FeatureHistoryRequest(aid, 5, rng.integers(0, 10**9, M), t, t + 2.0)
     if kind == "FeatureHistoryResponse":
-        return codec.FeatureHistoryResponse(aid, 5, np.sort(rng.uniform(t, t + 1, M)), rng.integers(0, 99, M),
+        return messages.FeatureHistoryResponse(aid, 5, np.sort(rng.uniform(t, t + 1, M)), rng.integers(0, 99, M),
                                             rng.normal(size=(M, 2)), draw(st.sampled_from(["", "no such track"])))
     if kind == "SensorInit":
         init = InitialState(t, _quat(rng), rng.normal(size=3), rng.normal(size=3), rng.normal(size=3),
                             rng.normal(size=3), _psd(rng, 15))
-        return codec.SensorInit(aid, _calibration(rng), init, draw(st.sampled_from(["shared", "own"])))
+        return messages.SensorInit(aid, _calibration(rng), init, draw(st.sampled_from(["shared", "own"])))
     if kind == "ImuSamples":
         L = draw(st.integers(0, 80))
-        return codec.ImuSamples(aid, draw(st.integers(0, 2**40)),
+        return messages.ImuSamples(aid, draw(st.integers(0, 2**40)),
                                 ImuData(np.sort(rng.uniform(t, t + 1, L)), rng.normal(size=(L, 3)), rng.normal(size=(L, 3))))
     if kind == "CameraObservations":
-        return codec.CameraObservations(aid, draw(st.integers(0, 2**40)), CameraFrame(
+        return messages.CameraObservations(aid, draw(st.integers(0, 2**40)), CameraFrame(
             t, rng.integers(0, 10**9, M), rng.uniform(0, 640, (M, 2)), rng.integers(0, 256, (M, 32), dtype=np.uint8)))
-    return codec.HistoryRequest(aid, 9, t, t + 3.0, draw(st.sampled_from(["", aid])))
+    return messages.HistoryRequest(aid, 9, t, t + 3.0, draw(st.sampled_from(["", aid])))
 
 
 FLOAT32_ON_WIRE = {"HistoryWindow": ("obs_uv", "imu_gyro", "imu_accel"), "Keyframe": ("keypoints",)}
@@ -139,7 +142,7 @@ def assert_same(a, b, path="msg"):
 
 
 @SETTINGS
-@given(messages())
+@given(any_message())
 def test_round_trip_every_message(msg):
     data = codec.encode(msg)
     back = codec.decode(type(msg).__name__, data)
@@ -152,15 +155,15 @@ def test_sensor_stream_values_survive_exactly_when_times_are_whole_ns():
     rng = _rng(3)
     t = np.sort(rng.integers(0, 10**11, 50)) / 1e9
     imu = ImuData(t, rng.normal(size=(50, 3)), rng.normal(size=(50, 3)))
-    back = codec.decode("ImuSamples", codec.encode(codec.ImuSamples("a", 1, imu))).imu
+    back = codec.decode("ImuSamples", codec.encode(messages.ImuSamples("a", 1, imu))).imu
     assert np.array_equal(back.t, imu.t) and np.array_equal(back.gyro, imu.gyro)
     init = InitialState(t[0], _quat(rng), *rng.normal(size=(4, 3)), _psd(rng, 15))
-    got = codec.decode("SensorInit", codec.encode(codec.SensorInit("a", _calibration(rng), init))).initial
+    got = codec.decode("SensorInit", codec.encode(messages.SensorInit("a", _calibration(rng), init))).initial
     assert got.t == init.t and np.array_equal(got.covariance, init.covariance)
 
 
 @SETTINGS
-@given(messages(), st.data())
+@given(any_message(), st.data())
 def test_truncated_payloads_are_refused(msg, data):
     payload = codec.encode(msg)
     cut = data.draw(st.integers(0, len(payload) - 1))
@@ -169,7 +172,7 @@ def test_truncated_payloads_are_refused(msg, data):
 
 
 @SETTINGS
-@given(messages(), st.data())
+@given(any_message(), st.data())
 def test_corrupted_payloads_are_refused(msg, data):
     payload = bytearray(codec.encode(msg))
     i = data.draw(st.integers(0, len(payload) - 1))
@@ -186,14 +189,14 @@ def test_garbage_is_refused(blob, kind):
 
 
 def test_wrong_version_and_oversize_are_refused_with_reason():
-    msg = codec.HistoryRequest("a", 1, 0.0, 1.0)
+    msg = messages.HistoryRequest("a", 1, 0.0, 1.0)
     m = codec._enc_HistoryRequest(msg)
     m.schema_version = codec.SCHEMA_VERSION + 1
     payload = _with_crc(m.SerializeToString())
     with pytest.raises(ProtocolError, match=f"schema_version {codec.SCHEMA_VERSION + 1}") as err:
         codec.decode("HistoryRequest", payload)
     assert err.value.reason == "version"
-    big = codec.encode(codec.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
+    big = codec.encode(messages.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
                                       np.arange(5000), np.zeros((5000, 2)), np.zeros((5000, 32), np.uint8)))
     with pytest.raises(ProtocolError) as err:
         codec.decode("Keyframe", big, max_bytes=len(big) - 1)
@@ -208,7 +211,7 @@ def test_decoded_covariance_is_psd_even_for_singular_and_zero_variance_input():
     A = rng.normal(size=(21, 5))
     P = A @ A.T  # rank 5
     P[3, :] = P[:, 3] = 0.0  # one exactly known state
-    msg = codec.StateSummary("a", 0, 1.0, np.r_[0, 0, 0, 1.0, np.zeros(12)], np.array([0.9]),
+    msg = messages.StateSummary("a", 0, 1.0, np.r_[0, 0, 0, 1.0, np.zeros(12)], np.array([0.9]),
                              np.array([[0, 0, 0, 1.0]]), np.zeros((1, 3)), np.zeros(0, np.int64),
                              np.zeros((0, 3)), P)
     back = codec.decode("StateSummary", codec.encode(msg))
@@ -220,7 +223,7 @@ def test_decoded_covariance_is_psd_even_for_singular_and_zero_variance_input():
 
 
 def test_non_finite_arrays_are_refused():
-    kf = codec.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
+    kf = messages.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
                         np.arange(2), np.array([[0.1, np.nan], [0, 0]]), np.zeros((2, 32), np.uint8))
     with pytest.raises(ProtocolError, match="non-finite"):
         codec.decode("Keyframe", codec.encode(kf))
@@ -228,15 +231,13 @@ def test_non_finite_arrays_are_refused():
 
 def _state(rng, K=3, S=2):
     dim = 15 + 6 * K + 3 * S
-    return codec.StateSummary("a", 7, 3.5, np.r_[_quat(rng), rng.normal(size=12)], np.sort(rng.uniform(0, 3, K)),
+    return messages.StateSummary("a", 7, 3.5, np.r_[_quat(rng), rng.normal(size=12)], np.sort(rng.uniform(0, 3, K)),
                               _quat(rng, K), rng.normal(size=(K, 3)), rng.integers(0, 10**6, S),
                               rng.normal(size=(S, 3)), _psd(rng, dim))
 
 
 def _with_crc(body: bytes) -> bytes:
     """A protobuf body framed as the codec frames it, with zlib's CRC-32 (the wire's)."""
-    import struct
-    import zlib
     return body + codec._CRC_TAG + struct.pack("<I", zlib.crc32(body))
 
 
@@ -256,7 +257,7 @@ def test_lazy_state_covariance_behaves_like_a_plain_field(K, S):
     for bits in (32, 64):
         data = codec.encode(msg, cov_bits=bits)
         back = codec.decode("StateSummary", data)
-        assert set(vars(back)) == set(codec.StateSummary.__dataclass_fields__)
+        assert set(vars(back)) == set(messages.StateSummary.__dataclass_fields__)
         assert codec.encode(back, cov_bits=bits) == data  # relay without reading P
         m = codec.pb.StateSummary()
         m.ParseFromString(data[:-codec._CRC_LEN])
@@ -322,7 +323,7 @@ def test_encoding_reads_only_the_lower_triangle_of_a_nearly_symmetric_covariance
 def _window_with_obs(track_ids, K=4):
     rng = _rng(3)
     N = len(track_ids)
-    return codec.HistoryWindow("a", 1, 0.0, 1.0, np.linspace(0.1, 1.0, K), _quat(rng, K), rng.normal(size=(K, 3)),
+    return messages.HistoryWindow("a", 1, 0.0, 1.0, np.linspace(0.1, 1.0, K), _quat(rng, K), rng.normal(size=(K, 3)),
                                _psd(rng, 6 * K), np.zeros(0, np.int64), np.zeros((0, 3)),
                                rng.integers(0, K, N), np.asarray(track_ids, np.int64), rng.normal(size=(N, 2)),
                                np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
@@ -346,7 +347,7 @@ def test_keyframe_keypoints_cost_44_bytes_each_with_their_descriptor():
     rng = _rng(4)
 
     def kf(n):
-        return codec.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
+        return messages.Keyframe("a", 1, 0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
                               2**40 + np.arange(n), rng.normal(size=(n, 2)), rng.integers(0, 256, (n, 32), np.uint8))
     small, big = (codec.encode(kf(n)) for n in (200, 400))
     assert (len(big) - len(small)) / 200 == pytest.approx(44, abs=0.1)
@@ -387,7 +388,7 @@ def _assert_same_outcome(got, want):
     if got[0] == "ok":
         g, w = (vars(x)["covariance"] for x in (got[1], want[1]))  # the unbuilt factors
         assert (g.n, g.std, g.tri, g.bits) == (w.n, w.std, w.tri, w.bits)
-        for name in codec.StateSummary.__dataclass_fields__:
+        for name in messages.StateSummary.__dataclass_fields__:
             if name != "covariance":
                 x, y = getattr(got[1], name), getattr(want[1], name)
                 assert type(x) is type(y) and np.array_equal(x, y), name

@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from protocol.traffic import BandwidthMeter, schema_from_encoding
-from protocol.zenoh_config import ZenohOptions, build_config
+from zenvio.protocol.traffic import BandwidthMeter, schema_from_encoding
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 

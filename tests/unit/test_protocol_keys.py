@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from protocol import keys
+from zenvio.protocol import keys
 
 
 def test_key_table_matches_design():

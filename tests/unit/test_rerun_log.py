@@ -1,28 +1,42 @@
-"""rerun recordings of runs (eval.rerun_log), read back with rerun's own readers.
+"""rerun recordings of runs (zenvio.eval.rerun_log), read back with rerun's own readers.
 
 The .rrd files are read with ``rerun.chunk.RrdReader`` and the sensor MCAP with
 ``rerun.chunk.McapReader``: what a viewer would load, not our own writer's view of it.
 """
 from __future__ import annotations
 
+import argparse
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+from rerun.chunk import McapReader
 from scipy.spatial.transform import Rotation
 
-from eval import metrics
-from eval.rerun_log import (RunVisualizer, add_rerun_args, count_rows, growing_path,
-                            mcap_to_rrd, read_column, read_static, visualizer_from_args,
-                            write_run_rrd)
-from protocol.sensors import PoseEstimates
-from sim.types import AgentTruth
+from zenvio.eval import metrics
+from zenvio.eval.rerun_log import (
+    RunVisualizer,
+    add_rerun_args,
+    count_rows,
+    growing_path,
+    mcap_to_rrd,
+    read_column,
+    read_static,
+    visualizer_from_args,
+    write_run_rrd,
+)
+from zenvio.sensors import PoseEstimates
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
+from zenvio.sim.types import AgentTruth
 
 F32 = dict(rtol=0, atol=2e-6)  # rerun stores positions and quaternions as float32
 
@@ -196,7 +210,6 @@ def test_spawn_without_a_display_says_what_to_do(tmp_path, monkeypatch):
 
 def test_live_poses_from_several_threads(tmp_path):
     """Nodes log from their own threads: every pose lands on its agent's entity."""
-    import threading
 
     path = tmp_path / "threads.rrd"
     with RunVisualizer(path=path, trail_period_s=0.2) as viz:
@@ -284,7 +297,6 @@ def _rows_soon(path: Path, entity: str, want: int, timeout_s: float = 10.0) -> d
 def test_connect_streams_to_a_running_rerun_server(tmp_path):
     """--rerun connect: a real `rerun --serve-grpc --save` process receives the stream
     (and the --rerun flags build that visualizer, teeing the report's .rrd)."""
-    import argparse
 
     port = _free_port()
     received, tee = tmp_path / "received.rrd", tmp_path / "tee.rrd"
@@ -334,11 +346,6 @@ def test_serve_buffers_for_a_viewer_that_connects_late(tmp_path):
 def test_sensor_mcap_is_readable_by_rerun(tmp_path):
     """The `zenvio sim` MCAP through rerun's MCAP reader: every agent's channels arrive,
     with the protobuf messages decoded to the same frames and IMU samples."""
-    from rerun.chunk import McapReader
-
-    from sim.recording import write_recording
-    from sim.scenario import load_scenario
-    from sim.simulate import simulate
 
     res = simulate(load_scenario("ar_table", duration_s=2.0), 0)
     mcap = tmp_path / "sim.mcap"

@@ -1,13 +1,16 @@
 """MCAP recording round trip: write a simulation, read sensors and truth back, equal."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from protocol.recording import list_topics, read_sensors
-from sim.recording import read_associations, read_scenario, read_truth, write_recording
-from sim.scenario import load_scenario
-from sim.simulate import simulate
+import zenvio.protocol.recording as rec
+from zenvio.protocol.recording import list_topics, read_sensors, write_sensors_file
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import read_associations, read_scenario, read_truth, write_recording
 
 
 @pytest.fixture(scope="module")
@@ -73,12 +76,10 @@ def test_channels_documented_and_sensor_reader_skips_truth(recorded, monkeypatch
     topics = list_topics(path)
     assert "/agent/0/imu" in topics and "/agent/1/truth/pose" in topics
     assert "/world/truth/landmarks" in topics
-    from pathlib import Path
     doc = (Path(__file__).resolve().parents[2] / "sim" / "RECORDING.md").read_text()
     for t in topics:
         assert t.replace("/0/", "/<id>/").replace("/1/", "/<id>/") in doc
     # read_sensors must never ask for ground-truth channels.
-    import protocol.recording as rec
     asked = []
     orig = rec.iter_decoded
     monkeypatch.setattr(rec, "iter_decoded", lambda p, topics=None: (asked.extend(topics or ["ALL"]), orig(p, topics))[1])
@@ -96,8 +97,6 @@ def test_bad_recording_raises_clear_error(tmp_path):
 
 
 def test_sensors_only_file_has_no_truth(recorded, tmp_path):
-    from protocol.recording import write_sensors_file
-
     res, _ = recorded
     path = tmp_path / "sensors.mcap"
     write_sensors_file(path, res.sensors)

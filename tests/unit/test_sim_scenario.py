@@ -1,11 +1,15 @@
 """Scenario loading and input validation: errors name the file, line or key."""
 from __future__ import annotations
 
+import argparse
+
 import numpy as np
 import pytest
 
-from sim.scenario import BUILTIN_SCENARIOS, load_scenario
-from sim.trajectory import read_pose_file
+from zenvio.sim.cli import add_source_args, config_from_args
+from zenvio.sim.imu import read_euroc_imu
+from zenvio.sim.scenario import BUILTIN_SCENARIOS, config_from_dict, load_scenario
+from zenvio.sim.trajectory import read_pose_file
 
 
 @pytest.mark.parametrize("name", BUILTIN_SCENARIOS)
@@ -92,8 +96,6 @@ def test_malformed_and_unsorted_trajectory_files_name_the_line(tmp_path):
 
 
 def test_unsorted_imu_file_names_the_line(tmp_path):
-    from sim.imu import read_euroc_imu
-
     rows = ["#timestamp [ns],w_x,w_y,w_z,a_x,a_y,a_z"]
     rows += [f"{1000 + 5 * i},0,0,0,0,0,9.81" for i in range(20)]
     rows[7], rows[8] = rows[8], rows[7]
@@ -102,11 +104,6 @@ def test_unsorted_imu_file_names_the_line(tmp_path):
 
 
 def test_cli_source_flags_map_to_config(tmp_path):
-    import argparse
-
-    from sim.cli import add_source_args, config_from_args
-    from sim.scenario import config_from_dict
-
     ap = argparse.ArgumentParser()
     add_source_args(ap)
     tum = tmp_path / "a.txt"

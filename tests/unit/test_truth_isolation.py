@@ -1,4 +1,4 @@
-"""No code outside sim/ and eval/ reads ground truth or landmark identities (DESIGN.md).
+"""No code outside sim/ and eval/ reads ground truth or landmark identities (ARCHITECTURE.md).
 
 Estimators, fusion, the hub and the protocol see sensor data only; association between
 agents must come from descriptors and geometry. This scans the source (AST, not text) for
@@ -13,13 +13,13 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-GUARDED = ("agent", "hub", "protocol", "places", "geometry", "zenvio")
+GUARDED = ("agent", "hub", "protocol", "places", "geometry", "core")
 FORBIDDEN_NAMES = {"AgentTruth", "Landmarks", "read_truth", "read_associations"}
 FORBIDDEN_ATTRS = {
     "truth", "landmarks", "landmark_ids", "landmark_id", "read_truth", "read_associations",
     "obs_landmark_ids", "obs_outlier",
 }
-FORBIDDEN_MODULES = {"sim.types"}
+FORBIDDEN_MODULES = {"zenvio.sim.types"}
 # Writing a simulated recording (truth included) is allowed: the writer never hands the
 # truth back. Reading it is not.
 

@@ -1,0 +1,318 @@
+"""``zenvio demo``: the main job — a fleet with a hub on loopback, judged, in one report folder.
+
+1. simulate the scenario with every device in its own frame (gravity-aligned, yaw and
+   position unknown to the others) and record it to MCAP;
+2. run it as a fleet: one OS process per agent plus the hub, peers over Zenoh on loopback
+   (multicast off), live progress; the hub stores the agents' history durably and merges
+   their frames; each agent is judged in the merged (root agent's) frame;
+3. run the estimator variants in one process on the same world in shared frames, from the
+   IMU-only dead-reckoning floor to cooperative CI fusion;
+4. print a summary and leave JSON, PNG plots, the MCAP recordings and rerun recordings.
+
+Live view (``--rerun spawn|connect|serve|save``, eval/rerun_log.py): while the fleet runs,
+a Zenoh session in this process (``LiveFleetView``; the agents and the hub connect to it)
+logs every agent's state summaries (live pose and trail, SLAM points), keyframes and the
+hub's merge events (which re-place each agent's frame in the root's) into one rerun
+recording, tee'd to ``fleet.rrd`` in the report folder; after the run it adds each
+agent's whole estimated trajectory. Without ``--rerun`` the same recording is saved
+(mode ``save``) and nothing is streamed.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from scipy.spatial.transform import Rotation
+
+from zenvio.agent.variants import check_variant
+from zenvio.cli.fleet import FleetOptions, load_estimates, run_fleet
+from zenvio.cli.run import simulate_record_and_evaluate
+from zenvio.eval.report import merged_frame_metrics, write_json
+from zenvio.eval.rerun_log import add_rerun_args, agent_path, visualizer_from_args
+from zenvio.protocol import codec, keys
+from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from zenvio.sim.scenario import load_scenario
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import write_recording
+
+log = logging.getLogger(__name__)
+
+DEFAULT_VARIANTS = ("imu-only", "indp-slam", "dc-full-history")
+NAN = float("nan")
+
+
+def available_variants(wanted: list[str]) -> list[str]:
+    for v in wanted:
+        check_variant(v, what="--variants:")
+    return wanted
+
+
+def summary_table(reports: dict[str, dict]) -> str:
+    """Per agent and variant: path, ATE position / rotation, NEES, real-time factor."""
+    head = (f"{'variant':<15} {'agent':>5} {'path m':>8} {'ATE m':>8} {'ATE deg':>8} {'NEES p':>7} "
+            f"{'NEES o':>7} {'x realtime':>10}")
+    lines = [head, "-" * len(head)]
+    for variant, rep in reports.items():
+        for a in list(rep.get("agents", [])) + [dict(rep.get("average", {}), id="avg")]:
+            lines.append(
+                f"{variant:<15} {str(a.get('id')):>5} {a.get('path_length_m', NAN):>8.1f} "
+                f"{a.get('ate_pos_m', NAN):>8.3f} {a.get('ate_rot_deg', NAN):>8.3f} "
+                f"{a.get('nees_pos', NAN):>7.2f} {a.get('nees_ori', NAN):>7.2f} "
+                f"{a.get('realtime_factor', NAN):>10.1f}"
+            )
+    return "\n".join(lines)
+
+
+def fleet_table(report: dict) -> str:
+    """Per agent of the fleet: own-frame ATE, ATE in the merged frame, uplink."""
+    refined = any(a.get("merged_frame_initialization") for a in report.get("agents", []))
+    head = (f"{'agent':>5} {'path m':>8} {'ATE own m':>10} {'merged m':>9} {'merged deg':>10} "
+            + (f"{'4-dof init m':>12} " if refined else "") + f"{'uplink kB/s':>11} {'frames':>7}")
+    lines = [head, "-" * len(head)]
+    for a in report.get("agents", []):
+        m = a.get("merged_frame", {})
+        i = a.get("merged_frame_initialization", {})
+        bw = a.get("bandwidth", {})
+        lines.append(
+            f"{str(a.get('id')):>5} {a.get('path_length_m', NAN):>8.1f} {a.get('ate_pos_m', NAN):>10.3f} "
+            f"{m.get('ate_pos_m', NAN) if m.get('merged') else NAN:>9.3f} "
+            f"{m.get('ate_rot_deg', NAN) if m.get('merged') else NAN:>10.3f} "
+            + (f"{i.get('ate_pos_m', NAN) if i.get('merged') else NAN:>12.3f} " if refined else "")
+            + f"{bw.get('sent_Bps', NAN) / 1e3:>11.1f} {str(a.get('frames_done')):>7}"
+        )
+    hub = report.get("hub", {})
+    merge = hub.get("merge") or {}
+    lines.append(
+        f"hub: {sum(hub.get('windows_stored', {}).values())} windows stored, {hub.get('merges', 0)} merges; "
+        f"last merge ({merge.get('level', 'initialization')} level): root agent {merge.get('root')}, "
+        f"components {merge.get('components')}, {merge.get('common_features', 0)} common features"
+    )
+    return "\n".join(lines)
+
+
+class LiveFleetView:
+    """Fleet traffic over Zenoh -> a RunVisualizer, while the fleet runs.
+
+    A peer session listening on ``endpoint`` (the agents and the hub connect to it)
+    subscribes to ``zv/<fleet>/agent/*/{state,keyframe}`` and ``zv/<fleet>/hub/merge``;
+    the callbacks only enqueue (ARCHITECTURE.md "Zenoh"), one thread decodes and logs: a live pose per
+    StateSummary (``world/agent/<id>/pose``), its SLAM points (``.../slam``, at sim time),
+    a point per Keyframe (``.../keyframes``) and per MergeResult a row on
+    ``events/merge`` that places every merged agent's frame in the root's (the viewer
+    world). Sim time of a merge: the newest state time seen. counts: messages logged per
+    type; skipped: ones that could not be logged (non-integer agent id, bad payload).
+    """
+
+    def __init__(self, viz, fleet: str, port: int | None = None):
+        self.viz, self.fleet = viz, fleet
+        self.port = port or free_tcp_port()
+        self.endpoint = loopback_endpoint(self.port)
+        self.counts = {"StateSummary": 0, "Keyframe": 0, "MergeResult": 0}
+        self.skipped = 0
+        self.merges: list[dict] = []
+        self.t_latest = 0.0
+        self._q: queue.Queue = queue.Queue(maxsize=20000)
+        self._session = zenoh.open(build_config(ZenohOptions(listen=[self.endpoint])))
+        self._subs = [self._session.declare_subscriber(keys.all_agents_key(fleet, t), self._on_sample)
+                      for t in ("state", "keyframe")]
+        self._subs.append(self._session.declare_subscriber(keys.hub_key(fleet, "merge"), self._on_sample))
+        self._thread = threading.Thread(target=self._work, name="zenvio-demo-live", daemon=True)
+        self._thread.start()
+
+    def connect_args(self) -> list[str]:
+        """The flags that make an agent or the hub connect to this view."""
+        return ["--connect", self.endpoint]
+
+    def _on_sample(self, sample) -> None:
+        try:
+            self._q.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+        except queue.Full:
+            self.skipped += 1  # the view falls behind; the fleet never waits on it
+
+    def _work(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            key, payload = item
+            try:
+                kind = keys.parse_key(key).message_type
+                msg = codec.decode(kind, payload)
+                getattr(self, f"_log_{kind}")(msg)
+                self.counts[kind] += 1
+            except Exception as exc:  # a bad message or id: counted, logged once
+                if not self.skipped:
+                    log.warning("live view: %s not logged: %s", key, exc)
+                self.skipped += 1
+
+    def _log_StateSummary(self, m) -> None:
+        aid = int(m.agent_id)
+        q, p = m.imu_state[:4], m.imu_state[4:7]
+        self.t_latest = max(self.t_latest, float(m.t))
+        self.viz.log_pose(aid, float(m.t), p, q)
+        if len(m.slam_p_FinG):
+            self.viz.log_landmarks(m.slam_p_FinG, colors=self.viz.agent_color(aid),
+                                   entity=agent_path(aid, "slam"), t=float(m.t))
+
+    def _log_Keyframe(self, m) -> None:
+        self.viz.log_keyframe(int(m.agent_id), int(m.frame_id), float(m.t), m.p_IinG, m.q_ItoG)
+
+    def _log_MergeResult(self, m) -> None:
+        transforms = {}
+        for tr in m.transforms:
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_quat(tr.q_AtoRoot).as_matrix()
+            T[:3, 3] = tr.p_AinRoot
+            transforms[int(tr.agent_id)] = T
+        text = (f"merge {m.seq}: root {m.root_agent}, merged {sorted(transforms)}, "
+                f"{m.common_features} common features")
+        self.viz.log_merge_event(self.t_latest, text, transforms)
+        self.merges.append({"seq": int(m.seq), "t": self.t_latest, "merged": sorted(transforms)})
+
+    def log_estimates(self, workdir: Path) -> int:
+        """After the run: each agent's whole estimated trajectory (own frame) from the
+        fleet's ``agent_<id>.npz``; returns how many agents were logged."""
+
+        n = 0
+        for path in sorted(Path(workdir).glob("agent_*.npz")):
+            est = load_estimates(path)[0]
+            aid = int(path.stem.split("_")[1])
+            cov = est.covariance if np.shape(est.covariance) == (len(est.t), 6, 6) else None
+            self.viz.log_estimate(aid, est.t, est.p_IinG, est.q_ItoG, cov, frame="own")
+            n += 1
+        return n
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Stop listening, log what is queued, finish the recording."""
+        for s in self._subs:
+            s.undeclare()
+        self._session.close()
+        self._q.put(None)
+        self._thread.join(timeout_s)
+        self.viz.close()
+
+
+def attach_live_view(options, live: LiveFleetView | None) -> None:
+    """Make the fleet's agents and hub (zenvio.fleet.FleetOptions) connect to ``live``."""
+    if live is not None:
+        options.extra_agent_args = [*options.extra_agent_args, *live.connect_args()]
+        options.extra_hub_args = [*options.extra_hub_args, *live.connect_args()]
+
+
+def compare_initialization(recording: Path, report: dict, workdir: Path) -> None:
+    """When the hub's last merge was CM-refined, also judge the agents in the merged frame
+    of its 4-dof initialization: ``merged_frame_initialization`` per agent row and
+    ``average.merged_frame_initialization`` (ATE in the root's frame, no alignment)."""
+
+    merge = (report.get("hub") or {}).get("merge") or {}
+    if not merge.get("initialization"):
+        return
+    results = {}
+    for path in sorted(Path(workdir).glob("agent_*.npz")):
+        results[int(path.stem.split("_")[1])] = {"estimates": load_estimates(path)[0]}
+    init = merged_frame_metrics(recording, results, {"root": merge["root"], "transforms": merge["initialization"]})
+    for row in report.get("agents", []):
+        row["merged_frame_initialization"] = init.get(int(row["id"]), {"merged": False})
+    placed = [m for m in init.values() if m.get("merged")]
+    if placed:
+        report.setdefault("average", {})["merged_frame_initialization"] = {
+            "agents_merged": len(placed), "ate_pos_m": float(np.mean([m["ate_pos_m"] for m in placed])),
+            "ate_rot_deg": float(np.mean([m["ate_rot_deg"] for m in placed]))}
+
+
+def run_fleet_part(args, out: Path, live: LiveFleetView | None = None) -> dict:
+    """Steps 1–2: simulate in own frames, record, run agents + hub as processes."""
+
+    config = load_scenario(args.scenario, duration_s=args.duration, frames="own")
+    print(f"[1/4] simulating {args.scenario!r}: {config.agents.count} devices x {args.duration:.0f} s, "
+          f"own frames (seed {args.seed})", file=sys.stderr)
+    recording = out / "recording_fleet.mcap"
+    write_recording(recording, simulate(config, args.seed))
+    print(f"[2/4] fleet: {config.agents.count} agent processes + hub over Zenoh (loopback, "
+          f"variant {args.fleet_variant}); traffic -> {out / 'traffic.mcap'}", file=sys.stderr)
+    options = FleetOptions(variant=args.fleet_variant, fleet="demo", hub=True, workdir=str(out / "fleet"),
+                           record=str(out / "traffic.mcap"), speed=args.speed)
+    attach_live_view(options, live)
+    result = run_fleet(recording, options)
+    if live is not None:
+        live.log_estimates(result["workdir"])
+    compare_initialization(recording, result["report"], Path(result["workdir"]))
+    bad = {k: v for k, v in result["exit_codes"].items() if v != 0}
+    if bad:
+        raise RuntimeError(f"fleet agents exited with errors {bad}; logs in {result['workdir']}")
+    return result["report"]
+
+
+def main(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    variants = available_variants([v.strip() for v in args.variants.split(",") if v.strip()])
+    t0 = time.perf_counter()
+    live = None
+    if not args.no_fleet:
+        args.rerun = args.rerun or "save"
+        viz = visualizer_from_args(args, out / "fleet.rrd", application_id="zenvio-demo")
+        live = LiveFleetView(viz, "demo")
+        if viz.mode != "save":
+            print(f"rerun {viz.mode}: {viz.url} (also saved to {out / 'fleet.rrd'})", file=sys.stderr)
+    try:
+        fleet_report = run_fleet_part(args, out, live) if not args.no_fleet else None
+    finally:
+        if live is not None:
+            live.close()
+    if fleet_report is not None:
+        fleet_report["live_view"] = {"mode": live.viz.mode, "url": live.viz.url, "rrd": str(out / "fleet.rrd"),
+                                     "logged": dict(live.counts), "skipped": live.skipped, "merges": live.merges}
+        write_json(out / "report_fleet.json", fleet_report)
+
+    config = load_scenario(args.scenario, duration_s=args.inprocess_duration)
+    print(f"[3/4] in one process, shared frames, {args.inprocess_duration:.0f} s: {', '.join(variants)}",
+          file=sys.stderr)
+    reports = simulate_record_and_evaluate(config, args.seed, variants, out)
+
+    print("[4/4] summary", file=sys.stderr)
+    combined = dict(reports[variants[-1]])
+    combined.update(scenario=args.scenario, variants=reports, fleet=fleet_report, wall_s=time.perf_counter() - t0)
+    write_json(out / "report.json", combined)
+    if fleet_report is not None:
+        print(f"Fleet over Zenoh with hub ({args.fleet_variant}, own frames, ATE in the merged frame):")
+        print(fleet_table(fleet_report))
+        print()
+    print("Estimators in one process (shared frames):")
+    print(summary_table(reports))
+    print(f"\nreport folder: {out} — report.json, report_fleet.json, report_<variant>.json, plots/, "
+          f"recording_fleet.mcap, recording.mcap, traffic.mcap, fleet.rrd, run.rrd ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="the main job: a fleet with a hub on loopback, judged, with a report folder",
+        description="Simulate a multi-device scenario, run it as a fleet of agent processes plus the hub "
+        "over Zenoh, run the estimator variants in one process, and write a report folder "
+        "(JSON, PNG plots, MCAP recordings, rerun recording).",
+    )
+    p.add_argument("--out", default="reports/demo", metavar="DIR", help="report folder (default reports/demo)")
+    p.add_argument("--scenario", default="ar_session", help="built-in scenario name or TOML path (default ar_session)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=60.0, metavar="S",
+                   help="seconds of motion per device in the fleet run (default 60)")
+    p.add_argument("--fleet-variant", default="indp-slam", help="estimator of the fleet's agents (default indp-slam)")
+    p.add_argument("--speed", type=float, default=None, metavar="X",
+                   help="pace the fleet's sources at X times real time (default: as fast as possible)")
+    p.add_argument("--inprocess-duration", type=float, default=20.0, metavar="S",
+                   help="seconds of motion for the in-process variant comparison (default 20)")
+    p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
+                   help=f"comma-separated variants for the in-process comparison (default {','.join(DEFAULT_VARIANTS)})")
+    p.add_argument("--no-fleet", action="store_true", help="skip the fleet part (in-process comparison only)")
+
+    add_rerun_args(p)  # the fleet's live view; fleet.rrd is saved in every mode
+    p.set_defaults(func=main)

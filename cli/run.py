@@ -1,0 +1,239 @@
+"""``zenvio run``: the whole fleet in one process, deterministically, judged against truth.
+
+A job on the top floor: it simulates (or reads a recording), runs the estimators of
+zenvio.agent over the sensor data only, and hands their trajectories to zenvio.eval, which
+alone with zenvio.sim reads ground truth (ARCHITECTURE.md).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from zenvio.agent.fusion.centralized import run_centralized
+from zenvio.agent.fusion.inprocess import run_fleet_inprocess
+from zenvio.agent.fusion.options import CLI_WEIGHTS, FusionOptions
+from zenvio.agent.pipeline import AgentRun, run_agent
+from zenvio.agent.variants import CENTRALIZED, DISTRIBUTED, check_variant, is_distributed
+from zenvio.eval.plots import plot_errors, plot_nees, plot_trajectories
+from zenvio.eval.report import evaluate_agent, run_report, write_json
+from zenvio.eval.rerun_log import write_run_rrd
+from zenvio.protocol.recording import read_sensors
+from zenvio.sim.cli import add_source_args, config_from_args
+from zenvio.sim.simulate import simulate
+from zenvio.sim.simulation_file import read_truth, write_recording
+
+
+@dataclass
+class SeedRun:
+    """One seed's (or one recording's) runs, with the truth they are judged against."""
+
+    seed: int
+    runs: list[AgentRun]
+    truths: list  # list[zenvio.sim.types.AgentTruth], same order as runs
+    sensors: list  # list[AgentSensors]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'3' -> [3]; '0-4' -> [0..4]; '1,5,7' -> [1, 5, 7]."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = part.split("-", 1)
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                seeds.extend(range(lo, hi + 1))
+            else:
+                seeds.append(int(part))
+    except ValueError:
+        raise ValueError(f"--seeds: expected K, A-B or A,B,C with integers, got {text!r}") from None
+    return seeds
+
+
+def _progress_printer(label: str, stream=sys.stderr):
+    """Progress on one line on a terminal; a line per quarter when logging to a file."""
+    tty = stream.isatty()
+    state = {"last": 0.0, "quarter": 0}
+
+    def progress(k: int, n: int) -> None:
+        pct = 100.0 * k / max(n, 1)
+        if tty:
+            now = time.monotonic()
+            if k == n or now - state["last"] > 0.5:
+                state["last"] = now
+                end = "\n" if k == n else "\r"
+                print(f"  {label}: frame {k}/{n} ({pct:5.1f} %)", end=end, file=stream, flush=True)
+        elif pct >= 25.0 * (state["quarter"] + 1) or k == n:
+            state["quarter"] = int(pct // 25)
+            print(f"  {label}: frame {k}/{n} ({pct:5.1f} %)", file=stream, flush=True)
+
+    return progress
+
+
+def run_seed(variant: str, sensors: list, truths: list, seed: int, options=None, quiet=False) -> SeedRun:
+    """Run every agent of one source through ``variant``.
+
+    Single-agent variants run one agent after another; distributed cooperative ones
+    (zenvio.agent.fusion) run the fleet in lockstep with a modelled network delay; the
+    centralized references (ce-*) one joint EKF over the whole fleet.
+    """
+
+    check_variant(variant)
+    if variant in DISTRIBUTED and isinstance(options, FusionOptions) and options.frames == "shared" \
+            and sensors and all(s.frame_mode == "own" for s in sensors):
+        # as an agent process does (zenvio.agent.node_fusion): the frame mode comes from the source
+        options = dataclasses.replace(options, frames="own")
+    if variant in DISTRIBUTED or variant in CENTRALIZED:
+        progress = None if quiet else _progress_printer(f"seed {seed} fleet of {len(sensors)} [{variant}]")
+        run = run_centralized if variant in CENTRALIZED else run_fleet_inprocess
+        runs = run(variant, sensors, options, progress=progress)
+    else:
+        runs = []
+        for s in sensors:
+            progress = None if quiet else _progress_printer(f"seed {seed} agent {s.agent_id} [{variant}]")
+            runs.append(run_agent(variant, s, options, progress=progress))
+    by_id = {t.agent_id: t for t in truths}
+    missing = [s.agent_id for s in sensors if s.agent_id not in by_id]
+    if missing:
+        raise ValueError(f"no ground truth for agent(s) {missing}")
+    return SeedRun(seed, runs, [by_id[s.agent_id] for s in sensors], sensors)
+
+
+def simulated_seed_runs(variant: str, config, seeds: list[int], options=None, quiet=False) -> list[SeedRun]:
+    """Simulate ``config`` with each seed and run the fleet on it."""
+
+    out = []
+    for seed in seeds:
+        result = simulate(config, seed)
+        out.append(run_seed(variant, result.sensors, result.truth, seed, options, quiet))
+    return out
+
+
+def recorded_seed_run(variant: str, path: str | Path, options=None, quiet=False) -> SeedRun:
+    """Run the fleet on an MCAP recording written by ``zenvio sim``."""
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--input: no such recording: {path}")
+    sensors = read_sensors(path)
+    truths, _landmarks = read_truth(path)
+    seed = 0  # a recording is one noise draw; its seed is in the recording's metadata
+    return run_seed(variant, sensors, truths, seed, options, quiet)
+
+
+def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
+    """The run report (ARCHITECTURE.md "Reports") for a list of seed runs."""
+
+    per_seed = {}
+    for sr in seed_runs:
+        rows = []
+        for run, truth in zip(sr.runs, sr.truths):
+            row = evaluate_agent(
+                run.estimates,
+                truth,
+                frame_times_s=run.frame_time_s,
+                sim_duration_s=run.sim_duration_s,
+                wall_s=run.wall_s,
+            )
+            row["id"] = run.agent_id
+            if sr.sensors and sr.sensors[0].frame_mode == "own" and run.variant.startswith("dc-"):
+                # frames = "own": when this agent first aligned to each peer (own time, s).
+                at = [v for k, v in run.counters.items() if k.startswith("aligned_peer") and k.endswith("_at_s")]
+                row["peers_aligned"] = len(at)
+                row["peers"] = len(sr.runs) - 1
+                row["aligned_at_max_s"] = max(at) if len(at) == len(sr.runs) - 1 and at else float("nan")
+            rows.append(row)
+        per_seed[sr.seed] = rows
+    return run_report(variant, per_seed)
+
+
+def write_plots(out_dir: Path, seed_run: SeedRun, tag: str = "") -> list[Path]:
+    """Trajectory, error and NEES plots of one seed run into ``out_dir``."""
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ests = [r.estimates for r in seed_run.runs]
+    paths = [out_dir / f"trajectories{tag}.png", out_dir / f"errors{tag}.png", out_dir / f"nees{tag}.png"]
+    plot_trajectories(paths[0], ests, seed_run.truths, title=f"{seed_run.runs[0].variant}: estimate vs truth (top view)")
+    plot_errors(paths[1], ests, seed_run.truths)
+    plot_nees(paths[2], ests, seed_run.truths)
+    return paths
+
+
+def simulate_record_and_evaluate(config, seed: int, variants: list[str], out: Path) -> dict[str, dict]:
+    """Simulate once, record to ``out/recording.mcap``, run and judge every variant.
+
+    Writes ``report_<variant>.json`` and ``plots/*_<variant>.png``; returns the reports.
+    """
+
+    print(f"  simulating (seed {seed}) ...", file=sys.stderr)
+    result = simulate(config, seed)
+    recording = out / "recording.mcap"
+    write_recording(recording, result)
+    print(f"  {len(result.sensors)} agents, recording -> {recording}", file=sys.stderr)
+    print(f"  running variants: {', '.join(variants)}", file=sys.stderr)
+    reports = {}
+    for variant in variants:
+        seed_run = run_seed(variant, result.sensors, result.truth, seed)
+        reports[variant] = report_for(variant, [seed_run])
+        write_json(out / f"report_{variant}.json", reports[variant])
+        write_plots(out / "plots", seed_run, tag=f"_{variant}")
+    # The rerun recording shows the last (main) variant against truth, with the world.
+
+    rrd = write_run_rrd(out / "run.rrd", [r.estimates for r in seed_run.runs], seed_run.truths, result.landmarks)
+    print(f"  rerun recording -> {rrd} (open with: rerun {rrd})", file=sys.stderr)
+    return reports
+
+
+def main(args: argparse.Namespace) -> int:
+    check_variant(args.variant, what="--variant")
+    options = None
+    if getattr(args, "ci_weights", "fixed") != "fixed":
+        if not is_distributed(args.variant):
+            raise ValueError(f"--ci-weights applies to the distributed cooperative variants "
+                             f"({', '.join(DISTRIBUTED)}), not {args.variant}")
+        options = FusionOptions(weights=args.ci_weights)
+    if args.input:
+        if args.seeds:
+            raise ValueError("--seeds needs a simulated source: a recording holds one noise draw")
+        seed_runs = [recorded_seed_run(args.variant, args.input, options, quiet=args.quiet)]
+    else:
+        config = config_from_args(args)
+        seeds = parse_seeds(args.seeds) if args.seeds else [int(getattr(args, "seed", 0) or 0)]
+        seed_runs = simulated_seed_runs(args.variant, config, seeds, options, quiet=args.quiet)
+    report = report_for(args.variant, seed_runs)
+    write_json(args.report, report)
+    if args.plots:
+        write_plots(Path(args.plots), seed_runs[0])
+    avg = report.get("average", {})
+    print(
+        f"{args.variant}: ATE {avg.get('ate_pos_m', float('nan')):.3f} m / "
+        f"{avg.get('ate_rot_deg', float('nan')):.3f} deg, NEES pos {avg.get('nees_pos', float('nan')):.2f} "
+        f"ori {avg.get('nees_ori', float('nan')):.2f} over {len(seed_runs)} seed(s) -> {args.report}"
+    )
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="run the whole fleet in one process and evaluate it",
+        description="Run every agent of a simulated or recorded source through one estimator "
+        "variant, deterministically, and write the report JSON.",
+    )
+    p.add_argument("--input", metavar="FILE.mcap", help="a recording from `zenvio sim` (instead of simulating)")
+    add_source_args(p)
+    p.add_argument("--seeds", metavar="A-B", help="Monte Carlo seeds (simulated sources only), e.g. 0-19")
+    p.add_argument("--variant", default="indp-slam", help="estimator variant (default indp-slam)")
+    p.add_argument("--report", required=True, metavar="FILE.json", help="where to write the report")
+    p.add_argument("--plots", metavar="DIR", help="also write PNG plots of the first seed here")
+    p.add_argument("--ci-weights", choices=CLI_WEIGHTS, default="fixed",
+                   help="cooperative variants: CI weights fixed (the paper's, default) or optimized per "
+                        "update (trace / log-determinant of the posterior)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=main)

@@ -1,0 +1,101 @@
+"""`zenvio merge (FILE.mcap | DIR) [--grid init|exact|auto|METRES] [--memory-budget SIZE]
+--report FILE.json`: the hub's cooperative-mapping merge as a batch job."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from zenvio.hub.batch.merge import MergeOptions, choose_grid, parse_grid, prepare, run_solves
+from zenvio.hub.batch.problem_files import load_problem
+from zenvio.hub.batch.recording_problem import DEFAULT_VARIANT, problem_from_recording
+from zenvio.hub.solver.budget import parse_size
+
+
+def _progress(quiet: bool):
+    t0 = time.perf_counter()
+
+    def show(msg: str) -> None:
+        if not quiet:
+            print(f"[merge {time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    return show
+
+
+def cmd_merge(args: argparse.Namespace) -> int:
+    grid = parse_grid(args.grid)
+    budget = parse_size(args.memory_budget) if args.memory_budget else None
+    if args.time_budget is not None and not args.time_budget > 0:
+        raise ValueError("--time-budget: expected seconds > 0")
+    if grid != "auto" and (budget is not None or args.time_budget is not None):
+        raise ValueError("--memory-budget/--time-budget choose the grid: use them with --grid auto")
+    show = _progress(args.quiet)
+    source = {"input": str(args.input)}
+    if str(args.input).endswith(".mcap"):
+        if not Path(args.input).is_file():
+            raise FileNotFoundError(f"{args.input}: no such recording")
+        maps, common, pinfo = problem_from_recording(args.input, args.variant, progress=show)
+        source.update(kind="recording", variant=args.variant, agents=pinfo["agents"],
+                      matching=pinfo["matching"])
+    else:
+        maps, common = load_problem(args.input)
+        source["kind"] = "problem"
+    show(f"loaded {len(maps)} agents, {len(common)} candidate common features")
+    opts = MergeOptions(seed=args.seed, cm_keep_factors=args.keep_factors)
+    prep = prepare(maps, common, opts, progress=show)
+    init = prep.init.report
+    if init["separate_agents"]:
+        show(f"agents without usable common features (separate components): {init['separate_agents']}")
+    for d in init["degenerate_pairs"]:
+        show(f"degenerate common geometry between agents {d['agents']}: {d['reason']}")
+    report = {"source": source, "initialization": init, "solves": [], "budget": None}
+    methods = ("cm", "bls") if args.bls else ("cm",)
+    budgets = []
+    for ci, comp in enumerate(prep.init.components):
+        if len(comp) < 2:
+            continue
+        g = grid
+        if grid == "auto":
+            b = choose_grid(prep, ci, budget, args.time_budget, opts, progress=show)
+            b.pop("_probe_stats", None)
+            b["component"] = ci
+            budgets.append(b)
+            g = b["chosen"]
+            show(f"component {ci}: chose grid {g} (predicted peak {b.get('predicted_peak_bytes', 0) / 1e6:.0f} MB)")
+        grids = [g] if g in ("init", "exact") else ["exact", g] if args.vs_exact else [g]
+        rows = run_solves(prep, grids, methods, opts, fresh_process=not args.in_process, progress=show)
+        for b in budgets:
+            if b["component"] == ci:
+                chosen_rows = [r for r in rows if r["grid"] == b["chosen"] and r["method"] == "cm"]
+                if chosen_rows:
+                    b["measured_peak_bytes"] = chosen_rows[0]["peak_rss_bytes"]
+                    b["measured_time_per_iter_s"] = chosen_rows[0]["time_per_iter_s"]
+        report["solves"].extend(rows)
+    report["budget"] = budgets or None
+    with open(args.report, "w") as fh:
+        json.dump(report, fh, indent=1, default=float)
+    show(f"report written to {args.report}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("merge", help="cooperative-mapping merge of agents' maps (batch)",
+                              description=__doc__)
+    p.add_argument("input", help="FILE.mcap (a `zenvio sim` recording: initial values from each agent's "
+                                 "estimator run on it) or a problem directory (zenvio.hub.batch.problem_files.save_problem)")
+    p.add_argument("--variant", default=DEFAULT_VARIANT,
+                   help=f"estimator variant that gives the initial keyframe states (default {DEFAULT_VARIANT})")
+    p.add_argument("--grid", default="exact", help="init | exact | auto | METRES (sparsification cell size)")
+    p.add_argument("--memory-budget", default=None, metavar="SIZE", help="e.g. 512MB, 2GiB (with --grid auto)")
+    p.add_argument("--time-budget", type=float, default=None, metavar="S",
+                   help="seconds per Gauss-Newton iteration (with --grid auto)")
+    p.add_argument("--bls", action="store_true", help="also solve the BLS baseline with the same constraints")
+    p.add_argument("--vs-exact", action="store_true", help="also solve exact CM to report rmsd_vs_exact_m")
+    p.add_argument("--keep-factors", action="store_true", help="CM keeps every G_j in memory and KᵀK dense (no temporary files; more memory)")
+    p.add_argument("--in-process", action="store_true", help="no fresh process per solve (no peak memory)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--report", required=True, metavar="FILE.json")
+    p.set_defaults(func=cmd_merge)

@@ -1,0 +1,569 @@
+"""The hub's periodic consolidation on stored history: the CM paper's "Initialization"
+level merge (Guo et al. §V-B), from what agents publish (keyframes and windows).
+
+1. Per agent, the features of its stored windows are triangulated in the agent's own
+   frame from the agent's clone poses (linear least-squares ray intersection; the poses
+   are the agent's estimates, not re-optimized: no single-map BLS here).
+2. Inter-agent common features: every stored keyframe of agent a is queried against the
+   keyframes of the agents b > a in a KeyframeDatabase (places/, the same index the
+   agents' fusion uses); a verified match gives pairs (track of a, track of b).
+3. Per agent pair, the matched features triangulated in both frames give 3-D/3-D
+   correspondences; geometry/align4dof's RANSAC (2-point minimal solver, eqs 26-30 with
+   the quartic of App. A) estimates x_a = R_z(theta) x_b + p (4-dof, gravity-aligned
+   frames).
+4. The maximum spanning tree of the agent graph (weights = RANSAC inliers, scipy
+   csgraph) chains the pairwise transforms to the root (§V-B2); covariances are
+   propagated to first order along the chain.
+
+Why triangulated features rather than the pose estimates of matched keyframes: a
+keyframe match fixes the relative camera pose only up to scale (essential matrix), and
+two matched keyframes are not at the same place, so their poses alone do not give the
+transform between frames; the features' 3-D positions in each frame do, and are what
+the paper's 4-dof initialization uses.
+
+5. Refinement (``refine``, optional, when the memory budget allows): the stored windows
+   carry the agents' clone poses, observations and the IMU between clones, so each agent
+   becomes a single-map problem (zenvio.hub.solver.problem.AgentMap: keyframes = every n-th clone, IMU
+   preintegrated between them, features anchored in inverse depth from the triangulated
+   tracks); the RANSAC-inlier common tracks become the CM constraints (one representative
+   per physical point) and zenvio.hub.solver.cm.solve_cm (§V-C, eqs 34-42, Theorem 2) refines the
+   agents' states and the 4-dof transforms from the initialization.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+from scipy.spatial.transform import Rotation
+
+from zenvio.geometry.align4dof import Align4DofOptions, ransac_align_4dof, yaw_matrix
+from zenvio.geometry.so3 import skew
+from zenvio.hub.solver.bls import GaussNewtonOptions
+from zenvio.hub.solver.cm import solve_cm
+from zenvio.hub.solver.imu_preint import preintegrate
+from zenvio.hub.solver.problem import AgentMap, CommonFeatures, Transforms
+from zenvio.places import KeyframeDatabase, PlaceKeyframe
+from zenvio.protocol import messages
+from zenvio.sensors import ImuNoise
+
+
+@dataclass
+class AgentHistory:
+    """What consolidation reads of one agent: agent_id (wire id), num (the integer id the
+    store and the keyframe database use), windows and keyframes (decoded messages), and
+    the camera-to-IMU extrinsics R_CtoI (3, 3), p_CinI (3,) (identity if unknown)."""
+
+    agent_id: str
+    num: int
+    windows: list = field(default_factory=list)
+    keyframes: list = field(default_factory=list)
+    R_CtoI: np.ndarray = field(default_factory=lambda: np.eye(3))
+    p_CinI: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    calibration: object = None  # zenvio.sensors.Calibration from AgentInfo (IMU noise, pixel sigma)
+
+
+@dataclass(frozen=True)
+class ConsolidateOptions:
+    """min_observations / min_parallax_deg / max_reproj: triangulation gates (reprojection
+    error in normalized image units); min_depth_m: in front of every observing camera;
+    min_common_features: matched triangulated features a pair needs before RANSAC;
+    roll_pitch_sigma_rad: the (gravity-fixed) roll/pitch std reported in covariances."""
+
+    min_observations: int = 3
+    min_parallax_deg: float = 2.0
+    max_reproj: float = 0.01
+    min_depth_m: float = 0.1
+    min_common_features: int = 8
+    roll_pitch_sigma_rad: float = 1e-4
+    align: Align4DofOptions = field(default_factory=Align4DofOptions)
+
+
+@dataclass
+class Consolidation:
+    """root: wire id of the root agent; transforms: {agent_id: (q_AtoRoot (4,) xyzw,
+    p_AinRoot (3,), covariance (6, 6) [dtheta, dp])} for the root's component;
+    pairs: [{"agents", "matches", "inliers", "ok", "reason"}]; stats: floats."""
+
+    root: str
+    transforms: dict
+    common_features: int
+    pairs: list
+    components: list
+    stats: dict
+    inlier_tracks: dict = field(default_factory=dict)  # {(agent_id a, agent_id b): (K, 2) tracks}
+    initialization: dict | None = None  # the 4-dof transforms, when ``transforms`` were refined
+
+
+def triangulate_tracks(windows, R_CtoI, p_CinI, options: ConsolidateOptions | None = None) -> dict[int, np.ndarray]:
+    """{track id: p_FinG (3,)} from the windows' observations and clone poses.
+
+    Each observation (normalized uv) of clone k is a ray from the camera centre
+    p_CinG = p_IinG + R_ItoG p_CinI along R_CtoG [u, v, 1], R_CtoG = R_ItoG R_CtoI. The
+    point minimizing the squared distances to a track's rays solves
+    sum(I - d dᵀ) x = sum(I - d dᵀ) c. Gates: observations, parallax, depth, reprojection.
+    """
+    o = options or ConsolidateOptions()
+    R_CtoI = np.asarray(R_CtoI, float)
+    p_CinI = np.asarray(p_CinI, float)
+    tids, dirs, cents, Rcg = [], [], [], []
+    for w in windows:
+        if len(w.obs_clone) == 0 or len(w.clone_t) == 0:
+            continue
+        R_ItoG = Rotation.from_quat(w.clone_q_ItoG).as_matrix()
+        R_CtoG = R_ItoG @ R_CtoI
+        p_CinG = w.clone_p_IinG + R_ItoG @ p_CinI
+        k = w.obs_clone
+        rays_c = np.column_stack([w.obs_uv, np.ones(len(k))])
+        d = np.einsum("nij,nj->ni", R_CtoG[k], rays_c)
+        tids.append(w.obs_track_ids)
+        dirs.append(d)
+        cents.append(p_CinG[k])
+        Rcg.append(R_CtoG[k])
+    if not tids:
+        return {}
+    tid = np.concatenate(tids)
+    d = np.concatenate(dirs)
+    c = np.concatenate(cents)
+    Rc = np.concatenate(Rcg)
+    uv = np.einsum("nji,nj->ni", Rc, d)  # back in the camera: [u, v, 1]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    order = np.argsort(tid, kind="stable")
+    tid, d, c, Rc, uv = tid[order], d[order], c[order], Rc[order], uv[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(tid)) + 1]
+    counts = np.diff(np.r_[starts, len(tid)])
+    group = np.repeat(np.arange(len(starts)), counts)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A = np.add.reduceat(P, starts, axis=0)
+    b = np.add.reduceat(np.einsum("nij,nj->ni", P, c), starts, axis=0)
+    # parallax: the widest angle between a track's first ray and its others
+    cos_first = np.einsum("ni,ni->n", d, d[starts][group])
+    min_cos = np.minimum.reduceat(cos_first, starts)
+    ok = (counts >= o.min_observations) & (min_cos < np.cos(np.deg2rad(o.min_parallax_deg)))
+    det = np.linalg.det(A)
+    ok &= det > 1e-9
+    x = np.zeros((len(starts), 3))
+    if ok.any():
+        x[ok] = np.linalg.solve(A[ok], b[ok][:, :, None])[:, :, 0]
+    # depth and reprojection of every observation
+    pc = np.einsum("nji,nj->ni", Rc, x[group] - c)
+    front = pc[:, 2] > o.min_depth_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(pc[:, :2] / pc[:, 2:3] - uv[:, :2] / uv[:, 2:3], axis=1)
+    good_obs = front & (err < o.max_reproj)
+    ok &= np.logical_and.reduceat(good_obs, starts)
+    return {int(t): x[i] for i, t in zip(np.flatnonzero(ok), tid[starts][ok])}
+
+
+def pose_variance(windows) -> tuple[float, float]:
+    """(mean yaw variance rad², mean per-axis position variance m²) of the windows' clones
+    (their 6x6 diagonal blocks, [dtheta, dp] with dtheta in the agent's frame)."""
+    yaw, pos = [], []
+    for w in windows:
+        K = len(w.clone_t)
+        if K == 0:
+            continue
+        d = np.diag(w.clone_covariance).reshape(K, 6)
+        yaw.append(d[:, 2])
+        pos.append(d[:, 3:].mean(axis=1))
+    if not yaw:
+        return 0.0, 0.0
+    return float(np.mean(np.concatenate(yaw))), float(np.mean(np.concatenate(pos)))
+
+
+def places_keyframe(kf: messages.Keyframe, num: int) -> PlaceKeyframe:
+    """A wire keyframe as an entry of the keyframe database, under the store's agent number."""
+    return PlaceKeyframe(num, int(kf.frame_id), float(kf.t), kf.keypoints, kf.descriptors, kf.track_ids,
+                         kf.q_ItoG, kf.p_IinG)
+
+
+def common_tracks(agents: list[AgentHistory], places_options=None) -> tuple[dict, dict]:
+    """{(i, j): (K, 2) int64 [track of agents[i], track of agents[j]]} for i < j, from
+    verified keyframe matches in a KeyframeDatabase of the agents' keyframes; and stats."""
+
+    db = KeyframeDatabase(places_options)
+    num_to_idx = {a.num: i for i, a in enumerate(agents)}
+    for a in agents:
+        for kf in a.keyframes:
+            if len(kf.track_ids):
+                db.add(places_keyframe(kf, a.num))
+    found: dict = {}
+    queried = matched = 0
+    for i, a in enumerate(agents):
+        later = [b.num for b in agents[i + 1:]]
+        if not later:
+            break
+        for kf in a.keyframes:
+            if not len(kf.track_ids):
+                continue
+            queried += 1
+            for m in db.query(kf.keypoints, kf.descriptors, kf.track_ids, agents=later, max_per_agent=1):
+                matched += 1
+                found.setdefault((i, num_to_idx[m.agent_id]), []).append(m.pairs)
+    pairs = {k: np.unique(np.concatenate(v), axis=0) for k, v in found.items()}
+    return pairs, {"keyframes_indexed": float(len(db)), "keyframes_queried": float(queried),
+                   "place_matches": float(matched)}
+
+
+def compose_jacobians(R_p: np.ndarray, t_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(J_p, J_e) (6, 6) of T_c = T_p ∘ T_e (R_c = R_p R_e, t_c = R_p t_e + t_p) for
+    [dtheta, dp] errors with the left perturbation R = Exp(dtheta) R_hat, t = t_hat + dp:
+    dtheta_c = dtheta_p + R_p dtheta_e; dp_c = dp_p + R_p dt_e - [R_p t_e]x dtheta_p."""
+    Jp = np.eye(6)
+    Jp[3:, :3] = -skew(R_p @ t_e)
+    Je = np.zeros((6, 6))
+    Je[:3, :3] = R_p
+    Je[3:, 3:] = R_p
+    return Jp, Je
+
+
+def inverse_jacobian(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(6, 6) Jacobian of T^-1 = (R^T, -R^T t) w.r.t. T's [dtheta, dp] (left perturbation):
+    dtheta' = -R^T dtheta; dp' = -R^T [t]x dtheta - R^T dp."""
+    J = np.zeros((6, 6))
+    J[:3, :3] = -R.T
+    J[3:, :3] = -R.T @ skew(t)
+    J[3:, 3:] = -R.T
+    return J
+
+
+def consolidate(agents: list[AgentHistory], rng: np.random.Generator, options: ConsolidateOptions | None = None,
+                places_options=None) -> Consolidation:
+    """Initialization-level merge of the agents' stored history (see module doc)."""
+    o = options or ConsolidateOptions()
+    t0 = time.perf_counter()
+    agents = sorted(agents, key=lambda a: a.num)
+    N = len(agents)
+    tracks = [triangulate_tracks(a.windows, a.R_CtoI, a.p_CinI, o) for a in agents]
+    pose_var = [pose_variance(a.windows) for a in agents]
+    t_tri = time.perf_counter() - t0
+    matches, mstats = common_tracks(agents, places_options) if N > 1 else ({}, {})
+    W = np.zeros((N, N))
+    edge: dict = {}
+    pair_rows = []
+    inlier_tracks: dict = {}
+    for (i, j), pr in sorted(matches.items()):
+        sel = [(tracks[i][ta], tracks[j][tb]) for ta, tb in pr if ta in tracks[i] and tb in tracks[j]]
+        row = {"agents": [agents[i].agent_id, agents[j].agent_id], "matches": int(len(pr)),
+               "triangulated": len(sel), "inliers": 0, "ok": False, "reason": None}
+        pair_rows.append(row)
+        if len(sel) < o.min_common_features:
+            row["reason"] = "too_few_common_features"
+            continue
+        x_i = np.array([s[0] for s in sel])
+        x_j = np.array([s[1] for s in sel])
+        al = ransac_align_4dof(x_i, x_j, rng, o.align)  # x_i = R_z(theta) x_j + p: T_jtoi
+        n_in = int(al.inliers.sum())
+        row.update(inliers=n_in, rms_m=al.rms_m, theta_rad=al.theta, reason=al.degenerate)
+        if not al.ok or n_in < o.min_common_features:
+            row["reason"] = row["reason"] or "too_few_inliers"
+            continue
+        row["ok"] = True
+        W[i, j] = W[j, i] = n_in
+        pr_sel = np.array([(ta, tb) for ta, tb in pr if ta in tracks[i] and tb in tracks[j]], np.int64)
+        inlier_tracks[(agents[i].agent_id, agents[j].agent_id)] = pr_sel[al.inliers]
+        # Edge covariance [dtheta, dp] of T_jtoi (first order). Yaw: the solver's std plus
+        # the two agents' own (mean) yaw uncertainty, since the features inherit it.
+        # Translation (eq 30: p = mean(x_i) - R mean(x_j)): the mean of n_in residuals of
+        # spread rms, the agents' own position uncertainty, and the yaw error levered by
+        # the features' centroid: dp = [R xbar_j]x e_z dyaw.
+        var_yaw = al.yaw_sigma_rad ** 2 + pose_var[i][0] + pose_var[j][0]
+        var_t = al.rms_m ** 2 / n_in + pose_var[i][1] + pose_var[j][1]
+        lever = skew(yaw_matrix(al.theta) @ x_j[al.inliers].mean(axis=0))[:, 2]
+        cov = np.zeros((6, 6))
+        cov[0, 0] = cov[1, 1] = o.roll_pitch_sigma_rad ** 2
+        cov[2, 2] = var_yaw
+        cov[3:, 3:] = var_t * np.eye(3) + var_yaw * np.outer(lever, lever)
+        cov[3:, 2] = cov[2, 3:] = var_yaw * lever
+        edge[(i, j)] = (al.theta, np.asarray(al.p_G2inG1, float), cov)
+    # maximum spanning tree: weights turned positive and decreasing in the inlier count
+    Wt = np.where(W > 0, W.max() + 1.0 - W, 0.0) if W.any() else W
+    mst = minimum_spanning_tree(sp.csr_matrix(Wt))
+    T = ((mst + mst.T) > 0).astype(float)
+    n_comp, labels = connected_components(T, directed=False)
+    comps = [list(np.flatnonzero(labels == c)) for c in range(n_comp)]
+    comps.sort(key=lambda m: (-len(m), min(agents[k].num for k in m)))
+    root = comps[0][0] if comps else 0
+    order, pred = breadth_first_order(T, root, directed=False) if N else (np.zeros(0, int), None)
+    yaw = {root: 0.0}
+    trans = {root: np.zeros(3)}
+    covs = {root: np.zeros((6, 6))}
+    tree_common = 0
+    for c in order[1:]:
+        p = int(pred[c])
+        if (p, c) in edge:  # x_p = R x_c + t
+            th, t, ce = edge[(p, c)]
+            tree_common += int(W[p, c])
+        else:  # stored as x_c = R x_p + t: invert
+            th0, t0_, ce = edge[(c, p)]
+            tree_common += int(W[p, c])
+            th = -th0
+            t = -yaw_matrix(th) @ t0_
+            J = inverse_jacobian(yaw_matrix(th0), t0_)
+            ce = J @ ce @ J.T
+        Rp = yaw_matrix(yaw[p])
+        yaw[c] = yaw[p] + th
+        trans[c] = Rp @ t + trans[p]
+        Jp, Je = compose_jacobians(Rp, t)
+        covs[c] = Jp @ covs[p] @ Jp.T + Je @ ce @ Je.T
+    transforms = {}
+    for k in order:
+        q = Rotation.from_matrix(yaw_matrix(yaw[k])).as_quat()
+        cov = 0.5 * (covs[k] + covs[k].T)
+        transforms[agents[k].agent_id] = (q, trans[k], cov)
+    stats = {
+        "level_initialization": 1.0,
+        "agents": float(N),
+        "components": float(n_comp),
+        "separate_agents": float(sum(len(c) == 1 for c in comps)),
+        "merged_agents": float(len(order)),
+        "windows_used": float(sum(len(a.windows) for a in agents)),
+        "keyframes_used": float(sum(len(a.keyframes) for a in agents)),
+        "tracks_triangulated": float(sum(len(t) for t in tracks)),
+        "pairs_matched": float(len(matches)),
+        "pairs_aligned": float(len(edge)),
+        "triangulate_s": t_tri,
+        "run_s": time.perf_counter() - t0,
+        **mstats,
+    }
+    return Consolidation(agents[root].agent_id if N else "", transforms, tree_common, pair_rows,
+                         [[agents[k].agent_id for k in c] for c in comps], stats, inlier_tracks)
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """CM refinement on stored windows. max_keyframes: per agent (every n-th clone is a
+    keyframe, n chosen to fit); min_observations: keyframe observations a track needs;
+    max_iterations: Gauss-Newton iterations of the CM solve; prior_sigma_*: the prior of
+    an agent's first keyframe beyond its pose (the windows carry no velocity or biases:
+    velocity from finite differences, biases 0); min_constraints: common points needed."""
+
+    max_keyframes: int = 60
+    imu_rate_hz: float = 100.0
+    min_observations: int = 3
+    max_iterations: int = 6
+    prior_sigma_v: float = 0.5
+    prior_sigma_bg: float = 0.02
+    prior_sigma_ba: float = 0.2
+    min_constraints: int = 8
+
+
+def _contiguous_newest(windows) -> list:
+    """The newest run of windows with consecutive ids (IMU between them is complete)."""
+    ws = sorted(windows, key=lambda w: w.window_id)
+    start = len(ws) - 1
+    while start > 0 and ws[start - 1].window_id == ws[start].window_id - 1:
+        start -= 1
+    return ws[start:] if ws else []
+
+
+def agent_map_from_windows(h: AgentHistory, options: RefineOptions | None = None):
+    """One agent's single-map problem from its stored windows -> (AgentMap, tracks (F,)
+    the track id of each feature), or (None, reason). Keyframes: every n-th clone of the
+    newest contiguous windows inside the IMU coverage; features: tracks triangulated
+    (``triangulate_tracks``) with >= min_observations keyframe observations, anchored at
+    their first keyframe in inverse depth (alpha, beta, rho) as zenvio.hub.solver.problem expects."""
+
+    o = options or RefineOptions()
+    ws = _contiguous_newest(h.windows)
+    if len(ws) < 2:
+        return None, "too_few_windows"
+    cal = h.calibration
+    t = np.concatenate([w.clone_t for w in ws])
+    q = np.concatenate([w.clone_q_ItoG for w in ws])
+    p = np.concatenate([w.clone_p_IinG for w in ws])
+    cov6 = [np.asarray(w.clone_covariance)[6 * k:6 * k + 6, 6 * k:6 * k + 6] for w in ws for k in range(len(w.clone_t))]
+    offs = np.cumsum([0] + [len(w.clone_t) for w in ws])
+    o_clone = np.concatenate([w.obs_clone + offs[i] for i, w in enumerate(ws)]).astype(np.int64)
+    o_track = np.concatenate([w.obs_track_ids for w in ws]).astype(np.int64)
+    o_uv = np.concatenate([w.obs_uv for w in ws])
+    ti, idx = np.unique(np.concatenate([w.imu_t for w in ws]), return_index=True)
+    gyro = np.concatenate([w.imu_gyro for w in ws])[idx]
+    accel = np.concatenate([w.imu_accel for w in ws])[idx]
+    if len(ti) < 2:
+        return None, "no_imu"
+    n_block = int(max(1, np.floor(1.0 / (o.imu_rate_hz * np.median(np.diff(ti))))))
+    if n_block > 1:
+        n = (len(ti) // n_block) * n_block
+        tail = slice(n, None)
+        block = lambda x: np.concatenate([x[:n].reshape(-1, n_block, *x.shape[1:]).mean(axis=1), x[tail]])
+        ti, gyro, accel = block(ti), block(gyro), block(accel)
+    inside = np.flatnonzero((t >= ti[0]) & (t <= ti[-1]))
+    if len(inside) < 2:
+        return None, "no_imu"
+    every = max(1, int(np.ceil(len(inside) / o.max_keyframes)))
+    sel = inside[::every]
+    kf_of = -np.ones(len(t), np.int64)
+    kf_of[sel] = np.arange(len(sel))
+    keep = kf_of[o_clone] >= 0
+    obs_kf, obs_track, obs_z = kf_of[o_clone[keep]], o_track[keep], o_uv[keep]
+    R_CtoI = np.asarray(h.R_CtoI, float)
+    p_CinI = np.asarray(h.p_CinI, float)
+    tri = triangulate_tracks([SimpleNamespace(clone_t=t[sel], clone_q_ItoG=q[sel], clone_p_IinG=p[sel],
+                                              obs_clone=obs_kf, obs_track_ids=obs_track, obs_uv=obs_z)],
+                             R_CtoI, p_CinI, ConsolidateOptions(min_observations=o.min_observations))
+    if not tri:
+        return None, "no_features"
+    tracks = np.array(sorted(tri), np.int64)
+    feat_of = {int(tk): f for f, tk in enumerate(tracks)}
+    obs_feat = np.array([feat_of.get(int(tk), -1) for tk in obs_track], np.int64)
+    good = obs_feat >= 0
+    obs_feat, obs_kf, obs_z = obs_feat[good], obs_kf[good], obs_z[good]
+    R_ItoG = Rotation.from_quat(q[sel]).as_matrix()
+    p_kf, t_kf = p[sel], t[sel]
+    # anchor: the first keyframe that observes each feature
+    order = np.lexsort((obs_kf, obs_feat))
+    first = np.r_[0, np.flatnonzero(np.diff(obs_feat[order])) + 1]
+    anchor = np.zeros(len(tracks), np.int64)
+    anchor[obs_feat[order][first]] = obs_kf[order][first]
+    R_CtoG = R_ItoG[anchor] @ R_CtoI
+    p_CinG = p_kf[anchor] + np.einsum("nij,j->ni", R_ItoG[anchor], p_CinI)
+    pts = np.array([tri[int(tk)] for tk in tracks])
+    pc = np.einsum("nji,nj->ni", R_CtoG, pts - p_CinG)
+    if np.any(pc[:, 2] <= 0):
+        keepf = pc[:, 2] > 0
+        return None, f"{int((~keepf).sum())} features behind their anchor"
+    param = np.column_stack([pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2], 1.0 / pc[:, 2]])
+    v = np.gradient(p_kf, t_kf, axis=0) if len(t_kf) > 1 else np.zeros_like(p_kf)
+    z3 = np.zeros((len(t_kf), 3))
+    noise = cal.imu_noise if cal is not None else ImuNoise()
+    pre = preintegrate(ti, gyro, accel, t_kf, z3[:-1], z3[:-1], noise)
+    prior = np.zeros((15, 15))
+    c0 = cov6[sel[0]]
+    prior[:6, :6] = 0.5 * (c0 + c0.T) + 1e-10 * np.eye(6)
+    prior[6:9, 6:9] = o.prior_sigma_v ** 2 * np.eye(3)
+    prior[9:12, 9:12] = o.prior_sigma_bg ** 2 * np.eye(3)
+    prior[12:15, 12:15] = o.prior_sigma_ba ** 2 * np.eye(3)
+    sigma_z = (cal.pixel_sigma / cal.camera.fx) if cal is not None else 1e-3
+    m = AgentMap(agent_id=int(h.num), t_kf=t_kf, R_ItoG=R_ItoG, p_IinG=p_kf.copy(), v_IinG=v, bg=z3.copy(),
+                 ba=z3.copy(), feat_anchor=anchor, feat_param=param, obs_feat=obs_feat, obs_kf=obs_kf, obs_z=obs_z,
+                 sigma_z=float(sigma_z), R_CtoI=R_CtoI, p_CinI=p_CinI, pre=pre,
+                 prior_mean=(R_ItoG[0].copy(), p_kf[0].copy(), v[0].copy(), z3[0].copy(), z3[0].copy()),
+                 prior_cov=prior, gravity=float(cal.gravity_mps2) if cal is not None else 9.81)
+    return m, tracks
+
+
+def common_constraints(order: list[str], feat_of: list[dict], inlier_tracks: dict):
+    """CommonFeatures (component-local agent indices) from the RANSAC-inlier common
+    tracks: points linked across agents are grouped (union-find); a group holding two
+    features of one agent is dropped (a wrong match); the lowest agent's feature is the
+    representative of the others, so every duplicate appears once and no representative
+    is a duplicate (full row rank, Theorem 2)."""
+
+    idx = {a: i for i, a in enumerate(order)}
+    parent: dict = {}
+
+    def find(x):
+        while parent.setdefault(x, x) != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for (a, b), pairs in inlier_tracks.items():
+        if a not in idx or b not in idx:
+            continue
+        ia, ib = idx[a], idx[b]
+        for ta, tb in pairs:
+            fa, fb = feat_of[ia].get(int(ta)), feat_of[ib].get(int(tb))
+            if fa is None or fb is None:
+                continue
+            ra, rb = find((ia, fa)), find((ib, fb))
+            if ra != rb:
+                parent[ra] = rb
+    groups: dict = {}
+    for x in list(parent):
+        groups.setdefault(find(x), []).append(x)
+    rows = []
+    for members in groups.values():
+        agents_in = [m[0] for m in members]
+        if len(members) < 2 or len(set(agents_in)) != len(agents_in):
+            continue
+        members.sort()
+        rep = members[0]
+        rows += [(rep[0], rep[1], m[0], m[1]) for m in members[1:]]
+    if not rows:
+        return CommonFeatures.empty()
+    r = np.array(rows, np.int64)
+    return CommonFeatures(r[:, 0], r[:, 1], r[:, 2], r[:, 3])
+
+
+def refine_memory_bytes(n_constraints: int, n_kf: int, n_feat: int) -> float:
+    """Predicted peak bytes of the CM refinement: the dense m x m systems (K^T K, T11..)
+    for m = 3 constraints and the sparse factors / Jacobians of the agents' problems."""
+    m = 3 * n_constraints
+    return 4 * 8.0 * m * m + 2000.0 * (15 * n_kf + 3 * n_feat)
+
+
+def refine(agents: list[AgentHistory], result: Consolidation, options: RefineOptions | None = None,
+           memory_limit_bytes: float | None = None) -> tuple[dict | None, dict]:
+    """CM refinement of an initialization (module doc, step 5) -> (transforms {agent_id:
+    (q_AtoRoot (4,), p_AinRoot (3,), covariance (6, 6))} or None, stats). The covariance
+    stays the initialization's (first order, conservative). None with stats["reason"]
+    when it cannot run: fewer than two agents merged, too few constraints, over the
+    memory limit, or a failed solve."""
+
+    o = options or RefineOptions()
+    t0 = time.perf_counter()
+    by_id = {a.agent_id: a for a in agents}
+    order = [result.root] + sorted(a for a in result.transforms if a != result.root)
+    if len(order) < 2:
+        return None, {"reason": "one_agent"}
+    maps, feat_of = [], []
+    for aid in order:
+        m, tracks = agent_map_from_windows(by_id[aid], o)
+        if m is None:
+            return None, {"reason": f"agent {aid}: {tracks}"}
+        maps.append(m)
+        feat_of.append({int(tk): f for f, tk in enumerate(tracks)})
+    common = common_constraints(order, feat_of, result.inlier_tracks)
+    stats = {"constraints": float(len(common)), "keyframes": float(sum(m.n_kf for m in maps)),
+             "features": float(sum(m.n_feat for m in maps))}
+    if len(common) < o.min_constraints:
+        return None, {**stats, "reason": "too_few_constraints"}
+    need = refine_memory_bytes(len(common), int(stats["keyframes"]), int(stats["features"]))
+    stats["predicted_bytes"] = need
+    if memory_limit_bytes is not None and need > memory_limit_bytes:
+        return None, {**stats, "reason": "memory_budget"}
+    yaw, tr = np.zeros(len(order)), np.zeros((len(order), 3))
+    for i, aid in enumerate(order):
+        q, p, _ = result.transforms[aid]
+        R = Rotation.from_quat(q).as_matrix()
+        yaw[i], tr[i] = np.arctan2(R[1, 0], R[0, 0]), p
+    has = np.ones(len(order), bool)
+    has[0] = False
+    try:
+        om, tau, info, _ = solve_cm(maps, common, Transforms(yaw, tr, has), None,
+                                    GaussNewtonOptions(max_iterations=o.max_iterations), keep_factors=False)
+    except Exception as exc:  # a refinement that fails leaves the initialization standing
+        return None, {**stats, "reason": f"solve failed: {exc}"}
+    if not (np.all(np.isfinite(tau.yaw)) and np.all(np.isfinite(tau.t))):
+        return None, {**stats, "reason": "solve diverged"}
+    # tau relates the refined maps, which stay anchored where the agents' frames are (the
+    # prior on each agent's first keyframe); MergeResult applies it to the agents' own
+    # estimates. (Aligning each agent's estimates onto its refined map first, 4-dof least
+    # squares, measured worse against the true frame transforms here: it averages the
+    # drift instead of keeping the anchor.)
+    out = {}
+    for i, aid in enumerate(order):
+        q = Rotation.from_matrix(yaw_matrix(tau.yaw[i])).as_quat()
+        out[aid] = (q, tau.t[i].copy(), result.transforms[aid][2])
+    stats.update(iterations=float(info.iterations), converged=float(bool(info.converged)),
+                 refine_s=time.perf_counter() - t0,
+                 max_shift_m=float(np.max(np.linalg.norm(tau.t - tr, axis=1))),
+                 max_yaw_change_rad=float(np.max(np.abs(np.angle(np.exp(1j * (tau.yaw - yaw)))))))
+    return out, stats
+
+
+def merge_result(result: Consolidation, hub_id: str, seq: int, t: float) -> messages.MergeResult:
+    """The MergeResult message of a consolidation (iterations 0: initialization only;
+    after a CM refinement, its iterations and constraint dimension)."""
+    trs = [messages.AgentTransform(aid, q, p, cov) for aid, (q, p, cov) in sorted(result.transforms.items())]
+    it = int(result.stats.get("refine_iterations", 0))
+    dim = int(3 * result.stats.get("refine_constraints", 0)) if it else 0
+    return messages.MergeResult(hub_id, int(seq), float(t), result.root, trs, iterations=it, constraint_dim=dim,
+                             common_features=int(result.common_features),
+                             solve_time_s=float(result.stats.get("run_s", 0.0) + result.stats.get("refine_s", 0.0)),
+                             stats={k: float(v) for k, v in result.stats.items()})

@@ -1,0 +1,199 @@
+"""The hub's history queries: the selector grammar, the hub's answers, the client.
+
+History queries (selector parameters, all optional; times in s):
+    zv/<fleet>/hub/history?kind=window|keyframe;agent=ID;t0=S;t1=S;ids=1,2;limit=N
+        -> the stored messages (HistoryWindow / Keyframe payloads, as received),
+           oldest first per agent; attachment JSON {"agent_id", "record_id"}
+    payload HistoryRequest -> windows of req.agent_id (empty = all) overlapping the range
+    payload Keyframe (encoding ...Keyframe) [;exclude=ID;top_k=N] -> by descriptor: the
+        stored keyframes that match it (verified), best first; attachment JSON with
+        n_inliers, inlier_ratio, score, pairs [[query track, stored track], ...]
+    ?kind=info[;agent=ID] -> the agents' AgentInfo as last received (kept in the store)
+    ?kind=status -> JSON: counts, stored window / keyframe ids per agent as arithmetic runs
+        [[first, last, step], ...] (zenvio.hub.service.store.id_runs), recovery and merge counters
+"""
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+
+import zenoh
+
+from zenvio.hub.service.gaps import T_MAX_S, T_MIN_S, to_ns
+from zenvio.hub.service.store import HistoryStore
+from zenvio.protocol import codec, keys, messages
+from zenvio.protocol.codec import ProtocolError
+from zenvio.protocol.traffic import encoding_for
+
+QUERY_QUEUE = 1000  # queries waiting; beyond, dropped (the asker times out and may ask again)
+
+# ====================================================================== hub side
+
+
+class QueryServer:
+    """The query thread: answers from its own read connection (so neither a busy ingest nor
+    a running consolidation delays an answer), and the count and latencies of its answers."""
+
+    def __init__(self, node):
+        self._node = node
+        self.queue: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE)
+        self._lock = threading.Lock()
+        self.answered = 0
+        self.latency_s: list[float] = []
+
+    def enqueue(self, query) -> None:
+        """From a Zenoh callback: never blocks."""
+        try:
+            self.queue.put_nowait((time.perf_counter(), query))
+        except queue.Full:
+            self._node.rejects.refuse("query", ProtocolError("query queue full, dropped", reason="overload"))
+
+    def loop(self) -> None:
+        node = self._node
+        reader = HistoryStore(node.options.db_path, node.options.store_options())
+        try:
+            while True:
+                item = self.queue.get()
+                if item is None:
+                    return
+                t_arrived, query = item
+                try:
+                    answer(node, reader, query)
+                except Exception as exc:
+                    node.rejects.refuse(str(query.key_expr), exc)
+                    try:
+                        query.reply_err(str(exc))
+                    except Exception:
+                        pass
+                finally:
+                    query.drop()
+                    with self._lock:
+                        self.answered += 1
+                        self.latency_s.append(time.perf_counter() - t_arrived)
+                        del self.latency_s[:-1000]
+        finally:
+            reader.close()
+
+    def forget_old_latencies(self, keep: int = 100) -> None:
+        with self._lock:
+            del self.latency_s[:-keep]
+
+    def counts(self) -> dict:
+        with self._lock:
+            lat = sorted(self.latency_s)
+            return {"queries": self.answered,
+                    "query_latency_s": {"median": lat[len(lat) // 2] if lat else None,
+                                        "max": lat[-1] if lat else None}}
+
+
+def answer(node, reader: HistoryStore, query) -> None:
+    """Reply to one query on ``zv/<fleet>/hub/history`` (grammar above) from ``reader``,
+    the query thread's own store connection; node: the HubNode (status, agent ids,
+    keyframe index, bandwidth meter)."""
+    params = query.parameters
+    get = lambda k: params.get(k)
+    payload = query.payload.to_bytes() if query.payload is not None else b""
+    schema = str(query.encoding) if payload else ""
+    kind = get("kind") or "window"
+    if schema.endswith("Keyframe"):
+        return _answer_descriptor(node, reader, query, codec.decode("Keyframe", payload), get)
+    agent = get("agent")
+    t0 = float(get("t0")) if get("t0") else None
+    t1 = float(get("t1")) if get("t1") else None
+    ids = [int(x) for x in get("ids").split(",") if x.strip()] if get("ids") else None
+    limit = int(get("limit")) if get("limit") else 10000
+    if schema.endswith("HistoryRequest"):
+        req = codec.decode("HistoryRequest", payload)
+        kind, t0, t1 = "window", req.t_start, req.t_end
+        agent = req.agent_id or None
+    if kind == "status":
+        data = json.dumps(node.status()).encode()
+        query.reply(query.key_expr, data, encoding="application/json")
+        return
+    if kind == "info":
+        # the agents' AgentInfo as last received (durable: a late joiner needs the
+        # calibration of peers that have left to use their history)
+        enc = encoding_for("AgentInfo")
+        for key, hexed in sorted(reader.meta_items("agent_info/").items()):
+            name = key[len("agent_info/"):]
+            if agent is None or name == agent:
+                query.reply(query.key_expr, bytes.fromhex(hexed), encoding=enc)
+        return
+    if kind not in ("window", "keyframe"):
+        raise ValueError(f"hub history: kind={kind!r} (expected window, keyframe, info or status)")
+    num = node.agent_num(agent) if agent is not None else None
+    t_range = None if t0 is None and t1 is None else (
+        to_ns(T_MIN_S if t0 is None else t0), to_ns(T_MAX_S if t1 is None else t1))
+    msg_kind = "HistoryWindow" if kind == "window" else "Keyframe"
+    enc = encoding_for(msg_kind)
+    for rec in reader.query(kind, num, t_range, ids, limit):
+        att = json.dumps({"agent_id": node.agent_name(rec.agent_id), "record_id": rec.record_id}).encode()
+        query.reply(query.key_expr, rec.payload, encoding=enc, attachment=att)
+        node.meter.sent(f"{msg_kind}(query)", len(rec.payload))
+
+
+def _answer_descriptor(node, reader: HistoryStore, query, kf: messages.Keyframe, get) -> None:
+    """The stored keyframes matching ``kf`` (the hub's keyframe index), best first."""
+    exclude = get("exclude")
+    top_k = int(get("top_k")) if get("top_k") else None
+    matches = node.kfdb.query(kf.keypoints, kf.descriptors, kf.track_ids,
+                              exclude_agent=node.agent_num(exclude) if exclude else None, top_k=top_k)
+    enc = encoding_for("Keyframe")
+    own = (node.agent_num(kf.agent_id), int(kf.frame_id))
+    for m in matches:
+        if (m.agent_id, m.frame_id) == own:
+            continue
+        recs = reader.query("keyframe", m.agent_id, record_ids=[m.frame_id])
+        if not recs:
+            continue  # evicted from the store since it was indexed
+        att = json.dumps({"agent_id": node.agent_name(m.agent_id), "record_id": m.frame_id,
+                          "n_inliers": int(m.n_inliers), "inlier_ratio": float(m.inlier_ratio),
+                          "score": float(m.score), "pairs": m.pairs.tolist()}).encode()
+        query.reply(query.key_expr, recs[0].payload, encoding=enc, attachment=att)
+
+
+# ====================================================================== client side
+
+
+def query_hub(session, fleet: str, *, kind: str = "window", agent: str | None = None,
+              t_range: tuple[float, float] | None = None, ids: list[int] | None = None, limit: int | None = None,
+              keyframe: messages.Keyframe | None = None, exclude: str | None = None, top_k: int | None = None,
+              timeout_s: float = 5.0) -> list[tuple[dict, object]]:
+    """Ask the hub's history queryable; returns [(attachment dict, decoded message)].
+
+    kind "window" | "keyframe" with filters agent / t_range (s) / ids / limit; or
+    ``keyframe`` given: by descriptor (matches best first, attachment with pairs);
+    kind "status": [(status dict, None)].
+    """
+
+    params = [] if keyframe is not None else [f"kind={kind}"]
+    if agent is not None:
+        params.append(f"agent={agent}")
+    if t_range is not None:
+        params += [f"t0={float(t_range[0])!r}", f"t1={float(t_range[1])!r}"]
+    if ids is not None:
+        params.append("ids=" + ",".join(str(int(i)) for i in ids))
+    if limit is not None:
+        params.append(f"limit={int(limit)}")
+    if exclude is not None:
+        params.append(f"exclude={exclude}")
+    if top_k is not None:
+        params.append(f"top_k={int(top_k)}")
+    selector = keys.hub_key(fleet, "history") + ("?" + ";".join(params) if params else "")
+    kw = {}
+    if keyframe is not None:
+        kw = {"payload": codec.encode(keyframe), "encoding": encoding_for("Keyframe")}
+    out = []
+    for r in session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s, **kw):
+        if r.ok is None:
+            raise ValueError(f"hub history query failed: {r.err.payload.to_bytes().decode(errors='replace')}")
+        data = r.ok.payload.to_bytes()
+        if kind == "status" and keyframe is None:
+            out.append((json.loads(data), None))
+            continue
+        att = json.loads(r.ok.attachment.to_bytes()) if r.ok.attachment is not None else {}
+        msg_kind = "Keyframe" if (keyframe is not None or kind == "keyframe") else "HistoryWindow"
+        out.append((att, codec.decode(msg_kind, data)))
+    return out

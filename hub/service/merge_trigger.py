@@ -1,0 +1,242 @@
+"""When and on what the hub consolidates: the trigger, the snapshot, the publication.
+
+Every ``consolidation_period_s``, or after ``consolidation_windows`` new windows, the
+consolidation thread reads a snapshot of the newest stored history through its own store
+connection (bounded per agent so that it fits the memory budget), merges it
+(zenvio.hub.service.consolidate: 4-dof initialization + spanning tree; then, at most every
+``refine_period_s`` and when the budget has room, the CM refinement), and publishes the
+MergeResult on ``zv/<fleet>/hub/merge`` (``iterations`` > 0 when refined), with a summary in
+``<data_dir>/merge_latest.json``. Serving never waits on it.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from zenvio.hub.service import memory
+from zenvio.hub.service.consolidate import AgentHistory, consolidate, merge_result, refine
+from zenvio.hub.service.store import HistoryStore
+from zenvio.protocol import codec, messages
+
+log = logging.getLogger(__name__)
+
+SNAPSHOT_BUDGET_SHARE = 0.25  # of the memory budget, for one consolidation's snapshot
+SNAPSHOT_EXPANSION = 3.0  # decoded / stored bytes (dense covariances, float64 arrays)
+REFINE_FINAL_MAX_S = 5.0  # the stop's last consolidation refines only if the last ones took less
+
+
+class MergeTrigger:
+    """The consolidation thread's schedule and work, and what the last merge was."""
+
+    def __init__(self, node):
+        self._node = node
+        o = node.options
+        self._cv = threading.Condition()
+        self._new_windows = 0
+        self.dirty = False
+        self.running = threading.Event()
+        self.seq = int(node.store.get_meta("merge_seq", "0"))
+        self.merges = 0
+        self.errors = 0
+        self.last: dict | None = None
+        self.snapshot_limit = (o.consolidation_max_windows, o.consolidation_max_keyframes)
+        self._warned_calibration: set[str] = set()
+        self._last_refine_t: float | None = None
+        self._last_refine_s = float("inf")  # of the last successful refinement
+        self._last_consolidation_s = 0.0
+
+    # ------------------------------------------------------------------ what ingest tells it
+    def window_stored(self) -> None:
+        """A new window is in the store: consolidate once enough have come."""
+        with self._cv:
+            self._new_windows += 1
+            self.dirty = True
+            n = self._node.options.consolidation_windows
+            if n and self._new_windows >= n:
+                self._cv.notify_all()
+
+    def mark_dirty(self) -> None:
+        with self._cv:
+            self.dirty = True
+
+    def wake(self) -> None:
+        with self._cv:
+            self._cv.notify_all()
+
+    # ------------------------------------------------------------------ the thread
+    def loop(self) -> None:
+        node = self._node
+        o = node.options
+        reader = HistoryStore(o.db_path, o.store_options())
+        try:
+            while not node.stopping.is_set():
+                deadline = time.monotonic() + o.consolidation_period_s
+                with self._cv:
+                    while not node.stopping.is_set():
+                        left = deadline - time.monotonic()
+                        by_count = o.consolidation_windows and self._new_windows >= o.consolidation_windows
+                        if by_count or left <= 0:
+                            break
+                        self._cv.wait(left)
+                    if node.stopping.is_set():
+                        return
+                    if not self.dirty:
+                        continue
+                    self.dirty = False
+                    self._new_windows = 0
+                try:
+                    self.consolidate_once(reader)
+                except Exception as exc:
+                    with self._cv:
+                        self.errors += 1
+                    log.exception("hub: consolidation failed: %s", exc)
+                    node.events.emit("merge_error", error=str(exc))
+        finally:
+            reader.close()
+
+    # ------------------------------------------------------------------ the snapshot
+    def snapshot_limits(self, reader: HistoryStore, n_agents: int, rss_bytes: int | None = None) -> tuple[int, int]:
+        """(windows, keyframes) per agent a consolidation may hold: the configured caps,
+        lowered so that the decoded snapshot (about SNAPSHOT_EXPANSION x the stored
+        bytes) stays within SNAPSHOT_BUDGET_SHARE of the memory budget and within half
+        of what the budget has left above the current RSS, times the memory governor's
+        ``snapshot_scale``."""
+        o = self._node.options
+        total = o.memory_budget_mb * 1e6
+        rss = memory.rss_bytes() if rss_bytes is None else rss_bytes
+        share = min(total * SNAPSHOT_BUDGET_SHARE, 0.5 * max(0.0, total - rss))
+        budget = share * self._node.memory.snapshot_scale / max(1, n_agents)
+        limits = []
+        for kind, cap in (("window", o.consolidation_max_windows), ("keyframe", o.consolidation_max_keyframes)):
+            size = reader.mean_payload_bytes(kind) * SNAPSHOT_EXPANSION
+            # half of each agent's share for windows, half for keyframes
+            limits.append(int(max(1, min(cap, 0.5 * budget // size))) if size > 0 else cap)
+        return limits[0], limits[1]
+
+    def snapshot(self, reader: HistoryStore) -> list[AgentHistory]:
+        """The newest stored windows and keyframes of every agent (bounded per agent)."""
+        node = self._node
+        out = []
+        nums = reader.agents()
+        max_w, max_k = self.snapshot_limits(reader, len(nums))
+        self.snapshot_limit = (max_w, max_k)
+        for num in nums:
+            name = node.agent_name(num)
+            newest = lambda kind, n: [r for r, _, _ in sorted(reader.spans(kind, num), key=lambda s: s[1])][-n:]
+            windows = [codec.decode("HistoryWindow", r.payload)
+                       for r in reader.query("window", num, record_ids=newest("window", max_w))]
+            kfs = [codec.decode("Keyframe", r.payload)
+                   for r in reader.query("keyframe", num, record_ids=newest("keyframe", max_k))]
+            info = node.info(name)
+            h = AgentHistory(name, num, windows, kfs)
+            if info is not None and info.calibration is not None:
+                h.R_CtoI = np.asarray(info.calibration.R_CtoI, float)
+                h.p_CinI = np.asarray(info.calibration.p_CinI, float)
+                h.calibration = info.calibration
+            elif name not in self._warned_calibration:
+                # without its camera-IMU extrinsics the agent's features triangulate wrongly
+                # (and are gated out): it will not merge until its AgentInfo arrives.
+                self._warned_calibration.add(name)
+                log.warning("hub: no AgentInfo (calibration) from agent %s yet: identity extrinsics assumed", name)
+            out.append(h)
+        return out
+
+    # ------------------------------------------------------------------ refinement
+    def refine_due(self, final: bool) -> bool:
+        o = self._node.options
+        if o.refine_period_s <= 0:
+            return False
+        if final:  # the stop waits on it: only when the last consolidation and refinement were quick
+            return (self._last_refine_t is not None
+                    and self._last_refine_s + self._last_consolidation_s < REFINE_FINAL_MAX_S)
+        return self._last_refine_t is None or time.monotonic() - self._last_refine_t >= o.refine_period_s
+
+    def _refine_inplace(self, agents: list, result) -> dict:
+        """CM refinement of ``result`` (its transforms replaced, the 4-dof ones kept in
+        ``result.initialization``) when the memory budget has room; returns the stats
+        (``reason`` when it did not run)."""
+        budget = self._node.options.memory_budget_mb * 1e6
+        limit = 0.5 * max(0.0, budget - memory.rss_bytes())
+        t0 = time.perf_counter()
+        out, st = refine(agents, result, self._node.options.refine, memory_limit_bytes=limit)
+        self._last_refine_t = time.monotonic()
+        if out is not None:
+            self._last_refine_s = time.perf_counter() - t0
+            result.initialization = result.transforms
+            result.transforms = out
+            result.stats.update(level_refined=1.0, refine_iterations=st["iterations"],
+                                refine_constraints=st["constraints"], refine_s=st["refine_s"],
+                                refine_max_shift_m=st["max_shift_m"])
+        elif st.get("reason") != "one_agent":
+            log.info("hub: no CM refinement: %s", st.get("reason"))
+        return st
+
+    def final_due(self) -> bool:
+        """Whether the stop should consolidate once more: new data, or an unrefined last merge."""
+        last = self.last
+        unrefined = last is not None and last.get("level") != "cm" and len(last.get("transforms", {})) > 1 \
+            and self.refine_due(final=True)
+        return self.dirty or unrefined
+
+    # ------------------------------------------------------------------ one run
+    def consolidate_once(self, reader: HistoryStore | None = None, final: bool = False) -> messages.MergeResult:
+        """One consolidation run: snapshot, merge (and refine when due), publish MergeResult."""
+        node = self._node
+        o = node.options
+        self.running.set()
+        with self._cv:
+            self.dirty = False  # this run covers everything stored before its snapshot
+            self._new_windows = 0
+        try:
+            t0 = time.perf_counter()
+            agents = self.snapshot(reader or node.store)
+            node.events.emit("merge_started", seq=self.seq + 1, agents=[a.agent_id for a in agents],
+                             windows=sum(len(a.windows) for a in agents))
+            if o.consolidation_stall_s > 0:  # artificial stall (tests): serving must not notice
+                node.stopping.wait(o.consolidation_stall_s)
+            rng = np.random.default_rng([o.seed, self.seq + 1])
+            result = consolidate(agents, rng, o.consolidation, node.places_options)
+            self._last_consolidation_s = time.perf_counter() - t0
+            refine_stats = self._refine_inplace(agents, result) if (
+                len(result.transforms) > 1 and self.refine_due(final)) else {"reason": "not_due"}
+            self.seq += 1
+            msg = merge_result(result, o.hub_id, self.seq, time.time())
+            msg.stats["wall_s"] = time.perf_counter() - t0
+            msg.stats["snapshot_windows_per_agent"] = float(self.snapshot_limit[0])
+            msg.stats["snapshot_keyframes_per_agent"] = float(self.snapshot_limit[1])
+            node.publish_merge(codec.encode(msg))
+            node.store.set_meta("merge_seq", str(self.seq))
+            summary = {"seq": self.seq, "root": result.root, "components": result.components,
+                       "common_features": result.common_features, "pairs": result.pairs,
+                       "transforms": {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist(),
+                                          "covariance_diag": np.diag(c).tolist()}
+                                      for a, (q, p, c) in result.transforms.items()},
+                       "stats": msg.stats, "level": "cm" if result.initialization is not None else "initialization",
+                       "refine": {k: (v if isinstance(v, str) else float(v)) for k, v in refine_stats.items()}}
+            if result.initialization is not None:
+                summary["initialization"] = {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist()}
+                                             for a, (q, p, c) in result.initialization.items()}
+            tmp = Path(o.data_dir) / "merge_latest.json.tmp"
+            tmp.write_text(json.dumps(summary, indent=1, default=float), encoding="utf-8")
+            os.replace(tmp, Path(o.data_dir) / "merge_latest.json")
+            with self._cv:
+                self.merges += 1
+                self.last = summary
+            node.events.emit("merge", seq=self.seq, root=result.root, merged=sorted(result.transforms),
+                             components=result.components, common_features=result.common_features,
+                             run_s=msg.stats.get("run_s"), wall_s=msg.stats["wall_s"], level=summary["level"],
+                             refine_iterations=msg.iterations)
+            return msg
+        finally:
+            self.running.clear()
+
+    def counts(self) -> dict:
+        with self._cv:
+            return {"merges": self.merges, "merge_seq": self.seq, "merge_errors": self.errors,
+                    "merge_running": self.running.is_set()}

@@ -1,2 +1,0 @@
-"""zenvio: cooperative visual-inertial localization and mapping over Zenoh."""
-__version__ = "0.1.0"
