@@ -5,7 +5,8 @@ Zenoh wiring only, no estimation math. Threads:
 * main thread: reads the source (paced at real time x ``speed``, or as fast as
   possible), drives the estimator through :class:`agent.pipeline.AgentPipeline` (the
   same stepping as ``zenvio run``, so trajectories are identical), publishes state
-  summaries, keyframes and non-overlapping history windows at configured rates;
+  summaries, keyframes and non-overlapping history windows at configured rates, each
+  built by zenvio.agent.shares (the same builders as the cooperative variants);
 * worker thread: everything that arrives — the zenoh callbacks only enqueue (no zenoh
   calls inside callbacks, ARCHITECTURE.md "Zenoh") — decoded here, handed to the :class:`PeerSink`,
   membership updated from liveliness, history / feature-history queries answered.
@@ -24,12 +25,15 @@ from collections import defaultdict, deque
 from dataclasses import dataclass
 from typing import Protocol
 
-import cv2
 import numpy as np
 import zenoh
 from scipy.spatial.transform import Rotation
 
+from zenvio.agent.estimator import state as sh
 from zenvio.agent.pipeline import AgentPipeline, AgentRun, imu_slices
+from zenvio.agent.shares import WindowPublisher, WindowRecorder, keyframe, state_summary
+from zenvio.geometry.camera import undistort
+from zenvio.geometry.so3 import rot_to_quat
 from zenvio.lifecycle import EventLog, RejectLog
 from zenvio.protocol import codec, keys, messages
 from zenvio.protocol.codec import ProtocolError
@@ -43,8 +47,9 @@ log = logging.getLogger(__name__)
 @dataclass
 class NodeOptions:
     """fleet / agent_id: key chunks; speed: source pacing (1 = real time, None = as fast
-    as possible); *_hz: publication rates in sensor time (0 = never); window_s: length of
-    each non-overlapping history window; wait_peers: other agents to wait for (via
+    as possible); *_hz: publication rates in sensor time (0 = never); window_s: the longest
+    a non-overlapping history window runs (one also goes out before an unsent clone would
+    leave the sliding window, so the windows hold every frame); wait_peers: other agents to wait for (via
     liveliness) before the source starts, at most wait_timeout_s; linger_s: stay up after
     the source ends so that peers get the last messages and queries are answered.
 
@@ -405,10 +410,9 @@ class AgentNode:
                 self.keyframe_history.append(msg)
         return len(data)
 
-    def add_history_window(self, window: messages.HistoryWindow, observations=()) -> None:
+    def add_history_window(self, window: messages.HistoryWindow) -> None:
         """Keep ``window`` for history / feature-history queries (oldest dropped beyond
-        max_history_windows). ``observations`` is accepted for compatibility and unused:
-        the window holds them."""
+        max_history_windows)."""
         with self.history_lock:
             self.history.append(window)
 
@@ -511,15 +515,6 @@ class Pacer:
             self.stop.wait(min(left, 0.1))
 
 
-def normalized_keypoints(calibration, uv: np.ndarray) -> np.ndarray:
-    """Distorted pixels (M, 2) -> undistorted normalized image coordinates (M, 2)."""
-
-    if len(uv) == 0:
-        return np.zeros((0, 2))
-    pts = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
-    return cv2.undistortPoints(pts, calibration.camera.K, calibration.camera.dist_coeffs).reshape(-1, 2)
-
-
 class _Rate:
     """True once per 1/hz of sensor time (hz 0: never)."""
 
@@ -536,84 +531,46 @@ class _Rate:
         return False
 
 
-def state_summary_from(pipeline, agent_id: str, seq: int) -> messages.StateSummary:
-    """The estimator's current state as a StateSummary (read only, nothing changed).
-
-    Uses ``estimator.state_summary()`` if the estimator provides one (a dict of the
-    StateSummary fields after agent_id/seq); otherwise reads the estimator's state
-    (``estimator.st``: IMU state, clones, SLAM features and the joint covariance ``P``,
-    taking the rows/columns of those variables in StateSummary order, which drops any
-    calibration variables); falls back to the latest pose with its 6x6 covariance.
-    """
-
-    est = pipeline.estimator
-    if hasattr(est, "state_summary"):
-        return messages.StateSummary(agent_id=agent_id, seq=seq, **dict(est.state_summary()))
-    st = getattr(est, "st", None)
-    if st is not None and hasattr(st, "cols") and getattr(st, "P", None) is not None:
-        clones = list(st.clones.values())
-        slam = list(st.slam.values())
-        order = [st.imu_var] + [c.var for c in clones] + [f.var for f in slam]
-        idx = st.cols(order)
-        im = st.imu
-        quat = lambda R: Rotation.from_matrix(R).as_quat()
-        return messages.StateSummary(
-            agent_id, seq, float(st.t), np.r_[quat(im.R_ItoG), im.p_IinG, im.v_IinG, im.bg, im.ba],
-            np.array([c.t for c in clones], float),
-            np.array([quat(c.R_ItoG) for c in clones]).reshape(-1, 4),
-            np.array([c.p_IinG for c in clones], float).reshape(-1, 3),
-            np.array([f.track_id for f in slam], np.int64),
-            np.array([f.p_FinG for f in slam], float).reshape(-1, 3),
-            st.P[np.ix_(idx, idx)])
-    t, q, p, cov = est.pose()
-    P = np.diag(np.full(15, 1e6))
-    P[:6, :6] = cov
-    return messages.StateSummary(agent_id, seq, float(t), np.r_[q, p, np.zeros(9)], np.zeros(0), np.zeros((0, 4)),
-                              np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), P)
-
-
 class _Outputs:
-    """What an agent publishes after each processed frame: summaries and keyframes at their
-    rates (sensor time), and non-overlapping history windows of window_s."""
+    """What a non-cooperative agent publishes after each processed frame, through the one
+    builder of each message (zenvio.agent.shares): summaries and keyframes at their rates
+    (sensor time), and windows every window_s that also go out before an unsent clone would
+    leave the sliding window (so they hold every frame)."""
 
     def __init__(self, node: AgentNode, pipeline, calibration):
         o = node.options
         self.node, self.pipeline, self.calibration = node, pipeline, calibration
         self.state_rate, self.kf_rate = _Rate(o.state_hz), _Rate(o.keyframe_hz)
-        self.seq = self.window_id = 0
-        self.win_start: float | None = None
-        self.win_frames: list[int] = []
-        self.win_imu: list = []
-        self.win_obs: list = []
+        self.seq = 0
+        self.recorder = WindowRecorder()
+        self.windows = WindowPublisher(o.agent_id, o.window_s) if o.window_s > 0 else None
 
     def after_frame(self, k: int, imu, frame, last: bool) -> None:
-        o, node, pipeline = self.node.options, self.node, self.pipeline
-        if self.win_start is None:
-            self.win_start = float(frame.t) - 1e-9
-        t, q, p, cov = pipeline.last_pose()
-        node.last_pose = (float(t), np.asarray(q, float), np.asarray(p, float))
-        uv_n = normalized_keypoints(self.calibration, frame.uv)
-        self.win_frames.append(len(pipeline) - 1)
-        self.win_imu.append(imu)
-        self.win_obs.append((float(frame.t), np.asarray(frame.track_ids, np.int64), uv_n))
+        o, node, est = self.node.options, self.node, self.pipeline.estimator
+        st = est.st
+        if st is None:  # not initialized yet (a static start): nothing to publish
+            return
+        pose = self.pipeline.last_pose()
+        node.last_pose = (float(pose[0]), np.asarray(pose[1], float), np.asarray(pose[2], float))
+        xy = undistort(self.calibration.camera, frame.uv)  # the estimator's own rule
+        if st.clones:
+            self.recorder.record(st, frame.track_ids, xy, imu)
         if self.state_rate.due(frame.t):
-            node.publish(state_summary_from(pipeline, o.agent_id, self.seq))
+            node.publish(state_summary(o.agent_id, self.seq, st))
             self.seq += 1
         if self.kf_rate.due(frame.t):
-            node.publish(messages.Keyframe(o.agent_id, k, float(t), q, p, cov, np.asarray(frame.track_ids, np.int64),
-                                        uv_n, np.asarray(frame.descriptors, np.uint8)))
-        if o.window_s > 0 and (frame.t - self.win_start >= o.window_s - 1e-9 or last):
-            self.flush_window(float(frame.t))
+            node.publish(keyframe(o.agent_id, k, pose, frame.track_ids, xy, frame.descriptors))
+        if self.windows is not None and self.windows.due(st, est.opts.num_clones, last):
+            self.flush_window()
 
-    def flush_window(self, t_end: float) -> None:
-        if not self.win_frames:
+    def flush_window(self) -> None:
+        st = self.pipeline.estimator.st
+        if self.windows is None or st is None:
             return
-        w = _window(self.node.options.agent_id, self.window_id, self.win_start, t_end, self.pipeline,
-                    self.win_frames, self.win_imu, self.win_obs)
-        self.node.add_history_window(w, self.win_obs)
-        self.node.publish(w)
-        self.window_id += 1
-        self.win_start, self.win_frames, self.win_imu, self.win_obs = t_end, [], [], []
+        w = self.windows.take(self.recorder.window(self.node.options.agent_id, self.windows.next_id, st))
+        if w is not None:
+            self.node.add_history_window(w)
+            self.node.publish(w)
 
 
 def run_source(node: AgentNode, sensors, stop: threading.Event, progress=None) -> dict:
@@ -645,7 +602,7 @@ def run_source(node: AgentNode, sensors, stop: threading.Event, progress=None) -
         out.after_frame(k, imu, frame, last=k == len(frames) - 1)
         if progress is not None:
             progress(k + 1, len(frames))
-    out.flush_window(float(frames[done - 1].t) if done else 0.0)
+    out.flush_window()
     wall_s = time.perf_counter() - wall0
     covered = float(frame_times[done - 1] - frame_times[0]) if done > 1 else 0.0
     run = AgentRun(sensors.agent_id, o.variant, pipeline.estimates(), np.asarray(pipeline.frame_time_s),
@@ -713,8 +670,8 @@ def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> d
             done += 1
             if progress is not None:
                 progress(done, 0)
-    if out is not None and last_t is not None:
-        out.flush_window(float(last_t))
+    if out is not None:
+        out.flush_window()
     wall_s = time.perf_counter() - wall0
     covered = float(last_t - first_t) if done > 1 else 0.0
     if pipeline is None:
@@ -728,65 +685,47 @@ def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> d
     return {"run": run, "seconds": covered, "frames_done": done, "frames_total": done}
 
 
-def _window(agent_id, window_id, t_start, t_end, pipeline, frame_idx, imus, observations) -> messages.HistoryWindow:
-    K = len(frame_idx)
-    poses = [pipeline.pose_at(k) for k in frame_idx]
-    cov = np.zeros((6 * K, 6 * K))
-    for i, pose in enumerate(poses):
-        cov[6 * i:6 * i + 6, 6 * i:6 * i + 6] = pose[3]
-    obs_clone = np.concatenate([np.full(len(o[1]), i) for i, o in enumerate(observations)]) if observations else np.zeros(0)
-    cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)
-    return messages.HistoryWindow(
-        agent_id, window_id, t_start, t_end,
-        np.array([pose[0] for pose in poses]), np.array([pose[1] for pose in poses]).reshape(-1, 4),
-        np.array([pose[2] for pose in poses]).reshape(-1, 3), cov,
-        np.zeros(0, np.int64), np.zeros((0, 3)),
-        obs_clone.astype(np.int64), cat([o[1] for o in observations], (0,)).astype(np.int64),
-        cat([o[2] for o in observations], (0, 2)),
-        cat([i.t for i in imus], (0,)), cat([i.gyro for i in imus], (0, 3)), cat([i.accel for i in imus], (0, 3)))
-
-
 def run_synthetic(node: AgentNode, duration_s: float, stop: threading.Event, rate_hz: float = 10.0,
-                  seed: int = 0, progress=None) -> dict:
-    """A trivial source for wiring tests: a random-walk pose published as summaries,
-    keyframes and windows at the node's rates, paced like a sensor stream."""
+                  seed: int = 0, progress=None, num_clones: int = 11) -> dict:
+    """A trivial source for wiring tests: no estimator, a State whose pose random-walks (a
+    clone per frame, the oldest dropped beyond ``num_clones``) and 20 random observations per
+    frame, published as summaries, keyframes and windows at the node's rates through the same
+    builders as a real agent (zenvio.agent.shares), paced like a sensor stream."""
     o = node.options
     rng = np.random.default_rng(seed)
     pacer = Pacer(o.speed, stop)
     state_rate, kf_rate = _Rate(o.state_hz), _Rate(o.keyframe_hz)
-    p = np.zeros(3)
-    q = np.array([0.0, 0.0, 0.0, 1.0])
+    st = sh.make_state(0.0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), 1e-4 * np.eye(15),
+                       np.eye(3), np.zeros(3), 0.0)
+    recorder = WindowRecorder()
+    windows = WindowPublisher(o.agent_id, o.window_s) if o.window_s > 0 else None
+    no_imu = ImuData(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
     n = int(duration_s * rate_hz)
-    seq = window_id = 0
-    win_start, win_obs, win_poses = -1e-9, [], []
+    seq = 0
+    M = 20
     for k in range(n):
         t = k / rate_hz
         if not pacer.wait_until(t):
             break
-        p = p + rng.normal(scale=0.01, size=3)
+        st.t = t
+        st.imu.p_IinG = st.imu.p_IinG + rng.normal(scale=0.01, size=3)
+        sh.augment_clone_inplace(st, t)
+        if len(st.clones) > num_clones:
+            sh.marginalize_inplace(st, next(iter(st.clones.values())).var)
+        ids, uv = np.arange(k, k + M, dtype=np.int64), rng.normal(size=(M, 2))
+        recorder.record(st, ids, uv, no_imu)
         if state_rate.due(t):
-            P = np.eye(15) * 1e-4
-            node.publish(messages.StateSummary(o.agent_id, seq, t, np.r_[q, p, np.zeros(9)], np.zeros(0),
-                                            np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0, np.int64),
-                                            np.zeros((0, 3)), P))
+            node.publish(state_summary(o.agent_id, seq, st))
             seq += 1
-        M = 20
-        uv = rng.normal(size=(M, 2))
-        win_obs.append((t, np.arange(k, k + M, dtype=np.int64), uv))
-        win_poses.append(p.copy())
         if kf_rate.due(t):
-            node.publish(messages.Keyframe(o.agent_id, k, t, q, p, np.eye(6) * 1e-4, np.arange(k, k + M),
-                                        uv, rng.integers(0, 256, (M, 32), dtype=np.uint8)))
-        if o.window_s > 0 and (t - win_start >= o.window_s - 1e-9 or k == n - 1):
-            K = len(win_obs)
-            w = messages.HistoryWindow(
-                o.agent_id, window_id, win_start, t, np.array([x[0] for x in win_obs]), np.tile(q, (K, 1)),
-                np.array(win_poses), np.eye(6 * K) * 1e-4, np.zeros(0, np.int64), np.zeros((0, 3)),
-                np.repeat(np.arange(K), M), np.concatenate([x[1] for x in win_obs]),
-                np.concatenate([x[2] for x in win_obs]), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
-            node.add_history_window(w, win_obs)
-            node.publish(w)
-            window_id, win_start, win_obs, win_poses = window_id + 1, t, [], []
+            i = st.imu_var.idx
+            pose = (t, rot_to_quat(st.imu.R_ItoG), st.imu.p_IinG, sh.marginal(st, np.arange(i, i + 6)))
+            node.publish(keyframe(o.agent_id, k, pose, ids, uv, rng.integers(0, 256, (M, 32), dtype=np.uint8)))
+        if windows is not None and windows.due(st, num_clones, last=k == n - 1):
+            w = windows.take(recorder.window(o.agent_id, windows.next_id, st))
+            if w is not None:
+                node.add_history_window(w)
+                node.publish(w)
         if progress is not None:
             progress(k + 1, n)
     return {"run": None, "seconds": duration_s, "frames_done": n, "frames_total": n}

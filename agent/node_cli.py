@@ -14,7 +14,8 @@ import numpy as np
 
 from zenvio.agent.fusion.options import CLI_WEIGHTS, FusionOptions
 from zenvio.agent.node import AgentNode, NodeOptions, run_source, run_synthetic, run_zenoh_source
-from zenvio.agent.node_fusion import ShareAssembler, run_cooperative_source
+from zenvio.agent.node_fusion import run_cooperative_source
+from zenvio.agent.shares import ShareAssembler
 from zenvio.agent.variants import DISTRIBUTED, SINGLE_AGENT, check_variant, is_distributed
 from zenvio.lifecycle import EventLog, add_exit_with_parent_arg, run_one, stop_event
 from zenvio.protocol.messages import AgentInfo

@@ -1,10 +1,9 @@
-"""Cooperative variants in the agent process: shares over Zenoh, assembled for fusion.
+"""Cooperative variants in the agent process: the run loop and the hub's history.
 
-The other half of agent/node.py (which holds the Zenoh node, the non-cooperative
-sources and the pacing); this module holds what only the cooperative variants
-(zenvio.agent.fusion) need: the share assembler, the network impairment used by tests, the
-non-overlapping windows a cooperative node publishes, the history a late joiner
-fetches from the hub, and the cooperative run loop.
+The other half of agent/node.py (which holds the Zenoh node, the non-cooperative sources
+and the pacing); this module holds what only the cooperative variants (zenvio.agent.fusion)
+need: the loop that fuses the peers' shares and publishes this agent's (built and
+reassembled in zenvio.agent.shares), and the history a late joiner fetches from the hub.
 """
 from __future__ import annotations
 
@@ -17,217 +16,28 @@ import numpy as np
 import zenoh
 
 from zenvio.agent.fusion.cooperative import CooperativeAgent
-from zenvio.agent.fusion.exchange import AgentShare
 from zenvio.agent.fusion.options import FusionOptions
 from zenvio.agent.node import AgentNode, Pacer, _Rate
 from zenvio.agent.pipeline import AgentRun, imu_slices
+from zenvio.agent.shares import ShareAssembler, WindowPublisher
 from zenvio.protocol import codec, keys, messages
 from zenvio.protocol.traffic import encoding_for
 
 # ====================================================================== cooperative variants
 #
-# A cooperative agent (zenvio.agent.fusion: dc-cmsckf, dc-cmsckf-cslam, dc-full-window, ... —
-# every name in zenvio.agent.fusion.inprocess.COOPERATIVE_VARIANTS, read at run time) runs a
-# CooperativeAgent instead of the AgentPipeline. At ``share_hz`` (sensor time) it sends
-# its share (zenvio.agent.fusion.exchange.AgentShare) as three messages on the usual keys, all
-# carrying the share's seq (= the agent's frame index):
-#
-#   window   (HistoryWindow, window_id = seq): only the clones NEW since the previous
-#            share, with their covariance block and observations — non-overlapping
-#            windows, so the sliding window's clone covariance and observations are not
-#            sent again and again (the summary already holds the clone covariance);
-#   keyframe (Keyframe, frame_id = seq);
-#   state    (StateSummary, seq), sent last.
-#
-# The receiver (ShareAssembler, on the node's worker thread, never in a zenoh callback)
-# keeps each peer's observations per clone time from the windows, and on a summary
-# rebuilds the full AgentShare exactly as zenvio.agent.fusion.exchange.make_share builds it:
-# clones and their covariance block from the summary, the observations at those clones
-# from the windows received. Incomplete shares:
-#   * summary lost: nothing of that seq is handed over (its observations stay cached and
-#     join the next summary's share; its keyframe rides with the next share that has none);
-#   * window lost (or late): the share goes out with no observations at those clones
-#     (fewer common-feature rows; the update stays consistent, it only sees less);
-#   * keyframe lost: the share goes out without one (no association from that frame);
-#   * a summary older than one already handed over (reordering) is dropped.
-# Shares reach CooperativeAgent.receive on the estimator (main) thread, before a frame,
-# once that frame's sensor time is at least share.t + delay (the network delay modelled
-# in sensor time, whatever the pacing), and strictly after share.t (causal, as in-process).
-# dc-full-history keeps the peers' history itself, from the shares it receives (receive);
-# the node keeps its own published windows for history queries (add_history_window).
-
-
-def _ns(t) -> np.ndarray:
-    return np.rint(np.asarray(t, float) * 1e9).astype(np.int64)
-
-
-def new_clones_window(window: messages.HistoryWindow, after_t: float | None, seq: int) -> messages.HistoryWindow:
-    """The part of a share's sliding window with clones newer than ``after_t`` (all if
-    None): those clones, their (6k, 6k) covariance block, their observations (re-indexed),
-    window_id = seq; the non-overlapping window a cooperative node publishes."""
-    ct = _ns(window.clone_t)
-    new = np.flatnonzero(ct > _ns(after_t)) if after_t is not None else np.arange(len(ct))
-    remap = np.full(len(ct), -1, np.int64)
-    remap[new] = np.arange(len(new))
-    keep = remap[window.obs_clone] >= 0 if len(window.obs_clone) else np.zeros(0, bool)
-    cols = (6 * new[:, None] + np.arange(6)[None, :]).ravel()
-    t_start = float(after_t) if after_t is not None else (float(window.clone_t[0]) - 1e-9 if len(ct) else window.t_start)
-    return messages.HistoryWindow(
-        window.agent_id, int(seq), t_start, float(window.clone_t[-1]) if len(ct) else window.t_end,
-        window.clone_t[new], window.clone_q_ItoG[new], window.clone_p_IinG[new],
-        window.clone_covariance[np.ix_(cols, cols)], window.slam_ids, window.slam_p_FinG,
-        remap[window.obs_clone[keep]] if len(keep) else np.zeros(0, np.int64),
-        window.obs_track_ids[keep] if len(keep) else np.zeros(0, np.int64),
-        window.obs_uv[keep] if len(keep) else np.zeros((0, 2)),
-        np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
-
-
-class ShareAssembler:
-    """PeerSink of a cooperative node: assembles each peer's (summary, keyframe, windows)
-    into AgentShares (see the section comment above) and keeps them until due.
-
-    Thread use: the on_* methods run on the node's worker thread; take_due /
-    wait_for_progress / calibration on the estimator thread. keep_s: how long (sensor
-    time) a peer's per-clone observations are kept for rebuilding its windows.
-    """
-
-    def __init__(self, own_id: str, keep_s: float = 10.0):
-        self.own_id, self.keep_s = str(own_id), keep_s
-        self.cond = threading.Condition()
-        self.counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
-        self.stats: dict[str, int] = defaultdict(int)
-        self._calibrations: dict[int, object] = {}
-        self._obs: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = defaultdict(dict)  # clone ns -> (ids, xy)
-        self._kf: dict[int, dict[int, messages.Keyframe]] = defaultdict(dict)
-        self._ready: dict[int, deque] = defaultdict(deque)
-        self._last_seq: dict[int, int] = {}
-        self.progress: dict[str, float] = {}  # agent id -> latest sensor time heard from it
-
-    # -------------------------------------------------------------- worker thread
-    def _heard(self, agent: str, kind: str, t: float) -> None:
-        self.counts[agent][kind] += 1
-        if t > self.progress.get(agent, -np.inf):
-            self.progress[agent] = float(t)
-        self.cond.notify_all()
-
-    def on_info(self, msg: messages.AgentInfo) -> None:
-        with self.cond:
-            self.counts[msg.agent_id]["AgentInfo"] += 1
-            if msg.role == "agent" and msg.calibration is not None:
-                try:
-                    self._calibrations[int(msg.agent_id)] = msg.calibration
-                except ValueError:
-                    self.stats["info_non_numeric_id"] += 1
-
-    def on_merge(self, msg) -> None:
-        with self.cond:
-            self.counts[msg.hub_id]["MergeResult"] += 1
-
-    def on_membership(self, role, member_id, joined) -> None:
-        if role == "agent" and not joined:
-            with self.cond:
-                self.cond.notify_all()  # a waiting estimator thread stops waiting for it
-
-    def on_window(self, w: messages.HistoryWindow) -> None:
-        a = int(w.agent_id)
-        with self.cond:
-            self._heard(w.agent_id, "HistoryWindow", w.t_end)
-            obs = self._obs[a]
-            ct = _ns(w.clone_t)
-            for k, t in enumerate(ct.tolist()):
-                sel = w.obs_clone == k
-                obs[t] = (w.obs_track_ids[sel], w.obs_uv[sel])
-            if len(ct):
-                old = int(ct.max() - self.keep_s * 1e9)
-                for t in [t for t in obs if t < old]:
-                    del obs[t]
-
-    def on_keyframe(self, kf: messages.Keyframe) -> None:
-        a = int(kf.agent_id)
-        with self.cond:
-            self._heard(kf.agent_id, "Keyframe", kf.t)
-            if kf.frame_id > self._last_seq.get(a, -1):
-                self._kf[a][int(kf.frame_id)] = kf
-            else:
-                self.stats["late_keyframes"] += 1  # after its summary: that share went without it
-
-    def on_state(self, s: messages.StateSummary) -> None:
-        a = int(s.agent_id)
-        with self.cond:
-            self._heard(s.agent_id, "StateSummary", s.t)
-            if s.seq <= self._last_seq.get(a, -1):
-                self.stats["stale_summaries"] += 1
-                return
-            self._last_seq[a] = int(s.seq)
-            K = len(s.clone_t)
-            obs = self._obs[a]
-            oc, oi, ox = [], [], []
-            missing = 0
-            for k, t in enumerate(_ns(s.clone_t).tolist()):
-                got = obs.get(t)
-                if got is None:
-                    missing += 1
-                    continue
-                oc.append(np.full(len(got[0]), k, np.int64)); oi.append(got[0]); ox.append(got[1])
-            P = s.covariance  # built from the wire factor here, off the estimator thread
-            window = messages.HistoryWindow(
-                s.agent_id, int(s.seq), float(s.clone_t[0]) if K else s.t, float(s.clone_t[-1]) if K else s.t,
-                s.clone_t, s.clone_q_ItoG, s.clone_p_IinG, P[15:15 + 6 * K, 15:15 + 6 * K],
-                s.slam_ids, s.slam_p_FinG,
-                np.concatenate(oc) if oc else np.zeros(0, np.int64),
-                np.concatenate(oi).astype(np.int64) if oi else np.zeros(0, np.int64),
-                np.concatenate(ox) if ox else np.zeros((0, 2)),
-                np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
-            kfs = self._kf[a]
-            kf = kfs.pop(int(s.seq), None)
-            older = sorted(q for q in kfs if q < s.seq)
-            if kf is None and older:
-                kf = kfs[older[-1]]  # an orphan (its summary was lost): rides with this share
-                self.stats["orphan_keyframes_attached"] += 1
-            for q in older:
-                del kfs[q]
-            self.stats["shares_assembled"] += 1
-            self.stats["shares_without_keyframe"] += kf is None
-            self.stats["share_clones_without_observations"] += missing
-            self.stats["share_clones"] += K
-            self._ready[a].append(AgentShare(a, int(s.seq), float(s.t), s, kf, window))
-
-    # -------------------------------------------------------------- estimator thread
-    def take_due(self, t_frame: float, delay_s: float) -> list:
-        """Shares due before the frame at sensor time t_frame (share.t + delay <= t_frame,
-        share.t < t_frame), oldest first per agent."""
-        out = []
-        with self.cond:
-            for a, q in self._ready.items():
-                while q and q[0].t + delay_s <= t_frame + 1e-6 and q[0].t < t_frame - 1e-6:
-                    out.append(q.popleft())
-        return out
-
-    def calibration(self, agent: int):
-        with self.cond:
-            return self._calibrations.get(agent)
-
-    def wait_for_progress(self, peers: set[str], t_min: float, timeout_s: float, stop: threading.Event,
-                          alive=None) -> set[str]:
-        """Block until every peer in ``peers`` has been heard at sensor time >= t_min (or it
-        left: ``alive()`` no longer lists it), at most timeout_s; returns the laggards."""
-        deadline = time.monotonic() + timeout_s
-        with self.cond:
-            while True:
-                alive_now = alive() if alive is not None else peers
-                late = {p for p in peers if p in alive_now and self.progress.get(p, -np.inf) < t_min}
-                left = deadline - time.monotonic()
-                if not late or left <= 0 or stop.is_set():
-                    return late
-                self.cond.wait(min(left, 0.05))
-
-    def snapshot_counts(self) -> dict:
-        with self.cond:
-            return {a: dict(c) for a, c in self.counts.items()}
-
-    def stats_report(self) -> dict:
-        with self.cond:
-            return dict(self.stats)
+# A cooperative agent (the dc-* variants of zenvio.agent.variants) runs a CooperativeAgent
+# instead of the AgentPipeline. At ``share_hz`` (sensor time) it sends its share
+# (zenvio.agent.shares.AgentShare) as three messages on the usual keys (zenvio.agent.shares):
+# the window of the clones not sent before (consecutive window ids), the keyframe
+# (frame_id = the share's seq) and the summary (seq) last; between shares a window also goes
+# out before an unsent clone would leave the sliding window, so the windows hold every frame.
+# The receiver (zenvio.agent.shares.ShareAssembler, on the node's worker thread, never in a
+# zenoh callback) rebuilds the shares. Shares reach CooperativeAgent.receive on the
+# estimator (main) thread, before a frame, once that frame's sensor time is at least
+# share.t + delay (the network delay modelled in sensor time, whatever the pacing), and
+# strictly after share.t (causal, as in-process). dc-full-history keeps the peers' history
+# itself, from the shares it receives (receive); the node keeps its own published windows
+# for history queries (add_history_window).
 
 
 def _fusion_for_frame_mode(fusion_options, sensors):
@@ -292,7 +102,8 @@ def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_hi
     lead_s = max(o.max_lead_s, 1.5 / o.share_hz) if o.max_lead_s > 0 and o.share_hz > 0 else o.max_lead_s
     stalled: set[str] = set()
     last_heard: dict[str, float] = {}
-    last_sent_t = None
+    windows = WindowPublisher(node.options.agent_id)
+    num_clones = agent.est.opts.num_clones
     seq_sent = 0
     stats = defaultdict(int)
     wall0 = time.perf_counter()
@@ -336,19 +147,24 @@ def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_hi
             t, q, p, _ = agent.est.pose()
             node.last_pose = (float(t), np.asarray(q, float), np.asarray(p, float))
         last = k == len(frames) - 1
-        if agent.est.st is not None and (share_rate.due(frame.t) or last):
+        st = agent.est.st
+        if st is not None and (share_rate.due(frame.t) or last):
             share = agent.share()
-            w = new_clones_window(share.window, last_sent_t, share.seq)
-            if len(w.clone_t):
-                last_sent_t = float(w.clone_t[-1])
-            node.publish(w)
-            node.add_history_window(w)
+            w = windows.take(share.window)
+            if w is not None:
+                node.publish(w)
+                node.add_history_window(w)
             if share.keyframe is not None:
                 node.publish(share.keyframe)
             node.publish(share.summary)  # last: the receiver assembles on it
             seq_sent += 1
             if hub_history is not None:
                 hub_history.offer(float(frame.t), share.keyframe)
+        elif st is not None and windows.due(st, num_clones):
+            w = windows.take(agent.recorder.window(o.agent_id, windows.next_id, st))
+            if w is not None:  # the oldest unsent clone leaves at the next frame
+                node.publish(w)
+                node.add_history_window(w)
         if progress is not None:
             progress(k + 1, len(frames))
     wall_s = time.perf_counter() - wall0

@@ -35,8 +35,14 @@ stamp="$venv/.zenvio-installed"
 want="$(cat "$root/pyproject.toml" "$root/setup.py" "$root"/protocol/*.pyx | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "[setup] installing zenvio and its dependencies into $venv (first run takes a few minutes)" >&2
-  "$venv/bin/python" -m pip install -q --upgrade pip >&2
+  log="$venv/setup-install.log"
   # Default (lenient) editable mode: its import finder maps zenvio.<pkg> to the folders (setup.py).
-  "$venv/bin/python" -m pip install -q -e "$root[dev]" >&2
+  # pip's and setuptools' chatter goes to a log, shown only when the install fails.
+  if ! { "$venv/bin/python" -m pip install -q --upgrade pip && "$venv/bin/python" -m pip install -q -e "$root[dev]"; } \
+      > "$log" 2>&1; then
+    tail -n 40 "$log" >&2
+    echo "[setup] installing zenvio failed; the whole log is $log" >&2
+    exit 1
+  fi
   echo "$want" > "$stamp"
 fi

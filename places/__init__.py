@@ -8,7 +8,6 @@ from zenvio.places.keyframe import (
     PlaceKeyframe,
     PlaceMatch,
     keyframe_from_frame,
-    normalize_pixels,
     pixels_to_normalized,
 )
 from zenvio.places.matching import match_descriptors
@@ -24,7 +23,6 @@ __all__ = [
     "keyframe_from_frame",
     "load_places_options",
     "match_descriptors",
-    "normalize_pixels",
     "pixels_to_normalized",
     "verify_two_view",
 ]

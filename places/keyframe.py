@@ -3,9 +3,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
+from zenvio.geometry.camera import undistort
 from zenvio.sensors import DESCRIPTOR_BYTES, CameraFrame, CameraModel
 
 
@@ -108,23 +108,6 @@ class PlaceMatch:
         return self.keyframe.t
 
 
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-
-
-def normalize_pixels(uv: np.ndarray, camera: CameraModel) -> np.ndarray:
-    """(M, 2) distorted pixels -> (M, 2) normalized undistorted coordinates.
-
-    cv2.undistortPoints with the camera's K and (k1, k2, p1, p2); no P, so the output
-    is normalized (identity intrinsics). The iteration is run to convergence (the
-    default 5 iterations leave ~0.01 px errors in strongly distorted corners).
-    """
-    uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 1, 2)
-    if len(uv) == 0:
-        return np.zeros((0, 2))
-    xy = cv2.undistortPoints(uv, camera.K, camera.dist_coeffs, None, None, None, _UNDISTORT_CRITERIA)
-    return xy.reshape(-1, 2)
-
-
 def pixels_to_normalized(threshold_px: float, camera: CameraModel) -> float:
     """A pixel distance expressed in normalized units (divided by the mean focal length)."""
     return float(threshold_px) / (0.5 * (camera.fx + camera.fy))
@@ -143,7 +126,7 @@ def keyframe_from_frame(
         agent_id=agent_id,
         frame_id=frame_id,
         t=frame.t,
-        xy_n=normalize_pixels(frame.uv, camera),
+        xy_n=undistort(camera, frame.uv),
         descriptors=frame.descriptors,
         track_ids=frame.track_ids,
         q_ItoG=q_ItoG,

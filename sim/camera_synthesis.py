@@ -1,9 +1,9 @@
 """Camera synthesis: projection, visibility, tracks, descriptors, noise and outliers."""
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
+from zenvio.geometry.camera import distort, undistort_coarse
 from zenvio.sensors import CameraModel
 from zenvio.sim.scenario import CameraConfig, DescriptorConfig
 from zenvio.sim.world import World
@@ -13,26 +13,10 @@ def camera_model(c: CameraConfig) -> CameraModel:
     return CameraModel(c.width, c.height, c.fx, c.fy, c.cx, c.cy, tuple(float(x) for x in c.distortion))
 
 
-def distort_normalized(cam: CameraModel, xy: np.ndarray) -> np.ndarray:
-    """Radial-tangential distortion (OpenCV k1 k2 p1 p2, k3 = 0) then K: (N, 2) -> px."""
-    k1, k2, p1, p2 = cam.distortion
-    x, y = xy[:, 0], xy[:, 1]
-    r2 = x * x + y * y
-    radial = 1.0 + k1 * r2 + k2 * r2 * r2
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.column_stack([cam.fx * xd + cam.cx, cam.fy * yd + cam.cy])
-
-
-def project(cam: CameraModel, p_FinC: np.ndarray) -> np.ndarray:
-    """Pixel coordinates (N, 2) of camera-frame points (N, 3) with z > 0 (== cv2.projectPoints)."""
-    return distort_normalized(cam, p_FinC[:, :2] / p_FinC[:, 2:3])
-
-
 def max_valid_r2(cam: CameraModel) -> float:
     """Largest normalized radius^2 that maps into the image without distortion fold-over.
 
-    Undistorts the image border (cv2) to get the field of view, then clips where the
+    Undistorts the image border (coarsely) to get the field of view, then clips where the
     radial map r (1 + k1 r^2 + k2 r^4) stops increasing.
     """
 
@@ -43,7 +27,7 @@ def max_valid_r2(cam: CameraModel) -> float:
         np.column_stack([np.zeros(50), np.linspace(0, h, 50)]),
         np.column_stack([np.full(50, w), np.linspace(0, h, 50)]),
     ])
-    und = cv2.undistortPoints(border.reshape(-1, 1, 2), cam.K, cam.dist_coeffs).reshape(-1, 2)
+    und = undistort_coarse(cam, border)
     r2_fov = float(np.max(np.sum(und**2, axis=1))) * 1.1
     k1, k2 = cam.distortion[0], cam.distortion[1]
     r2 = np.linspace(0, r2_fov, 2000)
@@ -94,7 +78,7 @@ class CameraSim:
         facing = -np.einsum("ij,ij->i", d_G[sub_idx], self.world.ref_dir[idx])
         ok &= ~surf | (facing > 0.1 * np.sqrt(dist2[sub_idx]))
         idx, pc, xy = idx[ok], pc[ok], xy[ok]
-        uv = distort_normalized(self.cam, xy)
+        uv = distort(self.cam, xy)
         b = c.border_px
         ok = (uv[:, 0] >= b) & (uv[:, 0] <= c.width - 1 - b) & (uv[:, 1] >= b) & (uv[:, 1] <= c.height - 1 - b)
         idx, pc, uv = idx[ok], pc[ok], uv[ok]
@@ -127,7 +111,7 @@ class CameraSim:
             facing = -np.einsum("ij,ij->i", d, self.world.ref_dir[li])
             keep &= ~surf | (facing > 0.1 * np.sqrt(dist2))
             fi, li, xy = fi[keep], li[keep], xy[keep]
-            uv = distort_normalized(self.cam, xy)
+            uv = distort(self.cam, xy)
             b = c.border_px
             keep = ((uv[:, 0] >= b) & (uv[:, 0] <= c.width - 1 - b) & (uv[:, 1] >= b)
                     & (uv[:, 1] <= c.height - 1 - b))

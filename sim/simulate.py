@@ -27,10 +27,10 @@ import dataclasses as dc
 from dataclasses import dataclass, field
 from typing import Callable
 
-import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from zenvio.geometry.camera import undistort_coarse
 from zenvio.sensors import AgentSensors, Calibration, CameraFrame, ImuData, ImuNoise, InitialState
 from zenvio.sim import camera_synthesis as camsim
 from zenvio.sim import imu as imusim
@@ -298,7 +298,7 @@ def _spawn_openvins_inplace(world: worlds.World, sim: camsim.CameraSim, rng: np.
     c = cfg.camera
     b = c.border_px + 1
     px = rng.uniform([b, b], [c.width - 1 - b, c.height - 1 - b], size=(n, 2))
-    und = cv2.undistortPoints(px.reshape(-1, 1, 2), sim.cam.K, sim.cam.dist_coeffs).reshape(-1, 2)
+    und = undistort_coarse(sim.cam, px)
     ray = np.column_stack([und, np.ones(n)])
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     dist = rng.uniform(cfg.world.spawn_range_m[0], cfg.world.spawn_range_m[1], n)

@@ -8,7 +8,7 @@ Design notes (one place):
 - State (state.py): IMU [R, p, v, bg, ba] (15) | optional extrinsics (6), time offset (1)
   and intrinsics (8) | clones [R, p] (6 each, default 11) | SLAM features (3 each).  state.py is the one
   owner of P; updaters hand over (H_order, H, r) with whitened (unit) noise.
-- Observations: undistorted with cv2.undistortPoints to normalized coordinates; noise is
+- Observations: undistorted to normalized coordinates (zenvio.geometry.camera); noise is
   whitened per observation with W = J_dist / sigma_px (J_dist = d pixel / d normalized, i.e.
   1/f scaling for an undistorted pinhole, and the exact local scaling with distortion).
 - Online intrinsics (option calib_intrinsics, off by default): zeta = (fx, fy, cx, cy, k1,

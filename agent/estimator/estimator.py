@@ -13,12 +13,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from zenvio.agent.estimator import state as sh
-from zenvio.agent.estimator.camera import undistort, whitening
 from zenvio.agent.estimator.options import EstimatorOptions
 from zenvio.agent.estimator.propagator import imu_segment, integrate
 from zenvio.agent.estimator.slam_init import slam_initialize_inplace
 from zenvio.agent.estimator.static_init import static_initialize
 from zenvio.agent.estimator.updaters import Track, chi2_threshold, msckf_update_inplace, slam_update_inplace
+from zenvio.agent.estimator.whitening import whitening
+from zenvio.geometry.camera import undistort
 from zenvio.geometry.so3 import quat_to_rot, rot_to_quat
 from zenvio.sensors import Calibration, CameraFrame, InitialState
 
@@ -317,7 +318,7 @@ class Estimator:
         raw pixels exactly and the updaters form the residual in RAW PIXELS
         (camera.pixel_residual_system, Jacobians at the prediction).  Why pixels and not
         the normalized residual: its whitening J_dist(xn_observed) / sigma depends on the
-        noisy observation, which with distortion biases the focal length (camera.py).
+        noisy observation, which with distortion biases the focal length (whitening.py).
         Option off: none of this runs; the normalized path is bit-for-bit unchanged.
         Cost: one cv2.undistortPoints over the observations used per update.
         """
@@ -382,7 +383,7 @@ class Estimator:
         if st is None:
             raise RuntimeError("estimator not initialized yet")
         i = st.imu_var.idx
-        cov = st.P[i:i + 6, i:i + 6].copy()
+        cov = sh.marginal(st, np.arange(i, i + 6))
         return st.t, rot_to_quat(st.imu.R_ItoG), st.imu.p_IinG.copy(), cov
 
     def imu_state(self):
@@ -391,4 +392,4 @@ class Estimator:
         i = st.imu_var.idx
         im = st.imu
         return (im.R_ItoG.copy(), im.p_IinG.copy(), im.v_IinG.copy(), im.bg.copy(),
-                im.ba.copy(), st.P[i:i + 15, i:i + 15].copy())
+                im.ba.copy(), sh.marginal(st, np.arange(i, i + 15)))

@@ -10,10 +10,10 @@ import numpy as np
 from scipy.linalg import qr
 
 from zenvio.agent.estimator import state as sh
-from zenvio.agent.estimator.camera import pixel_residual_system, whitened_intrinsics_jacobian
 from zenvio.agent.estimator.features import jacobians, predict, triangulate
 from zenvio.agent.estimator.state import State, Var
 from zenvio.agent.estimator.updaters import OBS_GATE, Track, chi2_threshold
+from zenvio.agent.estimator.whitening import pixel_residual_system, whitened_intrinsics_jacobian
 
 
 def _poses(st: State, times, use_fej: bool):

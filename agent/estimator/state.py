@@ -1,9 +1,22 @@
-"""The estimator state and the ONE owner of its covariance (OpenVINS State/StateHelper).
+"""The estimator state and the ONE owner of every covariance (OpenVINS State/StateHelper).
 
 Every variable (IMU, calibration, clone, SLAM feature) has a slot ``[idx, idx+size)`` in
-the error state.  Updaters hand over ``(H_order, H, r, R)``; only the functions here touch
-``P``: propagation (eq 9), EKF update, clone augmentation, marginalization, and
-invertible feature initialization.  P is kept symmetric and a failed PSD check raises.
+the error state. Only this module reads or writes a covariance matrix; the rest of zenvio
+asks through its functions:
+
+- reads: ``covariance`` (the whole P, read-only), ``marginal`` / ``marginal_of`` (over
+  columns or variables: a copy), ``marginal_blocks`` (a block per row of an index array),
+  ``chi2_value``;
+- writes: ``propagate_covariance_inplace`` (eq 9), ``ekf_update_inplace`` (updaters hand
+  over ``(H_order, H, r, R)``), ``apply_update_inplace`` (a posterior computed from P
+  elsewhere: the CI-EKF of zenvio.agent.fusion.ci), ``augment_clone_inplace``,
+  ``marginalize_inplace``, ``initialize_invertible_inplace``.
+
+Where the matrix lives is the State's covariance store (``State.cov``, a CovarianceStore):
+a ``DenseCovariance`` of its own, or its block of a ``JointCovariance`` over several agents
+(the centralized references, ce-*), which implements the same operations on the joint
+matrix. Both are here: no other module writes a covariance. P is kept symmetric and a
+failed PSD check raises.
 
 Error convention (zenvio.sensors, core/sensors.py): orientation LEFT/global,
 R_ItoG = Exp(dtheta) R_ItoG_hat; IMU block [dtheta, dp, dv, dbg, dba] (15);
@@ -15,11 +28,12 @@ camera intrinsics zeta = (fx, fy, cx, cy, k1, k2, p1, p2) additive (8), kept in
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from scipy.linalg import solve_triangular
 
-from zenvio.agent.estimator.camera import camera_from_intrinsics, intrinsics_vector
+from zenvio.geometry.camera import camera_from_intrinsics, intrinsics_vector
 from zenvio.geometry.so3 import exp_so3
 
 
@@ -99,11 +113,9 @@ class State:
     clones: dict = field(default_factory=dict)        # t -> Clone (insertion = time order)
     slam: dict = field(default_factory=dict)          # track_id -> SlamFeature
     variables: list = field(default_factory=list)
-    P: np.ndarray = None
-    # Centralized fusion (zenvio.agent.fusion.centralized_state.JointCovariance): when set, P is a
-    # view of this agent's block of a joint covariance over several agents, and the
-    # covariance functions below hand their work to that owner (None: single agent).
-    joint: object = None
+    # Who holds the covariance: a DenseCovariance of its own, or its block of a
+    # JointCovariance (the centralized references). Read and write it through this module.
+    cov: CovarianceStore = None
 
     # ------------------------------------------------------------------ layout
     def reindex(self) -> None:
@@ -157,23 +169,11 @@ def make_state(t: float, R_ItoG, p, v, bg, ba, cov15, R_CtoI, p_CinI, time_offse
     P[:15, :15] = np.asarray(cov15, float)
     if diag:
         P[15:, 15:] = np.diag(diag)
-    st.P = 0.5 * (P + P.T)
+    st.cov = DenseCovariance(0.5 * (P + P.T))
     return st
 
 
-# ---------------------------------------------------------------------- propagation
-def propagate_covariance_inplace(st: State, Phi: np.ndarray, Q: np.ndarray) -> None:
-    """Eq (9) on the IMU block: P_II <- Phi P_II Phi^T + Q, P_Ix <- Phi P_Ix."""
-    if st.joint is not None:
-        return st.joint.propagate_covariance_inplace(st, Phi, Q)
-    P = st.P
-    PhiP = Phi @ P[:15, :]
-    P[:15, :] = PhiP
-    P[:, :15] = PhiP.T
-    P[:15, :15] = PhiP[:, :15] @ Phi.T + Q
-    _symmetrize_inplace(P)
-
-
+# ---------------------------------------------------------------------- helpers
 def _symmetrize_inplace(P: np.ndarray) -> None:
     P += P.T
     P *= 0.5
@@ -187,7 +187,6 @@ def check_psd(P: np.ndarray, where: str) -> None:
         raise CovarianceError(f"covariance not PSD after {where}: P[{bad},{bad}]={d[bad]:.3e}")
 
 
-# ---------------------------------------------------------------------- EKF update
 def apply_correction_inplace(st: State, dx: np.ndarray) -> None:
     """x <- x (+) dx for every variable (left/global rotation retraction)."""
     imu = st.imu
@@ -239,34 +238,6 @@ def ekf_factors(P: np.ndarray, cols: np.ndarray, H: np.ndarray, r: np.ndarray,
     return A, A.T @ w
 
 
-def ekf_update_inplace(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray,
-                       R: np.ndarray | None = None) -> None:
-    """Standard EKF update with the Jacobian over the variables in ``H_order``.
-
-    H (m, sum sizes), r (m,), R (m, m) or None for unit (whitened) noise.
-    """
-    if st.joint is not None:
-        return st.joint.ekf_update_inplace(st, H_order, H, r, R)
-    P = st.P
-    A, dx = ekf_factors(P, st.cols(H_order), H, r, R)
-    P -= A.T @ A
-    _symmetrize_inplace(P)
-    check_psd(P, "EKF update")
-    apply_correction_inplace(st, dx)
-
-
-def chi2_value(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray) -> float:
-    """r^T (H P H^T + I)^-1 r for whitened measurements."""
-    cols = st.cols(H_order)
-    S = H @ st.P[np.ix_(cols, cols)] @ H.T
-    S.flat[::len(S) + 1] += 1.0
-    try:
-        return float(r @ np.linalg.solve(S, r))
-    except np.linalg.LinAlgError:
-        return np.inf
-
-
-# ---------------------------------------------------------------------- clones
 def clone_jacobian(st: State, omega_G: np.ndarray | None = None) -> np.ndarray:
     """(6, n) Jacobian of a new clone's error [dtheta, dp] in the current error state:
     the IMU pose, plus omega_G / v on t_d with an online time offset."""
@@ -279,50 +250,91 @@ def clone_jacobian(st: State, omega_G: np.ndarray | None = None) -> np.ndarray:
     return J
 
 
+# ---------------------------------------------------------------------- the store interface
+class CovarianceStore(Protocol):
+    """What holds a State's covariance. Each method acts on the State's own (n, n) block;
+    a store over several States (JointCovariance) carries every cross-covariance along."""
+
+    def matrix(self, st: State) -> np.ndarray: ...
+    def propagate_inplace(self, st: State, Phi: np.ndarray, Q: np.ndarray) -> None: ...
+    def ekf_update_inplace(self, st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray,
+                           R: np.ndarray | None) -> None: ...
+    def replace_inplace(self, st: State, P_post: np.ndarray, where: str) -> None: ...
+    def augment_clone_inplace(self, st: State, t: float, omega_G: np.ndarray | None) -> Clone: ...
+    def marginalize_inplace(self, st: State, var: Var) -> None: ...
+    def initialize_invertible_inplace(self, st: State, new_var: Var, H_order: list[Var],
+                                      H_x: np.ndarray, H_f: np.ndarray, r: np.ndarray) -> None: ...
+
+
+# ---------------------------------------------------------------------- reads
+def covariance(st: State) -> np.ndarray:
+    """The State's whole covariance (n, n), read-only (a view: no copy)."""
+    P = st.cov.matrix(st).view()
+    P.flags.writeable = False
+    return P
+
+
+def marginal(st: State, cols: np.ndarray) -> np.ndarray:
+    """The marginal covariance over error-state columns ``cols`` (len(cols), len(cols)), a copy."""
+    return st.cov.matrix(st)[np.ix_(cols, cols)]
+
+
+def marginal_of(st: State, order: list[Var]) -> np.ndarray:
+    """The marginal covariance over the variables in ``order``, in that order (a copy)."""
+    return marginal(st, st.cols(order))
+
+
+def marginal_blocks(st: State, idx: np.ndarray) -> np.ndarray:
+    """(F, m, m): row f's block P[idx[f], idx[f]] for idx (F, m) of column indices."""
+    return st.cov.matrix(st)[idx[:, :, None], idx[:, None, :]]
+
+
+def chi2_value(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray) -> float:
+    """r^T (H P H^T + I)^-1 r for whitened measurements."""
+    S = H @ marginal_of(st, H_order) @ H.T
+    S.flat[::len(S) + 1] += 1.0
+    try:
+        return float(r @ np.linalg.solve(S, r))
+    except np.linalg.LinAlgError:
+        return np.inf
+
+
+# ---------------------------------------------------------------------- writes
+def propagate_covariance_inplace(st: State, Phi: np.ndarray, Q: np.ndarray) -> None:
+    """Eq (9) on the IMU block: P_II <- Phi P_II Phi^T + Q, P_Ix <- Phi P_Ix."""
+    st.cov.propagate_inplace(st, Phi, Q)
+
+
+def ekf_update_inplace(st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray,
+                       R: np.ndarray | None = None) -> None:
+    """Standard EKF update with the Jacobian over the variables in ``H_order``.
+
+    H (m, sum sizes), r (m,), R (m, m) or None for unit (whitened) noise.
+    """
+    st.cov.ekf_update_inplace(st, H_order, H, r, R)
+
+
+def apply_update_inplace(st: State, dx: np.ndarray, P_post: np.ndarray, where: str) -> None:
+    """An update computed elsewhere from ``covariance(st)``: P <- P_post (n, n, checked),
+    then x <- x (+) dx (n,). ``where`` names it in a failed check."""
+    st.cov.replace_inplace(st, P_post, where)
+    apply_correction_inplace(st, dx)
+
+
 def augment_clone_inplace(st: State, t: float, omega_G: np.ndarray | None = None) -> Clone:
     """Clone the current IMU pose (stochastic cloning).
 
     With an online time offset the clone also depends on t_d:
     dtheta_c = dtheta + omega_G dt_d, dp_c = dp + v dt_d (pose at t_cam + t_d).
     """
-    if st.joint is not None:
-        return st.joint.augment_clone_inplace(st, t, omega_G)
-    n = st.n
-    J = clone_jacobian(st, omega_G)
-    P = st.P
-    JP = J @ P
-    Pn = np.empty((n + 6, n + 6))
-    Pn[:n, :n] = P
-    Pn[n:, :n] = JP
-    Pn[:n, n:] = JP.T
-    Pn[n:, n:] = JP @ J.T
-    var = Var("clone", 6, n, key=t)
-    st.variables.append(var)
-    st.reindex()
-    st.P = Pn
-    _symmetrize_inplace(st.P)
-    c = Clone(t, st.imu.R_ItoG.copy(), st.imu.p_IinG.copy(), var,
-              st.imu.R_ItoG.copy(), st.imu.p_IinG.copy())
-    st.clones[t] = c
-    return c
+    return st.cov.augment_clone_inplace(st, t, omega_G)
 
 
 def marginalize_inplace(st: State, var: Var) -> None:
     """Drop a variable: delete its rows and columns of P (exact marginal)."""
-    if st.joint is not None:
-        return st.joint.marginalize_inplace(st, var)
-    keep = np.ones(st.n, bool)
-    keep[var.idx:var.idx + var.size] = False
-    st.P = np.ascontiguousarray(st.P[np.ix_(keep, keep)])
-    st.variables.remove(var)
-    st.reindex()
-    if var.kind == "clone":
-        del st.clones[var.key]
-    elif var.kind == "slam":
-        del st.slam[var.key]
+    st.cov.marginalize_inplace(st, var)
 
 
-# ---------------------------------------------------------------------- features
 def initialize_invertible_inplace(st: State, new_var: Var, H_order: list[Var],
                                   H_x: np.ndarray, H_f: np.ndarray, r: np.ndarray) -> None:
     """Add a variable f from a measurement r = H_x x~ + H_f f~ + n with square H_f.
@@ -331,24 +343,337 @@ def initialize_invertible_inplace(st: State, new_var: Var, H_order: list[Var],
     P_ff = H_f^-1 (H_x P H_x^T + I) H_f^-T, P_fx = -H_f^-1 H_x P_x.  The caller has already
     set the feature estimate so that r is the residual at the new estimate (r ~ 0).
     """
-    if st.joint is not None:
-        return st.joint.initialize_invertible_inplace(st, new_var, H_order, H_x, H_f, r)
-    cols = st.cols(H_order)
-    P = st.P
-    n = st.n
+    st.cov.initialize_invertible_inplace(st, new_var, H_order, H_x, H_f, r)
+
+
+def _invertible_blocks(P: np.ndarray, cols: np.ndarray, H_x: np.ndarray, H_f: np.ndarray, m: int):
+    """(P_fx (3, N), P_ff (3, 3)) of a feature initialized from r = H_x x~ + H_f f~ + n over
+    P's columns ``cols`` (unit noise, m rows): P_fx = -H_f^-1 H_x P_x,
+    P_ff = H_f^-1 (H_x P H_x^T + I) H_f^-T."""
     Hinv = np.linalg.inv(H_f)
-    M = H_x @ P[cols, :]                         # (3, n)
-    Pfx = -Hinv @ M
-    S = M[:, cols] @ H_x.T + np.eye(len(r))
-    Pff = Hinv @ S @ Hinv.T
-    Pn = np.empty((n + new_var.size, n + new_var.size))
-    Pn[:n, :n] = P
-    Pn[n:, :n] = Pfx
-    Pn[:n, n:] = Pfx.T
-    Pn[n:, n:] = Pff
-    new_var.idx = n
-    st.variables.append(new_var)
+    M = H_x @ P[cols, :]                         # (3, N)
+    S = M[:, cols] @ H_x.T + np.eye(m)
+    return -Hinv @ M, Hinv @ S @ Hinv.T
+
+
+def drop_variable(st: State, var: Var) -> None:
+    """The State's bookkeeping of a marginalized variable (its store has dropped the rows)."""
+    st.variables.remove(var)
     st.reindex()
-    st.P = Pn
-    _symmetrize_inplace(st.P)
-    check_psd(st.P, "feature initialization")
+    if var.kind == "clone":
+        del st.clones[var.key]
+    elif var.kind == "slam":
+        del st.slam[var.key]
+
+
+def register_clone(st: State, t: float, var: Var) -> Clone:
+    """The State's bookkeeping of a new clone of the current IMU pose (its store has the rows)."""
+    c = Clone(t, st.imu.R_ItoG.copy(), st.imu.p_IinG.copy(), var,
+              st.imu.R_ItoG.copy(), st.imu.p_IinG.copy())
+    st.clones[t] = c
+    return c
+
+
+# ---------------------------------------------------------------------- one agent's covariance
+class DenseCovariance:
+    """A State's own covariance P (n, n) (every single-agent and distributed estimator)."""
+
+    def __init__(self, P: np.ndarray):
+        self.P = P
+
+    def matrix(self, st: State) -> np.ndarray:
+        return self.P
+
+    def propagate_inplace(self, st: State, Phi: np.ndarray, Q: np.ndarray) -> None:
+        P = self.P
+        PhiP = Phi @ P[:15, :]
+        P[:15, :] = PhiP
+        P[:, :15] = PhiP.T
+        P[:15, :15] = PhiP[:, :15] @ Phi.T + Q
+        _symmetrize_inplace(P)
+
+    def ekf_update_inplace(self, st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray,
+                           R: np.ndarray | None) -> None:
+        P = self.P
+        A, dx = ekf_factors(P, st.cols(H_order), H, r, R)
+        P -= A.T @ A
+        _symmetrize_inplace(P)
+        check_psd(P, "EKF update")
+        apply_correction_inplace(st, dx)
+
+    def replace_inplace(self, st: State, P_post: np.ndarray, where: str) -> None:
+        if P_post.shape != (st.n, st.n):
+            raise CovarianceError(f"{where}: posterior {P_post.shape} for a state of dimension {st.n}")
+        self.P = np.ascontiguousarray(P_post)
+        check_psd(self.P, where)
+
+    def augment_clone_inplace(self, st: State, t: float, omega_G: np.ndarray | None) -> Clone:
+        n = st.n
+        J = clone_jacobian(st, omega_G)
+        P = self.P
+        JP = J @ P
+        Pn = np.empty((n + 6, n + 6))
+        Pn[:n, :n] = P
+        Pn[n:, :n] = JP
+        Pn[:n, n:] = JP.T
+        Pn[n:, n:] = JP @ J.T
+        var = Var("clone", 6, n, key=t)
+        st.variables.append(var)
+        st.reindex()
+        self.P = Pn
+        _symmetrize_inplace(self.P)
+        return register_clone(st, t, var)
+
+    def marginalize_inplace(self, st: State, var: Var) -> None:
+        keep = np.ones(st.n, bool)
+        keep[var.idx:var.idx + var.size] = False
+        self.P = np.ascontiguousarray(self.P[np.ix_(keep, keep)])
+        drop_variable(st, var)
+
+    def initialize_invertible_inplace(self, st: State, new_var: Var, H_order: list[Var],
+                                      H_x: np.ndarray, H_f: np.ndarray, r: np.ndarray) -> None:
+        P = self.P
+        n = st.n
+        Pfx, Pff = _invertible_blocks(P, st.cols(H_order), H_x, H_f, len(r))
+        Pn = np.empty((n + new_var.size, n + new_var.size))
+        Pn[:n, :n] = P
+        Pn[n:, :n] = Pfx
+        Pn[:n, n:] = Pfx.T
+        Pn[n:, n:] = Pff
+        new_var.idx = n
+        st.variables.append(new_var)
+        st.reindex()
+        self.P = Pn
+        _symmetrize_inplace(self.P)
+        check_psd(self.P, "feature initialization")
+
+
+# ---------------------------------------------------------------------- several agents' covariance
+# The centralized references (CI-VIO §V, ``ce-*``, zenvio.agent.fusion.centralized): several
+# agents' States (IMU, clones, SLAM features, calibration) form one joint error state
+# x = [x_1; ...; x_L] with ONE covariance P, cross-covariances included (the paper's §III:
+# "in the centralized formulation this is the state that we jointly estimate along with the
+# cross-covariance terms").
+#
+# Layout: agent k owns the rows/columns ``[off_k, off_k + cap_k)``; its n_k live variables sit
+# at the start of that block in its own State order (``Var.idx`` stays local), the rest is
+# zero padding, so clones and SLAM features come and go without reallocating P (a variable is
+# added in the padding; a marginalized one shifts only the agent's later rows). Padding rows
+# are zero, so full-width products leave them zero. The joint covariance is the
+# CovarianceStore of every attached State: a read sees the agent's diagonal block, and
+# - propagation (eq 9) acts on the agent's IMU rows across ALL columns (P_Ix <- Phi P_Ix for
+#   x in every agent);
+# - an EKF update over some agents' variables updates the whole P and corrects every
+#   correlated agent (x_j <- x_j (+) dx_j);
+# - cloning and invertible feature initialization add rows correlated with everything the
+#   agent is correlated with; marginalization deletes rows (the exact marginal).
+# P is kept exactly symmetric by construction (mirror-image row/column writes).
+
+class JointCovariance:
+    """The one covariance over several agents' States (see module docstring).
+
+    margin: padding (error-state dimensions) kept free per agent beyond its current size.
+    """
+
+    def __init__(self, margin: int = 48):
+        if margin < 6:
+            raise ValueError(f"JointCovariance margin must be >= 6, got {margin}")
+        self.margin = int(margin)
+        self.states: list[State] = []
+        self.off: list[int] = []
+        self.cap: list[int] = []
+        self.P = np.zeros((0, 0))  # the joint matrix: written only by this class
+        self._slot: dict[int, int] = {}
+        self.updates = 0            # EKF updates applied (diagnostics)
+
+    # ------------------------------------------------------------------ layout
+    def attach(self, st: State, capacity: int | None = None) -> int:
+        """Add an agent's State (its covariance becomes a block, uncorrelated with the
+        others: independent priors). capacity: rows reserved (default n + margin).
+        Returns the agent's slot k."""
+        if isinstance(st.cov, JointCovariance):
+            raise ValueError("state is already part of a joint covariance")
+        k = len(self.states)
+        cap = max(int(capacity or 0), st.n + self.margin)
+        N = self.P.shape[0]
+        Pn = np.zeros((N + cap, N + cap))
+        Pn[:N, :N] = self.P
+        Pn[N:N + st.n, N:N + st.n] = covariance(st)
+        self.P = Pn
+        self.states.append(st)
+        self.off.append(N)
+        self.cap.append(cap)
+        self._slot[id(st)] = k
+        st.cov = self
+        return k
+
+    def holds(self, st: State) -> bool:
+        """Whether ``st``'s covariance is part of this joint one."""
+        return id(st) in self._slot and st.cov is self
+
+    def slot(self, st: State) -> int:
+        try:
+            return self._slot[id(st)]
+        except KeyError:
+            raise ValueError("state is not attached to this joint covariance") from None
+
+    @property
+    def dim(self) -> int:
+        """Live joint error-state dimension (sum of the agents' n)."""
+        return int(sum(st.n for st in self.states))
+
+    def cols(self, st: State, order: list[Var]) -> np.ndarray:
+        """Joint column indices of an agent's variables ``order``."""
+        return self.off[self.slot(st)] + st.cols(order)
+
+    def block(self, st_a: State, st_b: State) -> np.ndarray:
+        """P_ab (n_a, n_b): the (cross-)covariance of two agents' live states (a copy)."""
+        a, b = self.slot(st_a), self.slot(st_b)
+        oa, ob = self.off[a], self.off[b]
+        return self.P[oa:oa + st_a.n, ob:ob + st_b.n].copy()
+
+    def live_cols(self) -> np.ndarray:
+        """Joint indices of every agent's live variables, agent after agent."""
+        return np.concatenate([np.arange(o, o + st.n) for o, st in zip(self.off, self.states)])
+
+    def dense(self) -> np.ndarray:
+        """The joint covariance over live variables only (dim, dim), agent after agent."""
+        c = self.live_cols()
+        return self.P[np.ix_(c, c)]
+
+    def marginal(self, cols: np.ndarray) -> np.ndarray:
+        """The marginal over joint columns ``cols`` (a copy)."""
+        return self.P[np.ix_(cols, cols)]
+
+    # ------------------------------------------------------------------ the store of each attached State
+    def matrix(self, st: State) -> np.ndarray:
+        """Agent st's diagonal block (n, n): a view of the joint matrix."""
+        o = self.off[self.slot(st)]
+        return self.P[o:o + st.n, o:o + st.n]
+
+    def replace_inplace(self, st: State, P_post: np.ndarray, where: str) -> None:
+        raise CovarianceError(f"{where}: a joint covariance takes joint EKF updates only, not a "
+                                 "posterior of one agent's block (its cross-covariances would be lost)")
+
+    def _reserve(self, k: int, extra: int) -> None:
+        """Make room for ``extra`` more rows in agent k's block (rare: reallocates P)."""
+        st = self.states[k]
+        if st.n + extra <= self.cap[k]:
+            return
+        grow = max(extra, self.margin)
+        N = self.P.shape[0]
+        end = self.off[k] + self.cap[k]
+        old = np.arange(N)
+        new = old + np.where(old >= end, grow, 0)
+        Pn = np.zeros((N + grow, N + grow))
+        Pn[np.ix_(new, new)] = self.P
+        self.P = Pn
+        self.cap[k] += grow
+        for j in range(k + 1, len(self.off)):
+            self.off[j] += grow
+
+    def _check_psd(self, where: str, ks=None) -> None:
+        for k in (range(len(self.states)) if ks is None else ks):
+            o, n = self.off[k], self.states[k].n
+            d = np.diagonal(self.P)[o:o + n]
+            if not np.all(np.isfinite(d)) or np.any(d <= 0.0):
+                bad = int(np.argmin(np.where(np.isfinite(d), d, -np.inf)))
+                raise CovarianceError(f"joint covariance not PSD after {where}: agent slot {k}, "
+                                         f"P[{bad},{bad}]={d[bad]:.3e}")
+
+    # ------------------------------------------------------------------ propagation
+    def propagate_inplace(self, st: State, Phi: np.ndarray, Q: np.ndarray) -> None:
+        """Eq (9) on agent st's IMU rows of the joint P: P_II <- Phi P_II Phi^T + Q and
+        P_Ix <- Phi P_Ix for every x of every agent (cost 15 x 15 x N)."""
+        k = self.slot(st)
+        g0 = self.off[k] + st.imu_var.idx
+        g = slice(g0, g0 + 15)
+        P = self.P
+        PhiP = Phi @ P[g, :]
+        P[g, :] = PhiP
+        P[:, g] = PhiP.T
+        B = PhiP[:, g] @ Phi.T + Q
+        P[g, g] = 0.5 * (B + B.T)
+
+    # ------------------------------------------------------------------ update
+    def ekf_update_inplace(self, st: State, H_order: list[Var], H: np.ndarray, r: np.ndarray,
+                           R: np.ndarray | None) -> None:
+        """One agent's own update (state.ekf_update_inplace), applied to the joint P."""
+        self.update_inplace([(st, H_order)], H, r, R)
+
+    def update_inplace(self, parts: list[tuple[State, list[Var]]], H: np.ndarray, r: np.ndarray,
+                       R: np.ndarray | None = None) -> np.ndarray:
+        """Standard EKF update of the joint state with a Jacobian over several agents'
+        variables: H (m, sum of the parts' sizes, in the order of ``parts``), r (m,),
+        R (m, m) or None for unit (whitened) noise. Updates all of P (the N^2 m cost
+        of the centralized filter) and corrects every agent with a non-zero share of
+        dx = P H^T S^-1 r. Returns dx over the padded joint layout (N,)."""
+        cols = np.concatenate([self.cols(s, order) for s, order in parts])
+        P = self.P
+        A, dx = ekf_factors(P, cols, H, r, R)                          # A (m, N)
+        # np.dot of a matrix with its own transpose runs BLAS syrk: half the flops of a
+        # general product and an exactly symmetric result, so P stays exactly symmetric
+        # (every other operation here writes rows and columns as mirror images) without
+        # an N^2 symmetrization per update.
+        P -= np.dot(A.T, A)
+        self._check_psd("joint EKF update")
+        for k, s in enumerate(self.states):
+            o = self.off[k]
+            d = dx[o:o + s.n]
+            if np.any(d != 0.0):
+                apply_correction_inplace(s, d)
+        self.updates += 1
+        return dx
+
+    # ------------------------------------------------------------------ clones
+    def augment_clone_inplace(self, st: State, t: float, omega_G: np.ndarray | None = None) -> Clone:
+        """Stochastic cloning (state.augment_clone_inplace) into the agent's padding."""
+        k = self.slot(st)
+        self._reserve(k, 6)
+        n = st.n
+        o = self.off[k]
+        J = clone_jacobian(st, omega_G)
+        P = self.P
+        JP = J @ P[o:o + n, :]                      # (6, N); zero in the new slot
+        new = slice(o + n, o + n + 6)
+        P[new, :] = JP
+        P[:, new] = JP.T
+        B = JP[:, o:o + n] @ J.T
+        P[new, new] = 0.5 * (B + B.T)
+        var = Var("clone", 6, n, key=t)
+        st.variables.append(var)
+        st.reindex()
+        return register_clone(st, t, var)
+
+    def marginalize_inplace(self, st: State, var: Var) -> None:
+        """Drop a variable of agent st: delete its rows/columns of the joint P (exact)."""
+        k = self.slot(st)
+        o, n, m = self.off[k], st.n, var.size
+        a = o + var.idx
+        b, e = a + m, o + n
+        P = self.P
+        P[a:e - m, :] = P[b:e, :]                   # numpy buffers overlapping copies
+        P[:, a:e - m] = P[:, b:e]
+        P[e - m:e, :] = 0.0
+        P[:, e - m:e] = 0.0
+        drop_variable(st, var)
+
+    # ------------------------------------------------------------------ features
+    def initialize_invertible_inplace(self, st: State, new_var: Var, H_order: list[Var],
+                                      H_x: np.ndarray, H_f: np.ndarray, r: np.ndarray) -> None:
+        """state.initialize_invertible_inplace on the joint P: the new feature is
+        correlated with every agent the agent's variables in H_order are correlated with."""
+        k = self.slot(st)
+        self._reserve(k, new_var.size)
+        cols = self.cols(st, H_order)
+        n, o = st.n, self.off[k]
+        P = self.P
+        Pfx, Pff = _invertible_blocks(P, cols, H_x, H_f, len(r))
+        new = slice(o + n, o + n + new_var.size)
+        P[new, :] = Pfx
+        P[:, new] = Pfx.T
+        P[new, new] = 0.5 * (Pff + Pff.T)
+        new_var.idx = n
+        st.variables.append(new_var)
+        st.reindex()
+        self._check_psd("feature initialization", [k])

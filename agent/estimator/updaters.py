@@ -16,8 +16,8 @@ import numpy as np
 from scipy.stats import chi2
 
 from zenvio.agent.estimator import state as sh
-from zenvio.agent.estimator.camera import pixel_residual_system, whitened_intrinsics_jacobian
 from zenvio.agent.estimator.features import project_jacobian
+from zenvio.agent.estimator.whitening import pixel_residual_system, whitened_intrinsics_jacobian
 from zenvio.geometry.so3 import skew
 
 _CHI2_95 = chi2.ppf(0.95, np.arange(1, 1001))
@@ -245,7 +245,7 @@ def _system(st, Rl, pl, Rcur, pcur, CI, XN, W, mask, pf_lin, pf_res, C):
         Hx = np.concatenate([Hx, He], axis=3)
     if st.intr_var is not None:
         # Padded observations (mask False) must add zero rows: mask the block.
-        # At the predicted projection of the linearization point (camera.py docstring).
+        # At the predicted projection of the linearization point (whitening.py docstring).
         Hz = whitened_intrinsics_jacobian(st.camera, zl.reshape(-1, 2), st.pixel_sigma)
         Hz = Hz.reshape(F, M, 2, 8) * mask[..., None, None]
         Hx = np.concatenate([Hx, Hz], axis=3)
@@ -292,7 +292,7 @@ def msckf_update_inplace(st, tracks: dict, opts, stats) -> list:
     r = (Q2T @ r[..., None])[..., 0]
     order = [c.var for c in cl] + _calib_vars(st)
     cols = st.cols(order)
-    Pxx = st.P[np.ix_(cols, cols)]
+    Pxx = sh.marginal(st, cols)
     S = Hx @ Pxx @ Hx.transpose(0, 2, 1)
     S[:, np.arange(S.shape[1]), np.arange(S.shape[1])] += 1.0
     c2 = np.einsum("fi,fi->f", r, np.linalg.solve(S, r[..., None])[..., 0])
@@ -338,7 +338,7 @@ def slam_update_inplace(st, obs: dict, opts, stats) -> list:
     bcols = st.cols(base)
     fcols = np.stack([np.arange(f.var.idx, f.var.idx + 3) for f in feats])
     I = np.concatenate([np.broadcast_to(bcols, (F, len(bcols))), fcols], axis=1)
-    Pb = st.P[I[:, :, None], I[:, None, :]]
+    Pb = sh.marginal_blocks(st, I)
     Hfull = np.concatenate([Hx, Hf], axis=2)                   # (F,2,nb+3)
     S = Hfull @ Pb @ Hfull.transpose(0, 2, 1) + np.eye(2)
     c2 = np.einsum("fi,fi->f", r, np.linalg.solve(S, r[..., None])[..., 0])

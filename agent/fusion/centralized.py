@@ -2,7 +2,7 @@
 
 One joint EKF over every agent of the fleet, in one process: the joint state is all the
 agents' estimator states (IMU, clones, SLAM features) with ONE covariance including the
-cross-covariances (zenvio.agent.fusion.centralized_state.JointCovariance). Each agent keeps its
+cross-covariances (zenvio.agent.estimator.state.JointCovariance). Each agent keeps its
 own Estimator (indp-slam: propagation eq 9, MSCKF eqs 15-17, FEJ SLAM §IV-B), but every
 covariance operation of it acts on the joint covariance, so an update on agent i's rows
 also corrects the agents correlated with it (§IV intro: "for the centralized case
@@ -41,9 +41,8 @@ from typing import Callable
 import numpy as np
 from scipy.stats import chi2
 
-from zenvio.agent.estimator.state import State
+from zenvio.agent.estimator.state import JointCovariance, State
 from zenvio.agent.estimator.updaters import chi2_threshold, compress
-from zenvio.agent.fusion.centralized_state import JointCovariance
 from zenvio.agent.fusion.cooperative import CooperativeAgent
 from zenvio.agent.fusion.inprocess import Lockstep, check_fleet_sensors, split_options
 from zenvio.agent.fusion.options import FusionOptions
@@ -71,12 +70,12 @@ class CentralizedAgent(CooperativeAgent):
         feed = self.est.feed_frame
 
         def timed_feed_frame(frame):
-            if self.est.st is not None and self.est.st.joint is None:
+            if self.est.st is not None and not fleet.joint.holds(self.est.st):
                 fleet.joint.attach(self.est.st, fleet.capacity(self.est.st))
             t0 = time.perf_counter()
             out = feed(frame)
             self.filter_time_s.append(time.perf_counter() - t0)
-            if self.est.st is not None and self.est.st.joint is None:   # just initialized
+            if self.est.st is not None and not fleet.joint.holds(self.est.st):   # just initialized
                 fleet.joint.attach(self.est.st, fleet.capacity(self.est.st))
             return out
 
@@ -179,7 +178,7 @@ class CentralizedFleet:
         """Agent k's MSCKF step: fuse its tracks linked to other agents jointly; return the
         tracks left for its own MSCKF update."""
         st = self.agents[k].est.st
-        if st is None or st.joint is not self.joint:
+        if st is None or not self.joint.holds(st):
             return msckf
         eo = self.agents[k].est.opts
         fej = eo.use_fej
@@ -196,7 +195,7 @@ class CentralizedFleet:
                 if (a, their) in claimed:
                     continue
                 st_a = self.agents[a].est.st
-                if st_a is None or st_a.joint is not self.joint:
+                if st_a is None or not self.joint.holds(st_a):
                     continue
                 if their in st_a.slam:
                     if self.cslam and target is None:
@@ -294,7 +293,7 @@ class CentralizedFleet:
             # Gate with the joint covariance of the involved variables (95 %, as the MSCKF).
             cols = np.concatenate([self.joint.cols(*keys[key]) for key in proj])
             Hs = np.concatenate([proj[key] for key in proj], axis=1)
-            S = Hs @ self.joint.P[np.ix_(cols, cols)] @ Hs.T
+            S = Hs @ self.joint.marginal(cols) @ Hs.T
             S.flat[::len(S) + 1] += 1.0
             c2 = chi2_of(r, S)
             link = {a: their for a, their, _ in tracks}

@@ -49,7 +49,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from zenvio.agent.estimator import state as sh
-from zenvio.agent.estimator.camera import undistort, whitening
+from zenvio.agent.estimator.whitening import whitening
 from zenvio.agent.fusion.ci import (
     OtherRobot,
     ci_ekf_update,
@@ -59,13 +59,14 @@ from zenvio.agent.fusion.ci import (
     optimal_weights,
     split_projection_joint_many,
 )
-from zenvio.agent.fusion.exchange import AgentShare, make_share
 from zenvio.agent.fusion.history import PeerHistory
 from zenvio.agent.fusion.options import FusionOptions
 from zenvio.agent.fusion.own_frames import OwnFramesMixin
 from zenvio.agent.fusion.peer_frames import PeerFrame
 from zenvio.agent.fusion.views import View, chi2_of, pad_cols, robust_triangulate_views_batch, view_system, view_systems
+from zenvio.agent.shares import AgentShare, WindowRecorder, keyframe, make_share
 from zenvio.agent.variants import make_estimator
+from zenvio.geometry.camera import undistort
 from zenvio.geometry.so3 import quat_to_rot
 from zenvio.places import KeyframeDatabase, PlaceKeyframe
 from zenvio.protocol.messages import HistoryWindow
@@ -126,7 +127,7 @@ class CooperativeAgent(OwnFramesMixin):
         self.assoc: dict[int, dict[int, int]] = {}       # my track -> {agent: their track}
         self._rev: dict[tuple[int, int], int] = {}        # (agent, their track) -> my track
         self._used: set[tuple[int, int]] = set()          # others' tracks already fused
-        self._window_obs: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self.recorder = WindowRecorder()  # what this agent's windows carry beside the state
         self._last_frame: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         # Diagnostics (bounded): fused links (my track, agent, their track) and gated features.
         self.used_pairs: deque = deque(maxlen=1_000_000)
@@ -185,8 +186,8 @@ class CooperativeAgent(OwnFramesMixin):
         if self._last_frame is not None and self.seq % self.opts.keyframe_every == 0:
             ids, xy, desc = self._last_frame
             _, q, p, cov = self.est.pose()
-            kf = WireKeyframe(str(self.agent_id), self.seq, float(self._t[-1]), q, p, cov, ids, xy, desc)
-        return make_share(self.agent_id, self.seq, self.est.st, self._window_obs, kf)
+            kf = keyframe(self.agent_id, self.seq, (self._t[-1], q, p, cov), ids, xy, desc)
+        return make_share(self.agent_id, self.seq, self.est.st, self.recorder, kf)
 
     # ------------------------------------------------------------------ frames
     def process_frame(self, imu: ImuData, frame: CameraFrame) -> dict:
@@ -203,10 +204,7 @@ class CooperativeAgent(OwnFramesMixin):
         if st is not None and st.clones:
             ids = np.asarray(frame.track_ids, dtype=np.int64)
             xy = undistort(self.calib.camera, np.asarray(frame.uv, float)) if len(ids) else np.zeros((0, 2))
-            t_new = next(reversed(st.clones))
-            self._window_obs[t_new] = (ids, xy)
-            for t in [t for t in self._window_obs if t not in st.clones]:
-                del self._window_obs[t]
+            self.recorder.record(st, ids, xy, imu)
             self._last_frame = (ids, xy, np.asarray(frame.descriptors))
             if self.common:
                 # (history alone is enough: a late joiner fed by the hub has no live peer)
@@ -430,7 +428,7 @@ class CooperativeAgent(OwnFramesMixin):
         clones = st.clone_list()
         ctx = {"clones": clones, "k_of": {c.t: k for k, c in enumerate(clones)}, "K": len(clones),
                "clone_cols": st.cols([c.var for c in clones])}
-        ctx["P_cc"] = st.P[np.ix_(ctx["clone_cols"], ctx["clone_cols"])]
+        ctx["P_cc"] = sh.marginal(st, ctx["clone_cols"])
         # This frame's clone poses stacked once (each candidate's own View indexes them).
         ctx["R"] = np.stack([c.R_ItoG for c in clones]) if clones else np.zeros((0, 3, 3))
         ctx["p"] = np.stack([c.p_IinG for c in clones]) if clones else np.zeros((0, 3))
@@ -576,11 +574,11 @@ class CooperativeAgent(OwnFramesMixin):
             links = self.assoc.get(tid)
             if self.history is not None and not constraints and self.hassoc.get(tid):
                 j = st.cols([f.var])
-                self._slam_history_block(tid, f, j, st.P[np.ix_(j, j)], meas, meas_pairs)
+                self._slam_history_block(tid, f, j, sh.marginal(st, j), meas, meas_pairs)
             if not links:
                 continue
             j = st.cols([f.var])
-            P_ff = st.P[np.ix_(j, j)]
+            P_ff = sh.marginal(st, j)
             for a, their in sorted(links.items()):
                 share = self.latest.get(a)
                 if share is None:
@@ -690,18 +688,17 @@ class CooperativeAgent(OwnFramesMixin):
             used_cols = np.flatnonzero(np.any(H_o != 0.0, axis=0))
             robots.append(OtherRobot(H_o[:, used_cols], P_c[np.ix_(used_cols, used_cols)]))
         R = np.eye(m)
+        P = sh.covariance(st)
         if self.opts.weights == "naive":
-            dx, P_post = naive_ekf_update(st.P, H_i, robots, r, R)
+            dx, P_post = naive_ekf_update(P, H_i, robots, r, R)
         else:
             weights = fixed_weights(len(robots), w_other)
             if self.opts.weights != "fixed":  # optimized, never worse than the fixed ones
-                weights = optimal_weights(st.P, H_i, robots, R, self.opts.weights, start=weights)
+                weights = optimal_weights(P, H_i, robots, R, self.opts.weights, start=weights)
             # Only this robot's columns the rows touch (its window clones, SLAM features).
             cols_i = np.flatnonzero(np.any(H_i != 0.0, axis=0))
-            dx, P_post = ci_ekf_update(st.P, H_i[:, cols_i], robots, r, R, weights, cols=cols_i)
-        st.P = np.ascontiguousarray(P_post)
-        sh.check_psd(st.P, "CI-EKF common update")
-        sh.apply_correction_inplace(st, dx)
+            dx, P_post = ci_ekf_update(P, H_i[:, cols_i], robots, r, R, weights, cols=cols_i)
+        sh.apply_update_inplace(st, dx, P_post, "CI-EKF common update")
         self.counters["ci_updates"] += 1
 
     # ------------------------------------------------------------------ output

@@ -1,7 +1,7 @@
 """The cooperative fleet in one process, in lockstep by camera time (``zenvio run``).
 
 Every agent's frames are processed in (time, agent order) order; after each frame the
-agent shares what the Zenoh node would publish (zenvio.agent.fusion.exchange.AgentShare), and
+agent shares what the Zenoh node would publish (zenvio.agent.shares.AgentShare), and
 the others receive it ``delay_frames`` camera periods later (an agent shares after every
 ``share_every``-th frame of its own) (0: before their own frame
 at the same time, if they come later in the order). Same input, same run.
@@ -15,9 +15,9 @@ import numpy as np
 
 from zenvio.agent.estimator import EstimatorOptions
 from zenvio.agent.fusion.cooperative import CooperativeAgent
-from zenvio.agent.fusion.exchange import AgentShare
 from zenvio.agent.fusion.options import FusionOptions
 from zenvio.agent.pipeline import AgentRun, imu_slices
+from zenvio.agent.shares import AgentShare, WindowPublisher
 from zenvio.agent.variants import DISTRIBUTED, check_variant
 from zenvio.protocol import codec
 from zenvio.sensors import AgentSensors
@@ -109,6 +109,7 @@ class CooperativeFleet:
         self.tamper = tamper
         self.measure_bandwidth = measure_bandwidth
         self.bytes_by_type: list[dict[str, int]] = [{} for _ in sensors]   # sent, per agent
+        self._windows = [WindowPublisher(s.agent_id) for s in sensors]      # what the window key carries
         calibrations = {s.agent_id: s.calibration for s in sensors}
         self.agents = [CooperativeAgent(s.agent_id, s.calibration, s.initial, calibrations, self.options,
                                         estimator_options, variant=variant) for s in sensors]
@@ -154,7 +155,9 @@ class CooperativeFleet:
         return runs
 
     def _count_bytes(self, k: int, share: AgentShare, copies: int) -> None:
-        for msg in (share.summary, share.keyframe, share.window):
+        """The share as the Zenoh node sends it: the window of the clones not sent before,
+        the keyframe, the summary."""
+        for msg in (self._windows[k].take(share.window), share.keyframe, share.summary):
             if msg is None:
                 continue
             kind = codec.kind_of(msg)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from zenvio.agent.estimator import state as sh
 from zenvio.agent.fusion.peer_frames import PeerFrame, transform_share, transform_window, view_point
 from zenvio.agent.fusion.views import View
 
@@ -70,7 +71,7 @@ class OwnFramesMixin:
             if len(keep) < 2:
                 continue
             if P_cc is None:
-                P_cc = st.P[np.ix_(clone_cols, clone_cols)]
+                P_cc = sh.marginal(st, clone_cols)
             idx = np.array([k_of[tr.times[m]] for m in keep])
             mine = View(np.stack([clones[k].R_ItoG for k in idx]), np.stack([clones[k].p_IinG for k in idx]),
                         np.asarray([tr.xn[m] for m in keep]), np.asarray([tr.W[m] for m in keep]),

@@ -10,11 +10,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from zenvio.agent.pipeline import AgentPipeline, imu_slices
+from zenvio.geometry.camera import undistort
+from zenvio.geometry.triangulation import intersect_rays, rays_in_G
 from zenvio.hub.solver.bls import GaussNewtonOptions, solve_single_map
 from zenvio.hub.solver.common_features import match_agents
 from zenvio.hub.solver.imu_preint import preintegrate
@@ -79,7 +80,8 @@ def _points_in_G(anchor, param, R_CtoG, p_CinG):
 
 
 def _triangulate(feat, kf, z, active, n_feat, R_CtoG, p_CinG, opts):
-    """Least-squares ray intersection per feature over its active observations.
+    """Least-squares ray intersection per feature over its active observations
+    (zenvio.geometry.triangulation), gated by parallax and depth.
 
     Returns anchor (F,) (first active keyframe), param (F,3) inverse depth, good (F,).
     """
@@ -88,30 +90,21 @@ def _triangulate(feat, kf, z, active, n_feat, R_CtoG, p_CinG, opts):
     good = np.zeros(n_feat, bool)
     idx = np.flatnonzero(active)
     order = idx[np.lexsort((kf[idx], feat[idx]))]
-    fs = feat[order]
-    starts = np.r_[0, np.flatnonzero(np.diff(fs)) + 1, len(fs)]
-    cos_min = np.cos(np.deg2rad(opts.min_parallax_deg))
-    for s, e in zip(starts[:-1], starts[1:]):
-        if e - s < opts.min_observations:
-            continue
-        i = fs[s]
-        ks, zs = kf[order[s:e]], z[order[s:e]]
-        rays = np.einsum("nij,nj->ni", R_CtoG[ks], np.column_stack([zs, np.ones(len(zs))]))
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        if np.min(rays @ rays[0]) > cos_min:
-            continue  # too little parallax
-        P = np.eye(3)[None] - rays[:, :, None] * rays[:, None, :]
-        try:
-            x = np.linalg.solve(P.sum(axis=0), np.einsum("nij,nj->i", P, p_CinG[ks]))
-        except np.linalg.LinAlgError:
-            continue
-        a = ks[0]
-        pC = R_CtoG[a].T @ (x - p_CinG[a])
-        if not opts.min_depth_m < pC[2] < opts.max_depth_m:
-            continue
-        anchor[i] = a
-        param[i] = [pC[0] / pC[2], pC[1] / pC[2], 1.0 / pC[2]]
-        good[i] = True
+    if not len(order):
+        return anchor, param, good
+    fs, ks = feat[order], kf[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(fs)) + 1]
+    counts = np.diff(np.r_[starts, len(fs)])
+    d, c = rays_in_G(R_CtoG[ks], p_CinG[ks], z[order])
+    x, ok, min_cos = intersect_rays(d, c, starts)
+    ok &= (counts >= opts.min_observations) & (min_cos <= np.cos(np.deg2rad(opts.min_parallax_deg)))
+    a = ks[starts]  # the anchor: each feature's first observing keyframe
+    pC = np.einsum("nji,nj->ni", R_CtoG[a], x - p_CinG[a])
+    ok &= (opts.min_depth_m < pC[:, 2]) & (pC[:, 2] < opts.max_depth_m)
+    f = fs[starts][ok]
+    anchor[f] = a[ok]
+    param[f] = np.column_stack([pC[ok, 0] / pC[ok, 2], pC[ok, 1] / pC[ok, 2], 1.0 / pC[ok, 2]])
+    good[f] = True
     return anchor, param, good
 
 
@@ -122,13 +115,11 @@ def build_agent_map(sensors: AgentSensors, init: KeyframeInit, options: IngestOp
     frames = sensors.frames[:: opts.keyframe_every]
     if len(frames) != len(init.t) or not np.allclose([f.t for f in frames], init.t, atol=1e-6):
         raise ValueError(f"agent {sensors.agent_id}: KeyframeInit times do not match keyframe_times()")
-    Kc = cal.camera.K
-    dist = cal.camera.dist_coeffs
     of, ok, oz, od = [], [], [], []
     for k, f in enumerate(frames):
         if len(f.track_ids) == 0:
             continue
-        und = cv2.undistortPoints(f.uv.reshape(-1, 1, 2).astype(np.float64), Kc, dist).reshape(-1, 2)
+        und = undistort(cal.camera, f.uv)
         of.append(np.asarray(f.track_ids, np.int64))
         ok.append(np.full(len(f.track_ids), k))
         oz.append(und)

@@ -42,6 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from zenvio.geometry.align4dof import Align4DofOptions, ransac_align_4dof, yaw_matrix
 from zenvio.geometry.so3 import skew
+from zenvio.geometry.triangulation import intersect_rays, rays_in_G
 from zenvio.hub.solver.bls import GaussNewtonOptions
 from zenvio.hub.solver.cm import solve_cm
 from zenvio.hub.solver.imu_preint import preintegrate
@@ -102,57 +103,39 @@ def triangulate_tracks(windows, R_CtoI, p_CinI, options: ConsolidateOptions | No
     """{track id: p_FinG (3,)} from the windows' observations and clone poses.
 
     Each observation (normalized uv) of clone k is a ray from the camera centre
-    p_CinG = p_IinG + R_ItoG p_CinI along R_CtoG [u, v, 1], R_CtoG = R_ItoG R_CtoI. The
-    point minimizing the squared distances to a track's rays solves
-    sum(I - d dᵀ) x = sum(I - d dᵀ) c. Gates: observations, parallax, depth, reprojection.
+    p_CinG = p_IinG + R_ItoG p_CinI along R_CtoG [u, v, 1], R_CtoG = R_ItoG R_CtoI,
+    intersected per track by zenvio.geometry.triangulation. Gates: observations, parallax,
+    depth, reprojection.
     """
     o = options or ConsolidateOptions()
     R_CtoI = np.asarray(R_CtoI, float)
     p_CinI = np.asarray(p_CinI, float)
-    tids, dirs, cents, Rcg = [], [], [], []
+    tids, uvs, cents, Rcg = [], [], [], []
     for w in windows:
         if len(w.obs_clone) == 0 or len(w.clone_t) == 0:
             continue
         R_ItoG = Rotation.from_quat(w.clone_q_ItoG).as_matrix()
-        R_CtoG = R_ItoG @ R_CtoI
-        p_CinG = w.clone_p_IinG + R_ItoG @ p_CinI
         k = w.obs_clone
-        rays_c = np.column_stack([w.obs_uv, np.ones(len(k))])
-        d = np.einsum("nij,nj->ni", R_CtoG[k], rays_c)
         tids.append(w.obs_track_ids)
-        dirs.append(d)
-        cents.append(p_CinG[k])
-        Rcg.append(R_CtoG[k])
+        uvs.append(w.obs_uv)
+        cents.append((w.clone_p_IinG + R_ItoG @ p_CinI)[k])
+        Rcg.append((R_ItoG @ R_CtoI)[k])
     if not tids:
         return {}
     tid = np.concatenate(tids)
-    d = np.concatenate(dirs)
-    c = np.concatenate(cents)
-    Rc = np.concatenate(Rcg)
-    uv = np.einsum("nji,nj->ni", Rc, d)  # back in the camera: [u, v, 1]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
     order = np.argsort(tid, kind="stable")
-    tid, d, c, Rc, uv = tid[order], d[order], c[order], Rc[order], uv[order]
+    tid, uv, Rc = tid[order], np.concatenate(uvs)[order], np.concatenate(Rcg)[order]
+    d, c = rays_in_G(Rc, np.concatenate(cents)[order], uv)
     starts = np.r_[0, np.flatnonzero(np.diff(tid)) + 1]
     counts = np.diff(np.r_[starts, len(tid)])
     group = np.repeat(np.arange(len(starts)), counts)
-    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
-    A = np.add.reduceat(P, starts, axis=0)
-    b = np.add.reduceat(np.einsum("nij,nj->ni", P, c), starts, axis=0)
-    # parallax: the widest angle between a track's first ray and its others
-    cos_first = np.einsum("ni,ni->n", d, d[starts][group])
-    min_cos = np.minimum.reduceat(cos_first, starts)
-    ok = (counts >= o.min_observations) & (min_cos < np.cos(np.deg2rad(o.min_parallax_deg)))
-    det = np.linalg.det(A)
-    ok &= det > 1e-9
-    x = np.zeros((len(starts), 3))
-    if ok.any():
-        x[ok] = np.linalg.solve(A[ok], b[ok][:, :, None])[:, :, 0]
+    x, ok, min_cos = intersect_rays(d, c, starts)
+    ok &= (counts >= o.min_observations) & (min_cos < np.cos(np.deg2rad(o.min_parallax_deg)))
     # depth and reprojection of every observation
     pc = np.einsum("nji,nj->ni", Rc, x[group] - c)
     front = pc[:, 2] > o.min_depth_m
     with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.linalg.norm(pc[:, :2] / pc[:, 2:3] - uv[:, :2] / uv[:, 2:3], axis=1)
+        err = np.linalg.norm(pc[:, :2] / pc[:, 2:3] - uv, axis=1)
     good_obs = front & (err < o.max_reproj)
     ok &= np.logical_and.reduceat(good_obs, starts)
     return {int(t): x[i] for i, t in zip(np.flatnonzero(ok), tid[starts][ok])}

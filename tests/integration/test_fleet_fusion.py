@@ -21,8 +21,8 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from zenvio.agent.node import Impairment
-from zenvio.agent.node_fusion import ShareAssembler, new_clones_window
 from zenvio.agent.pipeline import run_agent
+from zenvio.agent.shares import ShareAssembler, new_clones_window
 from zenvio.eval.metrics import ate
 from zenvio.protocol import codec, messages
 from zenvio.protocol.recording import read_sensors

@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -157,16 +158,21 @@ def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path)
     assert status["keyframe_recovery"] == {"0": "unsupported", "1": "supported"}
     assert kf_while_down <= set(expand_id_runs(status["keyframe_id_runs"]["1"]))
     # windows stored once each, with their payloads intact
+    clone_t = {}
     with HistoryStore(db) as s:
         for a in agents:
             recs = s.query("window", int(a))
             assert sorted(r.record_id for r in recs) == sorted(truth[a])
-            assert all(codec.decode("HistoryWindow", r.payload).agent_id == a for r in recs)
+            ws = sorted((codec.decode("HistoryWindow", r.payload) for r in recs), key=lambda w: w.window_id)
+            assert all(w.agent_id == a for w in ws)
+            clone_t[a] = np.concatenate([w.clone_t for w in ws])
     assert [m.seq for _, m in merges] == sorted(m.seq for _, m in merges), "merge seq went backwards"
     for a, p in agents.items():
         assert p.returncode == 0, (tmp_path / f"agent{a}.stderr").read_text()[-2000:]
         rep = json.loads((tmp_path / f"agent{a}.json").read_text())
         assert rep["frames_done"] == rep["frames_total"] and not rep["interrupted"]
+        # one builder, one meaning: consecutive windows hold every frame's clone exactly once
+        np.testing.assert_allclose(clone_t[a], np.arange(rep["frames_total"]) / 10.0)
     assert status["rejected_total"] == 0
 
 

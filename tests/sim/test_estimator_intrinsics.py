@@ -14,8 +14,9 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from zenvio.agent.estimator import EstimatorOptions
-from zenvio.agent.estimator.camera import intrinsics_vector
+from zenvio.agent.estimator import state as sh
 from zenvio.agent.variants import make_estimator
+from zenvio.geometry.camera import intrinsics_vector
 from zenvio.sim.scenario import load_scenario
 from zenvio.sim.simulate import simulate
 
@@ -78,7 +79,7 @@ def test_intrinsics_covariance_is_consistent(runs):
         st = r["est"].st
         e = r["true"] - intrinsics_vector(st.camera)
         i = st.intr_var.idx
-        total += e @ np.linalg.solve(st.P[i:i + 8, i:i + 8], e)
+        total += e @ np.linalg.solve(sh.marginal(st, np.arange(i, i + 8)), e)
     assert total < chi2.ppf(0.999, 24), total
     assert np.mean([r["nees_p"] for r in runs]) < 6.0
     assert np.mean([r["nees_o"] for r in runs]) < 6.0

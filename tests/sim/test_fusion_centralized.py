@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from zenvio.agent.estimator import state as sh
+from zenvio.agent.estimator.state import JointCovariance
 from zenvio.agent.fusion.centralized import CentralizedFleet, run_centralized
-from zenvio.agent.fusion.centralized_state import JointCovariance
 from zenvio.agent.pipeline import run_agent
 from zenvio.eval.metrics import ate, nees
 from zenvio.sim.scenario import load_scenario
@@ -67,7 +67,7 @@ def test_joint_updates_equal_the_dense_information_form_solution():
     joint.attach(a)
     joint.attach(b)
     ref = _Dense([((0, "imu", None), 15), ((1, "imu", None), 15)])
-    ref.P[:15, :15], ref.P[15:, 15:] = a.P, b.P
+    ref.P[:15, :15], ref.P[15:, 15:] = sh.covariance(a), sh.covariance(b)
 
     def sync_check(where):
         got = joint.dense()
@@ -76,7 +76,7 @@ def test_joint_updates_equal_the_dense_information_form_solution():
                                    err_msg=where)
         for k, st in enumerate(joint.states):   # each agent's P is its block of the joint one
             c = ref.idx([lab for lab in _labels(joint) if lab[0] == k])
-            np.testing.assert_allclose(st.P, ref.P[np.ix_(c, c)], rtol=1e-9, atol=1e-12, err_msg=where)
+            np.testing.assert_allclose(sh.covariance(st), ref.P[np.ix_(c, c)], rtol=1e-9, atol=1e-12, err_msg=where)
 
     def propagate_both(where):
         """Propagation of each agent (eq 9): x_k <- Phi x_k + w."""

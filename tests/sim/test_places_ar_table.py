@@ -14,7 +14,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from zenvio.places import KeyframeDatabase, PlaceKeyframe, PlacesOptions, keyframe_from_frame, normalize_pixels
+from zenvio.geometry.camera import undistort
+from zenvio.places import KeyframeDatabase, PlaceKeyframe, PlacesOptions, keyframe_from_frame
 
 sim_simulate = pytest.importorskip("zenvio.sim.simulate")
 from zenvio.sim.scenario import load_scenario  # noqa: E402
@@ -47,7 +48,7 @@ def test_inter_agent_matches_are_right_and_injected_keyframes_rejected(session):
     queries = accepted = false_kf = injected = pairs = wrong_pairs = 0
     for j in range(0, len(q_agent.frames), 2):
         frame = q_agent.frames[j]
-        matches = db.query(normalize_pixels(frame.uv, cam), frame.descriptors, frame.track_ids,
+        matches = db.query(undistort(cam, frame.uv), frame.descriptors, frame.track_ids,
                            exclude_agent=0, max_per_agent=1)
         queries += 1
         q_lm = dict(zip(frame.track_ids.tolist(), res.obs_landmark_ids[0][j].tolist()))

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from tests.unit.reference_updaters import reference_msckf_update_inplace, reference_slam_update_inplace
 from tests.unit.test_estimator_world import make_world, run
 from zenvio.agent.estimator import EstimatorOptions
-from zenvio.agent.estimator.camera import distort, whitening
+from zenvio.agent.estimator import state as sh
 from zenvio.agent.estimator.updaters import (
     Track,
     _clone_arrays,
@@ -20,7 +20,9 @@ from zenvio.agent.estimator.updaters import (
     slam_update_inplace,
     triangulate_batch,
 )
+from zenvio.agent.estimator.whitening import whitening
 from zenvio.agent.variants import make_estimator
+from zenvio.geometry.camera import distort
 from zenvio.sensors import CameraFrame
 
 
@@ -65,7 +67,7 @@ def test_batched_msckf_matches_reference():
     ua = reference_msckf_update_inplace(a, tracks, o, sa)
     ub = msckf_update_inplace(b, tracks, o, sb)
     assert sorted(ua) == sorted(ub) and len(ua) >= 3
-    assert np.allclose(a.P, b.P, atol=1e-12, rtol=1e-6)
+    assert np.allclose(sh.covariance(a), sh.covariance(b), atol=1e-12, rtol=1e-6)
     assert np.allclose(a.imu.p_IinG, b.imu.p_IinG, atol=1e-9)
     assert np.allclose(a.imu.R_ItoG, b.imu.R_ItoG, atol=1e-9)
 
@@ -89,7 +91,7 @@ def test_batched_slam_update_matches_reference():
     ra = reference_slam_update_inplace(a, obs, o, dict(s))
     rb = slam_update_inplace(b, obs, o, dict(s))
     assert ra == rb
-    assert np.allclose(a.P, b.P, atol=1e-12, rtol=1e-6)
+    assert np.allclose(sh.covariance(a), sh.covariance(b), atol=1e-12, rtol=1e-6)
     for tid in a.slam:
         assert np.allclose(a.slam[tid].p_FinG, b.slam[tid].p_FinG, atol=1e-10)
 

@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from tests.unit.test_estimator_world import make_world, nees, run
 from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.estimator import state as sh
 
 
 def test_online_extrinsics_reduce_a_wrong_calibration():
@@ -29,7 +30,7 @@ def test_online_extrinsics_reduce_a_wrong_calibration():
     i = est.st.extr_var.idx
     e = np.concatenate([Rotation.from_matrix(true.R_CtoI @ est.st.R_CtoI.T).as_rotvec(),
                         true.p_CinI - est.st.p_CinI])
-    assert e @ np.linalg.solve(est.st.P[i:i + 6, i:i + 6], e) < 25.0   # chi2(6) far tail
+    assert e @ np.linalg.solve(sh.covariance(est.st)[i:i + 6, i:i + 6], e) < 25.0   # chi2(6) far tail
     # Off by default: the calibration is then left untouched.
     _, _, est2 = run(w, "indp")
     assert np.array_equal(est2.st.R_CtoI, wrong.R_CtoI)
@@ -42,5 +43,5 @@ def test_online_time_offset_converges():
     _, poses, est = run(w, "indp-slam", opts)
     assert abs(est.st.time_offset - td) < 0.0015
     j = est.st.td_var.idx
-    assert np.sqrt(est.st.P[j, j]) < 0.3 * opts.sigma_time_offset_s
+    assert np.sqrt(sh.covariance(est.st)[j, j]) < 0.3 * opts.sigma_time_offset_s
     assert nees(w, poses)[0] < 6.0

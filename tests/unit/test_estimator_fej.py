@@ -5,6 +5,7 @@ import numpy as np
 
 from tests.unit.test_estimator_world import make_world
 from zenvio.agent.estimator import EstimatorOptions
+from zenvio.agent.estimator import state as sh
 from zenvio.agent.estimator.slam_init import feature_system
 from zenvio.agent.estimator.updaters import Track
 from zenvio.agent.variants import make_estimator
@@ -26,7 +27,7 @@ def _imu_nullspace(p, v):
 def _info(est):
     imu = est.st.imu
     N = _imu_nullspace(imu.p_fej, imu.v_fej)
-    return N.T @ np.linalg.solve(est.st.P[:15, :15], N)
+    return N.T @ np.linalg.solve(sh.covariance(est.st)[:15, :15], N)
 
 
 def _run_info(use_fej: bool, seed=2, duration=12.0):

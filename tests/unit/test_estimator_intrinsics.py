@@ -12,18 +12,18 @@ from tests.unit.reference_updaters import reference_msckf_update_inplace
 from tests.unit.test_estimator_world import make_world, run
 from zenvio.agent.estimator import EstimatorOptions
 from zenvio.agent.estimator import state as sh
-from zenvio.agent.estimator.camera import (
+from zenvio.agent.estimator.features import predict
+from zenvio.agent.estimator.slam_init import feature_system
+from zenvio.agent.estimator.updaters import Track, msckf_update_inplace
+from zenvio.agent.estimator.whitening import whitening
+from zenvio.geometry.camera import (
     camera_from_intrinsics,
     distort,
     distort_jacobian_intrinsics,
     intrinsics_vector,
     undistort,
     undistort_jacobian_intrinsics,
-    whitening,
 )
-from zenvio.agent.estimator.features import predict
-from zenvio.agent.estimator.slam_init import feature_system
-from zenvio.agent.estimator.updaters import Track, msckf_update_inplace
 from zenvio.geometry.so3 import exp_so3
 from zenvio.sensors import CameraModel
 
@@ -165,7 +165,7 @@ def test_batched_msckf_with_intrinsics_matches_reference():
     ua = reference_msckf_update_inplace(a, tracks, o, dict(s))
     ub = msckf_update_inplace(b, tracks, o, dict(s))
     assert sorted(ua) == sorted(ub) and len(ua) >= 3
-    assert np.allclose(a.P, b.P, atol=1e-12, rtol=1e-6)
+    assert np.allclose(sh.covariance(a), sh.covariance(b), atol=1e-12, rtol=1e-6)
     za, zb = intrinsics_vector(a.camera), intrinsics_vector(b.camera)
     assert np.allclose(za, zb, atol=1e-9)
     assert not np.allclose(za, intrinsics_vector(cam), atol=1e-6)   # the update moved zeta

@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from zenvio.agent.estimator.camera import distort, distort_jacobian, undistort
+from zenvio.agent.estimator import state as sh
 from zenvio.agent.estimator.features import jacobians, predict, project_jacobian
 from zenvio.agent.estimator.propagator import integrate
 from zenvio.agent.estimator.state import augment_clone_inplace, make_state
+from zenvio.geometry.camera import distort, distort_jacobian, undistort
 from zenvio.geometry.so3 import exp_so3, gamma2_so3, jl_so3, log_so3, prefix_product, rot_to_quat
 from zenvio.sensors import CameraModel, ImuNoise
 
@@ -171,5 +172,5 @@ def test_time_offset_clone_jacobian():
                     np.zeros(3), 0.0, calib_time_offset=True, sig_td=0.01)
     omega_G = R0 @ (gyro[0] - bg)
     c = augment_clone_inplace(st, 0.0, omega_G)
-    J = st.P[c.var.idx:c.var.idx + 6, st.td_var.idx] / st.P[st.td_var.idx, st.td_var.idx]
+    J = sh.covariance(st)[c.var.idx:c.var.idx + 6, st.td_var.idx] / sh.covariance(st)[st.td_var.idx, st.td_var.idx]
     assert np.allclose(J, num, atol=1e-4)

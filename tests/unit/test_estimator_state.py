@@ -30,7 +30,7 @@ def test_ekf_update_matches_textbook_formula():
     cols = st.cols(order)
     H = rng.normal(size=(5, len(cols)))
     r = rng.normal(size=5) * 0.1
-    P0 = st.P.copy()
+    P0 = sh.covariance(st).copy()
     Hf = np.zeros((5, st.n))
     Hf[:, cols] = H
     S = Hf @ P0 @ Hf.T + np.eye(5)
@@ -39,7 +39,7 @@ def test_ekf_update_matches_textbook_formula():
     dx_ref = K @ r
     p_before = st.imu.p_IinG.copy()
     sh.ekf_update_inplace(st, order, H, r)
-    assert np.allclose(st.P, P_ref, atol=1e-10)
+    assert np.allclose(sh.covariance(st), P_ref, atol=1e-10)
     assert np.allclose(st.imu.p_IinG - p_before, dx_ref[3:6], atol=1e-12)
 
 
@@ -50,27 +50,27 @@ def test_clone_marginalize_and_invertible_init():
     # The newest clone is an exact copy of the IMU pose: identical covariance blocks.
     c = sh.augment_clone_inplace(st, 5.0)
     i = c.var.idx
-    assert np.allclose(st.P[i:i + 6, i:i + 6], st.P[:6, :6])
-    assert np.allclose(st.P[i:i + 6, :n], st.P[:6, :n])
+    assert np.allclose(sh.covariance(st)[i:i + 6, i:i + 6], sh.covariance(st)[:6, :6])
+    assert np.allclose(sh.covariance(st)[i:i + 6, :n], sh.covariance(st)[:6, :n])
     # Invertible init: P_ff = Hf^-1 (Hx P Hx^T + I) Hf^-T, P_fx = -Hf^-1 Hx P.
     order = [c.var]
     Hx = rng.normal(size=(3, 6))
     Hf = rng.normal(size=(3, 3)) + 3 * np.eye(3)
-    P0 = st.P.copy()
+    P0 = sh.covariance(st).copy()
     var = sh.Var("slam", 3, key=7)
     sh.initialize_invertible_inplace(st, var, order, Hx, Hf, np.zeros(3))
     Hi = np.linalg.inv(Hf)
     cols = np.arange(i, i + 6)
     Pff = Hi @ (Hx @ P0[np.ix_(cols, cols)] @ Hx.T + np.eye(3)) @ Hi.T
-    assert np.allclose(st.P[-3:, -3:], Pff)
-    assert np.allclose(st.P[-3:, :-3], -Hi @ Hx @ P0[cols, :])
+    assert np.allclose(sh.covariance(st)[-3:, -3:], Pff)
+    assert np.allclose(sh.covariance(st)[-3:, :-3], -Hi @ Hx @ P0[cols, :])
     # Marginalizing a clone removes exactly its rows/cols.
     first = next(iter(st.clones.values()))
     j = first.var.idx
     keep = np.r_[0:j, j + 6:st.n]
-    P_before = st.P.copy()
+    P_before = sh.covariance(st).copy()
     sh.marginalize_inplace(st, first.var)
-    assert np.allclose(st.P, P_before[np.ix_(keep, keep)])
+    assert np.allclose(sh.covariance(st), P_before[np.ix_(keep, keep)])
     assert var.idx == st.n - 3
 
 
@@ -86,7 +86,7 @@ def test_covariance_stays_symmetric_psd_through_a_run():
         est.feed_imu_batch(s.imu.t[j:k], s.imu.gyro[j:k], s.imu.accel[j:k])
         j = k
         est.feed_frame(fr)
-        P = est.st.P
+        P = sh.covariance(est.st)
         assert np.array_equal(P, P.T)
         ev = np.linalg.eigvalsh(P)
         worst = min(worst, ev[0] / ev[-1])
@@ -100,7 +100,7 @@ def test_pose_output_convention():
     _, poses, est = run(w, "indp")
     t, q, p, cov = poses[-1]
     assert np.allclose(Rotation.from_quat(q).as_matrix(), est.st.imu.R_ItoG, atol=1e-12)
-    assert np.allclose(cov, est.st.P[:6, :6])
+    assert np.allclose(cov, sh.covariance(est.st)[:6, :6])
     assert abs(t - w.sensors.frames[-1].t) < 1e-9
     # Position block grows, orientation block tiny: [dtheta, dp] ordering.
     assert cov.shape == (6, 6) and cov[3, 3] > cov[0, 0]

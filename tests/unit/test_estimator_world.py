@@ -11,9 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from zenvio.agent.estimator.camera import distort
 from zenvio.agent.estimator.propagator import imu_segment, integrate
 from zenvio.agent.variants import make_estimator
+from zenvio.geometry.camera import distort
 from zenvio.sensors import AgentSensors, Calibration, CameraFrame, CameraModel, ImuData, ImuNoise, InitialState
 
 G = 9.81

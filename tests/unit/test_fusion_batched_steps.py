@@ -10,8 +10,8 @@ import numpy as np
 
 from tests.unit.test_fusion_views import _view
 from tests.unit.test_fusion_views_batch import _feature_sets
-from zenvio.agent.estimator.camera import whitening
 from zenvio.agent.estimator.propagator import exp_jl_gamma2
+from zenvio.agent.estimator.whitening import whitening
 from zenvio.agent.fusion.ci import OtherRobot, ci_ekf_update, innovation_covariance, split_projection_joint_many
 from zenvio.agent.fusion.cooperative import CooperativeAgent
 from zenvio.agent.fusion.views import View, _drop_observations, _flatten

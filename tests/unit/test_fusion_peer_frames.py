@@ -8,7 +8,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from zenvio.agent.fusion.cooperative import CooperativeAgent
-from zenvio.agent.fusion.exchange import AgentShare
 from zenvio.agent.fusion.inprocess import check_fleet_sensors, fusion_for_sensors
 from zenvio.agent.fusion.options import FusionOptions
 from zenvio.agent.fusion.peer_frames import (
@@ -21,6 +20,7 @@ from zenvio.agent.fusion.peer_frames import (
     transform_share,
 )
 from zenvio.agent.node_fusion import _fusion_for_frame_mode
+from zenvio.agent.shares import AgentShare
 from zenvio.geometry.align4dof import align_4dof_wls, jacobian_4dof, residuals_4dof, yaw_matrix
 from zenvio.protocol.messages import HistoryWindow, StateSummary
 from zenvio.sim.scenario import load_scenario

@@ -32,8 +32,11 @@ FLOORS: dict[str, tuple[str, ...]] = {
     "zenvio.agent.estimator": (*GROUND, "zenvio.geometry"),
     "zenvio.agent.variants": (*GROUND, "zenvio.agent.estimator"),
     "zenvio.agent.pipeline": (*GROUND, "zenvio.agent.variants"),
+    # what an agent publishes: the one builder of each wire message, from the estimator's state
+    "zenvio.agent.shares": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.agent.estimator"),
     "zenvio.agent.fusion": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.places",
-                            "zenvio.agent.estimator", "zenvio.agent.variants", "zenvio.agent.pipeline"),
+                            "zenvio.agent.estimator", "zenvio.agent.variants", "zenvio.agent.pipeline",
+                            "zenvio.agent.shares"),
     "zenvio.agent": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.places", "zenvio.agent"),
     # the agent process's CLI also runs the simulator as a live sensor source
     "zenvio.agent.node_cli": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.places", "zenvio.agent",

@@ -1,10 +1,14 @@
-"""Camera model helpers: undistortion (OpenCV), radtan distortion and its Jacobians.
+"""The camera model, once: pinhole + radial-tangential distortion (OpenCV k1 k2 p1 p2, k3 = 0).
 
-Observations are used in normalized coordinates.  Pixel noise sigma_px maps into
-normalized coordinates through the distortion-and-intrinsics Jacobian J = dz_px/dz_n
-(2x2 per point; for an undistorted pinhole J = diag(fx, fy), i.e. the noise is scaled by
-1/f).  We *whiten* every observation with W = J / sigma_px, so all updates see unit
-noise: r_w = W (z_n - h(x)), H_w = W H.
+Every part of zenvio that maps between pixels and normalized image coordinates uses these
+functions: the simulator's projection, the estimator's observations, the keyframes an agent
+publishes, the keyframe database and the hub's merge problems. The camera's parameters are
+zenvio.sensors.CameraModel.
+
+``undistort`` has one rule for observations (``OBSERVATION_CRITERIA``: iterate until the
+step is below 1e-12 or 30 iterations); OpenCV's default stops after 5 iterations without
+checking convergence, which with EuRoC-like distortion (k1 = -0.28) leaves ~0.1 px at the
+image corners.
 """
 from __future__ import annotations
 
@@ -13,9 +17,7 @@ import numpy as np
 
 from zenvio.sensors import CameraModel
 
-# Default OpenCV undistortion stops after 5 iterations without checking convergence;
-# with EuRoC-like distortion (k1 = -0.28) that leaves ~0.1 px error at the corners.
-_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-12)
+OBSERVATION_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-12)
 
 
 def distort(cam: CameraModel, xn: np.ndarray) -> np.ndarray:
@@ -46,8 +48,14 @@ def distort_jacobian(cam: CameraModel, xn: np.ndarray) -> np.ndarray:
     return J
 
 
+def project(cam: CameraModel, p_FinC: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (N, 2) of camera-frame points (N, 3) with z > 0 (== cv2.projectPoints)."""
+    return distort(cam, p_FinC[:, :2] / p_FinC[:, 2:3])
+
+
 def undistort(cam: CameraModel, uv: np.ndarray) -> np.ndarray:
-    """(M,2) distorted pixels -> (M,2) normalized coordinates (cv2.undistortPoints)."""
+    """(M,2) distorted pixels -> (M,2) normalized undistorted coordinates
+    (cv2.undistortPoints; exact without distortion)."""
     uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 1, 2)
     if len(uv) == 0:
         return np.zeros((0, 2))
@@ -56,14 +64,18 @@ def undistort(cam: CameraModel, uv: np.ndarray) -> np.ndarray:
         out[:, 0] = (out[:, 0] - cam.cx) / cam.fx
         out[:, 1] = (out[:, 1] - cam.cy) / cam.fy
         return out
-    xn = cv2.undistortPoints(uv, cam.K, cam.dist_coeffs, None, None, None, _CRITERIA)
+    xn = cv2.undistortPoints(uv, cam.K, cam.dist_coeffs, None, None, None, OBSERVATION_CRITERIA)
     return xn.reshape(-1, 2)
 
 
-def whitening(cam: CameraModel, xn: np.ndarray, sigma_px: float) -> np.ndarray:
-    """(M,2,2) W with W^T W = inverse covariance of a normalized observation."""
-    return distort_jacobian(cam, xn) / sigma_px
 
+
+def undistort_coarse(cam: CameraModel, uv: np.ndarray) -> np.ndarray:
+    """(M,2) pixels -> (M,2) normalized with OpenCV's default 5 iterations: only for the
+    simulator's bounds and spawning rays (which carry margins, and whose worlds must stay
+    as they were generated), never for an observation."""
+    uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 1, 2)
+    return cv2.undistortPoints(uv, cam.K, cam.dist_coeffs).reshape(-1, 2)
 
 # ---------------------------------------------------------------------- intrinsics
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")
@@ -113,37 +125,3 @@ def undistort_jacobian_intrinsics(cam: CameraModel, xn: np.ndarray) -> np.ndarra
     d xn / d zeta = -J_dist^-1 d h_dist / d zeta.
     """
     return -np.linalg.solve(distort_jacobian(cam, xn), distort_jacobian_intrinsics(cam, xn))
-
-
-def whitened_intrinsics_jacobian(cam: CameraModel, z_n: np.ndarray, sigma_px: float) -> np.ndarray:
-    """(M,2,8) whitened Jacobian dh_dist/dzeta / sigma (CI-VIO eq 12) at z_n (M,2).
-
-    z_n: the PREDICTED normalized projections (from the state), not the observations.
-    Used with the raw-pixel residual of pixel_residual_system.  Equivalently, for the
-    normalized residual W (undistort(uv; zeta_hat) - z_n) with W = J_dist / sigma, the
-    implicit function theorem gives d undistort/d zeta = -J_dist^-1 dh_dist/dzeta
-    (undistort_jacobian_intrinsics) and the J_dist^-1 cancels against W: the same block.
-    Evaluated at the observation instead, dh/dfx = x_d would contain the pixel noise,
-    which correlates H with r (errors-in-variables) and biases f upward by ~sigma^2/f per
-    observation (measured: +30..45 px in 20 s of slow motion, NEES ~100 for 8 dof).
-    """
-    return distort_jacobian_intrinsics(cam, z_n) / sigma_px
-
-
-def pixel_residual_system(cam: CameraModel, xn: np.ndarray, z_res: np.ndarray, z_lin: np.ndarray,
-                          sigma_px: float):
-    """Raw-pixel residual and pixel Jacobian used when intrinsics are calibrated online.
-
-    xn (M,2): observations undistorted with ``cam`` (so distort(cam, xn) = the raw pixels
-    uv exactly, cv2 tight criteria); z_res / z_lin (M,2): predicted normalized projections
-    at the current estimate / the linearization point.  Returns r (M,2) = (uv - h_dist(
-    zeta, z_res)) / sigma (CI-VIO eq 12) and W (M,2,2) = J_dist(z_lin) / sigma, to be used
-    like the whitening: H = W dz_n/dx.  Why pixels here: the normalized whitening
-    W = J_dist(xn_observed) depends on the noisy observation; with distortion that noise
-    correlates with the zeta Jacobian and biases the focal length (measured +11 px in a
-    20 s slow run with EuRoC-like distortion at f = 400); in pixels it is unbiased.
-    With the option off the normalized path is used unchanged.
-    """
-    uv = distort(cam, xn)
-    r = (uv - distort(cam, z_res)) / sigma_px
-    return r, distort_jacobian(cam, z_lin) / sigma_px
