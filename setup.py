@@ -19,7 +19,7 @@ from setuptools import Extension, find_packages, setup
 ROOT = Path(__file__).resolve().parent
 FOLDERS = {"zenvio": "core", "zenvio.agent": "agent", "zenvio.cli": "cli", "zenvio.eval": "eval",
            "zenvio.geometry": "geometry", "zenvio.hub": "hub", "zenvio.places": "places",
-           "zenvio.protocol": "protocol", "zenvio.sim": "sim"}
+           "zenvio.protocol": "protocol", "zenvio.sim": "sim", "zenvio.sources": "sources"}
 
 
 def packages() -> list[str]:

@@ -23,11 +23,16 @@ import numpy as np
 DESCRIPTOR_BYTES = 32  # 256-bit ORB-like binary descriptors
 
 
+CAMERA_MODELS = ("radtan", "equidistant")
+
+
 @dataclass(frozen=True)
 class CameraModel:
-    """Pinhole camera with radial-tangential (OpenCV k1 k2 p1 p2) distortion.
+    """Pinhole camera with lens distortion (the math: zenvio.geometry.camera).
 
-    Intrinsics in pixels; ``distortion`` = (k1, k2, p1, p2).
+    Intrinsics in pixels. ``model`` "radtan": radial-tangential, ``distortion`` =
+    (k1, k2, p1, p2) as OpenCV (EuRoC); "equidistant": Kannala-Brandt fisheye,
+    ``distortion`` = (k1, k2, k3, k4) as OpenCV's fisheye module and Kalibr (TUM-VI).
     """
 
     width: int
@@ -37,6 +42,13 @@ class CameraModel:
     cx: float
     cy: float
     distortion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    model: str = "radtan"
+
+    def __post_init__(self) -> None:
+        if self.model not in CAMERA_MODELS:
+            raise ValueError(f"camera model {self.model!r}: expected one of {', '.join(CAMERA_MODELS)}")
+        if len(self.distortion) != 4:
+            raise ValueError(f"camera distortion: expected 4 coefficients for {self.model}, got {self.distortion!r}")
 
     @property
     def K(self) -> np.ndarray:

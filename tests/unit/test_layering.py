@@ -17,8 +17,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 # Folder -> the package it installs as (setup.py FOLDERS).
 FOLDERS = {"core": "zenvio", "geometry": "zenvio.geometry", "protocol": "zenvio.protocol",
-           "places": "zenvio.places", "sim": "zenvio.sim", "agent": "zenvio.agent", "hub": "zenvio.hub",
-           "eval": "zenvio.eval", "cli": "zenvio.cli"}
+           "places": "zenvio.places", "sim": "zenvio.sim", "sources": "zenvio.sources", "agent": "zenvio.agent",
+           "hub": "zenvio.hub", "eval": "zenvio.eval", "cli": "zenvio.cli"}
 OUTSIDE = ("bench", "tests", "examples")
 
 GROUND = ("zenvio.sensors", "zenvio.config", "zenvio.lifecycle")
@@ -29,7 +29,11 @@ FLOORS: dict[str, tuple[str, ...]] = {
     "zenvio.protocol": GROUND,
     "zenvio.places": (*GROUND, "zenvio.geometry"),
     "zenvio.sim": (*GROUND, "zenvio.geometry", "zenvio.protocol"),
+    # sensor sources (dataset folders; later MCAP and live streams): images, IMU, calibration
+    "zenvio.sources": (*GROUND, "zenvio.geometry", "zenvio.protocol"),
     "zenvio.agent.estimator": (*GROUND, "zenvio.geometry"),
+    # the image front-end: pixels in, the estimator's CameraFrame out
+    "zenvio.agent.frontend": (*GROUND, "zenvio.geometry"),
     "zenvio.agent.variants": (*GROUND, "zenvio.agent.estimator"),
     "zenvio.agent.pipeline": (*GROUND, "zenvio.agent.variants"),
     # what an agent publishes: the one builder of each wire message, from the estimator's state
@@ -37,18 +41,20 @@ FLOORS: dict[str, tuple[str, ...]] = {
     "zenvio.agent.fusion": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.places",
                             "zenvio.agent.estimator", "zenvio.agent.variants", "zenvio.agent.pipeline",
                             "zenvio.agent.shares"),
-    "zenvio.agent": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.places", "zenvio.agent"),
+    "zenvio.agent": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.places", "zenvio.agent",
+                     "zenvio.sources"),
     # the agent process's CLI also runs the simulator as a live sensor source
     "zenvio.agent.node_cli": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.places", "zenvio.agent",
-                              "zenvio.sim"),
+                              "zenvio.sim", "zenvio.sources"),
     "zenvio.hub": (),                               # the hub's own __init__
     "zenvio.hub.solver": (*GROUND, "zenvio.geometry"),
     "zenvio.hub.service": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.places", "zenvio.hub.solver"),
     # the batch merge job: the only part of the hub that runs the agent's estimator
     "zenvio.hub.batch": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.hub.solver",
                          "zenvio.agent.pipeline", "zenvio.agent.variants", "zenvio.agent.estimator"),
-    # evaluation reads trajectories and ground truth (sim's truth types), never estimators
-    "zenvio.eval": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.sim"),
+    # evaluation reads trajectories and ground truth (sim's truth types, datasets' ground
+    # truth files), never estimators
+    "zenvio.eval": (*GROUND, "zenvio.geometry", "zenvio.protocol", "zenvio.sim", "zenvio.sources"),
     "zenvio.cli": ("zenvio",),                      # the top floor: anything
 }
 
