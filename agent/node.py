@@ -588,6 +588,9 @@ def run_source(node: AgentNode, sensors, stop: threading.Event, progress=None) -
     pacer = Pacer(o.speed, stop)
     out = _Outputs(node, pipeline, sensors.calibration)
     if o.publish_sensors:
+        if sensors.initial is None:
+            raise ValueError("--publish-sensors: this source has no initial state to announce (SensorInit carries "
+                             "one); a dataset's sensors go on the wire with issue #22's live publisher")
         node.publish(messages.SensorInit(aid, sensors.calibration, sensors.initial, sensors.frame_mode))
     wall0 = time.perf_counter()
     done = 0

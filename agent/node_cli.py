@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from zenvio.agent.dataset_sensors import add_dataset_args, dataset_options_from_args, dataset_sensors
 from zenvio.agent.fusion.options import CLI_WEIGHTS, FusionOptions
 from zenvio.agent.node import AgentNode, NodeOptions, run_source, run_synthetic, run_zenoh_source
 from zenvio.agent.node_fusion import run_cooperative_source
@@ -36,7 +37,12 @@ def _speed(args) -> float | None:
 
 
 def load_agent_sensors(args):
-    """The AgentSensors for --agent from --input FILE.mcap, or from the live simulator."""
+    """(AgentSensors, front-end report or None) for --agent: from --dataset PATH (its images
+    through the front-end), --input FILE.mcap, or the live simulator."""
+    if args.dataset:
+        if len(args.dataset) > 1 or args.input:
+            raise ValueError("zenvio agent: one source — one --dataset, or --input")
+        return dataset_sensors(args.dataset[0], int(args.agent), dataset_options_from_args(args))
     if args.input:
         path = Path(args.input)
         if not path.is_file():
@@ -46,14 +52,16 @@ def load_agent_sensors(args):
         sensors = simulate(config_from_args(args), int(getattr(args, "seed", 0) or 0)).sensors
     for s in sensors:
         if int(s.agent_id) == int(args.agent):
-            return s
+            return s, None
     raise ValueError(f"--agent {args.agent}: the source has agents {[s.agent_id for s in sensors]}")
 
 
-def write_estimates(path, run) -> None:
+def write_estimates(path, run, t0_ns: int = 0) -> None:
+    """The run's estimates as .npz; ``t0_ns``: the source clock at t = 0 (a dataset's epoch)."""
     est = run.estimates
     np.savez(path, t=est.t, q_ItoG=est.q_ItoG, p_IinG=est.p_IinG, covariance=est.covariance,
-             frame_time_s=run.frame_time_s, wall_s=run.wall_s, sim_duration_s=run.sim_duration_s)
+             frame_time_s=run.frame_time_s, wall_s=run.wall_s, sim_duration_s=run.sim_duration_s,
+             t0_ns=np.int64(t0_ns))
 
 
 def main(args) -> int:
@@ -67,14 +75,15 @@ def main(args) -> int:
                           delay_ms=args.delay_ms, impair_seed=args.impair_seed, max_lead_s=args.max_lead,
                           lead_timeout_s=args.lead_timeout, hub_history_s=args.hub_history,
                           serve_keyframe_history=not args.no_keyframe_history)
-    if args.sensors_from_zenoh and (args.input or args.synthetic is not None):
-        raise ValueError("--sensors-from-zenoh takes the sensors from Zenoh: drop --input / --synthetic")
+    if args.sensors_from_zenoh and (args.input or args.dataset or args.synthetic is not None):
+        raise ValueError("--sensors-from-zenoh takes the sensors from Zenoh: drop --input / --dataset / --synthetic")
     cooperative = is_distributed(options.variant)
     if cooperative and (args.sensors_from_zenoh or args.synthetic is not None or args.publish_sensors):
         raise ValueError(f"--variant {options.variant}: cooperative variants run on --input or the simulator "
                          "(not --sensors-from-zenoh, --synthetic or --publish-sensors)")
     zopts = zenoh_options_from_args(args)
-    sensors = None if (args.synthetic is not None or args.sensors_from_zenoh) else load_agent_sensors(args)
+    sensors, frontend = (None, None) if (args.synthetic is not None or args.sensors_from_zenoh) \
+        else load_agent_sensors(args)
     stop = stop_event(args.exit_with_parent, f"agent {agent_id}")
     events = EventLog(args.events)
     info = None
@@ -130,8 +139,11 @@ def main(args) -> int:
         if cooperative:
             report["counters"] = run.counters
         if args.estimates:
-            write_estimates(args.estimates, run)
+            write_estimates(args.estimates, run, sensors.t0_ns if sensors is not None else 0)
             report["estimates"] = str(args.estimates)
+    if frontend is not None:
+        report["frames"] = frontend["frames"]
+        report["frontend"] = frontend
     if args.report:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
@@ -148,6 +160,7 @@ def register(subparsers) -> None:
         "and answer history queries.")
     src = p.add_argument_group("source")
     src.add_argument("--input", metavar="FILE.mcap", help="a recording from `zenvio sim`")
+    add_dataset_args(p)
     src.add_argument("--agent", type=int, default=0, help="which agent of the source (its agent_id)")
     src.add_argument("--synthetic", type=float, metavar="SECONDS",
                      help="no estimator: publish a synthetic random-walk stream (wiring tests)")

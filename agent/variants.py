@@ -49,10 +49,12 @@ def make_estimator(variant: str, sensors_calibration: Calibration, initial: Init
     """An estimator for one device, for a single-agent variant.
 
     imu-only: propagation only (the dead-reckoning floor); indp: MSCKF features only;
-    indp-slam: MSCKF + FEJ SLAM features (options.max_slam of them).
+    indp-slam: MSCKF + FEJ SLAM features (options.max_slam of them). initial None (a source
+    without one) and no options: static initialization (EstimatorOptions.init_mode).
     """
     check_variant(variant, SINGLE_AGENT, "single-agent estimator variant")
-    opts = options or EstimatorOptions()
+    # a source without an initial state (a dataset) starts from the IMU at rest
+    opts = options or EstimatorOptions(init_mode="static" if initial is None else "given")
     if variant == "imu-only":
         return Estimator(sensors_calibration, initial, opts, use_vision=False, max_slam=0)
     if variant == "indp":

@@ -311,7 +311,8 @@ def register(subparsers) -> None:
     p.add_argument("--inprocess-duration", type=float, default=20.0, metavar="S",
                    help="seconds of motion for the in-process variant comparison (default 20)")
     p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
-                   help=f"comma-separated variants for the in-process comparison (default {','.join(DEFAULT_VARIANTS)})")
+                   help="comma-separated variants for the in-process comparison "
+                        f"(default {','.join(DEFAULT_VARIANTS)})")
     p.add_argument("--no-fleet", action="store_true", help="skip the fleet part (in-process comparison only)")
 
     add_rerun_args(p)  # the fleet's live view; fleet.rrd is saved in every mode

@@ -28,6 +28,7 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 import zenvio.eval.report as er
+from zenvio.agent.dataset_sensors import add_dataset_args
 from zenvio.agent.fusion.options import CLI_WEIGHTS
 from zenvio.agent.variants import DISTRIBUTED, SINGLE_AGENT, check_variant, is_distributed
 from zenvio.eval.report import mean_dicts, merged_frame_metrics, write_json
@@ -69,6 +70,10 @@ class FleetOptions:
     impair_seed: int = 0
     max_lead_s: float = 0.6
     ci_weights: str = "fixed"  # zenvio.agent.fusion.options.FusionOptions.weights
+    # Dataset folders (one agent each, ids 0, 1, ...): each agent process tracks its own images
+    datasets: list[str] = field(default_factory=list)
+    camera: str = "cam0"
+    calibration: str | None = None
 
     def __post_init__(self):
         if self.variant.startswith("ce-"):
@@ -102,8 +107,13 @@ class Fleet:
 
     def command(self, i: int, aid: int) -> list[str]:
         o, f = self.options, self.files(aid)
-        source = (["--synthetic", str(o.synthetic_s)] if o.synthetic_s is not None
-                  else ["--input", str(self.recording)])
+        if o.synthetic_s is not None:
+            source = ["--synthetic", str(o.synthetic_s)]
+        elif o.datasets:
+            source = ["--dataset", str(Path(o.datasets[i]).resolve()), "--camera", o.camera]
+            source += ["--calibration", str(Path(o.calibration).resolve())] if o.calibration else []
+        else:
+            source = ["--input", str(self.recording)]
         cmd = [sys.executable, "-m", "zenvio.agent.node_cli", *source, "--agent", str(aid),
                "--fleet", o.fleet, "--variant", o.variant, "--listen", loopback_endpoint(self.ports[i]),
                "--wait-peers", str(len(self.agent_ids) - 1), "--state-hz", str(o.state_hz),
@@ -247,9 +257,11 @@ def evaluate(recording: Path, variant: str, results: dict[int, dict]) -> dict:
 
 
 def load_estimates(path: Path):
+    """(PoseEstimates, frame_time_s, wall_s, sim_duration_s, t0_ns) of an agent's .npz."""
     with np.load(path) as z:
         est = PoseEstimates(z["t"], z["q_ItoG"], z["p_IinG"], z["covariance"])
-        return est, z["frame_time_s"], float(z["wall_s"]), float(z["sim_duration_s"])
+        t0_ns = int(z["t0_ns"]) if "t0_ns" in z.files else 0
+        return est, z["frame_time_s"], float(z["wall_s"]), float(z["sim_duration_s"]), t0_ns
 
 
 def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | None = None) -> dict:
@@ -259,6 +271,8 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
     workdir.mkdir(parents=True, exist_ok=True)
     if isinstance(recording, int):  # synthetic wiring run with this many agents
         ids, recording = list(range(recording)), None
+    elif options.datasets:  # one agent per dataset folder
+        ids, recording = list(range(len(options.datasets))), None
     else:
         recording = Path(recording)
         if not recording.is_file():
@@ -302,13 +316,18 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
         agent_reports[aid] = rep
         if not f["estimates"].exists():
             continue
-        est, ft, wall_s, dur = load_estimates(f["estimates"])
+        est, ft, wall_s, dur, t0_ns = load_estimates(f["estimates"])
         results[aid] = {"estimates": est, "frame_time_s": ft, "sim_duration_s": dur, "wall_s": wall_s,
-                        "bandwidth": rep["bandwidth"]}
-    report = evaluate(recording, options.variant, results) if results and not stop.is_set() else {
-        "variant": options.variant, "agents": [], "average": {}}
+                        "bandwidth": rep["bandwidth"], "t0_ns": t0_ns}
+    if not results or stop.is_set():
+        report = {"variant": options.variant, "agents": [], "average": {}}
+    elif options.datasets:
+        report = er.evaluate_datasets(options.datasets, options.variant, results)
+    else:
+        report = evaluate(recording, options.variant, results)
     report["mode"] = "fleet"
-    report["fleet"] = {"name": options.fleet, "workdir": str(workdir), "exit_codes": {str(k): v for k, v in codes.items()},
+    report["fleet"] = {"name": options.fleet, "workdir": str(workdir),
+                       "exit_codes": {str(k): v for k, v in codes.items()},
                        "interrupted": stop.is_set(), "wall_s": time.monotonic() - t0,
                        "record": options.record}
     if not report.get("agents"):
@@ -319,7 +338,7 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
         row["received"] = rep.get("received", {})
         row["rejected_total"] = rep.get("rejected_total", 0)
         row["frames_done"] = rep.get("frames_done")
-        for key in ("counters", "shares", "impairment"):
+        for key in ("counters", "shares", "impairment", "frames", "frontend"):
             if key in rep:
                 row[key] = rep[key]
     if hub_summary is not None:
@@ -392,7 +411,8 @@ class _Recorder:
         self._session = zenoh.open(build_config(ZenohOptions(listen=[loopback_endpoint(self.port)])))
 
         def work():
-            self.stats = record(self._session, [fleet_all_key(self.fleet_name)], self.out, self._stop, ready=self._ready)
+            self.stats = record(self._session, [fleet_all_key(self.fleet_name)], self.out, self._stop,
+                                ready=self._ready)
 
         self._thread = threading.Thread(target=work, daemon=True)
         self._thread.start()
@@ -407,6 +427,8 @@ class _Recorder:
 def _source_recording(args, workdir: Path):
     if args.synthetic_agents:
         return int(args.synthetic_agents)
+    if args.dataset:
+        return None  # the agents read their dataset folders themselves
     if args.input:
         return Path(args.input)
 
@@ -425,7 +447,10 @@ def main(args) -> int:
                            synthetic_s=args.synthetic if args.synthetic_agents else None, hub=args.hub,
                            hub_consolidation_s=args.hub_consolidation, share_hz=args.share_hz,
                            drop_prob=args.drop, delay_ms=args.delay_ms, impair_seed=args.impair_seed,
-                           max_lead_s=args.max_lead, ci_weights=args.ci_weights)
+                           max_lead_s=args.max_lead, ci_weights=args.ci_weights, datasets=list(args.dataset),
+                           camera=args.camera, calibration=args.calibration)
+    if args.dataset and args.input:
+        raise ValueError("--input and --dataset are two sources: give one")
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -467,6 +492,7 @@ def register(subparsers) -> None:
         description="Run every agent of a simulated or recorded source as its own process (peers on loopback, "
         "multicast scouting off), show progress, and write one report.")
     p.add_argument("--input", metavar="FILE.mcap", help="a recording from `zenvio sim` (instead of simulating)")
+    add_dataset_args(p)
     add_source_args(p)
     p.add_argument("--variant", default="indp-slam", help="estimator variant (default indp-slam)")
     p.add_argument("--hub", action="store_true", help="also run the hub process (`zenvio hub`)")

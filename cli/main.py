@@ -5,8 +5,9 @@ and sets ``func`` (called with the parsed namespace, returns an exit code). Libr
 never exits; zenvio.lifecycle.dispatch turns errors into exit codes.
 
 ``zenvio CMD …`` imports only CMD's module: importing every subsystem (numpy, scipy,
-OpenCV, Zenoh, CHOLMOD, faiss, rerun, matplotlib) costs about 3.2 s (`zenvio --help`, measured on 2 cores) against 1.5 s for `zenvio sim --help`, so the table below
-loads each module in its own function, and ``zenvio --help`` alone imports them all.
+OpenCV, Zenoh, CHOLMOD, faiss, rerun, matplotlib) costs about 3.2 s (`zenvio --help`,
+measured on 2 cores) against 1.5 s for `zenvio sim --help`, so the table below loads each
+module in its own function, and ``zenvio --help`` alone imports them all.
 """
 from __future__ import annotations
 
@@ -59,6 +60,11 @@ def _traffic() -> ModuleType:
     return cli
 
 
+def _track() -> ModuleType:
+    from zenvio.cli import track
+    return track
+
+
 def _demo() -> ModuleType:
     from zenvio.cli import demo
     return demo
@@ -67,7 +73,7 @@ def _demo() -> ModuleType:
 # Subcommand -> the module that registers it; the order is the order in --help.
 COMMANDS: dict[str, Callable[[], ModuleType]] = {
     "sim": _sim, "run": _run, "agent": _agent, "fleet": _fleet, "merge": _merge, "hub": _hub,
-    "eval": _eval, "record": _traffic, "replay": _traffic, "demo": _demo,
+    "track": _track, "eval": _eval, "record": _traffic, "replay": _traffic, "demo": _demo,
 }
 
 

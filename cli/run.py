@@ -8,33 +8,41 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from zenvio.agent.dataset_sensors import DatasetOptions, add_dataset_args, dataset_options_from_args, dataset_sensors
 from zenvio.agent.fusion.centralized import run_centralized
 from zenvio.agent.fusion.inprocess import run_fleet_inprocess
 from zenvio.agent.fusion.options import CLI_WEIGHTS, FusionOptions
 from zenvio.agent.pipeline import AgentRun, run_agent
 from zenvio.agent.variants import CENTRALIZED, DISTRIBUTED, check_variant, is_distributed
+from zenvio.eval.datasets import read_asl_truth, truth_in_own_frame
 from zenvio.eval.plots import plot_errors, plot_nees, plot_trajectories
 from zenvio.eval.report import evaluate_agent, run_report, write_json
 from zenvio.eval.rerun_log import write_run_rrd
 from zenvio.protocol.recording import read_sensors
 from zenvio.sim.cli import add_source_args, config_from_args
 from zenvio.sim.simulate import simulate
-from zenvio.sim.simulation_file import read_truth, write_recording
+from zenvio.sim.simulation_file import has_truth, read_truth, write_recording
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
 class SeedRun:
-    """One seed's (or one recording's) runs, with the truth they are judged against."""
+    """One seed's (or one recording's, or one set of datasets') runs, with the truth they are
+    judged against (None for an agent without ground truth) and, for image sources, each
+    agent's front-end report."""
 
     seed: int
     runs: list[AgentRun]
-    truths: list  # list[zenvio.sim.types.AgentTruth], same order as runs
+    truths: list  # list[zenvio.sim.types.AgentTruth | None], same order as runs
     sensors: list  # list[AgentSensors]
+    frontends: list | None = None  # list[dict]: zenvio.agent.dataset_sensors' front-end reports
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -76,6 +84,24 @@ def _progress_printer(label: str, stream=sys.stderr):
     return progress
 
 
+def run_fleet(variant: str, sensors: list, options=None, quiet: bool = False, label: str = "") -> list[AgentRun]:
+    """Every agent of ``sensors`` through ``variant``, in process (see run_seed)."""
+    check_variant(variant)
+    if variant in DISTRIBUTED and isinstance(options, FusionOptions) and options.frames == "shared" \
+            and sensors and all(s.frame_mode == "own" for s in sensors):
+        # as an agent process does (zenvio.agent.node_fusion): the frame mode comes from the source
+        options = dataclasses.replace(options, frames="own")
+    if variant in DISTRIBUTED or variant in CENTRALIZED:
+        progress = None if quiet else _progress_printer(f"{label}fleet of {len(sensors)} [{variant}]")
+        run = run_centralized if variant in CENTRALIZED else run_fleet_inprocess
+        return run(variant, sensors, options, progress=progress)
+    runs = []
+    for s in sensors:
+        progress = None if quiet else _progress_printer(f"{label}agent {s.agent_id} [{variant}]")
+        runs.append(run_agent(variant, s, options, progress=progress))
+    return runs
+
+
 def run_seed(variant: str, sensors: list, truths: list, seed: int, options=None, quiet=False) -> SeedRun:
     """Run every agent of one source through ``variant``.
 
@@ -84,20 +110,7 @@ def run_seed(variant: str, sensors: list, truths: list, seed: int, options=None,
     centralized references (ce-*) one joint EKF over the whole fleet.
     """
 
-    check_variant(variant)
-    if variant in DISTRIBUTED and isinstance(options, FusionOptions) and options.frames == "shared" \
-            and sensors and all(s.frame_mode == "own" for s in sensors):
-        # as an agent process does (zenvio.agent.node_fusion): the frame mode comes from the source
-        options = dataclasses.replace(options, frames="own")
-    if variant in DISTRIBUTED or variant in CENTRALIZED:
-        progress = None if quiet else _progress_printer(f"seed {seed} fleet of {len(sensors)} [{variant}]")
-        run = run_centralized if variant in CENTRALIZED else run_fleet_inprocess
-        runs = run(variant, sensors, options, progress=progress)
-    else:
-        runs = []
-        for s in sensors:
-            progress = None if quiet else _progress_printer(f"seed {seed} agent {s.agent_id} [{variant}]")
-            runs.append(run_agent(variant, s, options, progress=progress))
+    runs = run_fleet(variant, sensors, options, quiet, f"seed {seed} ")
     by_id = {t.agent_id: t for t in truths}
     missing = [s.agent_id for s in sensors if s.agent_id not in by_id]
     if missing:
@@ -122,9 +135,37 @@ def recorded_seed_run(variant: str, path: str | Path, options=None, quiet=False)
     if not path.is_file():
         raise FileNotFoundError(f"--input: no such recording: {path}")
     sensors = read_sensors(path)
-    truths, _landmarks = read_truth(path)
     seed = 0  # a recording is one noise draw; its seed is in the recording's metadata
+    if not has_truth(path):  # a device's (or `zenvio track`'s) recording: run, judge nothing
+        return SeedRun(seed, run_fleet(variant, sensors, options, quiet), [None] * len(sensors), sensors)
+    truths, _landmarks = read_truth(path)
     return run_seed(variant, sensors, truths, seed, options, quiet)
+
+
+def dataset_seed_run(variant: str, paths: list, dataset_options: DatasetOptions | None = None, options=None,
+                     quiet: bool = False) -> SeedRun:
+    """Run the datasets (one agent each, ids 0, 1, ... in order) through the front-end and
+    ``variant``. Each agent estimates in its own gravity-aligned frame from a static start;
+    its ground truth, where the dataset has one, is mapped into that frame at the first
+    estimate (ARCHITECTURE.md "Frames, time and ground truth")."""
+    sensors, frontends = [], []
+    for i, path in enumerate(paths):
+        progress = None if quiet else _progress_printer(f"agent {i} front-end [{Path(path).name}]")
+        s, fe = dataset_sensors(path, i, dataset_options, progress)
+        sensors.append(s)
+        frontends.append(fe)
+    runs = run_fleet(variant, sensors, options, quiet)
+    for s, run in zip(sensors, runs):
+        if not len(run.estimates):
+            log.warning("agent %d: never initialized: its IMU shows no still interval of the static "
+                        "initialization's window (EstimatorOptions.static_window_s, static_gyro_thresh)",
+                        s.agent_id)
+    truths = []
+    for path, s, run in zip(paths, sensors, runs):
+        gt = read_asl_truth(path)
+        ok = gt is not None and len(run.estimates)
+        truths.append(truth_in_own_frame(gt, s.t0_ns, float(run.estimates.t[0]), s.agent_id) if ok else None)
+    return SeedRun(0, runs, truths, sensors, frontends)
 
 
 def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
@@ -133,15 +174,21 @@ def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
     per_seed = {}
     for sr in seed_runs:
         rows = []
-        for run, truth in zip(sr.runs, sr.truths):
+        for k, (run, truth) in enumerate(zip(sr.runs, sr.truths)):
             row = evaluate_agent(
                 run.estimates,
                 truth,
                 frame_times_s=run.frame_time_s,
                 sim_duration_s=run.sim_duration_s,
                 wall_s=run.wall_s,
+                agent_id=run.agent_id,
             )
             row["id"] = run.agent_id
+            if sr.frontends is not None:  # an image source: what the front-end did
+                fe = sr.frontends[k]
+                row["frames"] = fe["frames"]
+                row["frontend"] = {key: fe[key] for key in ("tracks_per_frame_mean", "ms_per_frame_mean",
+                                                            "ms_per_frame_p95", "survival_mean", "skipped")}
             if sr.sensors and sr.sensors[0].frame_mode == "own" and run.variant.startswith("dc-"):
                 # frames = "own": when this agent first aligned to each peer (own time, s).
                 at = [v for k, v in run.counters.items() if k.startswith("aligned_peer") and k.endswith("_at_s")]
@@ -159,7 +206,8 @@ def write_plots(out_dir: Path, seed_run: SeedRun, tag: str = "") -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     ests = [r.estimates for r in seed_run.runs]
     paths = [out_dir / f"trajectories{tag}.png", out_dir / f"errors{tag}.png", out_dir / f"nees{tag}.png"]
-    plot_trajectories(paths[0], ests, seed_run.truths, title=f"{seed_run.runs[0].variant}: estimate vs truth (top view)")
+    plot_trajectories(paths[0], ests, seed_run.truths,
+                      title=f"{seed_run.runs[0].variant}: estimate vs truth (top view)")
     plot_errors(paths[1], ests, seed_run.truths)
     plot_nees(paths[2], ests, seed_run.truths)
     return paths
@@ -198,9 +246,14 @@ def main(args: argparse.Namespace) -> int:
             raise ValueError(f"--ci-weights applies to the distributed cooperative variants "
                              f"({', '.join(DISTRIBUTED)}), not {args.variant}")
         options = FusionOptions(weights=args.ci_weights)
-    if args.input:
-        if args.seeds:
-            raise ValueError("--seeds needs a simulated source: a recording holds one noise draw")
+    if args.input and args.dataset:
+        raise ValueError("--input and --dataset are two sources: give one")
+    if (args.input or args.dataset) and args.seeds:
+        raise ValueError("--seeds needs a simulated source: a recording or a dataset holds one noise draw")
+    if args.dataset:
+        seed_runs = [dataset_seed_run(args.variant, args.dataset, dataset_options_from_args(args), options,
+                                      quiet=args.quiet)]
+    elif args.input:
         seed_runs = [recorded_seed_run(args.variant, args.input, options, quiet=args.quiet)]
     else:
         config = config_from_args(args)
@@ -208,9 +261,23 @@ def main(args: argparse.Namespace) -> int:
         seed_runs = simulated_seed_runs(args.variant, config, seeds, options, quiet=args.quiet)
     report = report_for(args.variant, seed_runs)
     write_json(args.report, report)
-    if args.plots:
+    judged = all(t is not None for t in seed_runs[0].truths)
+    if args.plots and judged:
         write_plots(Path(args.plots), seed_runs[0])
+    elif args.plots:
+        print(f"no plots written to {args.plots}: they draw the estimate against ground truth, which the "
+              "source lacks", file=sys.stderr)
     avg = report.get("average", {})
+    if args.dataset:
+        for row in report["agents"]:
+            fe = row.get("frontend", {})
+            print(f"agent {row['id']}: {row.get('frames', 0):.0f} frames, {fe.get('tracks_per_frame_mean', 0):.0f} "
+                  f"tracks per frame, front-end {fe.get('ms_per_frame_mean', float('nan')):.1f} ms per frame, "
+                  f"skipped {fe.get('skipped', {})}", file=sys.stderr)
+    if not any(t is not None for r in seed_runs for t in r.truths):
+        print(f"{args.variant}: not judged (no ground truth in the source) over {len(seed_runs)} seed(s) "
+              f"-> {args.report}")
+        return 0
     print(
         f"{args.variant}: ATE {avg.get('ate_pos_m', float('nan')):.3f} m / "
         f"{avg.get('ate_rot_deg', float('nan')):.3f} deg, NEES pos {avg.get('nees_pos', float('nan')):.2f} "
@@ -227,6 +294,7 @@ def register(subparsers) -> None:
         "variant, deterministically, and write the report JSON.",
     )
     p.add_argument("--input", metavar="FILE.mcap", help="a recording from `zenvio sim` (instead of simulating)")
+    add_dataset_args(p)
     add_source_args(p)
     p.add_argument("--seeds", metavar="A-B", help="Monte Carlo seeds (simulated sources only), e.g. 0-19")
     p.add_argument("--variant", default="indp-slam", help="estimator variant (default indp-slam)")

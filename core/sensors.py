@@ -142,15 +142,20 @@ class InitialState:
 class AgentSensors:
     """One agent's complete sensor input, as read from a recording or simulated.
 
-    frame_mode: "shared" or "own" (ARCHITECTURE.md "Frames, time and ground truth").
+    initial: None for a source without an initial state (the estimator then initializes
+    from the IMU at rest). frame_mode: "shared" or "own" (ARCHITECTURE.md "Frames, time and
+    ground truth"). t0_ns: the source's clock (int epoch ns) at this process's t = 0
+    (sources are rebased to start near 0 in process; every time written to a file is
+    t0_ns + round(t * 1e9), on the source's clock); 0 for the simulator.
     """
 
     agent_id: int
     calibration: Calibration
-    initial: InitialState
+    initial: InitialState | None
     imu: ImuData
     frames: list[CameraFrame]
     frame_mode: str = "shared"
+    t0_ns: int = 0
 
 
 @dataclass

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from zenvio.eval import metrics
+from zenvio.eval.datasets import read_asl_truth, truth_in_own_frame
 from zenvio.eval.metrics import ate
 from zenvio.sensors import PoseEstimates
 from zenvio.sim.simulation_file import read_truth
@@ -50,7 +51,7 @@ def _bandwidth(bandwidth) -> dict:
 
 def evaluate_agent(est, truth, *, frame_times_s=None, sim_duration_s=None, wall_s=None,
                    bandwidth=None, align: str = "none", segments_m=None,
-                   max_dt: float = metrics.DEFAULT_MAX_DT) -> dict:
+                   max_dt: float = metrics.DEFAULT_MAX_DT, agent_id: int | None = None) -> dict:
     """One agent's report entry.
 
     est: PoseEstimates; truth: AgentTruth; frame_times_s (F,) compute time per frame, s;
@@ -58,18 +59,19 @@ def evaluate_agent(est, truth, *, frame_times_s=None, sim_duration_s=None, wall_
     {"sent_Bps", "received_Bps", "by_type": {...}} measured by the caller.
     -> dict with "id" (truth.agent_id), the fixed metric keys, "path_length_m" (true path
     over the estimated time span), "duration_s", "n_poses", "n_unmatched", "align".
-    No alignment by default (ARCHITECTURE.md "Metrics"). An empty estimate gives NaN metrics.
+    No alignment by default (ARCHITECTURE.md "Metrics"). An empty estimate, or truth None
+    (a dataset without ground truth; give ``agent_id``), gives NaN accuracy metrics.
     """
-    row: dict = {"id": int(truth.agent_id), "align": align}
-    n = len(est.t)
-    t_truth = np.asarray(truth.t, dtype=float)
+    row: dict = {"id": int(truth.agent_id if truth is not None else agent_id), "align": align}
+    n = len(est.t) if truth is not None else 0
+    t_truth = np.asarray(truth.t if truth is not None else [], dtype=float)
     if n:
         span = (t_truth >= est.t[0] - max_dt) & (t_truth <= est.t[-1] + max_dt)
         row["path_length_m"] = metrics.path_length(np.asarray(truth.p_IinG)[span])
         row["duration_s"] = float(est.t[-1] - est.t[0])
     else:
         row["path_length_m"] = NAN
-        row["duration_s"] = 0.0
+        row["duration_s"] = float(est.t[-1] - est.t[0]) if len(est.t) else 0.0
     if n:
         a = metrics.ate(est, truth, align=align, max_dt=max_dt)
         e = metrics.nees(est, truth, max_dt=max_dt)
@@ -79,7 +81,7 @@ def evaluate_agent(est, truth, *, frame_times_s=None, sim_duration_s=None, wall_
                    n_poses=a["n"], n_unmatched=a["n_unmatched"])
     else:
         row.update(ate_pos_m=NAN, ate_rot_deg=NAN, rpe={}, nees_pos=NAN, nees_ori=NAN,
-                   n_poses=0, n_unmatched=0)
+                   n_poses=len(est.t) if truth is None else 0, n_unmatched=0)
     row["frame_time_ms"] = _frame_time_ms(frame_times_s)
     if sim_duration_s is not None and wall_s is not None and wall_s > 0:
         row["realtime_factor"] = float(sim_duration_s) / float(wall_s)
@@ -103,7 +105,7 @@ def mean_dicts(rows: list[dict]) -> dict:
     """NaN-safe average of report dicts, key by key over the union of keys.
 
     Numbers -> mean of the finite values (NaN if none), except counts (keys "n" and
-    "n_*"), which are summed into totals; nested dicts -> recursively
+    "n_*"), which are summed into totals, and integers equal in every row, kept as they are; nested dicts -> recursively
     (so rpe segments and bandwidth types missing in some rows average over the rows that
     have them); strings -> kept if all rows agree; anything else is dropped.
     """
@@ -117,6 +119,9 @@ def mean_dicts(rows: list[dict]) -> dict:
             out[k] = mean_dicts(vals)
         elif _is_count(k) and all(isinstance(v, (Integral, np.integer)) for v in vals):
             out[k] = int(sum(int(v) for v in vals))
+        elif all(isinstance(v, (Integral, np.integer)) and not isinstance(v, bool) for v in vals) \
+                and len(set(vals)) == 1:
+            out[k] = int(vals[0])  # the same count in every row (frames of a dataset) stays a count
         elif all(_is_num(v) or v is None for v in vals):
             finite = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
             out[k] = float(np.mean(finite)) if finite else NAN
@@ -212,6 +217,23 @@ def evaluate_recording(recording, variant: str, results: dict[int, dict]) -> dic
     return run_report(variant, {0: rows})
 
 
+def evaluate_datasets(paths: list, variant: str, results: dict[int, dict]) -> dict:
+    """The run report for estimates made from dataset folders (``zenvio fleet --dataset``):
+    agent i ran on ``paths[i]``; its ground truth, where the dataset has one, is read here
+    and mapped into the agent's own frame at its first estimate (zenvio.eval.datasets).
+    results as in ``evaluate_recording``, each with "t0_ns" (the dataset clock at t = 0)."""
+    rows = []
+    for aid, r in sorted(results.items()):
+        est = r["estimates"]
+        gt = read_asl_truth(paths[int(aid)])
+        truth = truth_in_own_frame(gt, int(r.get("t0_ns", 0)), float(est.t[0]), int(aid)) \
+            if gt is not None and len(est) else None
+        rows.append(evaluate_agent(est, truth, frame_times_s=r.get("frame_time_s"),
+                                   sim_duration_s=r.get("sim_duration_s"), wall_s=r.get("wall_s"),
+                                   bandwidth=r.get("bandwidth"), agent_id=int(aid)))
+    return run_report(variant, {0: rows})
+
+
 def merged_frame_metrics(recording, results: dict[int, dict], merge: dict) -> dict[int, dict]:
     """Per agent: ATE in the merge's root frame, with no per-agent alignment (ARCHITECTURE.md).
 
@@ -258,5 +280,6 @@ def merged_frame_metrics_from_truth(truths: list, results: dict[int, dict], merg
             R_T.apply(truth.p_IinG) + T[:3, 3], R_T.apply(truth.v_IinG), truth.bg, truth.ba, np.eye(4),
         )
         m = ate(est_root, truth_root, align="none")
-        out[int(agent_id)] = {"merged": True, "root": root, "ate_pos_m": m["ate_pos_m"], "ate_rot_deg": m["ate_rot_deg"]}
+        out[int(agent_id)] = {"merged": True, "root": root, "ate_pos_m": m["ate_pos_m"],
+                              "ate_rot_deg": m["ate_rot_deg"]}
     return out

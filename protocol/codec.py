@@ -49,7 +49,16 @@ from zenvio.protocol.messages import (
     SensorInit,
     StateSummary,
 )
-from zenvio.sensors import DESCRIPTOR_BYTES, Calibration, CameraFrame, CameraModel, ImuData, ImuNoise, InitialState
+from zenvio.sensors import (
+    CAMERA_MODELS,
+    DESCRIPTOR_BYTES,
+    Calibration,
+    CameraFrame,
+    CameraModel,
+    ImuData,
+    ImuNoise,
+    InitialState,
+)
 
 try:  # compiled by deploy/setup.sh (setup.py); the pure-Python decoders give the same results
     from zenvio.protocol._summary_fast import decode_state_summary as _fast_state_summary
@@ -59,7 +68,12 @@ except ImportError:  # pragma: no cover - a checkout that was never built
 # 2: compact arrays — HistoryWindow observations (u2 clone index, i4 track id offsets,
 #    f4 xy: 14 instead of 32 bytes each) and IMU (f4), Keyframe keypoints (f4 xy, i4 track
 #    id offsets: 44 instead of 56 bytes each with the descriptor).
-SCHEMA_VERSION = 2
+# 3: CameraModel.model ("radtan" | "equidistant"); a version-2 camera is radtan.
+SCHEMA_VERSION = 3
+# What decode takes: this version and the one before it (a hub's stored history holds
+# version-2 payloads; they differ only in the camera model, which they do not carry).
+DECODABLE_VERSIONS = (2, 3)
+_OLDER_VERSIONS = frozenset(v for v in DECODABLE_VERSIONS if v != SCHEMA_VERSION)
 PROTO_PACKAGE = "zenvio.v1"
 
 # Tag of `fixed32 crc32 = 1000` (field 1000, wire type 5) as a varint: 0xC5 0x3E.
@@ -341,6 +355,7 @@ def _enc_calib(out: pb.SensorModel, c: Calibration) -> None:
     out.camera.width, out.camera.height = int(cam.width), int(cam.height)
     out.camera.fx, out.camera.fy, out.camera.cx, out.camera.cy = cam.fx, cam.fy, cam.cx, cam.cy
     out.camera.distortion[:] = [float(d) for d in cam.distortion]
+    out.camera.model = cam.model
     out.R_CtoI = _pack(c.R_CtoI, "f8", (3, 3), "R_CtoI")
     out.p_CinI = _pack(c.p_CinI, "f8", (3,), "p_CinI")
     n = c.imu_noise
@@ -360,8 +375,11 @@ def _dec_calib(m: pb.SensorModel) -> Calibration:
             m.camera_rate_hz, m.time_offset_s, m.gravity_mps2, *m.camera.distortion]
     if not np.all(np.isfinite(vals)):
         raise ProtocolError("sensors: non-finite value")
+    model = m.camera.model or "radtan"  # absent (version 2) or empty: radtan
+    if model not in CAMERA_MODELS:
+        raise ProtocolError(f"sensors.camera.model: {model!r}, expected one of {', '.join(CAMERA_MODELS)}")
     cam = CameraModel(int(m.camera.width), int(m.camera.height), m.camera.fx, m.camera.fy,
-                      m.camera.cx, m.camera.cy, tuple(float(d) for d in m.camera.distortion))
+                      m.camera.cx, m.camera.cy, tuple(float(d) for d in m.camera.distortion), model)
     noise = ImuNoise(m.imu_noise.gyro_white, m.imu_noise.gyro_walk, m.imu_noise.accel_white, m.imu_noise.accel_walk)
     return Calibration(
         camera=cam,
@@ -680,7 +698,10 @@ def decode(kind: str, payload, *, max_bytes: int | None = None):
     if crc32(body) != struct.unpack("<I", data[-4:])[0]:
         raise ProtocolError(f"{kind}: crc32 mismatch (corrupted or truncated)", reason="crc")
     if kind == "StateSummary" and FAST_STATE_DECODER:
-        msg = _fast_state_summary(data, len(data) - _CRC_LEN, SCHEMA_VERSION, StateSummary, _CovFactor)
+        # The compiled path takes one version, checked there: a summary whose first field
+        # (as encoders write it) says an older decodable version is offered as that one.
+        version = data[1] if data[0] == 0x08 and data[1] in _OLDER_VERSIONS else SCHEMA_VERSION
+        msg = _fast_state_summary(data, len(data) - _CRC_LEN, version, StateSummary, _CovFactor)
         if msg is not None:
             return msg
     _, pbcls, _, dec = _TYPES[kind]
@@ -689,9 +710,10 @@ def decode(kind: str, payload, *, max_bytes: int | None = None):
         m.ParseFromString(body)
     except (DecodeError, RuntimeError, ValueError) as exc:
         raise ProtocolError(f"{kind}: protobuf parse failed: {exc}", reason="parse") from None
-    if m.schema_version != SCHEMA_VERSION:
+    if m.schema_version not in DECODABLE_VERSIONS:
         raise ProtocolError(
-            f"{kind}: schema_version {m.schema_version} not supported (this build speaks {SCHEMA_VERSION})",
+            f"{kind}: schema_version {m.schema_version} not supported (this build speaks {SCHEMA_VERSION}"
+            f" and decodes {', '.join(map(str, DECODABLE_VERSIONS))})",
             reason="version")
     try:
         return dec(m)

@@ -82,6 +82,12 @@ def write_recording(path: str | Path, result) -> int:
     return count
 
 
+def has_truth(path: str | Path) -> bool:
+    """Whether a recording carries the simulator's ground truth (a device's or `zenvio track`'s
+    recording does not)."""
+    return "/world/truth/landmarks" in list_topics(path)
+
+
 def read_truth(path: str | Path) -> tuple[list[AgentTruth], Landmarks]:
     """Ground truth per agent (sorted by id) and the world landmarks of a recording."""
     path = Path(path)

@@ -96,6 +96,9 @@ class Estimator:
                  max_slam: int | None = None):
         self.calib = calibration
         self.opts = options or EstimatorOptions()
+        if self.opts.calib_intrinsics and calibration.camera.model != "radtan":
+            raise ValueError(f"estimator option calib_intrinsics: online intrinsics calibration supports the "
+                             f"radtan camera model only, not {calibration.camera.model!r}")
         self.use_vision = use_vision
         self.max_slam = self.opts.max_slam if max_slam is None else max_slam
         self.gravity = np.array([0.0, 0.0, -calibration.gravity_mps2])
@@ -111,7 +114,9 @@ class Estimator:
         self.msckf_hook = None
         if self.opts.init_mode == "given":
             if initial is None:
-                raise ValueError("init_mode 'given' needs an InitialState")
+                raise ValueError("init_mode 'given' needs an InitialState, and this source has none (a dataset, or "
+                                 "a recording without /init): use init_mode 'static' to start from the IMU at "
+                                 "rest, the default when no options are given")
             self._init_from(initial.t, quat_to_rot(initial.q_ItoG), initial.p_IinG,
                             initial.v_IinG, initial.bg, initial.ba, initial.covariance)
 

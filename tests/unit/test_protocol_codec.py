@@ -1,6 +1,7 @@
 """Codec: property-based round trips for every message; malformed payloads are refused."""
 from __future__ import annotations
 
+import dataclasses
 import struct
 import zlib
 
@@ -11,7 +12,7 @@ from hypothesis import strategies as st
 
 from zenvio.protocol import codec, messages
 from zenvio.protocol.codec import ProtocolError
-from zenvio.sensors import Calibration, CameraFrame, CameraModel, ImuData, ImuNoise, InitialState
+from zenvio.sensors import CAMERA_MODELS, Calibration, CameraFrame, CameraModel, ImuData, ImuNoise, InitialState
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -34,13 +35,16 @@ names = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789-_", min_size=1, m
 times = st.floats(min_value=0.0, max_value=1e5, allow_nan=False)
 
 
-def _calibration(rng):
-    return Calibration(
+def _calibration(rng, model=None):
+    """A random calibration; its camera model drawn last (radtan or equidistant) unless given."""
+    c = Calibration(
         camera=CameraModel(640, 480, *rng.uniform(200, 600, 2), *rng.uniform(200, 400, 2),
                            distortion=tuple(rng.normal(scale=0.01, size=4))),
         R_CtoI=np.linalg.qr(rng.normal(size=(3, 3)))[0], p_CinI=rng.normal(size=3),
         imu_noise=ImuNoise(*rng.uniform(1e-5, 1e-2, 4)), pixel_sigma=float(rng.uniform(0.5, 2)),
     )
+    model = model or CAMERA_MODELS[int(rng.integers(len(CAMERA_MODELS)))]
+    return dataclasses.replace(c, camera=dataclasses.replace(c.camera, model=model))
 
 
 @st.composite
@@ -506,3 +510,78 @@ def test_covariance_encode_checks_all_of_p_and_takes_huge_finite_ones():
         back = codec.decode("StateSummary", codec.encode(msg))
     std = np.sqrt(np.diag(msg.covariance))
     assert np.max(np.abs(back.covariance / std[:, None] / std[None, :] - msg.covariance / std[:, None] / std[None, :])) < 1e-5
+
+
+# --------------------------------------------------------------------------- versions and camera models
+
+
+def _older(m, version: int) -> bytes:
+    """A protobuf message as a build of schema ``version`` wrote it (CRC framed)."""
+    m.schema_version = version
+    return _with_crc(m.SerializeToString())
+
+
+def _sensor_messages(model):
+    rng = _rng(11)
+    calib = _calibration(rng, model)
+    init = InitialState(1.5, _quat(rng), *rng.normal(size=(4, 3)), _psd(rng, 15))
+    return (messages.AgentInfo("a", "agent", "0.1.0", ["fusion"], calib, "indp", "own"),
+            messages.SensorInit("a", calib, init, "own"))
+
+
+@pytest.mark.parametrize("model", CAMERA_MODELS)
+def test_camera_model_travels_with_agent_info_and_sensor_init(model):
+    for msg in _sensor_messages(model):
+        back = codec.decode(type(msg).__name__, codec.encode(msg))
+        assert back.calibration.camera == msg.calibration.camera and back.calibration.camera.model == model
+        assert_same(msg, back)
+
+
+def test_version_2_payloads_still_decode_and_their_cameras_are_radtan():
+    """A hub's stored history and older nodes send schema 2: no camera model (radtan)."""
+    assert codec.SCHEMA_VERSION == 3 and codec.DECODABLE_VERSIONS == (2, 3)
+    for msg in _sensor_messages("radtan"):
+        kind = type(msg).__name__
+        m = codec._TYPES[kind][2](msg)
+        m.sensors.camera.ClearField("model")  # version 2 had no such field
+        back = codec.decode(kind, _older(m, 2))
+        assert back.calibration.camera.model == "radtan"
+        assert_same(msg, back)
+    for kind, msg in (("Keyframe", messages.Keyframe("a", 1, 0.5, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6),
+                                                    np.arange(3), np.ones((3, 2)), np.zeros((3, 32), np.uint8))),
+                      ("HistoryWindow", _window_with_obs(np.arange(5))),
+                      ("HistoryRequest", messages.HistoryRequest("a", 1, 0.0, 1.0))):
+        assert_same(msg, codec.decode(kind, _older(codec._TYPES[kind][2](msg), 2)))
+
+
+def test_version_2_state_summaries_take_the_compiled_path_too(monkeypatch):
+    """The summary layout did not change in 3: a version-2 one decodes in the compiled path
+    (never reaching the field decoder) to what the field decoder gives."""
+    calls = []
+    ref = codec._dec_StateSummary
+    monkeypatch.setitem(codec._TYPES, "StateSummary", codec._TYPES["StateSummary"][:3]
+                        + (lambda m: calls.append(1) or ref(m),))
+    msg = _state(_rng(4))
+    data = _older(codec._enc_StateSummary(msg, 32), 2)
+    got = codec.decode("StateSummary", data)
+    assert calls == [] or not codec.FAST_STATE_DECODER
+    _assert_same_outcome(("ok", got), _reference_outcome(data, monkeypatch))
+
+
+@pytest.mark.parametrize("version", [0, 1, 4, 200])
+def test_other_versions_are_refused_naming_what_this_build_decodes(version):
+    msg = messages.HistoryRequest("a", 1, 0.0, 1.0)
+    with pytest.raises(ProtocolError, match=f"schema_version {version} not supported .*decodes 2, 3") as err:
+        codec.decode("HistoryRequest", _older(codec._enc_HistoryRequest(msg), version))
+    assert err.value.reason == "version"
+    m = codec._enc_StateSummary(_state(_rng(1)), 32)
+    with pytest.raises(ProtocolError, match=f"schema_version {version} not supported") as err:
+        codec.decode("StateSummary", _older(m, version))
+    assert err.value.reason == "version"
+
+
+def test_unknown_camera_model_is_refused_naming_the_field():
+    m = codec._enc_SensorInit(_sensor_messages("radtan")[1])
+    m.sensors.camera.model = "omni"
+    with pytest.raises(ProtocolError, match="sensors.camera.model: 'omni'"):
+        codec.decode("SensorInit", _reframe(m))

@@ -1,10 +1,12 @@
 """MCAP recording round trip: write a simulation, read sensors and truth back, equal."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap_protobuf.writer import Writer
 
 import zenvio.protocol.recording as rec
 from zenvio.protocol.recording import list_topics, read_sensors, write_sensors_file
@@ -105,3 +107,125 @@ def test_sensors_only_file_has_no_truth(recorded, tmp_path):
     np.testing.assert_array_equal(back[1].imu.gyro, res.sensors[1].imu.gyro)
     with pytest.raises(ValueError, match="no /world/truth/landmarks"):
         read_truth(path)
+
+
+# ----------------------------------------------------------------------------- schema 2
+
+
+def _assert_same_sensors(a, b, dt_ns=0):
+    """b read back from a's recording: exactly equal (times shifted by dt_ns if given)."""
+    assert (a.agent_id, a.frame_mode) == (b.agent_id, b.frame_mode)
+    assert a.calibration.camera == b.calibration.camera
+    np.testing.assert_array_equal(b.imu.t, a.imu.t)
+    np.testing.assert_array_equal(b.imu.gyro, a.imu.gyro)
+    assert [f.t for f in b.frames] == [f.t for f in a.frames]
+    for fa, fb in zip(a.frames, b.frames):
+        np.testing.assert_array_equal(fa.uv, fb.uv)
+    assert (a.initial is None) == (b.initial is None)
+    if a.initial is not None:
+        assert a.initial.t == b.initial.t
+        np.testing.assert_array_equal(a.initial.q_ItoG, b.initial.q_ItoG)
+
+
+def _write_v1(path, sensors):
+    """A recording as zenvio wrote schema 1: every message at version 1, cameras
+    "pinhole-radtan", an init message per agent, no zenvio.clock metadata."""
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        for s in sensors:
+            aid = s.agent_id
+            cal = rec.encode_calibration(aid, s.calibration, s.frame_mode)
+            cal.camera.model = "pinhole-radtan"
+            t0 = int(rec.to_ns(s.imu.t[0]))
+            msgs = [("calibration", cal, t0), ("init", rec.encode_initial(aid, s.initial, s.frame_mode), t0)]
+            msgs += [("imu", m, int(np.frombuffer(m.t_ns, "<i8")[-1])) for m in rec.imu_batches(aid, s.imu)]
+            msgs += [("camera", rec.encode_frame(aid, f), None) for f in s.frames]
+            for name, m, lt in msgs:
+                m.schema_version = 1
+                lt = m.t_ns if lt is None else lt
+                w.write_message(rec.topic(aid, name), m, log_time=lt, publish_time=lt)
+        w.finish()
+
+
+def test_a_schema_1_recording_still_reads_exactly_as_before(recorded, tmp_path):
+    res, _ = recorded
+    path = tmp_path / "v1.mcap"
+    _write_v1(path, res.sensors)
+    assert rec.read_clock(path) == 0
+    back = read_sensors(path)
+    for a, b in zip(res.sensors, back):
+        _assert_same_sensors(a, b)
+        assert b.calibration.camera.model == "radtan" and b.t0_ns == 0
+    # What this build writes is schema 2, and a version it does not know is refused.
+    new = tmp_path / "v2.mcap"
+    write_sensors_file(new, res.sensors)
+    assert {m.schema_version for _t, _lt, m in rec.iter_decoded(new)} == {2} == {rec.SCHEMA_VERSION}
+    assert {m.camera.model for _t, _lt, m in rec.iter_decoded(new, ["/agent/0/calibration"])} == {"radtan"}
+    future = tmp_path / "v3.mcap"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rec, "SCHEMA_VERSION", 3)
+        write_sensors_file(future, res.sensors)
+    with pytest.raises(ValueError, match="v3.mcap: /agent/0/.*schema_version 3, this zenvio reads 1, 2"):
+        read_sensors(future)
+
+
+def test_equidistant_camera_round_trips(recorded, tmp_path):
+    res, _ = recorded
+    fish = [dataclasses.replace(s, calibration=dataclasses.replace(s.calibration, camera=dataclasses.replace(
+        s.calibration.camera, model="equidistant", distortion=(0.0034, 0.0007, -0.0021, 0.0002))))
+        for s in res.sensors]
+    path = tmp_path / "fisheye.mcap"
+    write_sensors_file(path, fish)
+    for a, b in zip(fish, read_sensors(path)):
+        assert b.calibration.camera.model == "equidistant"
+        _assert_same_sensors(a, b)
+
+
+def test_an_agent_without_initial_state_has_no_init_channel(recorded, tmp_path):
+    res, _ = recorded
+    sensors = [dataclasses.replace(res.sensors[0], initial=None), res.sensors[1]]
+    path = tmp_path / "no_init.mcap"
+    write_sensors_file(path, sensors)
+    topics = list_topics(path)
+    assert "/agent/0/init" not in topics and "/agent/1/init" in topics
+    back = read_sensors(path)
+    assert back[0].initial is None and back[1].initial is not None
+    for a, b in zip(sensors, back):
+        _assert_same_sensors(a, b)
+    # A missing calibration is still an error that names the channel.
+    only_imu = tmp_path / "only_imu.mcap"
+    with open(only_imu, "wb") as fh:
+        w = Writer(fh)
+        for m in rec.imu_batches(3, res.sensors[0].imu):
+            w.write_message(rec.topic(3, "imu"), m, log_time=0, publish_time=0)
+        w.finish()
+    with pytest.raises(ValueError, match=r"only_imu.mcap: agent 3 has no /agent/3/calibration message"):
+        read_sensors(only_imu)
+
+
+def test_times_are_written_on_the_source_clock_and_read_back_on_the_process_clock(recorded, tmp_path):
+    res, _ = recorded
+    t0 = 1_403_636_579_758_555_392  # EuRoC MH_01's first IMU time: beyond float64's exact integers
+    sensors = [dataclasses.replace(s, t0_ns=t0) for s in res.sensors]
+    path = tmp_path / "clocked.mcap"
+    write_sensors_file(path, sensors)
+    assert rec.read_clock(path) == t0
+    s0 = sensors[0]
+    raw = {tp: [] for tp in ("imu", "camera", "init")}
+    for tp, lt, m in rec.iter_decoded(path, [rec.topic(0, k) for k in raw]):
+        kind = tp.rsplit("/", 1)[1]
+        ns = np.frombuffer(m.t_ns, "<i8").tolist() if kind == "imu" else [m.t_ns]
+        raw[kind] += ns
+        assert lt == ns[-1]  # log times on the source clock too
+    assert sorted(raw["imu"]) == [t0 + round(t * 1e9) for t in s0.imu.t.tolist()]
+    assert sorted(raw["camera"]) == [t0 + round(f.t * 1e9) for f in s0.frames]
+    assert raw["init"] == [t0 + round(s0.initial.t * 1e9)]
+    back = read_sensors(path)
+    for a, b in zip(sensors, back):
+        assert b.t0_ns == t0
+        _assert_same_sensors(a, b)  # the process's times, exactly
+    # The simulator's recordings (t0 = 0) carry the record too, and read back as before.
+    _, plain = recorded
+    assert rec.read_clock(plain) == 0 and all(s.t0_ns == 0 for s in read_sensors(plain))
+    with pytest.raises(ValueError, match="t0_ns differ"):
+        write_sensors_file(tmp_path / "two_clocks.mcap", [sensors[0], res.sensors[1]])

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-GUARDED = ("agent", "hub", "protocol", "places", "geometry", "core")
+GUARDED = ("agent", "hub", "protocol", "places", "geometry", "core", "sources")
 FORBIDDEN_NAMES = {"AgentTruth", "Landmarks", "read_truth", "read_associations"}
 FORBIDDEN_ATTRS = {
     "truth", "landmarks", "landmark_ids", "landmark_id", "read_truth", "read_associations",
