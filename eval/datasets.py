@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from zenvio.sim.types import AgentTruth
-from zenvio.sources.asl import resolve_mav0
+from zenvio.sources.asl import csv_rows, resolve_mav0, stamp
 
 # A quaternion this far from unit length is a wrong file, not rounding (as zenvio.eval.tum).
 _QUAT_NORM_TOL = 1e-2
@@ -50,30 +50,24 @@ class DatasetTruth:
 def _read_csv(path: Path, n_cols: int) -> DatasetTruth:
     t_ns, rows = [], []
     prev, prev_line = None, 0
-    with path.open("r", encoding="utf-8", errors="replace") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            fields = [f.strip() for f in s.split(",")]
-            if len(fields) < n_cols:
-                raise ValueError(f"{path}:{lineno}: expected {n_cols} comma-separated columns, got {len(fields)}")
-            try:
-                t = int(fields[0])
-                vals = [float(f) for f in fields[1:n_cols]]
-            except ValueError:
-                raise ValueError(f"{path}:{lineno}: non-numeric value in {s[:80]!r}") from None
-            if not all(np.isfinite(vals)):
-                raise ValueError(f"{path}:{lineno}: non-finite value (nan/inf)")
-            qn = float(np.linalg.norm(vals[3:7]))
-            if abs(qn - 1.0) > _QUAT_NORM_TOL:
-                raise ValueError(f"{path}:{lineno}: quaternion (qw qx qy qz) has norm {qn:.4g}, expected 1")
-            if prev is not None and t <= prev:
-                raise ValueError(f"{path}:{lineno}: timestamp {t} is not after line {prev_line}'s {prev} "
-                                 f"(rows must be sorted by strictly increasing time)")
-            prev, prev_line = t, lineno
-            t_ns.append(t)
-            rows.append(vals)
+    columns = "timestamp [ns], p_RS_R xyz, q_RS wxyz" + (", v, b_w, b_a" if n_cols == 17 else "")
+    for lineno, fields in csv_rows(path, n_cols, columns, extra_ok=True):
+        t = stamp(fields[0], path, lineno)
+        try:
+            vals = [float(f) for f in fields[1:]]
+        except ValueError:
+            raise ValueError(f"{path}:{lineno}: non-numeric value in {','.join(fields)[:80]!r}") from None
+        if not all(np.isfinite(vals)):
+            raise ValueError(f"{path}:{lineno}: non-finite value (nan/inf)")
+        qn = float(np.linalg.norm(vals[3:7]))
+        if abs(qn - 1.0) > _QUAT_NORM_TOL:
+            raise ValueError(f"{path}:{lineno}: quaternion (qw qx qy qz) has norm {qn:.4g}, expected 1")
+        if prev is not None and t <= prev:
+            raise ValueError(f"{path}:{lineno}: timestamp {t} is not after line {prev_line}'s {prev} "
+                             f"(rows must be sorted by strictly increasing time)")
+        prev, prev_line = t, lineno
+        t_ns.append(t)
+        rows.append(vals)
     if not rows:
         raise ValueError(f"{path}: no poses (empty file or only comments)")
     a = np.asarray(rows, dtype=float)

@@ -237,11 +237,13 @@ class KeyframeDatabase:
         )
         wanted = [a for a in sorted(self._index) if (agents is None or a in agents) and a not in excluded]
 
-        # 1. voting over every wanted agent's index.
+        # 1. voting over every wanted agent's index. An all-zero descriptor (nothing
+        # described) votes for nothing: it would be 0 bits from every other one.
+        described = descriptors.any(axis=1)
         codes = []
         for a in wanted:
             D, serial = self._index[a].search(descriptors, o.vote_k)
-            ok = (serial >= 0) & (D <= o.max_hamming)
+            ok = (serial >= 0) & (D <= o.max_hamming) & described[:, None]
             ok &= self._alive[np.maximum(serial, 0)]
             t = self._t_of[np.maximum(serial, 0)]
             if t_min is not None:

@@ -26,11 +26,20 @@ def match_descriptors(
     keyframe descriptor at distance <= max_hamming, strictly better than ratio times the
     second nearest (Lowe's test: look-alike descriptors inside one keyframe are
     ambiguous and dropped), and i is j's nearest query descriptor (mutual, so the
-    result is one-to-one). Returns (qi, kj) int64 index arrays of equal length.
+    result is one-to-one). All-zero descriptors (a corner the extractor could not describe,
+    e.g. within ORB's image edge: 0 bits from each other) match nothing. Returns (qi, kj)
+    int64 index arrays of equal length.
     """
+    empty = np.zeros(0, dtype=np.int64)
     if len(query) == 0 or len(keyframe) == 0:
-        empty = np.zeros(0, dtype=np.int64)
         return empty, empty
+    q_ok, k_ok = query.any(axis=1), keyframe.any(axis=1)
+    if not (q_ok.all() and k_ok.all()):
+        q_idx, k_idx = np.flatnonzero(q_ok), np.flatnonzero(k_ok)
+        if len(q_idx) == 0 or len(k_idx) == 0:
+            return empty, empty
+        qi, kj = match_descriptors(query[q_idx], keyframe[k_idx], max_hamming, ratio)
+        return q_idx[qi], k_idx[kj]
     D, I = _knn(keyframe, query, 2)
     ok = (I[:, 0] >= 0) & (D[:, 0] <= max_hamming) & (D[:, 0] < ratio * D[:, 1])
     qi = np.flatnonzero(ok)

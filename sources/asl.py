@@ -55,21 +55,26 @@ def _need(path: Path, what: str = "file") -> Path:
     return path
 
 
-def _csv_rows(path: Path, n_cols: int, columns: str) -> Iterator[tuple[int, list[str]]]:
-    """(line number, fields) of each data row: '#' comments and blank lines skipped."""
+def csv_rows(path: Path, n_cols: int, columns: str, extra_ok: bool = False) -> Iterator[tuple[int, list[str]]]:
+    """(line number, fields) of each data row of an ASL CSV: '#' comments and blank lines
+    skipped; a row of another width (more is fine with ``extra_ok``, which yields only the
+    first n_cols) or with an empty field raises ValueError naming file and line."""
     with path.open("r", encoding="utf-8", errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
             s = line.strip()
             if not s or s.startswith("#"):
                 continue
             fields = [f.strip() for f in s.split(",")]
+            if extra_ok:
+                fields = fields[:n_cols]
             if len(fields) != n_cols or not all(fields):
                 raise ValueError(f"{path}:{lineno}: expected {n_cols} comma-separated columns ({columns}), "
                                  f"got {s[:80]!r}")
             yield lineno, fields
 
 
-def _stamp(field: str, path: Path, lineno: int) -> int:
+def stamp(field: str, path: Path, lineno: int) -> int:
+    """An ASL timestamp field -> int ns; ValueError naming file and line if it is none."""
     try:
         return int(field)
     except ValueError:
@@ -89,8 +94,8 @@ def _check_increasing(t_ns: list[int], lines: list[int], path: Path) -> None:
 def read_camera_csv(path: Path) -> tuple[np.ndarray, list[str]]:
     """A camera ``data.csv`` -> (t_ns (M,) int64, file names relative to data/)."""
     t_ns, names, lines = [], [], []
-    for lineno, (ts, name) in _csv_rows(path, 2, "timestamp [ns], filename"):
-        t_ns.append(_stamp(ts, path, lineno))
+    for lineno, (ts, name) in csv_rows(path, 2, "timestamp [ns], filename"):
+        t_ns.append(stamp(ts, path, lineno))
         names.append(name)
         lines.append(lineno)
     if not t_ns:
@@ -102,8 +107,8 @@ def read_camera_csv(path: Path) -> tuple[np.ndarray, list[str]]:
 def read_imu_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """An IMU ``data.csv`` -> (t_ns (N,) int64, gyro (N, 3) rad/s, accel (N, 3) m/s^2)."""
     t_ns, vals, lines = [], [], []
-    for lineno, fields in _csv_rows(path, 7, "timestamp [ns], w_x, w_y, w_z, a_x, a_y, a_z"):
-        t_ns.append(_stamp(fields[0], path, lineno))
+    for lineno, fields in csv_rows(path, 7, "timestamp [ns], w_x, w_y, w_z, a_x, a_y, a_z"):
+        t_ns.append(stamp(fields[0], path, lineno))
         try:
             v = [float(f) for f in fields[1:]]
         except ValueError:

@@ -22,9 +22,8 @@ Per frame (every step an OpenCV call; the code here is bookkeeping):
 
 All-zero descriptors: a real ORB descriptor has about 128 of its 256 bits set, so a zero
 one is ~128 bits from any real descriptor, beyond the keyframe database's 80-bit gate.
-Two zero descriptors are 0 bits apart, though; the database's ratio test drops them as
-soon as a keyframe holds two of them (best 0 is not < ratio x second best 0), and a
-consumer can always drop them by ``descriptors.any(axis=1)``.
+Two zero descriptors are 0 bits apart, though: zenvio.places matches and votes with none
+of them (``descriptors.any(axis=1)``), and any other consumer should drop them the same way.
 """
 from __future__ import annotations
 

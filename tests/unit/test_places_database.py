@@ -201,3 +201,26 @@ def test_same_spot_revisit_without_baseline_is_accepted(scene):
         m = db.query(q.xy_n, q.descriptors, q.track_ids)
         found += bool(m) and m[0].frame_id == p
     assert found == 6
+
+
+def test_all_zero_descriptors_match_and_vote_for_nothing(scene):
+    """A corner the extractor could not describe (ORB's image edge) carries 32 zero bytes:
+    0 bits from every other such one, so matching them would pair unrelated corners."""
+    rng = np.random.default_rng(3)
+    real = rng.integers(0, 256, (40, 32), dtype=np.uint8)
+    q = real.copy()
+    k = real[::-1].copy()           # the same descriptors, in another order
+    q[5] = 0
+    k[20] = 0                       # one zero on each side: 0 bits apart, unique, mutual
+    qi, kj = match_descriptors(q, k, 80, 0.8)
+    assert 5 not in qi and 20 not in kj
+    # every other pair still found (q[19]'s partner k[20] was zeroed)
+    assert len(qi) == 38 and 19 not in qi and np.all(kj == 39 - qi)
+    assert len(match_descriptors(np.zeros((3, 32), np.uint8), k, 80, 0.8)[0]) == 0
+    # voting: a query of zero descriptors finds no keyframe, even one holding zeros
+    _, stored, _, _ = scene
+    v = stored[0]
+    zeros = np.zeros_like(v.descriptors)
+    db = KeyframeDatabase(PlacesOptions())
+    db.add(PlaceKeyframe(1, 0, 0.0, v.xy_n, zeros, v.track_ids))
+    assert db.query(v.xy_n, zeros, v.track_ids) == []
