@@ -187,7 +187,7 @@ class AgentNode:
     """The Zenoh side of one agent. Use as a context manager (the session is always closed)."""
 
     def __init__(self, options: NodeOptions, zenoh_options: ZenohOptions, sink: PeerSink | None = None,
-                 events: EventLog | None = None, info: messages.AgentInfo | None = None):
+                 events: EventLog | None = None, info: messages.AgentInfo | None = None, live=None):
         self.options = options
         self.zenoh_options = zenoh_options
         self.sink = sink if sink is not None else PeerInbox()
@@ -212,7 +212,11 @@ class AgentNode:
         self._publishers: dict[str, object] = {}
         self._want_info = threading.Event()
         self.last_merge: messages.MergeResult | None = None  # the hub's latest (hub/service/merge_trigger.py)
-        self.last_pose: tuple | None = None  # (t, q_ItoG, p_IinG) of the latest frame
+        # a live view (zenvio.protocol.foxglove_live.FoxgloveView or None): the latest pose, the
+        # published summaries' SLAM points and the merges heard are logged to it (never blocks)
+        self.live = live
+        self._live_failed = False
+        self._last_pose: tuple | None = None
         self.impairment = Impairment(options.drop_prob, options.impair_seed, options.agent_id)
 
     # ------------------------------------------------------------------ lifecycle
@@ -323,6 +327,8 @@ class AgentNode:
             return
         if kind == "MergeResult" and (self.last_merge is None or msg.seq >= self.last_merge.seq):
             self.last_merge = msg
+        if kind == "MergeResult" and self.live is not None:
+            self._to_live("log_merge", msg)
         getattr(self.sink, _SINK_METHOD[kind])(msg)
 
     def _handle_alive(self, key: str, joined: bool) -> None:
@@ -405,6 +411,8 @@ class AgentNode:
             raise ValueError(f"this node does not publish {kind}")
         pub.put(data)
         self.meter.sent(kind, len(data))
+        if kind == "StateSummary" and self.live is not None:
+            self._to_live("log_state", msg)
         if kind == "Keyframe" and self.options.serve_keyframe_history:
             with self.history_lock:
                 self.keyframe_history.append(msg)
@@ -470,6 +478,37 @@ class AgentNode:
         if hasattr(self.sink, "stats_report"):
             out["shares"] = self.sink.stats_report()
         return out
+
+    @property
+    def last_pose(self) -> tuple | None:
+        """(t, q_ItoG, p_IinG) of the latest frame (set by the source loops, also logged to ``live``)."""
+        return self._last_pose
+
+    @last_pose.setter
+    def last_pose(self, pose: tuple | None) -> None:
+        self._last_pose = pose
+        if self.live is not None and pose is not None:
+            self._to_live("log_pose", self.options.agent_id, pose[0], pose[2], pose[1])
+
+    def log_peer_frames(self, t: float, frames: dict) -> None:
+        """The peers' frames this agent aligned (own-frame cooperation) to the live view:
+        {peer id: (R_peerToOwn (3, 3), p_peerInOwn (3,))}."""
+        if self.live is not None and frames:
+            Ts = {}
+            for j, (R, p) in frames.items():
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = R, p
+                Ts[j] = T
+            self._to_live("log_peer_frames", self.options.agent_id, t, Ts)
+
+    def _to_live(self, method: str, *args) -> None:
+        """One call on the live view; a failing view is logged once and never stops the agent."""
+        try:
+            getattr(self.live, method)(*args)
+        except Exception as exc:
+            if not self._live_failed:
+                self._live_failed = True
+                log.warning("agent %s: live view %s failed: %s", self.options.agent_id, method, exc)
 
     def merge_report(self) -> dict | None:
         """This agent's transform into the common (root) frame from the hub's latest

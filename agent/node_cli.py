@@ -5,8 +5,10 @@ runs it alone, as fleets start their agents.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -18,12 +20,15 @@ from zenvio.agent.node import AgentNode, NodeOptions, run_source, run_synthetic,
 from zenvio.agent.node_fusion import run_cooperative_source
 from zenvio.agent.shares import ShareAssembler
 from zenvio.agent.variants import DISTRIBUTED, SINGLE_AGENT, check_variant, is_distributed
+from zenvio.console import Progress
 from zenvio.lifecycle import EventLog, add_exit_with_parent_arg, run_one, stop_event
+from zenvio.protocol.foxglove_live import add_foxglove_arg, view_from_args
 from zenvio.protocol.messages import AgentInfo
 from zenvio.protocol.recording import read_sensors
 from zenvio.protocol.zenoh_config import add_zenoh_args, zenoh_options_from_args
 from zenvio.sim.cli import add_source_args, config_from_args
 from zenvio.sim.simulate import simulate
+from zenvio.trajectory_files import estimate_path, write_openvins, write_tum
 
 log = logging.getLogger(__name__)
 
@@ -56,12 +61,81 @@ def load_agent_sensors(args):
     raise ValueError(f"--agent {args.agent}: the source has agents {[s.agent_id for s in sensors]}")
 
 
-def write_estimates(path, run, t0_ns: int = 0) -> None:
-    """The run's estimates as .npz; ``t0_ns``: the source clock at t = 0 (a dataset's epoch)."""
+def write_estimates(path, run, t0_ns: int = 0, agent_id="0", with_cov: bool = False) -> list[Path]:
+    """The run's estimates: a path ending in ``.npz`` gets every array (what ``zenvio fleet``
+    reads back), any other path is a folder that gets ``agent_<id>.tum`` (and with
+    ``with_cov`` ``agent_<id>_cov.txt``, OpenVINS' covariance columns) with every estimate
+    on the source's clock (zenvio.trajectory_files.estimate_path). ``t0_ns``: the source
+    clock at t = 0 (a dataset's epoch). -> the files written."""
     est = run.estimates
-    np.savez(path, t=est.t, q_ItoG=est.q_ItoG, p_IinG=est.p_IinG, covariance=est.covariance,
-             frame_time_s=run.frame_time_s, wall_s=run.wall_s, sim_duration_s=run.sim_duration_s,
-             t0_ns=np.int64(t0_ns))
+    if str(path).endswith(".npz"):
+        np.savez(path, t=est.t, q_ItoG=est.q_ItoG, p_IinG=est.p_IinG, covariance=est.covariance,
+                 frame_time_s=run.frame_time_s, wall_s=run.wall_s, sim_duration_s=run.sim_duration_s,
+                 t0_ns=np.int64(t0_ns))
+        return [Path(path)]
+    t = np.asarray(est.t, dtype=float) + int(t0_ns) * 1e-9
+    paths = [estimate_path(path, agent_id)]
+    write_tum(paths[0], t, est.p_IinG, est.q_ItoG)
+    if with_cov:
+        paths.append(estimate_path(path, agent_id, "cov"))
+        write_openvins(paths[1], t, est.p_IinG, est.q_ItoG, est.covariance)
+    return paths
+
+
+def _rate(nbytes: float) -> str:
+    for unit in ("B", "kB", "MB"):
+        if nbytes < 1000 or unit == "MB":
+            return f"{nbytes:.0f} {unit}/s" if unit == "B" else f"{nbytes:.1f} {unit}/s"
+        nbytes /= 1000
+    return ""
+
+
+def agent_status(node: AgentNode, label: str, sensors=None, synthetic_hz: float = 10.0,
+                 quiet: bool = False) -> Progress | None:
+    """The status line of ``zenvio agent`` as a ``progress(k, n)`` callback (zenvio.console):
+    frames done / total, sensor seconds per wall second ("1.0x real time"), peers heard, the
+    hub's last merge (once one was heard), uplink (bytes/s published since the last line).
+    A line at most twice a second on a terminal, every 5 s and each quarter off one, a last
+    one at the end; None with -q."""
+    if quiet:
+        return None
+    times = [f.t for f in sensors.frames] if sensors is not None else None
+    state = {"k": 0, "wall0": None, "t0": None, "sent": 0, "at": None, "merge_seq": None, "merge_at": None}
+
+    def sensor_seconds(k: int) -> float:
+        if times is not None:
+            return float(times[min(k, len(times)) - 1] - times[0]) if k > 1 else 0.0
+        if node.last_pose is not None:  # a stream from Zenoh: the latest frame's time
+            state["t0"] = node.last_pose[0] if state["t0"] is None else state["t0"]
+            return float(node.last_pose[0] - state["t0"])
+        return (k - 1) / synthetic_hz if k > 1 else 0.0  # --synthetic
+
+    def text() -> str:
+        now = time.monotonic()
+        wall = now - state["wall0"]
+        parts = [f"{sensor_seconds(state['k']) / wall:.2f}x real time" if wall > 0.1 else "-x real time",
+                 f"{len(node.agents_alive())} peers"]
+        m = node.last_merge
+        if m is not None:
+            if m.seq != state["merge_seq"]:
+                state["merge_seq"], state["merge_at"] = m.seq, now
+            parts.append(f"merge #{m.seq} {now - state['merge_at']:.0f} s ago")
+        sent = node.meter.totals()["sent"][0]
+        dt = now - (state["at"] if state["at"] is not None else state["wall0"])
+        parts.append(f"uplink {_rate((sent - state['sent']) / dt) if dt > 0 else '-'}")
+        state["sent"], state["at"] = sent, now
+        return ", ".join(parts)
+
+    bar = Progress(label, status=text)
+
+    def progress(k: int, n: int) -> None:
+        if state["wall0"] is None:
+            state["wall0"] = time.monotonic()
+        state["k"] = k
+        bar(k, n)
+
+    progress.close = bar.close
+    return progress
 
 
 def main(args) -> int:
@@ -75,6 +149,8 @@ def main(args) -> int:
                           delay_ms=args.delay_ms, impair_seed=args.impair_seed, max_lead_s=args.max_lead,
                           lead_timeout_s=args.lead_timeout, hub_history_s=args.hub_history,
                           serve_keyframe_history=not args.no_keyframe_history)
+    if args.estimates_cov and (not args.estimates or str(args.estimates).endswith(".npz")):
+        raise ValueError("--estimates-cov adds a covariance file beside --estimates DIR (a folder, not .npz)")
     if args.sensors_from_zenoh and (args.input or args.dataset or args.synthetic is not None):
         raise ValueError("--sensors-from-zenoh takes the sensors from Zenoh: drop --input / --dataset / --synthetic")
     cooperative = is_distributed(options.variant)
@@ -91,17 +167,24 @@ def main(args) -> int:
         info = AgentInfo(agent_id, "agent", options.software_version, ["state", "keyframe", "window", "history"],
                          sensors.calibration, options.variant, sensors.frame_mode)
     last_progress = [0.0]
+    status = [None]  # the console's status line (agent_status), once the node is up
 
     def progress(k, n):
         now = time.monotonic()
         if k == n or now - last_progress[0] > 0.5:
             last_progress[0] = now
             events.emit("progress", id=agent_id, frame=k, frames=n)
+        if status[0] is not None:
+            status[0](k, n)
 
     result = {}
     wall0 = time.monotonic()
     sink = ShareAssembler(agent_id) if cooperative else None
-    with AgentNode(options, zopts, sink=sink, events=events, info=info) as node:
+    live = view_from_args(args, f"zenvio agent {agent_id}", agents=[agent_id])  # --foxglove: a live view
+    if live is not None:
+        print(f"zenvio agent {agent_id}: Foxglove live view on {live.url}", file=sys.stderr, flush=True)
+    with live or contextlib.nullcontext(), AgentNode(options, zopts, sink=sink, events=events, info=info,
+                                                     live=live) as node:
         if options.wait_peers:
             ok = node.wait_for_agents(options.wait_peers, options.wait_timeout_s, stop)
             events.emit("peers", id=agent_id, ok=ok, alive=sorted(node.agents_alive()))
@@ -112,6 +195,8 @@ def main(args) -> int:
             ok = node.wait_for_sensor_subscribers(options.wait_timeout_s, stop)
             events.emit("sensor_subscribers", id=agent_id, ok=ok)
         events.emit("start", id=agent_id)
+        status[0] = agent_status(node, f"agent {agent_id} [{options.variant}]", sensors,
+                                 quiet=getattr(args, "quiet", False))
         if options.sensors_from_zenoh:
             result = run_zenoh_source(node, stop, progress=progress)
         elif sensors is None:
@@ -122,6 +207,8 @@ def main(args) -> int:
         else:
             result = run_source(node, sensors, stop, progress=progress)
         events.emit("source_done", id=agent_id, frames=result["frames_done"], frames_total=result["frames_total"])
+        if status[0] is not None:
+            status[0].close()  # the final line (an interrupted run, or a stream of unknown length)
         # Stay up a little (or until signalled with --stay) so that peers get our last
         # messages and our history queryable keeps answering.
         end = time.monotonic() + options.linger_s
@@ -139,7 +226,8 @@ def main(args) -> int:
         if cooperative:
             report["counters"] = run.counters
         if args.estimates:
-            write_estimates(args.estimates, run, sensors.t0_ns if sensors is not None else 0)
+            write_estimates(args.estimates, run, sensors.t0_ns if sensors is not None else 0, agent_id,
+                            args.estimates_cov)
             report["estimates"] = str(args.estimates)
     if frontend is not None:
         report["frames"] = frontend["frames"]
@@ -205,8 +293,13 @@ def register(subparsers) -> None:
     p.add_argument("--stay", action="store_true", help="stay up after the source ends until SIGINT/SIGTERM")
     add_exit_with_parent_arg(p)
     p.add_argument("--report", metavar="FILE.json", help="per-agent report (bandwidth, counts)")
-    p.add_argument("--estimates", metavar="FILE.npz", help="write the estimated trajectory here")
+    p.add_argument("--estimates", metavar="DIR|FILE.npz",
+                   help="write the estimated trajectory: DIR/agent_<id>.tum (TUM, the source's clock), or every "
+                        "array into FILE.npz")
+    p.add_argument("--estimates-cov", action="store_true",
+                   help="with --estimates DIR: also DIR/agent_<id>_cov.txt (OpenVINS' covariance columns)")
     p.add_argument("--events", metavar="FILE.jsonl", help="JSON-lines events (join/leave/progress) for a parent")
+    add_foxglove_arg(p)
     add_zenoh_args(p)
     p.set_defaults(func=main)
 
@@ -218,6 +311,4 @@ def standalone(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(standalone())

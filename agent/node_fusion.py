@@ -158,6 +158,9 @@ def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_hi
                 node.publish(share.keyframe)
             node.publish(share.summary)  # last: the receiver assembles on it
             seq_sent += 1
+            if node.live is not None and agent.peer_frames:  # own frames: the peers aligned so far
+                node.log_peer_frames(float(frame.t), {str(j): (pf.transform.R, pf.transform.t)
+                                                      for j, pf in agent.peer_frames.items() if pf.aligned})
             if hub_history is not None:
                 hub_history.offer(float(frame.t), share.keyframe)
         elif st is not None and windows.due(st, num_clones):

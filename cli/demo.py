@@ -15,29 +15,28 @@ logs every agent's state summaries (live pose and trail, SLAM points), keyframes
 hub's merge events (which re-place each agent's frame in the root's) into one rerun
 recording, tee'd to ``fleet.rrd`` in the report folder; after the run it adds each
 agent's whole estimated trajectory. Without ``--rerun`` the same recording is saved
-(mode ``save``) and nothing is streamed.
+(mode ``save``) and nothing is streamed. ``--foxglove [PORT]`` serves the same live view to
+Foxglove too (zenvio.protocol.foxglove_live, through zenvio.cli.live_view.TeeVisualizer).
 """
 from __future__ import annotations
 
 import argparse
 import logging
-import queue
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
-from scipy.spatial.transform import Rotation
 
 from zenvio.agent.variants import check_variant
 from zenvio.cli.fleet import FleetOptions, load_estimates, run_fleet
+
+# the live view moved to zenvio.cli.live_view (zenvio fleet uses it too); kept importable from here
+from zenvio.cli.live_view import LiveFleetView, attach_live_view, with_foxglove  # noqa: F401
 from zenvio.cli.run import simulate_record_and_evaluate
 from zenvio.eval.report import merged_frame_metrics, write_json
-from zenvio.eval.rerun_log import add_rerun_args, agent_path, visualizer_from_args
-from zenvio.protocol import codec, keys
-from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_port, loopback_endpoint
+from zenvio.eval.rerun_log import add_rerun_args, visualizer_from_args
+from zenvio.protocol.foxglove_live import add_foxglove_arg, view_from_args
 from zenvio.sim.scenario import load_scenario
 from zenvio.sim.simulate import simulate
 from zenvio.sim.simulation_file import write_recording
@@ -97,115 +96,6 @@ def fleet_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-class LiveFleetView:
-    """Fleet traffic over Zenoh -> a RunVisualizer, while the fleet runs.
-
-    A peer session listening on ``endpoint`` (the agents and the hub connect to it)
-    subscribes to ``zv/<fleet>/agent/*/{state,keyframe}`` and ``zv/<fleet>/hub/merge``;
-    the callbacks only enqueue (ARCHITECTURE.md "Zenoh"), one thread decodes and logs: a live pose per
-    StateSummary (``world/agent/<id>/pose``), its SLAM points (``.../slam``, at sim time),
-    a point per Keyframe (``.../keyframes``) and per MergeResult a row on
-    ``events/merge`` that places every merged agent's frame in the root's (the viewer
-    world). Sim time of a merge: the newest state time seen. counts: messages logged per
-    type; skipped: ones that could not be logged (non-integer agent id, bad payload).
-    """
-
-    def __init__(self, viz, fleet: str, port: int | None = None):
-        self.viz, self.fleet = viz, fleet
-        self.port = port or free_tcp_port()
-        self.endpoint = loopback_endpoint(self.port)
-        self.counts = {"StateSummary": 0, "Keyframe": 0, "MergeResult": 0}
-        self.skipped = 0
-        self.merges: list[dict] = []
-        self.t_latest = 0.0
-        self._q: queue.Queue = queue.Queue(maxsize=20000)
-        self._session = zenoh.open(build_config(ZenohOptions(listen=[self.endpoint])))
-        self._subs = [self._session.declare_subscriber(keys.all_agents_key(fleet, t), self._on_sample)
-                      for t in ("state", "keyframe")]
-        self._subs.append(self._session.declare_subscriber(keys.hub_key(fleet, "merge"), self._on_sample))
-        self._thread = threading.Thread(target=self._work, name="zenvio-demo-live", daemon=True)
-        self._thread.start()
-
-    def connect_args(self) -> list[str]:
-        """The flags that make an agent or the hub connect to this view."""
-        return ["--connect", self.endpoint]
-
-    def _on_sample(self, sample) -> None:
-        try:
-            self._q.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
-        except queue.Full:
-            self.skipped += 1  # the view falls behind; the fleet never waits on it
-
-    def _work(self) -> None:
-        while True:
-            item = self._q.get()
-            if item is None:
-                return
-            key, payload = item
-            try:
-                kind = keys.parse_key(key).message_type
-                msg = codec.decode(kind, payload)
-                getattr(self, f"_log_{kind}")(msg)
-                self.counts[kind] += 1
-            except Exception as exc:  # a bad message or id: counted, logged once
-                if not self.skipped:
-                    log.warning("live view: %s not logged: %s", key, exc)
-                self.skipped += 1
-
-    def _log_StateSummary(self, m) -> None:
-        aid = int(m.agent_id)
-        q, p = m.imu_state[:4], m.imu_state[4:7]
-        self.t_latest = max(self.t_latest, float(m.t))
-        self.viz.log_pose(aid, float(m.t), p, q)
-        if len(m.slam_p_FinG):
-            self.viz.log_landmarks(m.slam_p_FinG, colors=self.viz.agent_color(aid),
-                                   entity=agent_path(aid, "slam"), t=float(m.t))
-
-    def _log_Keyframe(self, m) -> None:
-        self.viz.log_keyframe(int(m.agent_id), int(m.frame_id), float(m.t), m.p_IinG, m.q_ItoG)
-
-    def _log_MergeResult(self, m) -> None:
-        transforms = {}
-        for tr in m.transforms:
-            T = np.eye(4)
-            T[:3, :3] = Rotation.from_quat(tr.q_AtoRoot).as_matrix()
-            T[:3, 3] = tr.p_AinRoot
-            transforms[int(tr.agent_id)] = T
-        text = (f"merge {m.seq}: root {m.root_agent}, merged {sorted(transforms)}, "
-                f"{m.common_features} common features")
-        self.viz.log_merge_event(self.t_latest, text, transforms)
-        self.merges.append({"seq": int(m.seq), "t": self.t_latest, "merged": sorted(transforms)})
-
-    def log_estimates(self, workdir: Path) -> int:
-        """After the run: each agent's whole estimated trajectory (own frame) from the
-        fleet's ``agent_<id>.npz``; returns how many agents were logged."""
-
-        n = 0
-        for path in sorted(Path(workdir).glob("agent_*.npz")):
-            est = load_estimates(path)[0]
-            aid = int(path.stem.split("_")[1])
-            cov = est.covariance if np.shape(est.covariance) == (len(est.t), 6, 6) else None
-            self.viz.log_estimate(aid, est.t, est.p_IinG, est.q_ItoG, cov, frame="own")
-            n += 1
-        return n
-
-    def close(self, timeout_s: float = 10.0) -> None:
-        """Stop listening, log what is queued, finish the recording."""
-        for s in self._subs:
-            s.undeclare()
-        self._session.close()
-        self._q.put(None)
-        self._thread.join(timeout_s)
-        self.viz.close()
-
-
-def attach_live_view(options, live: LiveFleetView | None) -> None:
-    """Make the fleet's agents and hub (zenvio.fleet.FleetOptions) connect to ``live``."""
-    if live is not None:
-        options.extra_agent_args = [*options.extra_agent_args, *live.connect_args()]
-        options.extra_hub_args = [*options.extra_hub_args, *live.connect_args()]
-
-
 def compare_initialization(recording: Path, report: dict, workdir: Path) -> None:
     """When the hub's last merge was CM-refined, also judge the agents in the merged frame
     of its 4-dof initialization: ``merged_frame_initialization`` per agent row and
@@ -238,7 +128,8 @@ def run_fleet_part(args, out: Path, live: LiveFleetView | None = None) -> dict:
     print(f"[2/4] fleet: {config.agents.count} agent processes + hub over Zenoh (loopback, "
           f"variant {args.fleet_variant}); traffic -> {out / 'traffic.mcap'}", file=sys.stderr)
     options = FleetOptions(variant=args.fleet_variant, fleet="demo", hub=True, workdir=str(out / "fleet"),
-                           record=str(out / "traffic.mcap"), speed=args.speed)
+                           record=str(out / "traffic.mcap"), speed=args.speed,
+                           estimates=str((out / "estimates" / "fleet").resolve()))
     attach_live_view(options, live)
     result = run_fleet(recording, options)
     if live is not None:
@@ -255,13 +146,16 @@ def main(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     variants = available_variants([v.strip() for v in args.variants.split(",") if v.strip()])
     t0 = time.perf_counter()
-    live = None
+    live = fox = None
     if not args.no_fleet:
         args.rerun = args.rerun or "save"
         viz = visualizer_from_args(args, out / "fleet.rrd", application_id="zenvio-demo")
-        live = LiveFleetView(viz, "demo")
+        fox = view_from_args(args, "zenvio demo")  # --foxglove: the same live view, served to Foxglove too
+        live = LiveFleetView(with_foxglove(viz, fox), "demo")
         if viz.mode != "save":
             print(f"rerun {viz.mode}: {viz.url} (also saved to {out / 'fleet.rrd'})", file=sys.stderr)
+        if fox is not None:
+            print(f"Foxglove live view on {fox.url}", file=sys.stderr)
     try:
         fleet_report = run_fleet_part(args, out, live) if not args.no_fleet else None
     finally:
@@ -270,6 +164,8 @@ def main(args: argparse.Namespace) -> int:
     if fleet_report is not None:
         fleet_report["live_view"] = {"mode": live.viz.mode, "url": live.viz.url, "rrd": str(out / "fleet.rrd"),
                                      "logged": dict(live.counts), "skipped": live.skipped, "merges": live.merges}
+        if fox is not None:
+            fleet_report["live_view"]["foxglove_url"] = fox.url
         write_json(out / "report_fleet.json", fleet_report)
 
     config = load_scenario(args.scenario, duration_s=args.inprocess_duration)
@@ -288,7 +184,8 @@ def main(args: argparse.Namespace) -> int:
     print("Estimators in one process (shared frames):")
     print(summary_table(reports))
     print(f"\nreport folder: {out} — report.json, report_fleet.json, report_<variant>.json, plots/, "
-          f"recording_fleet.mcap, recording.mcap, traffic.mcap, fleet.rrd, run.rrd ({time.perf_counter() - t0:.0f} s)")
+          f"recording_fleet.mcap, recording.mcap, traffic.mcap, fleet.rrd, run.rrd, run.mcap "
+          f"({time.perf_counter() - t0:.0f} s)")
     return 0
 
 
@@ -316,4 +213,5 @@ def register(subparsers) -> None:
     p.add_argument("--no-fleet", action="store_true", help="skip the fleet part (in-process comparison only)")
 
     add_rerun_args(p)  # the fleet's live view; fleet.rrd is saved in every mode
+    add_foxglove_arg(p)  # ... and served to Foxglove
     p.set_defaults(func=main)

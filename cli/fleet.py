@@ -31,8 +31,11 @@ import zenvio.eval.report as er
 from zenvio.agent.dataset_sensors import add_dataset_args
 from zenvio.agent.fusion.options import CLI_WEIGHTS
 from zenvio.agent.variants import DISTRIBUTED, SINGLE_AGENT, check_variant, is_distributed
+from zenvio.cli.live_view import LiveFleetView, attach_live_view
+from zenvio.eval.estimate_files import add_estimates_args, write_estimate_files
 from zenvio.eval.report import mean_dicts, merged_frame_metrics, write_json
 from zenvio.lifecycle import run_one
+from zenvio.protocol.foxglove_live import add_foxglove_arg, view_from_args
 from zenvio.protocol.keys import fleet_all_key, validate_name
 from zenvio.protocol.recording import read_sensors
 from zenvio.protocol.traffic import record
@@ -74,6 +77,9 @@ class FleetOptions:
     datasets: list[str] = field(default_factory=list)
     camera: str = "cam0"
     calibration: str | None = None
+    # TUM files of every agent's estimate (zenvio.eval.estimate_files), +covariance files
+    estimates: str | None = None
+    estimates_cov: bool = False
 
     def __post_init__(self):
         if self.variant.startswith("ce-"):
@@ -92,7 +98,10 @@ class Fleet:
 
     def __init__(self, recording: Path, agent_ids: list[int], options: FleetOptions, workdir: Path):
         validate_name(options.fleet, "fleet")
-        self.recording, self.agent_ids, self.options, self.workdir = recording, agent_ids, options, workdir
+        # Children run with another cwd (the package root): every path handed to them is absolute.
+        recording = Path(recording).resolve() if recording is not None else None
+        self.recording, self.agent_ids, self.options, self.workdir = recording, agent_ids, options, \
+            Path(workdir).resolve()
         self.ports = [free_tcp_port() for _ in agent_ids]
         self.procs: dict[int, subprocess.Popen] = {}
         self.extra_connect: list[int] = []
@@ -267,14 +276,14 @@ def load_estimates(path: Path):
 def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | None = None) -> dict:
     """Run every agent of ``recording`` as its own process; returns {"report", "exit_codes", ...}."""
     stop = stop or threading.Event()
-    workdir = Path(options.workdir) if options.workdir else Path(tempfile.mkdtemp(prefix="zenvio-fleet-"))
+    workdir = Path(options.workdir).resolve() if options.workdir else Path(tempfile.mkdtemp(prefix="zenvio-fleet-"))
     workdir.mkdir(parents=True, exist_ok=True)
     if isinstance(recording, int):  # synthetic wiring run with this many agents
         ids, recording = list(range(recording)), None
     elif options.datasets:  # one agent per dataset folder
         ids, recording = list(range(len(options.datasets))), None
     else:
-        recording = Path(recording)
+        recording = Path(recording).resolve()
         if not recording.is_file():
             raise FileNotFoundError(f"--input: no such recording: {recording}")
         ids = agent_ids_of(recording)
@@ -341,6 +350,13 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
         for key in ("counters", "shares", "impairment", "frames", "frontend"):
             if key in rep:
                 row[key] = rep[key]
+    if options.estimates and results:
+        truths = er.truths_of_datasets(options.datasets, results) if options.datasets else \
+            er.truths_of_recording(recording) if recording is not None else {}
+        for aid, r in sorted(results.items()):
+            write_estimate_files(options.estimates, aid, r["estimates"], truths.get(int(aid)), r["t0_ns"],
+                                 options.estimates_cov)
+        report["estimates"] = str(options.estimates)
     if hub_summary is not None:
         report["hub"] = hub_summary
         _merge_into_rows(report.get("agents", []), hub_summary, results)
@@ -430,7 +446,7 @@ def _source_recording(args, workdir: Path):
     if args.dataset:
         return None  # the agents read their dataset folders themselves
     if args.input:
-        return Path(args.input)
+        return Path(args.input).resolve()
 
     path = workdir / "recording.mcap"
     write_recording(path, simulate(config_from_args(args), int(getattr(args, "seed", 0) or 0)))
@@ -439,16 +455,22 @@ def _source_recording(args, workdir: Path):
 
 def main(args) -> int:
     check_variant(args.variant, SINGLE_AGENT + DISTRIBUTED, "--variant")
-    workdir = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="zenvio-fleet-"))
+    # absolute: the agents and the hub run with another cwd
+    workdir = Path(args.workdir).resolve() if args.workdir else Path(tempfile.mkdtemp(prefix="zenvio-fleet-"))
     workdir.mkdir(parents=True, exist_ok=True)
     options = FleetOptions(variant=args.variant, fleet=args.fleet, speed=None if args.fast else args.speed,
                            state_hz=args.state_hz, keyframe_hz=args.keyframe_hz, window_s=args.window_s,
-                           record=args.record, workdir=str(workdir), quiet=args.quiet,
+                           record=str(Path(args.record).resolve()) if args.record else None,
+                           workdir=str(workdir), quiet=args.quiet,
                            synthetic_s=args.synthetic if args.synthetic_agents else None, hub=args.hub,
                            hub_consolidation_s=args.hub_consolidation, share_hz=args.share_hz,
                            drop_prob=args.drop, delay_ms=args.delay_ms, impair_seed=args.impair_seed,
                            max_lead_s=args.max_lead, ci_weights=args.ci_weights, datasets=list(args.dataset),
-                           camera=args.camera, calibration=args.calibration)
+                           camera=args.camera, calibration=args.calibration,
+                           estimates=str(Path(args.estimates).resolve()) if args.estimates else None,
+                           estimates_cov=args.estimates_cov)
+    if args.estimates_cov and not args.estimates:
+        raise ValueError("--estimates-cov adds covariance files beside --estimates DIR: give --estimates")
     if args.dataset and args.input:
         raise ValueError("--input and --dataset are two sources: give one")
     stop = threading.Event()
@@ -456,6 +478,11 @@ def main(args) -> int:
     def on_signal(signum, _frame):
         stop.set()
 
+    fox = view_from_args(args, "zenvio fleet")  # --foxglove: the fleet's traffic served live
+    live = LiveFleetView(fox, options.fleet) if fox is not None else None
+    attach_live_view(options, live)  # the agents and the hub connect to the view's session
+    if fox is not None:
+        print(f"zenvio fleet: Foxglove live view on {fox.url}", file=sys.stderr, flush=True)
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         recording = _source_recording(args, workdir)
@@ -463,13 +490,19 @@ def main(args) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        if live is not None:
+            live.close()
     write_json(args.report, out["report"])
     if stop.is_set():
         print("zenvio fleet: interrupted; agents stopped", file=sys.stderr)
         return 130
     bad = {a: c for a, c in out["exit_codes"].items() if c != 0}
+    if bad:  # no accuracy line: it would read "ATE nan m"
+        _print_failures(bad, Path(out["workdir"]))
+        return 1
     avg = out["report"].get("average", {})
-    print(f"{args.variant} (fleet of {len(out['exit_codes'])}): ATE {avg.get('ate_pos_m', float('nan')):.3f} m, "
+    ate = f"ATE {avg['ate_pos_m']:.3f} m, " if "ate_pos_m" in avg else "no ATE (no estimates judged), "
+    print(f"{args.variant} (fleet of {len(out['exit_codes'])}): {ate}"
           f"uplink {avg.get('bandwidth', {}).get('sent_Bps', float('nan')) / 1e3:.1f} kB/s per agent -> {args.report}")
     hub = out["report"].get("hub")
     if hub is not None:
@@ -477,13 +510,25 @@ def main(args) -> int:
         print(f"hub: {sum(hub.get('windows_stored', {}).values())} windows stored, recovered "
               f"{hub.get('recovered_total', 0)}, {hub.get('merges', 0)} merges; last merge root "
               f"{merge.get('root')} with {sorted(merge.get('transforms', {}))}", file=sys.stderr)
-    if bad:
-        print(f"zenvio fleet: agents exited with errors {bad}; logs in {out['workdir']}", file=sys.stderr)
-        return 1
     if hub is not None and hub.get("exit_code") not in (0, None):
         print(f"zenvio fleet: the hub exited with {hub['exit_code']}; log in {out['workdir']}/hub.log", file=sys.stderr)
         return 1
     return 0
+
+
+def _print_failures(bad: dict[int, int], workdir: Path) -> None:
+    """One line naming the failed agents, their exit codes and logs; then each log's last line."""
+    logs = {aid: workdir / f"agent_{aid}.log" for aid in sorted(bad)}
+    what = ", ".join(f"agent {aid} (exit {bad[aid]})" for aid in sorted(bad))
+    print(f"zenvio fleet: error: {len(bad)} agent(s) failed: {what}; logs: "
+          f"{', '.join(str(p) for p in logs.values())}", file=sys.stderr)
+    for aid, path in logs.items():
+        try:
+            lines = [ln for ln in path.read_text(encoding="utf-8", errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            continue
+        if lines:
+            print(f"  agent {aid}: {lines[-1].strip()[:300]}", file=sys.stderr)
 
 
 def register(subparsers) -> None:
@@ -499,6 +544,7 @@ def register(subparsers) -> None:
     p.add_argument("--hub-consolidation", type=float, default=2.0, metavar="S",
                    help="with --hub: the hub's consolidation period, s")
     p.add_argument("--record", metavar="FILE.mcap", help="record the fleet's Zenoh traffic here")
+    add_estimates_args(p)
     p.add_argument("--report", required=True, metavar="FILE.json", help="where to write the report")
     p.add_argument("--fleet", default="fleet", help="fleet name on the wire")
     pace = p.add_mutually_exclusive_group()
@@ -520,7 +566,8 @@ def register(subparsers) -> None:
                       help="lockstep: an agent runs at most S s of sensor time ahead of the peers it hears "
                       "(0 = off; default 0.6)")
     p.add_argument("--workdir", metavar="DIR", help="keep agents' logs, reports and trajectories here")
-    p.add_argument("-q", "--quiet", action="store_true")
+    add_foxglove_arg(p)
+    # -q/--quiet: the top-level flag (zenvio.lifecycle), accepted after the subcommand too
     p.add_argument("--synthetic-agents", type=int, metavar="N",
                    help="wiring run: N agents with synthetic sources (no estimator, no evaluation)")
     p.add_argument("--synthetic", type=float, default=10.0, metavar="S", help="length of the synthetic sources, s")

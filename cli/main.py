@@ -16,7 +16,7 @@ from collections.abc import Callable
 from types import ModuleType
 
 from zenvio import __version__
-from zenvio.lifecycle import VERBOSE_FLAGS, command_parser, dispatch, verbose_first
+from zenvio.lifecycle import GLOBAL_FLAGS, command_parser, dispatch, global_flags_first
 
 
 # Function-local imports, on purpose: see the module docstring (import cost).
@@ -89,13 +89,13 @@ def build_parser(only: str | None = None):
 
 
 def _command_of(argv: list[str]) -> str | None:
-    """The subcommand named on the command line (the first argument that is not -v)."""
-    rest = [a for a in argv if a not in VERBOSE_FLAGS]
+    """The subcommand named on the command line (the first argument that is not -v / -q)."""
+    rest = [a for a in argv if a not in GLOBAL_FLAGS]
     return rest[0] if rest and rest[0] in COMMANDS else None
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = verbose_first(list(sys.argv[1:] if argv is None else argv))
+    argv = global_flags_first(list(sys.argv[1:] if argv is None else argv))
     parser = build_parser(_command_of(argv))
     return dispatch(parser, parser.parse_args(argv))
 

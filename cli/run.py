@@ -10,7 +10,6 @@ import argparse
 import dataclasses
 import logging
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,14 +19,17 @@ from zenvio.agent.fusion.inprocess import run_fleet_inprocess
 from zenvio.agent.fusion.options import CLI_WEIGHTS, FusionOptions
 from zenvio.agent.pipeline import AgentRun, run_agent
 from zenvio.agent.variants import CENTRALIZED, DISTRIBUTED, check_variant, is_distributed
+from zenvio.console import Progress
 from zenvio.eval.datasets import read_asl_truth, truth_in_own_frame
+from zenvio.eval.estimate_files import add_estimates_args, write_estimate_files
+from zenvio.eval.mcap_export import export_run_mcap, write_run_mcap
 from zenvio.eval.plots import plot_errors, plot_nees, plot_trajectories
-from zenvio.eval.report import evaluate_agent, run_report, write_json
+from zenvio.eval.report import evaluate_agent, run_report, shared_segments, write_json
 from zenvio.eval.rerun_log import write_run_rrd
 from zenvio.protocol.recording import read_sensors
 from zenvio.sim.cli import add_source_args, config_from_args
 from zenvio.sim.simulate import simulate
-from zenvio.sim.simulation_file import has_truth, read_truth, write_recording
+from zenvio.sim.simulation_file import has_truth, read_scenario, read_truth, write_recording
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +45,7 @@ class SeedRun:
     truths: list  # list[zenvio.sim.types.AgentTruth | None], same order as runs
     sensors: list  # list[AgentSensors]
     frontends: list | None = None  # list[dict]: zenvio.agent.dataset_sensors' front-end reports
+    landmarks: object = None  # zenvio.sim.types.Landmarks of a simulated source (None: a dataset's)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -64,24 +67,9 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def _progress_printer(label: str, stream=sys.stderr):
-    """Progress on one line on a terminal; a line per quarter when logging to a file."""
-    tty = stream.isatty()
-    state = {"last": 0.0, "quarter": 0}
-
-    def progress(k: int, n: int) -> None:
-        pct = 100.0 * k / max(n, 1)
-        if tty:
-            now = time.monotonic()
-            if k == n or now - state["last"] > 0.5:
-                state["last"] = now
-                end = "\n" if k == n else "\r"
-                print(f"  {label}: frame {k}/{n} ({pct:5.1f} %)", end=end, file=stream, flush=True)
-        elif pct >= 25.0 * (state["quarter"] + 1) or k == n:
-            state["quarter"] = int(pct // 25)
-            print(f"  {label}: frame {k}/{n} ({pct:5.1f} %)", file=stream, flush=True)
-
-    return progress
+def _progress_printer(label: str, stream=None):
+    """A tqdm bar on a terminal; a line every few seconds and per quarter off one (zenvio.console)."""
+    return Progress(label, stream=stream)
 
 
 def run_fleet(variant: str, sensors: list, options=None, quiet: bool = False, label: str = "") -> list[AgentRun]:
@@ -124,7 +112,9 @@ def simulated_seed_runs(variant: str, config, seeds: list[int], options=None, qu
     out = []
     for seed in seeds:
         result = simulate(config, seed)
-        out.append(run_seed(variant, result.sensors, result.truth, seed, options, quiet))
+        sr = run_seed(variant, result.sensors, result.truth, seed, options, quiet)
+        sr.landmarks = result.landmarks
+        out.append(sr)
     return out
 
 
@@ -135,11 +125,15 @@ def recorded_seed_run(variant: str, path: str | Path, options=None, quiet=False)
     if not path.is_file():
         raise FileNotFoundError(f"--input: no such recording: {path}")
     sensors = read_sensors(path)
-    seed = 0  # a recording is one noise draw; its seed is in the recording's metadata
+    # a recording is one noise draw: the simulator's seed is in its scenario record; a
+    # device's recording has none (seed 0)
+    seed = read_scenario(path)["seed"] if has_truth(path) else 0
     if not has_truth(path):  # a device's (or `zenvio track`'s) recording: run, judge nothing
         return SeedRun(seed, run_fleet(variant, sensors, options, quiet), [None] * len(sensors), sensors)
-    truths, _landmarks = read_truth(path)
-    return run_seed(variant, sensors, truths, seed, options, quiet)
+    truths, landmarks = read_truth(path)
+    sr = run_seed(variant, sensors, truths, seed, options, quiet)
+    sr.landmarks = landmarks
+    return sr
 
 
 def dataset_seed_run(variant: str, paths: list, dataset_options: DatasetOptions | None = None, options=None,
@@ -172,6 +166,7 @@ def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
     """The run report (ARCHITECTURE.md "Reports") for a list of seed runs."""
 
     per_seed = {}
+    segments = shared_segments([(run.estimates, truth) for sr in seed_runs for run, truth in zip(sr.runs, sr.truths)])
     for sr in seed_runs:
         rows = []
         for k, (run, truth) in enumerate(zip(sr.runs, sr.truths)):
@@ -182,6 +177,7 @@ def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
                 sim_duration_s=run.sim_duration_s,
                 wall_s=run.wall_s,
                 agent_id=run.agent_id,
+                segments_m=segments,
             )
             row["id"] = run.agent_id
             if sr.frontends is not None:  # an image source: what the front-end did
@@ -197,7 +193,19 @@ def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
                 row["aligned_at_max_s"] = max(at) if len(at) == len(sr.runs) - 1 and at else float("nan")
             rows.append(row)
         per_seed[sr.seed] = rows
-    return run_report(variant, per_seed)
+    frames = seed_runs[0].sensors[0].frame_mode if seed_runs and seed_runs[0].sensors else None
+    return run_report(variant, per_seed, frames=frames, segments_m=segments)
+
+
+def write_estimates(directory: Path, seed_runs: list[SeedRun], with_cov: bool = False) -> list[Path]:
+    """Every agent's estimate as TUM files (zenvio.eval.estimate_files) in ``directory``, or,
+    for several seeds, in ``directory/seed_<seed>/``; returns the files written."""
+    paths = []
+    for sr in seed_runs:
+        folder = Path(directory) if len(seed_runs) == 1 else Path(directory) / f"seed_{sr.seed}"
+        for run, truth, sensors in zip(sr.runs, sr.truths, sr.sensors):
+            paths += write_estimate_files(folder, run.agent_id, run.estimates, truth, sensors.t0_ns, with_cov)
+    return paths
 
 
 def write_plots(out_dir: Path, seed_run: SeedRun, tag: str = "") -> list[Path]:
@@ -216,7 +224,8 @@ def write_plots(out_dir: Path, seed_run: SeedRun, tag: str = "") -> list[Path]:
 def simulate_record_and_evaluate(config, seed: int, variants: list[str], out: Path) -> dict[str, dict]:
     """Simulate once, record to ``out/recording.mcap``, run and judge every variant.
 
-    Writes ``report_<variant>.json`` and ``plots/*_<variant>.png``; returns the reports.
+    Writes ``report_<variant>.json``, ``estimates/<variant>/agent_<id>.tum`` (with the truth,
+    zenvio.eval.estimate_files) and ``plots/*_<variant>.png``; returns the reports.
     """
 
     print(f"  simulating (seed {seed}) ...", file=sys.stderr)
@@ -230,11 +239,15 @@ def simulate_record_and_evaluate(config, seed: int, variants: list[str], out: Pa
         seed_run = run_seed(variant, result.sensors, result.truth, seed)
         reports[variant] = report_for(variant, [seed_run])
         write_json(out / f"report_{variant}.json", reports[variant])
+        write_estimates(out / "estimates" / variant, [seed_run])
         write_plots(out / "plots", seed_run, tag=f"_{variant}")
     # The rerun recording shows the last (main) variant against truth, with the world.
 
     rrd = write_run_rrd(out / "run.rrd", [r.estimates for r in seed_run.runs], seed_run.truths, result.landmarks)
     print(f"  rerun recording -> {rrd} (open with: rerun {rrd})", file=sys.stderr)
+    fox = write_run_mcap(out / "run.mcap", [r.estimates for r in seed_run.runs], seed_run.truths, result.landmarks,
+                         [r.agent_id for r in seed_run.runs], own_frames=result.config.frames == "own")
+    print(f"  Foxglove / rerun MCAP -> {fox}", file=sys.stderr)
     return reports
 
 
@@ -246,6 +259,8 @@ def main(args: argparse.Namespace) -> int:
             raise ValueError(f"--ci-weights applies to the distributed cooperative variants "
                              f"({', '.join(DISTRIBUTED)}), not {args.variant}")
         options = FusionOptions(weights=args.ci_weights)
+    if args.estimates_cov and not args.estimates:
+        raise ValueError("--estimates-cov adds covariance files beside --estimates DIR: give --estimates")
     if args.input and args.dataset:
         raise ValueError("--input and --dataset are two sources: give one")
     if (args.input or args.dataset) and args.seeds:
@@ -260,7 +275,13 @@ def main(args: argparse.Namespace) -> int:
         seeds = parse_seeds(args.seeds) if args.seeds else [int(getattr(args, "seed", 0) or 0)]
         seed_runs = simulated_seed_runs(args.variant, config, seeds, options, quiet=args.quiet)
     report = report_for(args.variant, seed_runs)
+    if args.estimates:
+        files = write_estimates(Path(args.estimates), seed_runs, args.estimates_cov)
+        report["estimates"] = str(args.estimates)
+        log.info("estimates: %d files -> %s", len(files), args.estimates)
     write_json(args.report, report)
+    if args.mcap:  # the first seed, drawable in Foxglove and rerun (zenvio.eval.mcap_export)
+        export_run_mcap(args.mcap, seed_runs[0])
     judged = all(t is not None for t in seed_runs[0].truths)
     if args.plots and judged:
         write_plots(Path(args.plots), seed_runs[0])
@@ -300,8 +321,10 @@ def register(subparsers) -> None:
     p.add_argument("--variant", default="indp-slam", help="estimator variant (default indp-slam)")
     p.add_argument("--report", required=True, metavar="FILE.json", help="where to write the report")
     p.add_argument("--plots", metavar="DIR", help="also write PNG plots of the first seed here")
+    p.add_argument("--mcap", metavar="FILE.mcap", help="also write the first seed's estimates (with truth and "
+                   "landmarks when the source has them) as Foxglove-schema MCAP, for Foxglove and rerun")
+    add_estimates_args(p)
     p.add_argument("--ci-weights", choices=CLI_WEIGHTS, default="fixed",
                    help="cooperative variants: CI weights fixed (the paper's, default) or optimized per "
                         "update (trace / log-determinant of the posterior)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=main)

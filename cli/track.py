@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from zenvio.agent.dataset_sensors import DatasetOptions, dataset_sensors
+from zenvio.console import progress_bar
 from zenvio.protocol.recording import write_sensors_file
 from zenvio.sources.asl import open_asl
 
@@ -65,7 +66,7 @@ def main(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--out: no such folder: {out.parent}")
     options = DatasetOptions(camera=args.camera, calibration=args.calibration)
     label = f"track {Path(args.source).name}"
-    progress = None if args.quiet else _progress(label)
+    progress = progress_bar(label, quiet=args.quiet)
     sensors, report = dataset_sensors(args.source, args.agent, options, progress)
     n = write_sensors_file(out, [sensors])
     print(f"zenvio track: {report['frames']} frames, {report['tracks_per_frame_mean']:.0f} tracks per frame, "
@@ -75,13 +76,6 @@ def main(args: argparse.Namespace) -> int:
         k = write_overlays(open_asl(args.source, args.camera, args.calibration), sensors.frames, Path(args.overlay))
         print(f"zenvio track: {k} overlay images -> {args.overlay}", file=sys.stderr)
     return 0
-
-
-def _progress(label: str):
-    def show(k: int, n: int) -> None:
-        if sys.stderr.isatty() and (k == n or k % 20 == 0):
-            print(f"  {label}: frame {k}/{n}", end="\n" if k == n else "\r", file=sys.stderr, flush=True)
-    return show
 
 
 def register(subparsers) -> None:
@@ -95,5 +89,4 @@ def register(subparsers) -> None:
     p.add_argument("--camera", default="cam0", help="the camera folder of mav0/ (default cam0)")
     p.add_argument("--calibration", metavar="YAML",
                    help="a Kalibr camchain-imucam YAML overriding the folder's camera and extrinsics (TUM-VI)")
-    p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=main)

@@ -11,6 +11,7 @@ import argparse
 import json
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -20,6 +21,9 @@ from collections import defaultdict
 log = logging.getLogger(__name__)
 
 VERBOSE_FLAGS = ("-v", "-vv", "--verbose")
+QUIET_FLAGS = ("-q", "--quiet")
+# Accepted before or after the subcommand: moved in front of it before parsing (global_flags_first).
+GLOBAL_FLAGS = (*VERBOSE_FLAGS, *QUIET_FLAGS)
 
 
 class UserError(Exception):
@@ -27,9 +31,16 @@ class UserError(Exception):
 
 
 def dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    """Run the chosen subcommand's ``func``; bad input becomes one line and exit code 2."""
+    """Run the chosen subcommand's ``func``; failures become one line on stderr.
+
+    Exit codes: 2 for bad input (UserError, ValueError, FileNotFoundError, a file that is not
+    a readable MCAP recording: ``mcap.exceptions``), 1 for a Zenoh failure at run time (a
+    listen port already in use, a router that cannot be reached: ``zenoh.ZError``), 130 on
+    Ctrl-C. ``-q`` logs errors only (and turns progress output off, ``args.quiet``).
+    """
+    quiet = bool(getattr(args, "quiet", False))
     logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
+        level=logging.ERROR if quiet else logging.WARNING - 10 * min(getattr(args, "verbose", 0), 2),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     if not getattr(args, "func", None):
@@ -39,36 +50,68 @@ def dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         return int(args.func(args) or 0)
     except (UserError, ValueError, FileNotFoundError) as exc:
         # Bad input (a ValueError from config/file parsing names the field or line).
-        print(f"zenvio {args.command}: error: {exc}", file=sys.stderr)
+        print(f"zenvio {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
+    except Exception as exc:
+        # Matched by module name: importing zenoh or mcap here would cost every command its
+        # import time, and the ground floor imports no third-party I/O library.
+        origin = _library_of(exc)
+        if origin is None:
+            raise
+        print(f"zenvio {args.command}: error: {origin}: {one_line(exc)}", file=sys.stderr)
+        return 2 if origin == "mcap" else 1
     except KeyboardInterrupt:
         print(f"zenvio {args.command}: interrupted", file=sys.stderr)
         return 130
 
 
+def _library_of(exc: BaseException) -> str | None:
+    """"zenoh" or "mcap" when ``exc`` comes from that library (by its class's module), else None."""
+    for cls in type(exc).__mro__:
+        top = (cls.__module__ or "").split(".")[0]
+        if top in ("zenoh", "mcap"):
+            return top
+    return None
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line, without the Rust source locations Zenoh appends."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", text).strip()
+
+
 def command_parser(prog: str = "zenvio") -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
-    """The top-level parser (``-v``) and the subparsers a command module registers into."""
+    """The top-level parser (``-v``, ``-q``) and the subparsers a command module registers into.
+
+    ``-v`` and ``-q`` belong to the top level only (every subcommand gets ``args.verbose`` and
+    ``args.quiet``); a subcommand must not define them again: its default would overwrite the
+    top-level value. global_flags_first moves them in front wherever they stand.
+    """
     parser = argparse.ArgumentParser(prog=prog)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    parser.add_argument("-q", "--quiet", action="store_true", help="errors only, no progress output")
     return parser, parser.add_subparsers(dest="command", metavar="COMMAND")
 
 
-def verbose_first(argv: list[str]) -> list[str]:
-    """``-v`` flags moved in front, so that they may stand anywhere on the command line."""
-    verbose = [a for a in argv if a in VERBOSE_FLAGS]
-    return [*verbose, *[a for a in argv if a not in VERBOSE_FLAGS]]
+def global_flags_first(argv: list[str]) -> list[str]:
+    """``-v`` / ``-q`` flags moved in front, so that they may stand anywhere on the command line."""
+    flags = [a for a in argv if a in GLOBAL_FLAGS]
+    return [*flags, *[a for a in argv if a not in GLOBAL_FLAGS]]
+
+
+verbose_first = global_flags_first  # the earlier name
 
 
 def run_one(register, name: str, argv: list[str] | None = None) -> int:
     """``python -m MODULE ARGS`` = ``zenvio NAME ARGS``, loading only that subcommand.
 
     Child processes (fleet agents, the hub) start this way, so they do not import every
-    subsystem's CLI. ``-v`` flags may stand anywhere.
+    subsystem's CLI. ``-v`` / ``-q`` flags may stand anywhere.
     """
     parser, sub = command_parser()
     register(sub)
-    argv = verbose_first(list(sys.argv[1:] if argv is None else argv))
-    n = sum(a in VERBOSE_FLAGS for a in argv)
+    argv = global_flags_first(list(sys.argv[1:] if argv is None else argv))
+    n = sum(a in GLOBAL_FLAGS for a in argv)
     return dispatch(parser, parser.parse_args([*argv[:n], name, *argv[n:]]))
 
 

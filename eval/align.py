@@ -1,7 +1,8 @@
-"""Trajectory alignment for evaluation: SE(3) (Umeyama, no scale) and 4-dof (yaw + t).
+"""Trajectory alignment for evaluation: SE(3) (Umeyama, no scale), Sim(3) (Umeyama with
+scale, for monocular systems) and 4-dof (yaw + t).
 
-Both return the transform that maps the *estimate* onto the ground truth:
-``p_gt ≈ R @ p_est + t``. Only used when an evaluation asks for alignment
+All return the transform that maps the *estimate* onto the ground truth:
+``p_gt ≈ s R @ p_est + t`` (s = 1 but for Sim(3)). Only used when an evaluation asks for alignment
 (ARCHITECTURE.md "Metrics": none by default in both frame modes). This is the evaluation-only
 closed form on associated positions; the robust 4-dof solver between agents'
 frames (CM paper §V-B, quartic + RANSAC) lives in geometry/.
@@ -27,6 +28,17 @@ def align_se3(p_est: np.ndarray, p_gt: np.ndarray) -> tuple[np.ndarray, np.ndarr
     p_est, p_gt (N, 3) associated positions -> (R (3, 3), t (3,)) minimizing
     sum ||p_gt - (R p_est + t)||^2.
     """
+    R, t, _ = align_sim3(p_est, p_gt, with_scale=False)
+    return R, t
+
+
+def align_sim3(p_est: np.ndarray, p_gt: np.ndarray, with_scale: bool = True
+               ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares similarity transform (Umeyama 1991, eqs. 40-42).
+
+    p_est, p_gt (N, 3) -> (R (3, 3), t (3,), s) minimizing sum ||p_gt - (s R p_est + t)||^2;
+    ``with_scale=False`` fixes s = 1 (the rigid case).
+    """
     a, b = _check(p_est, p_gt)
     mu_a, mu_b = a.mean(axis=0), b.mean(axis=0)
     # Cross-covariance of the centred sets; SVD gives the optimal rotation, with the
@@ -37,8 +49,14 @@ def align_se3(p_est: np.ndarray, p_gt: np.ndarray) -> tuple[np.ndarray, np.ndarr
     if np.linalg.det(U) * np.linalg.det(Vt) < 0.0:
         S[2, 2] = -1.0
     R = U @ S @ Vt
-    t = mu_b - R @ mu_a
-    return R, t
+    s = 1.0
+    if with_scale:
+        var_a = float(np.mean(np.sum((a - mu_a) ** 2, axis=1)))
+        if not var_a > 0:
+            raise ValueError("Sim(3) alignment needs estimated positions that are not all equal")
+        s = float(np.trace(np.diag(np.linalg.svd(sigma, compute_uv=False)) @ S)) / var_a
+    t = mu_b - s * R @ mu_a
+    return R, t, s
 
 
 def yaw_matrix(yaw: float) -> np.ndarray:

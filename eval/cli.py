@@ -1,8 +1,11 @@
-"""``zenvio eval EST GT``: ATE / RPE of a TUM trajectory against a TUM ground truth.
+"""``zenvio eval EST GT``: ATE / RPE / NEES of a trajectory file against ground truth.
 
-TUM files carry no covariance, so NEES is omitted (null in the JSON). Association is
-nearest time within ``--max-dt`` (default 0.01 s, evo's default, since estimate and
-truth files are usually sampled at different rates).
+EST is a TUM file; when it carries OpenVINS' 12 covariance columns (``zenvio run
+--estimates-cov`` writes them, as does OpenVINS' ov_eval recorder) NEES is computed from
+them, otherwise it is omitted (null in the JSON). Association is nearest time within
+``--max-dt`` (default 0.01 s, evo's default, since estimate and truth files are usually
+sampled at different rates), after ``--t-offset`` is added to EST's times (evo's
+``--t_offset``). ``--align sim3`` is evo's ``--align --correct_scale``.
 """
 from __future__ import annotations
 
@@ -14,20 +17,23 @@ import numpy as np
 from zenvio.eval import metrics
 from zenvio.eval.plots import plot_trajectories
 from zenvio.eval.report import evaluate_agent, run_report, write_json
-from zenvio.eval.tum import read_trajectory
 from zenvio.sensors import PoseEstimates
 from zenvio.sim.types import AgentTruth
+from zenvio.trajectory_files import read_openvins, read_trajectory
 
 CLI_MAX_DT = 0.01  # s
 
 
-def trajectories_from_tum(est_path, gt_path):
-    """(PoseEstimates with NaN covariance, AgentTruth with id 0) from two trajectory files
-    (TUM; a ``.csv`` is read as EuRoC ASL ground truth)."""
+def trajectories_from_tum(est_path, gt_path, t_offset_s: float = 0.0):
+    """(PoseEstimates, AgentTruth with id 0) from two trajectory files (EST: TUM, with or
+    without OpenVINS covariance columns — NaN covariance without; GT: TUM, or a ``.csv``
+    read as EuRoC ASL ground truth). ``t_offset_s`` is added to EST's times."""
 
-    te, pe, qe = read_trajectory(est_path)
+    te, pe, qe, cov = read_openvins(est_path)
     tg, pg, qg = read_trajectory(gt_path)
-    est = PoseEstimates(t=te, q_ItoG=qe, p_IinG=pe, covariance=np.full((len(te), 6, 6), np.nan))
+    if cov is None:
+        cov = np.full((len(te), 6, 6), np.nan)
+    est = PoseEstimates(t=te + float(t_offset_s), q_ItoG=qe, p_IinG=pe, covariance=cov)
     z = np.zeros((len(tg), 3))
     truth = AgentTruth(agent_id=0, t=tg, q_ItoG=qg, p_IinG=pg, v_IinG=z, bg=z.copy(), ba=z.copy(),
                        T_ownToWorld=np.eye(4))
@@ -51,7 +57,8 @@ def format_summary(row: dict, est_name: str, gt_name: str, max_dt: float) -> str
     lines = [
         f"{est_name} vs {gt_name}: {row['n_poses']} poses matched "
         f"({row['n_unmatched']} unmatched, max dt {max_dt:g} s), "
-        f"path {row['path_length_m']:.2f} m over {row['duration_s']:.1f} s, align {row['align']}",
+        f"path {row['path_length_m']:.2f} m over {row['duration_s']:.1f} s, align {row['align']}"
+        + (f" (scale {row['align_scale']:.4f})" if "align_scale" in row else ""),
         f"ATE  {row['ate_pos_m']:.4f} m   {row['ate_rot_deg']:.4f} deg   (RMSE)",
     ]
     if row.get("rpe"):
@@ -69,13 +76,15 @@ def format_summary(row: dict, est_name: str, gt_name: str, max_dt: float) -> str
 def main(args: argparse.Namespace) -> int:
     if args.max_dt <= 0:
         raise ValueError(f"--max-dt must be > 0 s, got {args.max_dt}")
-    est, truth = trajectories_from_tum(args.est, args.gt)
+    if not np.isfinite(args.t_offset):
+        raise ValueError(f"--t-offset must be a finite number of seconds, got {args.t_offset}")
+    est, truth = trajectories_from_tum(args.est, args.gt, args.t_offset)
     row = evaluate_agent(est, truth, align=args.align, segments_m=_parse_segments(args.segments),
                          max_dt=args.max_dt)
     print(format_summary(row, Path(args.est).name, Path(args.gt).name, args.max_dt))
     if args.report:
         report = run_report(args.variant or Path(args.est).stem, {0: [row]})
-        report.update(est=str(args.est), gt=str(args.gt), max_dt_s=args.max_dt)
+        report.update(est=str(args.est), gt=str(args.gt), max_dt_s=args.max_dt, t_offset_s=args.t_offset)
         write_json(args.report, report)
         print(f"report -> {args.report}")
     if args.plot:
@@ -91,13 +100,16 @@ def register(subparsers) -> None:
         "eval",
         help="ATE / RPE of a trajectory against ground truth (TUM files)",
         description="Absolute and relative trajectory error of EST against GT, both TUM files "
-        "('timestamp tx ty tz qx qy qz qw', extra columns ignored; a .csv is read as EuRoC ASL "
-        "ground truth). No alignment by default.",
+        "('timestamp tx ty tz qx qy qz qw'; EST may add OpenVINS' 12 covariance columns, then NEES is "
+        "computed; a .csv GT is read as EuRoC ASL ground truth). No alignment by default.",
     )
-    p.add_argument("est", metavar="EST", help="estimated trajectory (TUM)")
+    p.add_argument("est", metavar="EST", help="estimated trajectory (TUM, optionally with OpenVINS covariance columns)")
     p.add_argument("gt", metavar="GT", help="ground-truth trajectory (TUM, or EuRoC ASL .csv)")
     p.add_argument("--align", choices=metrics.ALIGN_MODES, default="none",
-                   help="align the estimate before ATE: none (default), se3 (Umeyama) or 4dof (yaw + t)")
+                   help="align the estimate before ATE: none (default), se3 (Umeyama), sim3 (Umeyama with "
+                        "scale, monocular systems) or 4dof (yaw + t)")
+    p.add_argument("--t-offset", type=float, default=0.0, metavar="S",
+                   help="add S seconds to EST's timestamps before associating (default 0)")
     p.add_argument("--max-dt", type=float, default=CLI_MAX_DT, metavar="S",
                    help=f"max time difference for associating poses (default {CLI_MAX_DT} s)")
     p.add_argument("--segments", metavar="M,M,...",

@@ -32,11 +32,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from zenvio.eval.align import align_4dof, align_se3, yaw_matrix
+from zenvio.eval.align import align_4dof, align_se3, align_sim3, yaw_matrix
 
 DEFAULT_MAX_DT = 1e-3  # s
 RPE_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5)
-ALIGN_MODES = ("none", "se3", "4dof")
+ALIGN_MODES = ("none", "se3", "sim3", "4dof")
 
 
 # --------------------------------------------------------------------------- association
@@ -85,15 +85,18 @@ def _pairs(est, truth, max_dt: float):
     return i_est, i_gt, R_est, p_est, R_gt, p_gt
 
 
-def alignment(p_est: np.ndarray, p_gt: np.ndarray, align: str) -> tuple[np.ndarray, np.ndarray]:
-    """(R (3, 3), t (3,)) mapping the estimate onto the truth for ``align`` mode."""
+def alignment(p_est: np.ndarray, p_gt: np.ndarray, align: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R (3, 3), t (3,), scale) mapping the estimate onto the truth for ``align`` mode:
+    p_gt ≈ scale R p_est + t (scale 1 but for sim3)."""
     if align == "none":
-        return np.eye(3), np.zeros(3)
+        return np.eye(3), np.zeros(3), 1.0
     if align == "se3":
-        return align_se3(p_est, p_gt)
+        return (*align_se3(p_est, p_gt), 1.0)
+    if align == "sim3":
+        return align_sim3(p_est, p_gt)
     if align == "4dof":
         yaw, t = align_4dof(p_est, p_gt)
-        return yaw_matrix(yaw), t
+        return yaw_matrix(yaw), t, 1.0
     raise ValueError(f"align must be one of {', '.join(ALIGN_MODES)}, got {align!r}")
 
 
@@ -102,11 +105,11 @@ def pose_errors(est, truth, align: str = "none", max_dt: float = DEFAULT_MAX_DT)
 
     -> dict(t (K,) s, pos_err_m (K,), rot_err_deg (K,), e_p (K, 3) = p_true - p_est,
     e_theta (K, 3) rad = Log(R_true R_est^T), i_est, i_gt, R_align (3, 3), t_align (3,),
-    n_unmatched).
+    scale_align, n_unmatched).
     """
     i_est, i_gt, R_est, p_est, R_gt, p_gt = _pairs(est, truth, max_dt)
-    R_a, t_a = alignment(p_est, p_gt, align)
-    p_est_a = p_est @ R_a.T + t_a
+    R_a, t_a, s_a = alignment(p_est, p_gt, align)
+    p_est_a = s_a * p_est @ R_a.T + t_a
     R_est_a = Rotation.from_matrix(R_a) * R_est
     e_p = p_gt - p_est_a
     e_theta = (R_gt * R_est_a.inv()).as_rotvec()
@@ -120,6 +123,7 @@ def pose_errors(est, truth, align: str = "none", max_dt: float = DEFAULT_MAX_DT)
         "i_gt": i_gt,
         "R_align": R_a,
         "t_align": t_a,
+        "scale_align": s_a,
         "n_unmatched": int(len(est.t) - len(i_est)),
     }
 
@@ -128,9 +132,9 @@ def pose_errors(est, truth, align: str = "none", max_dt: float = DEFAULT_MAX_DT)
 def ate(est, truth, align: str = "none", max_dt: float = DEFAULT_MAX_DT) -> dict:
     """Absolute trajectory error of one run.
 
-    est: PoseEstimates, truth: AgentTruth, align "none" | "se3" | "4dof" ->
+    est: PoseEstimates, truth: AgentTruth, align "none" | "se3" | "sim3" | "4dof" ->
     dict(ate_pos_m, ate_rot_deg (RMSE over associated poses), n, n_unmatched, align,
-    and for alignment: align_R (3x3 list), align_t (3 list)).
+    and for alignment: align_R (3x3 list), align_t (3 list), for sim3 align_scale).
     """
     e = pose_errors(est, truth, align, max_dt)
     out = {
@@ -143,6 +147,8 @@ def ate(est, truth, align: str = "none", max_dt: float = DEFAULT_MAX_DT) -> dict
     if align != "none":
         out["align_R"] = e["R_align"].tolist()
         out["align_t"] = e["t_align"].tolist()
+    if align == "sim3":
+        out["align_scale"] = float(e["scale_align"])
     return out
 
 

@@ -3,8 +3,17 @@
 Fixed keys, per agent and averaged: ``ate_pos_m``, ``ate_rot_deg``, ``rpe`` (by segment
 length, see ``eval.metrics``), ``nees_pos``, ``nees_ori``, ``frame_time_ms``
 {median, p95}, ``realtime_factor``, ``bandwidth`` {sent_Bps, received_Bps, by_type};
-plus ``path_length_m`` beside every ATE. Top level: ``variant``, ``seeds``,
-``agents`` [{"id", ..., "per_seed": [...]}], ``average``.
+plus ``path_length_m`` beside every ATE. Top level: ``variant``, ``seeds`` (the simulator's
+seeds; a recording's from its scenario record), ``agents`` [{"id", ..., "per_seed": [...]}],
+``average``, and what the numbers mean: ``frames`` (the frame mode, "shared" or "own"),
+``align`` ("none": no alignment, ARCHITECTURE.md "Metrics"), ``rpe_segments_m`` and
+``rpe_convention``.
+
+RPE segments are fixed per report and shared by every agent and seed (``shared_segments``:
+10..50 % of the shortest true path among them, snapped as eval.metrics.default_segments),
+so ``average.rpe`` averages like with like. The convention is OpenVINS' ov_eval one
+(RPE_CONVENTION), not evo's: evo_rpe's default pairs poses a fixed number of frames apart
+and reports the RMSE.
 
 Missing values (no covariance, no timing, a segment longer than the path) are NaN in the
 returned dicts, so callers can format them, and averages skip them (NaN-safe means);
@@ -25,10 +34,29 @@ from zenvio.eval import metrics
 from zenvio.eval.datasets import read_asl_truth, truth_in_own_frame
 from zenvio.eval.metrics import ate
 from zenvio.sensors import PoseEstimates
-from zenvio.sim.simulation_file import read_truth
+from zenvio.sim.simulation_file import read_scenario, read_truth
 from zenvio.sim.types import AgentTruth
 
 NAN = float("nan")
+RPE_CONVENTION = ("ov_eval: from every associated pose k to the first pose j whose distance along the true "
+                  "path is >= d; mean over the pairs of the angle (deg) and translation norm (m) of "
+                  "(T_true_k^-1 T_true_j)^-1 (T_est_k^-1 T_est_j); no alignment")
+
+
+def shared_segments(pairs, max_dt: float = metrics.DEFAULT_MAX_DT) -> list[float]:
+    """RPE segment lengths (m) for a whole report: eval.metrics.default_segments of the
+    shortest true path (over each estimate's time span) among ``pairs`` [(PoseEstimates,
+    AgentTruth | None)]; [] when nothing is judged."""
+    lengths = []
+    for est, truth in pairs:
+        if truth is None or not len(est.t):
+            continue
+        t_truth = np.asarray(truth.t, dtype=float)
+        span = (t_truth >= est.t[0] - max_dt) & (t_truth <= est.t[-1] + max_dt)
+        length = metrics.path_length(np.asarray(truth.p_IinG)[span])
+        if length > 0:
+            lengths.append(length)
+    return metrics.default_segments(min(lengths)) if lengths else []
 
 
 def _frame_time_ms(frame_times_s) -> dict:
@@ -79,6 +107,8 @@ def evaluate_agent(est, truth, *, frame_times_s=None, sim_duration_s=None, wall_
                    rpe=metrics.rpe(est, truth, segments_m, max_dt=max_dt),
                    nees_pos=e["nees_pos"], nees_ori=e["nees_ori"],
                    n_poses=a["n"], n_unmatched=a["n_unmatched"])
+        if "align_scale" in a:
+            row["align_scale"] = a["align_scale"]
     else:
         row.update(ate_pos_m=NAN, ate_rot_deg=NAN, rpe={}, nees_pos=NAN, nees_ori=NAN,
                    n_poses=len(est.t) if truth is None else 0, n_unmatched=0)
@@ -130,12 +160,15 @@ def mean_dicts(rows: list[dict]) -> dict:
     return out
 
 
-def run_report(variant: str, per_seed_agents: dict[int, list[dict]]) -> dict:
+def run_report(variant: str, per_seed_agents: dict[int, list[dict]], *, frames: str | None = None,
+               segments_m: list[float] | None = None) -> dict:
     """The whole run report from {seed: [evaluate_agent(...) rows]}.
 
     -> {"variant", "seeds" [sorted], "n_runs", "agents": [one per id, sorted: the mean over
     seeds of that agent's rows, with "id", "n_seeds" and "per_seed": [{"seed", ...row}]],
-    "average": mean over all (agent, seed) rows, i.e. over agents and seeds}.
+    "average": mean over all (agent, seed) rows, i.e. over agents and seeds, "frames" (given),
+    "align" (the rows' alignment), "rpe_segments_m" (given, else the rows' segment keys),
+    "rpe_convention"}.
     Values are plain Python (no numpy types); missing ones are NaN (see module doc).
     """
     seeds = sorted(int(s) for s in per_seed_agents)
@@ -156,8 +189,12 @@ def run_report(variant: str, per_seed_agents: dict[int, list[dict]]) -> dict:
     average = mean_dicts([{k: v for k, v in r.items() if k != "id"} for r in all_rows])
     average["n_runs"] = len(all_rows)
     average["n_agents"] = len(agents)
-    return {"variant": variant, "seeds": seeds, "n_runs": len(all_rows),
-            "agents": agents, "average": average}
+    if segments_m is None:
+        segments_m = sorted({float(k) for r in all_rows for k in (r.get("rpe") or {})})
+    aligns = sorted({r.get("align", "none") for r in all_rows}) or ["none"]
+    return {"variant": variant, "seeds": seeds, "n_runs": len(all_rows), "frames": frames,
+            "align": aligns[0] if len(aligns) == 1 else aligns, "rpe_segments_m": [float(x) for x in segments_m],
+            "rpe_convention": RPE_CONVENTION, "agents": agents, "average": average}
 
 
 # --------------------------------------------------------------------------- JSON
@@ -198,23 +235,46 @@ def evaluate_recording(recording, variant: str, results: dict[int, dict]) -> dic
     "wall_s", "bandwidth"}}. Agents missing from the recording's truth raise ValueError.
     """
 
-    truths, _ = read_truth(recording)
-    by_id = {int(t.agent_id): t for t in truths}
-    rows = []
-    for agent_id, r in sorted(results.items()):
+    by_id = truths_of_recording(recording)
+    for agent_id in results:
         if int(agent_id) not in by_id:
             raise ValueError(f"{recording}: no ground truth for agent {agent_id}")
+    items = sorted((int(a), r, by_id[int(a)]) for a, r in results.items())
+    segments = shared_segments([(r["estimates"], truth) for _, r, truth in items])
+    rows = []
+    for agent_id, r, truth in items:
         row = evaluate_agent(
             r["estimates"],
-            by_id[int(agent_id)],
+            truth,
             frame_times_s=r.get("frame_time_s"),
             sim_duration_s=r.get("sim_duration_s"),
             wall_s=r.get("wall_s"),
             bandwidth=r.get("bandwidth"),
+            segments_m=segments,
         )
-        row["id"] = int(agent_id)
+        row["id"] = agent_id
         rows.append(row)
-    return run_report(variant, {0: rows})
+    scenario = read_scenario(recording)
+    return run_report(variant, {int(scenario["seed"]): rows}, frames=scenario["config"].get("frames"),
+                      segments_m=segments)
+
+
+def truths_of_recording(recording) -> dict[int, AgentTruth]:
+    """{agent id: AgentTruth} of a simulator recording (the truth ``evaluate_recording`` judges by)."""
+    truths, _ = read_truth(recording)
+    return {int(t.agent_id): t for t in truths}
+
+
+def truths_of_datasets(paths: list, results: dict[int, dict]) -> dict[int, AgentTruth | None]:
+    """{agent id: AgentTruth in the agent's own frame, or None} for agents run on dataset folders
+    (agent i on ``paths[i]``; results as in ``evaluate_datasets``): the truth it judges by."""
+    out = {}
+    for aid, r in sorted(results.items()):
+        est = r["estimates"]
+        gt = read_asl_truth(paths[int(aid)])
+        out[int(aid)] = truth_in_own_frame(gt, int(r.get("t0_ns", 0)), float(est.t[0]), int(aid)) \
+            if gt is not None and len(est) else None
+    return out
 
 
 def evaluate_datasets(paths: list, variant: str, results: dict[int, dict]) -> dict:
@@ -222,16 +282,14 @@ def evaluate_datasets(paths: list, variant: str, results: dict[int, dict]) -> di
     agent i ran on ``paths[i]``; its ground truth, where the dataset has one, is read here
     and mapped into the agent's own frame at its first estimate (zenvio.eval.datasets).
     results as in ``evaluate_recording``, each with "t0_ns" (the dataset clock at t = 0)."""
+    truths = truths_of_datasets(paths, results)
+    segments = shared_segments([(results[a]["estimates"], truths[int(a)]) for a in sorted(results)])
     rows = []
     for aid, r in sorted(results.items()):
-        est = r["estimates"]
-        gt = read_asl_truth(paths[int(aid)])
-        truth = truth_in_own_frame(gt, int(r.get("t0_ns", 0)), float(est.t[0]), int(aid)) \
-            if gt is not None and len(est) else None
-        rows.append(evaluate_agent(est, truth, frame_times_s=r.get("frame_time_s"),
+        rows.append(evaluate_agent(r["estimates"], truths[int(aid)], frame_times_s=r.get("frame_time_s"),
                                    sim_duration_s=r.get("sim_duration_s"), wall_s=r.get("wall_s"),
-                                   bandwidth=r.get("bandwidth"), agent_id=int(aid)))
-    return run_report(variant, {0: rows})
+                                   bandwidth=r.get("bandwidth"), agent_id=int(aid), segments_m=segments))
+    return run_report(variant, {0: rows}, frames="own", segments_m=segments)
 
 
 def merged_frame_metrics(recording, results: dict[int, dict], merge: dict) -> dict[int, dict]:

@@ -401,9 +401,10 @@ class RunVisualizer:
             self._rec.set_time(TIMELINE, duration=float(t))
             self._rec.log(entity, arch)
 
-    def log_merge_event(self, t: float, text: str, transforms: dict | None = None) -> None:
+    def log_merge_event(self, t: float, text: str, transforms: dict | None = None, root=None) -> None:
         """A hub merge at sim_time t: a TextLog row on ``events/merge``; transforms
-        {agent_id: T (4, 4)} re-place each agent's frame in the viewer world from t on.
+        {agent_id: T (4, 4)} re-place each agent's frame in the viewer world from t on
+        (``root``, the merge's root agent, is the viewer world here: not needed).
         Live (no truth placement) the merge root's frame is the viewer world, so T =
         T_agentToRoot; where the root was placed with set_agent_frame, pass
         T_rootToWorld @ T_agentToRoot."""

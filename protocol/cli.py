@@ -4,11 +4,12 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 
 from zenvio.lifecycle import stop_event
-from zenvio.protocol.traffic import record, replay
+from zenvio.protocol.traffic import record, recording_is_truncated, replay
 from zenvio.protocol.zenoh_config import add_zenoh_args, build_config, zenoh_options_from_args
 
 
@@ -24,19 +25,23 @@ def record_main(args) -> int:
         threading.Timer(args.duration, stop.set).start()
     with _session(args) as s:
         stats = record(s, args.keyexpr, args.out, stop, max_messages=args.max_messages)
-    print(f"recorded {stats.messages} messages ({stats.bytes} B) on {stats.channels} channels -> {args.out}",
-          file=sys.stderr)
+    print(f"recorded {stats.messages} messages ({stats.bytes} B) on {stats.channels} channels, "
+          f"{stats.foxglove} Foxglove views -> {args.out}", file=sys.stderr)
     return 0
 
 
 def replay_main(args) -> int:
     if args.speed is not None and not args.speed > 0:
         raise ValueError(f"--speed {args.speed}: must be > 0")
+    if not Path(args.file).is_file():
+        raise FileNotFoundError(f"no such recording: {args.file}")
+    truncated = recording_is_truncated(args.file)
     stop = stop_event(name="zenvio record/replay")
     with _session(args) as s:
         time.sleep(args.wait)  # let subscribers be discovered: earlier puts are dropped (ARCHITECTURE.md "Zenoh")
         n = replay(s, args.file, speed=None if args.fast else (args.speed or 1.0), stop=stop)
-    print(f"replayed {n} messages from {args.file}", file=sys.stderr)
+    note = " (a truncated recording: salvaged up to its last complete chunk)" if truncated else ""
+    print(f"replayed {n} messages from {args.file}{note}", file=sys.stderr)
     return 0
 
 

@@ -11,12 +11,15 @@ source's clock: a file's times are ``t0_ns + round(t * 1e9)`` with the agents' t
 from __future__ import annotations
 
 import json
+import logging
 import re
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.writer import Writer
 
@@ -31,6 +34,8 @@ from zenvio.sensors import (
     ImuNoise,
     InitialState,
 )
+
+log = logging.getLogger(__name__)
 
 # 2: the camera model ("radtan" | "equidistant"; 1 wrote "pinhole-radtan"), no init
 #    channel for an agent without an initial state, the "zenvio.clock" metadata record.
@@ -229,21 +234,80 @@ def decode_frame(m: pb.CameraFrame, t0_ns: int = 0) -> CameraFrame:
                        _arr(m.descriptors, np.uint8, 32))
 
 
-def iter_decoded(path: str | Path, topics: list[str] | None = None):
-    """(topic, log_time_ns, message) for the recording's protobuf messages."""
+_MAGIC = b"\x89MCAP0\r\n"
 
+
+def is_complete(path: str | Path) -> bool:
+    """Whether an MCAP file ends with its footer and magic (a recording killed before
+    ``finish`` does not: ``iter_messages`` then salvages it)."""
+    path = Path(path)
+    with path.open("rb") as fh:
+        head = fh.read(len(_MAGIC))
+        if head != _MAGIC or path.stat().st_size < 2 * len(_MAGIC) + 29:
+            return False
+        fh.seek(-len(_MAGIC), 2)
+        return fh.read() == _MAGIC
+
+
+def _salvage(path: Path, topics) -> list[tuple]:
+    """The messages of a truncated MCAP up to its last complete record (chunk), read
+    sequentially; logs how many were salvaged."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    out, why = [], "its end"
+    with path.open("rb") as fh:
+        try:
+            for record in StreamReader(fh, record_size_limit=path.stat().st_size).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    ch = channels[record.channel_id]
+                    if topics is None or ch.topic in topics:
+                        out.append((schemas.get(ch.schema_id), ch, record))
+        except Exception as exc:  # the truncation (or corruption) ends the salvage
+            why = f"{type(exc).__name__} {exc}".strip()
+    if not out and not channels:
+        raise ValueError(f"{path}: not a readable MCAP recording (nothing before the truncation: {why})")
+    log.warning("%s: truncated recording (no footer; stopped at %s): salvaged %d messages up to its last "
+                "complete chunk", path, why[:120], len(out))
+    out.sort(key=lambda x: x[2].log_time)
+    return out
+
+
+def iter_messages(path: str | Path, topics: list[str] | None = None):
+    """(schema or None, channel, message) of a recording in log-time order. A file truncated
+    before its footer (a killed recorder) is read up to its last complete chunk, with a logged
+    warning saying how many messages were salvaged; an unreadable one raises ValueError
+    naming the file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"recording not found: {path}")
+    if not is_complete(path):
+        yield from _salvage(path, set(topics) if topics is not None else None)
+        return
     with path.open("rb") as fh:
-        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         try:
-            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics):
-                yield channel.topic, message.log_time, decoded
-        except Exception as exc:  # corrupt/truncated files: name the file
+            yield from make_reader(fh).iter_messages(topics=topics, log_time_order=True)
+        except Exception as exc:  # corrupt files: name the file
             if isinstance(exc, (ValueError, FileNotFoundError)):
                 raise
             raise ValueError(f"{path}: not a readable MCAP recording ({exc})") from None
+
+
+def iter_decoded(path: str | Path, topics: list[str] | None = None):
+    """(topic, log_time_ns, message) for the recording's protobuf messages (a truncated
+    file: up to its last complete chunk, as ``iter_messages``)."""
+
+    factory, decoders = DecoderFactory(), {}
+    for schema, channel, message in iter_messages(path, topics):
+        key = (channel.message_encoding, schema.id if schema else 0)
+        if key not in decoders:
+            decoders[key] = factory.decoder_for(channel.message_encoding, schema)
+            if decoders[key] is None:
+                raise ValueError(f"{path}: {channel.topic}: no decoder for {channel.message_encoding!r}")
+        yield channel.topic, message.log_time, decoders[key](message.data)
 
 
 def list_topics(path: str | Path) -> list[str]:

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import zenoh
 
+from zenvio.lifecycle import one_line
+
 MODES = ("peer", "client", "router")
 
 
@@ -57,7 +59,10 @@ def build_config(options: ZenohOptions):
         path = Path(options.config_file)
         if not path.is_file():
             raise FileNotFoundError(f"zenoh config file not found: {path}")
-        conf = zenoh.Config.from_file(str(path))
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:  # a JSON5 syntax error or an unknown key: one line naming the file
+            raise ValueError(f"--zenoh-config {path}: not a valid zenoh config: {one_line(exc)}") from None
     else:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(options.mode))

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+from zenvio.console import step_printer
 from zenvio.sim.scenario import load_scenario
 from zenvio.sim.simulate import simulate
 from zenvio.sim.simulation_file import write_recording
@@ -72,9 +73,7 @@ def _run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--out: directory does not exist: {out_dir}")
     cfg = config_from_args(args)
     t0 = time.perf_counter()
-
-    def progress(msg: str) -> None:
-        print(f"zenvio sim: {msg}", file=sys.stderr, flush=True)
+    progress = step_printer("sim", quiet=getattr(args, "quiet", False))  # the steps (zenvio.console)
 
     progress(f"scenario {cfg.name} ({cfg.source}), seed {args.seed}, {cfg.agents.count} agents, "
              f"{cfg.duration_s:g} s, frames {cfg.frames}")
@@ -84,9 +83,9 @@ def _run(args: argparse.Namespace) -> int:
     sim_s = sum(float(s.imu.t[-1] - s.imu.t[0]) for s in res.sensors)
     obs = sum(len(f.track_ids) for s in res.sensors for f in s.frames)
     frames = sum(len(s.frames) for s in res.sensors)
-    progress(f"wrote {args.out}: {n} messages, {frames} frames, {obs / max(frames, 1):.1f} features/frame, "
-             f"{len(res.landmarks.ids)} landmarks; simulated {sim_s:.1f} agent-s in {t_sim:.2f} s "
-             f"({sim_s / max(t_sim, 1e-9):.0f}x real time)")
+    print(f"zenvio sim: wrote {args.out}: {n} messages, {frames} frames, {obs / max(frames, 1):.1f} features/frame, "
+          f"{len(res.landmarks.ids)} landmarks; simulated {sim_s:.1f} agent-s in {t_sim:.2f} s "
+          f"({sim_s / max(t_sim, 1e-9):.0f}x real time)", file=sys.stderr)
     return 0
 
 

@@ -4,24 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-import time
 from pathlib import Path
 
+from zenvio.console import step_printer
 from zenvio.hub.batch.merge import MergeOptions, choose_grid, parse_grid, prepare, run_solves
 from zenvio.hub.batch.problem_files import load_problem
 from zenvio.hub.batch.recording_problem import DEFAULT_VARIANT, problem_from_recording
 from zenvio.hub.solver.budget import parse_size
-
-
-def _progress(quiet: bool):
-    t0 = time.perf_counter()
-
-    def show(msg: str) -> None:
-        if not quiet:
-            print(f"[merge {time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
-
-    return show
 
 
 def cmd_merge(args: argparse.Namespace) -> int:
@@ -31,7 +20,7 @@ def cmd_merge(args: argparse.Namespace) -> int:
         raise ValueError("--time-budget: expected seconds > 0")
     if grid != "auto" and (budget is not None or args.time_budget is not None):
         raise ValueError("--memory-budget/--time-budget choose the grid: use them with --grid auto")
-    show = _progress(args.quiet)
+    show = step_printer("merge", quiet=getattr(args, "quiet", False))  # zenvio.console
     source = {"input": str(args.input)}
     if str(args.input).endswith(".mcap"):
         if not Path(args.input).is_file():
@@ -96,6 +85,5 @@ def register(subparsers) -> None:
     p.add_argument("--keep-factors", action="store_true", help="CM keeps every G_j in memory and KᵀK dense (no temporary files; more memory)")
     p.add_argument("--in-process", action="store_true", help="no fresh process per solve (no peak memory)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--quiet", action="store_true")
     p.add_argument("--report", required=True, metavar="FILE.json")
     p.set_defaults(func=cmd_merge)

@@ -10,6 +10,8 @@ from pathlib import Path
 from zenvio.hub.service.node import HubNode
 from zenvio.hub.service.options import HubOptions, load_hub_options
 from zenvio.lifecycle import EventLog, add_exit_with_parent_arg, run_one, stop_event
+from zenvio.protocol.foxglove_live import add_foxglove_arg, view_from_args
+from zenvio.protocol.traffic import TrafficWriter
 from zenvio.protocol.zenoh_config import add_zenoh_args, zenoh_options_from_args
 
 log = logging.getLogger(__name__)
@@ -37,8 +39,13 @@ def main(args) -> int:
     if args.consolidate_once:
         return _consolidate_once(options, zopts, events, args.report)
     t0 = time.monotonic()
-    with HubNode(options, zopts, events) as hub:
-        print(f"zenvio hub {options.hub_id}: fleet {options.fleet!r}, history in {options.db_path}", file=sys.stderr)
+    live = view_from_args(args, f"zenvio hub {options.hub_id}")  # --foxglove: merges served live
+    # --record: every merge published, each flushed at once (merges are seconds apart)
+    recorder = TrafficWriter(args.record, flush_s=0.0) if args.record else None
+    with HubNode(options, zopts, events, live=live) as hub:
+        hub.recorder = recorder
+        print(f"zenvio hub {options.hub_id}: fleet {options.fleet!r}, history in {options.db_path}"
+              + (f", Foxglove live view on {live.url}" if live is not None else ""), file=sys.stderr, flush=True)
         while not stop.is_set():
             if args.duration is not None and time.monotonic() - t0 > args.duration:
                 break
@@ -48,6 +55,12 @@ def main(args) -> int:
         # written before the final consolidation too: a launcher that kills a slow stop
         # still finds a report (rewritten below once the stop completes)
         _write_report(args.report, status)
+    if live is not None:
+        live.close()  # after the hub's last (final) merge
+    if recorder is not None:
+        rs = recorder.close()  # after the final merge too
+        print(f"zenvio hub: {rs.messages} merges recorded ({rs.foxglove} Foxglove views) -> {args.record}",
+              file=sys.stderr)
     status.update({k: v for k, v in hub.status_after_close.items()} if hub.status_after_close else {})
     recovered = status["recovered_total"]
     print(f"zenvio hub: {sum(status['stored']['window'].values())} windows stored, "
@@ -123,7 +136,10 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
     p.add_argument("--events", metavar="FILE.jsonl", help="JSON-lines events (ready/recovered/merge)")
     p.add_argument("--report", metavar="FILE.json", help="status report written on exit")
+    p.add_argument("--record", metavar="FILE.mcap", help="record every merge published (the raw MergeResult "
+                   "and its Foxglove transforms root -> agent) to MCAP")
     add_exit_with_parent_arg(p)
+    add_foxglove_arg(p)
     add_zenoh_args(p)
     p.set_defaults(func=main)
 

@@ -63,8 +63,13 @@ class HubNode:
     AgentInfos; the jobs: ``ingest``, ``queries``, ``recovery``, ``merges``, ``memory``.
     """
 
-    def __init__(self, options: HubOptions, zenoh_options: ZenohOptions, events: EventLog | None = None):
+    def __init__(self, options: HubOptions, zenoh_options: ZenohOptions, events: EventLog | None = None,
+                 live=None):
         self.options = options
+        # a live view (zenvio.protocol.foxglove_live.FoxgloveView or None): every merge published
+        # is logged to it (root -> agent frames, a log line); it never blocks a merge
+        self.live = live
+        self.recorder = None  # zenvio.protocol.traffic.TrafficWriter (`zenvio hub --record`): every merge published
         self.zenoh_options = zenoh_options
         self.events = events or EventLog(None)
         self.meter = BandwidthMeter()
@@ -223,6 +228,13 @@ class HubNode:
         if self._merge_pub is not None:
             self._merge_pub.put(data)
             self.meter.sent("MergeResult", len(data))
+        if self.recorder is not None:  # raw + its Foxglove views (root -> agent transforms)
+            self.recorder.write(keys.hub_key(self.options.fleet, "merge"), data)
+        if self.live is not None:
+            try:
+                self.live.log_merge(codec.decode("MergeResult", data))
+            except Exception as exc:  # the view is informative only
+                log.warning("hub: live view: merge not logged: %s", exc)
 
     def forget_old_query_latencies(self) -> None:
         self.queries.forget_old_latencies()

@@ -75,6 +75,34 @@ def test_every_zenvio_command_in_deploy_parses_and_names_shipped_files():
     assert units["zenvio-router.service"]["ExecStart"][-2:] == ["-c", "/etc/zenvio/zenoh/router-tls.json5"]
 
 
+def unit_settings(unit: Path) -> dict[str, dict[str, str]]:
+    """{section: {key: value}} of a unit file (comments and continuation lines skipped)."""
+    out: dict[str, dict[str, str]] = {}
+    section = None
+    for line in re.sub(r"\\\n\s*", " ", unit.read_text()).splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith("["):
+            section = out.setdefault(line.strip("[]"), {})
+        elif "=" in line and section is not None:
+            k, v = line.split("=", 1)
+            section[k.strip()] = v.strip()
+    return out
+
+
+def test_the_agent_unit_restarts_after_a_clean_idle_exit():
+    # --idle-timeout ends the agent with exit code 0 when the sensor stream stops: only
+    # Restart=always brings it back, and a start limit must not stop that for good.
+    unit = unit_settings(DEPLOY / "systemd" / "zenvio-agent@.service")
+    assert "--idle-timeout" in exec_lines(DEPLOY / "systemd" / "zenvio-agent@.service")["ExecStart"]
+    assert unit["Service"]["Restart"] == "always"
+    assert float(unit["Service"]["RestartSec"].rstrip("s")) >= 1
+    limit = unit["Unit"].get("StartLimitIntervalSec", unit["Service"].get("StartLimitIntervalSec"))
+    burst = unit["Unit"].get("StartLimitBurst", unit["Service"].get("StartLimitBurst"))
+    assert limit == "0" or (burst is not None and int(burst) * float(unit["Service"]["RestartSec"]) > float(limit))
+
+
 def test_the_zenoh_configs_load():
     for path in sorted((DEPLOY / "zenoh").glob("*.json5")):
         zenoh.Config.from_file(str(path))  # raises on a key zenoh does not know

@@ -233,7 +233,7 @@ def test_path_length_and_unmatched_estimates(mh03):
     with pytest.raises(ValueError, match="within"):
         metrics.ate(PoseEstimates(t[-2:], mh03.q_ItoG[:2], mh03.p_IinG[:2], np.zeros((2, 6, 6))), mh03)
     with pytest.raises(ValueError, match="align"):
-        metrics.ate(est, mh03, align="sim3")
+        metrics.ate(est, mh03, align="scaled")
 
 
 def test_over_runs_averages_per_time_and_flags_overconfidence(mh03):

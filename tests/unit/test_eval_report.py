@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from zenvio.eval import metrics
-from zenvio.eval.report import evaluate_agent, mean_dicts, run_report, write_json
+from zenvio.eval.report import evaluate_agent, mean_dicts, run_report, shared_segments, write_json
 from zenvio.sensors import PoseEstimates
 from zenvio.sim.types import AgentTruth
 
@@ -114,3 +114,20 @@ def test_empty_estimate_gives_nan_metrics_not_a_crash():
     assert row["n_poses"] == 0 and math.isnan(row["ate_pos_m"])
     avg = mean_dicts([row, evaluate_agent(_estimate(truth, np.random.default_rng(0), 0.1), truth)])
     assert math.isfinite(avg["ate_pos_m"])
+
+
+def test_shared_segments_come_from_the_shortest_judged_path():
+    """Agents of 10 m and 40 m paths get one set of RPE segment lengths (10..50 % of 10 m),
+    so the report's average RPE averages like with like."""
+    def straight(length, aid):
+        t = np.linspace(0.0, 10.0, 101)
+        p = np.column_stack([t * length / 10.0, np.zeros_like(t), np.zeros_like(t)])
+        q = np.tile([0.0, 0.0, 0.0, 1.0], (len(t), 1))
+        z = np.zeros_like(p)
+        return (PoseEstimates(t, q, p, np.zeros((len(t), 6, 6))),
+                AgentTruth(aid, t, q, p, z, z, z, np.eye(4)))
+
+    short, long_ = straight(10.0, 0), straight(40.0, 1)
+    assert shared_segments([short, long_]) == metrics.default_segments(10.0) == [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert shared_segments([long_, (short[0], None)]) == metrics.default_segments(40.0)
+    assert shared_segments([(short[0], None)]) == []

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from zenvio.eval.tum import read_euroc_csv, read_trajectory, read_tum, write_tum
+from zenvio.eval.tum import read_euroc_csv, read_trajectory, read_tum, write_openvins, write_tum
 
 
 def test_round_trip_keeps_nanosecond_times(tmp_path):
@@ -67,3 +67,63 @@ def test_euroc_csv_ground_truth_reorders_quaternion(shared_data, tmp_path):
     bad.write_text("#timestamp,px,py,pz,qw,qx,qy,qz\n1000,0,0,0,1,0,0,0\n1.5e3,0,0,0,1,0,0,0\n")
     with pytest.raises(ValueError, match=f"{bad}:3: non-numeric"):
         read_euroc_csv(bad)
+
+
+def test_openvins_covariance_file_gives_ov_eval_nees(tmp_path):
+    """A 20-column file (ov_eval's Loader::load_data layout) gives the NEES ov_eval defines:
+    e = -Log(R_GtoI_true R_GtoI_est^T) in the body frame against the file's orientation
+    block, e = p_true - p_est against its position block."""
+    from scipy.spatial.transform import Rotation
+
+    from zenvio.eval import metrics
+    from zenvio.eval.cli import trajectories_from_tum
+    from zenvio.trajectory_files import read_openvins
+
+    rng = np.random.default_rng(7)
+    n = 40
+    t = np.arange(n) * 0.1
+    R_true = Rotation.from_rotvec(rng.normal(0, 1.0, (n, 3)))
+    p_true = rng.normal(0, 2.0, (n, 3))
+    R_est = R_true * Rotation.from_rotvec(rng.normal(0, 0.02, (n, 3)))  # body-frame errors
+    p_est = p_true + rng.normal(0, 0.05, (n, 3))
+    A = rng.normal(0, 1.0, (n, 3, 3))
+    P_ori = 1e-4 * (A @ np.swapaxes(A, 1, 2) + np.eye(3))
+    B = rng.normal(0, 1.0, (n, 3, 3))
+    P_pos = 1e-3 * (B @ np.swapaxes(B, 1, 2) + np.eye(3))
+    iu = np.triu_indices(3)
+    est = tmp_path / "ov.txt"
+    with est.open("w") as fh:
+        fh.write("# timestamp tx ty tz qx qy qz qw Pr11 Pr12 Pr13 Pr22 Pr23 Pr33 Pt11 Pt12 Pt13 Pt22 Pt23 Pt33\n")
+        for k in range(n):
+            vals = [t[k], *p_est[k], *R_est[k].as_quat(), *P_ori[k][iu], *P_pos[k][iu]]
+            fh.write(" ".join(f"{v:.15g}" for v in vals) + "\n")
+    gt = tmp_path / "gt.tum"
+    write_tum(gt, t, p_true, R_true.as_quat())
+
+    R_GtoI_true = R_true.inv().as_matrix()
+    R_GtoI_est = R_est.inv().as_matrix()
+    want_ori = np.mean([(-Rotation.from_matrix(R_GtoI_true[k] @ R_GtoI_est[k].T).as_rotvec())
+                        @ np.linalg.solve(P_ori[k], -Rotation.from_matrix(R_GtoI_true[k] @ R_GtoI_est[k].T).as_rotvec())
+                        for k in range(n)])
+    want_pos = np.mean([(p_true[k] - p_est[k]) @ np.linalg.solve(P_pos[k], p_true[k] - p_est[k]) for k in range(n)])
+    e, g = trajectories_from_tum(est, gt)
+    got = metrics.nees(e, g)
+    assert got["nees_ori"] == pytest.approx(want_ori, rel=1e-6)
+    assert got["nees_pos"] == pytest.approx(want_pos, rel=1e-6)
+    # the writer is the reader's inverse
+    _, _, q, cov = read_openvins(est)
+    write_openvins(tmp_path / "back.txt", t, p_est, q, cov)
+    np.testing.assert_allclose(read_openvins(tmp_path / "back.txt")[3], cov, rtol=1e-6, atol=1e-11)  # q at 9 decimals
+
+
+def test_openvins_file_errors_name_the_line(tmp_path):
+    from zenvio.trajectory_files import read_openvins
+
+    mixed = tmp_path / "mixed.txt"
+    mixed.write_text("0 0 0 0 0 0 0 1 " + " ".join(["1", "0", "0", "1", "0", "1"] * 2) + "\n1 0 0 0 0 0 0 1\n")
+    with pytest.raises(ValueError, match=r"mixed.txt:2: 8 columns after rows of 20"):
+        read_openvins(mixed)
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0 0 0 0 0 0 0 1 " + " ".join(["1", "0", "0", "-1", "0", "1", "1", "0", "0", "1", "0", "1"]) + "\n")
+    with pytest.raises(ValueError, match=r"bad.txt:1: the orientation covariance is not positive semi-definite"):
+        read_openvins(bad)

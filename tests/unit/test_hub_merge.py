@@ -2,7 +2,6 @@
 the problem-file CLI path."""
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
@@ -16,6 +15,7 @@ from zenvio.hub.batch.problem_files import load_problem, save_problem
 from zenvio.hub.solver.bls import GaussNewtonOptions
 from zenvio.hub.solver.cm import solve_cm
 from zenvio.hub.solver.problem import positions_in_root
+from zenvio.lifecycle import command_parser, global_flags_first
 
 
 @pytest.fixture(scope="module")
@@ -69,11 +69,11 @@ def test_sparse_cm_is_close_to_exact_and_problem_roundtrip(problem, tmp_path):
 def test_merge_cli_writes_report(problem, tmp_path):
     maps, common, _, _ = problem
     save_problem(tmp_path / "p", maps, common)
-    parser = argparse.ArgumentParser()
-    merge_cli.register(parser.add_subparsers())
+    parser, sub = command_parser()  # -q/--quiet is the top-level flag, accepted after the subcommand
+    merge_cli.register(sub)
     out = tmp_path / "r.json"
-    args = parser.parse_args(["merge", str(tmp_path / "p"), "--grid", "4", "--vs-exact", "--bls",
-                              "--in-process", "--quiet", "--report", str(out)])
+    args = parser.parse_args(global_flags_first(["merge", str(tmp_path / "p"), "--grid", "4", "--vs-exact", "--bls",
+                                                 "--in-process", "--quiet", "--report", str(out)]))
     assert args.func(args) == 0
     rep = json.loads(out.read_text())
     methods = {(s["method"], s["grid"]) for s in rep["solves"]}
@@ -85,7 +85,7 @@ def test_merge_cli_writes_report(problem, tmp_path):
         assert set(s["blocks_s"]) >= {"G", "K", "KtK", "T11"}
     bls4 = [s for s in rep["solves"] if s["method"] == "bls" and s["grid"] == 4.0][0]
     assert bls4["rmsd_vs_exact_m"] < 0.05
-    missing = parser.parse_args(["merge", str(tmp_path / "none.mcap"), "--quiet", "--report", str(out)])
+    missing = parser.parse_args(["--quiet", "merge", str(tmp_path / "none.mcap"), "--report", str(out)])
     with pytest.raises(FileNotFoundError, match="none.mcap"):
         missing.func(missing)
     with pytest.raises(ValueError, match="--grid"):

@@ -21,7 +21,7 @@ FOLDERS = {"core": "zenvio", "geometry": "zenvio.geometry", "protocol": "zenvio.
            "hub": "zenvio.hub", "eval": "zenvio.eval", "cli": "zenvio.cli"}
 OUTSIDE = ("bench", "tests", "examples")
 
-GROUND = ("zenvio.sensors", "zenvio.config", "zenvio.lifecycle")
+GROUND = ("zenvio.sensors", "zenvio.config", "zenvio.lifecycle", "zenvio.trajectory_files", "zenvio.console")
 # group -> what it may import besides itself. The most specific group of a module applies.
 FLOORS: dict[str, tuple[str, ...]] = {
     "zenvio": (),                                   # the ground floor (zenvio/__init__ and GROUND)

@@ -356,7 +356,9 @@ def test_sensor_mcap_is_readable_by_rerun(tmp_path):
         if chunk.is_static:
             continue
         rb = chunk.to_record_batch()
-        col = next(n for n in rb.schema.names if n.endswith(":message"))
+        col = next((n for n in rb.schema.names if n.endswith(":message")), None)
+        if col is None:  # a foxglove.* channel: drawn as rerun archetypes, no opaque message column
+            continue
         msgs.setdefault(chunk.entity_path.lstrip("/"), []).extend(m[0] for m in rb.column(col).to_pylist())
     assert len(res.sensors) >= 2
     for s in res.sensors:
