@@ -11,7 +11,10 @@ Zenoh wiring only, no estimation math. Threads:
   calls inside callbacks, ARCHITECTURE.md "Zenoh") — decoded here, handed to the :class:`PeerSink`,
   membership updated from liveliness, history / feature-history queries answered.
 
-Malformed payloads are refused, counted per (sender key, reason), logged once.
+Malformed payloads are refused, counted per (sender key, reason), logged once; so are
+well-formed ones from the wrong sender or with implausible values (zenvio.protocol.plausibility:
+the body's agent id against the key, the session epoch, sequence jumps, sensor times, quaternions,
+standard deviations, ids). Every message this node publishes carries its session ``epoch``.
 The cooperative variants' side (shares, their assembly, hub history) is agent/node_fusion.py.
 """
 from __future__ import annotations
@@ -37,6 +40,7 @@ from zenvio.geometry.so3 import rot_to_quat
 from zenvio.lifecycle import EventLog, RejectLog
 from zenvio.protocol import codec, keys, messages
 from zenvio.protocol.codec import ProtocolError
+from zenvio.protocol.plausibility import Implausible, SenderGuard, check_sender
 from zenvio.protocol.traffic import BandwidthMeter, encoding_for
 from zenvio.protocol.zenoh_config import ZenohOptions, build_config
 from zenvio.sensors import ImuData
@@ -194,10 +198,14 @@ class AgentNode:
         self.events = events or EventLog(None)
         self.meter = BandwidthMeter()
         self.rejects = RejectLog(log, f"agent {options.agent_id}")
+        self.epoch = messages.new_epoch()  # this run's session epoch: in every message published
+        self.guard = SenderGuard()  # who sent what, per (sender, epoch): zenvio.protocol.plausibility
         self.members: dict[tuple[str, str], float] = {}  # (role, id) -> monotonic join time
         self.members_lock = threading.Condition()
         self.info = info or messages.AgentInfo(options.agent_id, "agent", options.software_version,
                                             ["state", "keyframe", "window", "history"], None, options.variant)
+        if not self.info.epoch:
+            self.info.epoch = self.epoch
         if options.serve_keyframe_history and keys.KEYFRAME_HISTORY_CAPABILITY not in self.info.capabilities:
             self.info.capabilities.append(keys.KEYFRAME_HISTORY_CAPABILITY)
         self.history: deque[messages.HistoryWindow] = deque(maxlen=options.max_history_windows)
@@ -314,7 +322,11 @@ class AgentNode:
         if kind is None:
             self.rejects.refuse(key, ProtocolError(f"no message type for key {key}", reason="type"))
             return
-        sender = keys.parse_key(key).member
+        parsed = keys.parse_key(key)
+        sender = parsed.member
+        if parsed.fleet != self.options.fleet:
+            self.rejects.refuse(key, Implausible(f"a key of fleet {parsed.fleet!r}", "sender_mismatch"))
+            return
         if sender == self.options.agent_id:
             return  # our own id from elsewhere (a replay of our earlier run): not a peer
         if self.impairment.drops(sender, kind):
@@ -322,6 +334,12 @@ class AgentNode:
         self.meter.received(kind, len(payload))
         try:
             msg = codec.decode(kind, payload)
+        except ProtocolError as exc:
+            self.rejects.refuse(key, exc)
+            return
+        try:  # the sender (body against key), its epoch, sequence, times and values
+            own = self._last_pose
+            self.guard.admit(msg, sender, own_t=float(own[0]) if own is not None else None)
         except ProtocolError as exc:
             self.rejects.refuse(key, exc)
             return
@@ -336,6 +354,9 @@ class AgentNode:
             parsed = keys.parse_key(key)
         except ValueError as exc:
             self.rejects.refuse(key, exc)
+            return
+        if parsed.fleet != self.options.fleet:
+            self.rejects.refuse(key, Implausible(f"a token of fleet {parsed.fleet!r}", "sender_mismatch"))
             return
         member = (parsed.topic, parsed.member)
         if member == ("agent", self.options.agent_id):
@@ -405,6 +426,8 @@ class AgentNode:
     # ------------------------------------------------------------------ publishing (main thread)
     def publish(self, msg) -> int:
         kind = codec.kind_of(msg)
+        if hasattr(msg, "epoch") and not msg.epoch:
+            msg.epoch = self.epoch  # (the builders are given it; anything else gets it here)
         data = codec.encode(msg)
         pub = self._publishers.get(kind)
         if pub is None:
@@ -466,18 +489,38 @@ class AgentNode:
         # every reply comes on the same key: the default consolidation would keep only the last
         replies = self._session.get(key, payload=codec.encode(req), encoding=encoding_for("HistoryRequest"),
                                     consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
-        return [codec.decode("HistoryWindow", r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+        out = []
+        for r in replies:
+            if r.ok is None:
+                continue
+            w = codec.decode("HistoryWindow", r.ok.payload.to_bytes())
+            try:
+                check_sender(w, agent_id)  # its history queryable answers with its own windows only
+            except ProtocolError as exc:
+                self.rejects.refuse(key, exc)
+                continue
+            out.append(w)
+        return out
 
     def report(self, seconds: float) -> dict:
         counts = self.sink.snapshot_counts() if hasattr(self.sink, "snapshot_counts") else {}
         out = {"bandwidth": self.meter.report(seconds), "received": counts,
                "rejected": dict(self.rejects.counts), "rejected_total": self.rejects.total,
+               "rejected_by_reason": self.rejected_by_reason(), "epoch": self.epoch,
+               "peer_epochs": dict(self.guard.epochs), "peer_new_epochs": dict(self.guard.new_epochs),
                "agents_alive": sorted(self.agents_alive()), "merge": self.merge_report()}
         if self.impairment.active:
             out["impairment"] = self.impairment.report()
         if hasattr(self.sink, "stats_report"):
             out["shares"] = self.sink.stats_report()
         return out
+
+    def rejected_by_reason(self) -> dict[str, int]:
+        """The refusals summed per reason over the senders' keys (RejectLog counts key|reason)."""
+        out: dict[str, int] = defaultdict(int)
+        for tag, n in dict(self.rejects.counts).items():
+            out[tag.rsplit("|", 1)[-1]] += n
+        return dict(out)
 
     @property
     def last_pose(self) -> tuple | None:
@@ -595,10 +638,10 @@ class _Outputs:
         if st.clones:
             self.recorder.record(st, frame.track_ids, xy, imu)
         if self.state_rate.due(frame.t):
-            node.publish(state_summary(o.agent_id, self.seq, st))
+            node.publish(state_summary(o.agent_id, self.seq, st, node.epoch))
             self.seq += 1
         if self.kf_rate.due(frame.t):
-            node.publish(keyframe(o.agent_id, k, pose, frame.track_ids, xy, frame.descriptors))
+            node.publish(keyframe(o.agent_id, k, pose, frame.track_ids, xy, frame.descriptors, node.epoch))
         if self.windows is not None and self.windows.due(st, est.opts.num_clones, last):
             self.flush_window()
 
@@ -606,7 +649,8 @@ class _Outputs:
         st = self.pipeline.estimator.st
         if self.windows is None or st is None:
             return
-        w = self.windows.take(self.recorder.window(self.node.options.agent_id, self.windows.next_id, st))
+        w = self.windows.take(self.recorder.window(self.node.options.agent_id, self.windows.next_id, st,
+                                                   self.node.epoch))
         if w is not None:
             self.node.add_history_window(w)
             self.node.publish(w)
@@ -684,6 +728,11 @@ def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> d
             continue
         if msg is None:
             continue
+        try:
+            check_sender(msg, keys.parse_key(key).member)  # the body's agent id is the key's
+        except ProtocolError as exc:
+            node.rejects.refuse(key, exc)
+            continue
         node.meter.received(kind, len(payload))
         if isinstance(msg, messages.SensorInit):
             if pipeline is None:
@@ -757,14 +806,15 @@ def run_synthetic(node: AgentNode, duration_s: float, stop: threading.Event, rat
         ids, uv = np.arange(k, k + M, dtype=np.int64), rng.normal(size=(M, 2))
         recorder.record(st, ids, uv, no_imu)
         if state_rate.due(t):
-            node.publish(state_summary(o.agent_id, seq, st))
+            node.publish(state_summary(o.agent_id, seq, st, node.epoch))
             seq += 1
         if kf_rate.due(t):
             i = st.imu_var.idx
             pose = (t, rot_to_quat(st.imu.R_ItoG), st.imu.p_IinG, sh.marginal(st, np.arange(i, i + 6)))
-            node.publish(keyframe(o.agent_id, k, pose, ids, uv, rng.integers(0, 256, (M, 32), dtype=np.uint8)))
+            node.publish(keyframe(o.agent_id, k, pose, ids, uv, rng.integers(0, 256, (M, 32), dtype=np.uint8),
+                                  node.epoch))
         if windows is not None and windows.due(st, num_clones, last=k == n - 1):
-            w = windows.take(recorder.window(o.agent_id, windows.next_id, st))
+            w = windows.take(recorder.window(o.agent_id, windows.next_id, st, node.epoch))
             if w is not None:
                 node.add_history_window(w)
                 node.publish(w)

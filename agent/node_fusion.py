@@ -78,6 +78,7 @@ def run_cooperative_source(node: AgentNode, sensors, stop: threading.Event, prog
     calibrations = {me: sensors.calibration}  # filled from the peers' AgentInfo on this thread only
     agent = CooperativeAgent(me, sensors.calibration, sensors.initial, calibrations, fusion_options,
                              estimator_options, variant=o.variant)
+    agent.epoch = node.epoch  # this run's session epoch, in every share
     hub_history = (HubHistoryClient(node, calibrations, period_s=o.hub_history_s)
                    if o.variant == "dc-full-history" and o.hub_history_s > 0 else None)
     try:
@@ -106,6 +107,7 @@ def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_hi
     num_clones = agent.est.opts.num_clones
     seq_sent = 0
     stats = defaultdict(int)
+    peer_runs: dict[int, dict[int, int]] = {}  # peer -> {epoch: its run number, 1 first}
     wall0 = time.perf_counter()
     done = 0
     for k, (imu, frame) in enumerate(zip(imu_slices(sensors.imu, frame_times), frames)):
@@ -133,8 +135,16 @@ def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_hi
                 stats["shares_without_calibration"] += 1  # no AgentInfo from it yet
                 continue
             calibrations[share.agent_id] = cal
-            agent.receive(share)
+            taken = agent.receive(share)
             stats["shares_received"] += 1
+            if taken:  # per peer and per run of it (a restart gives a new session epoch)
+                runs = peer_runs.setdefault(share.agent_id, {})
+                run = runs.setdefault(share.epoch, len(runs) + 1)
+                stats[f"shares_taken_from_{share.agent_id}"] += 1
+                stats[f"shares_taken_from_{share.agent_id}_run{run}"] += 1
+                stats[f"last_seq_taken_from_{share.agent_id}_run{run}"] = share.seq
+            else:
+                stats["shares_not_taken"] += 1
             lag = float(frame.t) - share.t  # sensor time from the share to its first use
             stats["handover_lag_sum_s"] += lag
             stats["handover_lag_min_s"] = min(stats.get("handover_lag_min_s", np.inf), lag)
@@ -164,7 +174,7 @@ def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_hi
             if hub_history is not None:
                 hub_history.offer(float(frame.t), share.keyframe)
         elif st is not None and windows.due(st, num_clones):
-            w = windows.take(agent.recorder.window(o.agent_id, windows.next_id, st))
+            w = windows.take(agent.recorder.window(o.agent_id, windows.next_id, st, node.epoch))
             if w is not None:  # the oldest unsent clone leaves at the next frame
                 node.publish(w)
                 node.add_history_window(w)
@@ -173,6 +183,8 @@ def _cooperative_loop(node, agent, sensors, stop, progress, calibrations, hub_hi
     wall_s = time.perf_counter() - wall0
     covered = float(frame_times[done - 1] - frame_times[0]) if done > 1 else 0.0
     counters = {key: float(v) for key, v in agent.counters.items()}
+    for _, a, _ in agent.used_pairs:  # the fused links (my track, peer, its track), per peer
+        stats[f"fused_links_from_{a}"] += 1
     if stats["shares_received"]:
         stats["handover_lag_mean_s"] = stats.pop("handover_lag_sum_s") / stats["shares_received"]
     counters.update({f"node_{key}": float(v) for key, v in stats.items()}, node_shares_sent=float(seq_sent))

@@ -44,9 +44,10 @@ def _cat(parts: list, empty_shape: tuple, dtype=float) -> np.ndarray:
 
 # ====================================================================== the builders
 
-def state_summary(agent_id, seq: int, st: sh.State) -> StateSummary:
+def state_summary(agent_id, seq: int, st: sh.State, epoch: int = 0) -> StateSummary:
     """The estimator's state as a StateSummary (nothing changed): IMU state, clones, SLAM
-    features and their joint covariance (calibration variables are not shared)."""
+    features and their joint covariance (calibration variables are not shared); epoch: the
+    sender's session epoch (zenvio.protocol.messages.new_epoch; 0 in process)."""
     clones = st.clone_list()
     K = len(clones)
     slam = list(st.slam.values())
@@ -60,16 +61,17 @@ def state_summary(agent_id, seq: int, st: sh.State) -> StateSummary:
         slam_ids=np.array([f.track_id for f in slam], dtype=np.int64),
         slam_p_FinG=np.array([f.p_FinG for f in slam]).reshape(-1, 3),
         covariance=sh.marginal_of(st, [st.imu_var] + [c.var for c in clones] + [f.var for f in slam]),
+        epoch=int(epoch),
     )
 
 
-def keyframe(agent_id, frame_id: int, pose: tuple, track_ids, xy_n, descriptors) -> Keyframe:
+def keyframe(agent_id, frame_id: int, pose: tuple, track_ids, xy_n, descriptors, epoch: int = 0) -> Keyframe:
     """A frame as a Keyframe: pose = (t, q_ItoG, p_IinG, 6x6 [dθ, dp] covariance) at the
     frame (the estimator's ``pose()``), xy_n (M, 2) normalized undistorted keypoints."""
     t, q, p, cov = pose
     return Keyframe(str(agent_id), int(frame_id), float(t), np.asarray(q, float), np.asarray(p, float),
                     np.asarray(cov, float), np.asarray(track_ids, np.int64), np.asarray(xy_n, float).reshape(-1, 2),
-                    np.asarray(descriptors, np.uint8).reshape(-1, DESCRIPTOR_BYTES))
+                    np.asarray(descriptors, np.uint8).reshape(-1, DESCRIPTOR_BYTES), int(epoch))
 
 
 class WindowRecorder:
@@ -87,7 +89,7 @@ class WindowRecorder:
         for t in [t for t in self._obs if t not in st.clones]:
             del self._obs[t]
 
-    def window(self, agent_id, window_id: int, st: sh.State) -> HistoryWindow:
+    def window(self, agent_id, window_id: int, st: sh.State, epoch: int = 0) -> HistoryWindow:
         """The state's whole sliding window as a HistoryWindow (t_start = its first clone)."""
         clones = st.clone_list()
         K = len(clones)
@@ -114,7 +116,7 @@ class WindowRecorder:
             slam_ids=np.array([f.track_id for f in slam], dtype=np.int64),
             slam_p_FinG=np.array([f.p_FinG for f in slam]).reshape(-1, 3),
             obs_clone=_cat(oc, (0,), np.int64), obs_track_ids=_cat(oi, (0,), np.int64), obs_uv=_cat(ox, (0, 2)),
-            imu_t=_cat(it, (0,)), imu_gyro=_cat(ig, (0, 3)), imu_accel=_cat(ia, (0, 3)))
+            imu_t=_cat(it, (0,)), imu_gyro=_cat(ig, (0, 3)), imu_accel=_cat(ia, (0, 3)), epoch=int(epoch))
 
 
 def new_clones_window(window: HistoryWindow, after_t: float | None, window_id: int) -> HistoryWindow:
@@ -136,7 +138,7 @@ def new_clones_window(window: HistoryWindow, after_t: float | None, window_id: i
         remap[window.obs_clone[keep]] if len(keep) else np.zeros(0, np.int64),
         window.obs_track_ids[keep] if len(keep) else np.zeros(0, np.int64),
         window.obs_uv[keep] if len(keep) else np.zeros((0, 2)),
-        window.imu_t[imu], window.imu_gyro[imu], window.imu_accel[imu])
+        window.imu_t[imu], window.imu_gyro[imu], window.imu_accel[imu], epoch=window.epoch)
 
 
 class WindowPublisher:
@@ -191,6 +193,7 @@ class AgentShare:
     summary: StateSummary
     keyframe: Keyframe | None
     window: HistoryWindow
+    epoch: int = 0  # the sender's session epoch (0 in process)
 
     def window_track(self, track_id: int) -> tuple[np.ndarray, np.ndarray]:
         """(clone indices (M,), xy_n (M, 2)) of one of this agent's tracks in its window."""
@@ -198,10 +201,11 @@ class AgentShare:
         return self.window.obs_clone[sel], self.window.obs_uv[sel]
 
 
-def make_share(agent_id: int, seq: int, st: sh.State, recorder: WindowRecorder, kf: Keyframe | None) -> AgentShare:
+def make_share(agent_id: int, seq: int, st: sh.State, recorder: WindowRecorder, kf: Keyframe | None,
+               epoch: int = 0) -> AgentShare:
     """The share of a State: its summary, the keyframe given, and its whole sliding window."""
-    return AgentShare(agent_id, seq, float(st.t), state_summary(agent_id, seq, st), kf,
-                      recorder.window(agent_id, seq, st))
+    return AgentShare(agent_id, seq, float(st.t), state_summary(agent_id, seq, st, epoch), kf,
+                      recorder.window(agent_id, seq, st, epoch), epoch)
 
 
 class ShareAssembler:
@@ -219,6 +223,12 @@ class ShareAssembler:
     * keyframe lost: the share goes out without one (no association from that frame);
     * a summary older than one already handed over (reordering) is dropped.
 
+    Per peer, everything is kept per session epoch (zenvio.protocol.messages.new_epoch): a
+    message of a newer epoch (the peer restarted: seq and ids from 0 again) starts that
+    peer afresh; one of an older epoch after a newer one is dropped (``stale_epoch_messages``).
+    The node's zenvio.protocol.plausibility.SenderGuard refuses those before they get here;
+    this keeps the assembler right on its own.
+
     Thread use: the on_* methods run on the node's worker thread; take_due /
     wait_for_progress / calibration on the estimator thread. keep_s: how long (sensor time)
     a peer's per-clone observations are kept for rebuilding its windows.
@@ -234,9 +244,29 @@ class ShareAssembler:
         self._kf: dict[int, dict[int, Keyframe]] = defaultdict(dict)
         self._ready: dict[int, deque] = defaultdict(deque)
         self._last_seq: dict[int, int] = {}
+        self._epoch: dict[int, int] = {}  # agent -> its current session epoch
+        self._runs: dict[int, int] = {}   # agent -> epochs seen (1 = its first run)
         self.progress: dict[str, float] = {}  # agent id -> latest sensor time heard from it
 
     # -------------------------------------------------------------- worker thread
+    def _current(self, a: int, epoch: int) -> bool:
+        """Under the lock: False for a message of an older epoch than agent a's current one;
+        a newer epoch starts a afresh (its ids restart)."""
+        cur = self._epoch.get(a)
+        if cur is not None and epoch < cur:
+            self.stats["stale_epoch_messages"] += 1
+            return False
+        if cur is None or epoch > cur:
+            if cur is not None:
+                self._last_seq.pop(a, None)
+                self._kf[a].clear()
+                self._obs[a].clear()
+                self.progress.pop(str(a), None)
+                self.stats["new_epochs"] += 1
+            self._epoch[a] = int(epoch)
+            self._runs[a] = self._runs.get(a, 0) + 1
+        return True
+
     def _heard(self, agent: str, kind: str, t: float) -> None:
         self.counts[agent][kind] += 1
         if t > self.progress.get(agent, -np.inf):
@@ -264,6 +294,8 @@ class ShareAssembler:
     def on_window(self, w: HistoryWindow) -> None:
         a = int(w.agent_id)
         with self.cond:
+            if not self._current(a, w.epoch):
+                return
             self._heard(w.agent_id, "HistoryWindow", w.t_end)
             obs = self._obs[a]
             ct = _ns(w.clone_t)
@@ -278,6 +310,8 @@ class ShareAssembler:
     def on_keyframe(self, kf: Keyframe) -> None:
         a = int(kf.agent_id)
         with self.cond:
+            if not self._current(a, kf.epoch):
+                return
             self._heard(kf.agent_id, "Keyframe", kf.t)
             if kf.frame_id > self._last_seq.get(a, -1):
                 self._kf[a][int(kf.frame_id)] = kf
@@ -287,6 +321,8 @@ class ShareAssembler:
     def on_state(self, s: StateSummary) -> None:
         a = int(s.agent_id)
         with self.cond:
+            if not self._current(a, s.epoch):
+                return
             self._heard(s.agent_id, "StateSummary", s.t)
             if s.seq <= self._last_seq.get(a, -1):
                 self.stats["stale_summaries"] += 1
@@ -310,7 +346,7 @@ class ShareAssembler:
                 np.concatenate(oc) if oc else np.zeros(0, np.int64),
                 np.concatenate(oi).astype(np.int64) if oi else np.zeros(0, np.int64),
                 np.concatenate(ox) if ox else np.zeros((0, 2)),
-                np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+                np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), epoch=s.epoch)
             kfs = self._kf[a]
             kf = kfs.pop(int(s.seq), None)
             older = sorted(q for q in kfs if q < s.seq)
@@ -320,10 +356,12 @@ class ShareAssembler:
             for q in older:
                 del kfs[q]
             self.stats["shares_assembled"] += 1
+            self.stats[f"shares_assembled_from_{a}"] += 1
+            self.stats[f"shares_assembled_from_{a}_run{self._runs[a]}"] += 1
             self.stats["shares_without_keyframe"] += kf is None
             self.stats["share_clones_without_observations"] += missing
             self.stats["share_clones"] += K
-            self._ready[a].append(AgentShare(a, int(s.seq), float(s.t), s, kf, window))
+            self._ready[a].append(AgentShare(a, int(s.seq), float(s.t), s, kf, window, int(s.epoch)))
 
     # -------------------------------------------------------------- estimator thread
     def take_due(self, t_frame: float, delay_s: float) -> list:

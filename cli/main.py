@@ -73,7 +73,8 @@ def _demo() -> ModuleType:
 # Subcommand -> the module that registers it; the order is the order in --help.
 COMMANDS: dict[str, Callable[[], ModuleType]] = {
     "sim": _sim, "run": _run, "agent": _agent, "fleet": _fleet, "merge": _merge, "hub": _hub,
-    "track": _track, "eval": _eval, "record": _traffic, "replay": _traffic, "demo": _demo,
+    "track": _track, "eval": _eval, "record": _traffic, "replay": _traffic, "site": _traffic,
+    "router": _traffic, "demo": _demo,
 }
 
 

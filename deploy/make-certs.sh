@@ -5,6 +5,10 @@
 # the name clients connect to) and OUT_DIR/<CLIENT_NAME>/client.{crt,key} per client
 # (default: one client, "client", in OUT_DIR itself). All X.509 v3: Zenoh's TLS (rustls)
 # refuses v1 certificates ("UnsupportedCertVersion"). An existing CA in OUT_DIR is reused.
+# The router's certificate is server-only (serverAuth), the clients' client-only (clientAuth):
+# the router's key cannot be used to join the site as a client. This makes TLS only, no
+# authorization: `zenvio site init` (deploy/README.md "A site with access control") also
+# writes the router's access control, bound to these certificates' common names.
 # For production use your own PKI; this is for trials and tests.
 set -euo pipefail
 out="${1:?usage: make-certs.sh OUT_DIR ROUTER_HOST [CLIENT_NAME ...]}"
@@ -29,7 +33,7 @@ sign() {  # sign NAME_DIR CN EXTENSIONS
 }
 sign "$out/router" "$host" "basicConstraints=CA:FALSE
 subjectAltName=$san
-extendedKeyUsage=serverAuth,clientAuth"
+extendedKeyUsage=serverAuth"
 if [ $# -eq 0 ]; then
   set -- ""
 fi

@@ -4,8 +4,8 @@
 A summary arrives alone every 0.5 s and meets cold caches, where each interpreted
 operation of a Python decoder costs microseconds: parse, checks and arrays took ~150 µs
 of Python there. This does the same in one C call: it reads the protobuf wire format
-of exactly the layout ``protocol/proto/messages.proto`` gives StateSummary (fields 1-11,
-the Covariance submessage's fields 1-4, each at most once, with its declared wire type),
+of exactly the layout ``protocol/proto/messages.proto`` gives StateSummary (fields 1-12,
+12 the session epoch, absent in versions 2 and 3 and then 0; the Covariance submessage's fields 1-4, each at most once, with its declared wire type),
 checks every length, finiteness and std >= 0, and builds the dataclass with one
 writable array per field.
 
@@ -28,14 +28,14 @@ cimport numpy as cnp
 cnp.import_array()
 
 cdef enum:
-    TOP = 11  # StateSummary fields 1..11 (crc32 = 1000 is the trailer the caller checked)
+    TOP = 12  # StateSummary fields 1..12 (crc32 = 1000 is the trailer the caller checked)
     COV = 4   # Covariance fields 1..4
     VARINT = 0
     LEN = 2
 
 # Wire type per field number, index 0 unused.
 cdef int TOP_WIRE[TOP + 1]
-TOP_WIRE[:] = [-1, VARINT, LEN, VARINT, VARINT, LEN, LEN, LEN, LEN, LEN, LEN, LEN]
+TOP_WIRE[:] = [-1, VARINT, LEN, VARINT, VARINT, LEN, LEN, LEN, LEN, LEN, LEN, LEN, VARINT]
 cdef int COV_WIRE[COV + 1]
 COV_WIRE[:] = [-1, VARINT, LEN, LEN, VARINT]
 
@@ -191,6 +191,7 @@ def decode_state_summary(bytes data, Py_ssize_t end, uint64_t version, cls, fact
     d["clone_p_IinG"] = _array(b + off[8], 2, K, 3, cnp.NPY_FLOAT64)
     d["slam_ids"] = _array(b + off[9], 1, S, 0, cnp.NPY_INT64)
     d["slam_p_FinG"] = _array(b + off[10], 2, S, 3, cnp.NPY_FLOAT64)
+    d["epoch"] = val[12]
     d["covariance"] = factor_cls(n, PyBytes_FromStringAndSize(<const char*>sd, 8 * n),
                                  PyBytes_FromStringAndSize(<const char*>tri, cval[3]), bits)
     return msg

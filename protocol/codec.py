@@ -69,10 +69,12 @@ except ImportError:  # pragma: no cover - a checkout that was never built
 #    f4 xy: 14 instead of 32 bytes each) and IMU (f4), Keyframe keypoints (f4 xy, i4 track
 #    id offsets: 44 instead of 56 bytes each with the descriptor).
 # 3: CameraModel.model ("radtan" | "equidistant"); a version-2 camera is radtan.
-SCHEMA_VERSION = 3
-# What decode takes: this version and the one before it (a hub's stored history holds
-# version-2 payloads; they differ only in the camera model, which they do not carry).
-DECODABLE_VERSIONS = (2, 3)
+# 4: the sender's session epoch (AgentInfo, StateSummary, Keyframe, HistoryWindow); a
+#    version-2 or 3 message has none: epoch 0, "unknown".
+SCHEMA_VERSION = 4
+# What decode takes: this version and the ones before it (a hub's stored history holds
+# version-2 and 3 payloads; they differ only in the camera model and the epoch).
+DECODABLE_VERSIONS = (2, 3, 4)
 _OLDER_VERSIONS = frozenset(v for v in DECODABLE_VERSIONS if v != SCHEMA_VERSION)
 PROTO_PACKAGE = "zenvio.v1"
 
@@ -403,7 +405,7 @@ def _rows(a, name: str) -> int:
 
 def _enc_AgentInfo(x: AgentInfo) -> pb.AgentInfo:
     m = pb.AgentInfo(agent_id=x.agent_id, role=x.role, software_version=x.software_version,
-                     variant=x.variant, frame_mode=x.frame_mode)
+                     variant=x.variant, frame_mode=x.frame_mode, epoch=int(x.epoch))
     m.capabilities[:] = list(x.capabilities)
     if x.calibration is not None:
         _enc_calib(m.sensors, x.calibration)
@@ -412,12 +414,13 @@ def _enc_AgentInfo(x: AgentInfo) -> pb.AgentInfo:
 
 def _dec_AgentInfo(m: pb.AgentInfo) -> AgentInfo:
     return AgentInfo(m.agent_id, m.role, m.software_version, list(m.capabilities),
-                     _dec_calib(m.sensors) if m.HasField("sensors") else None, m.variant, m.frame_mode)
+                     _dec_calib(m.sensors) if m.HasField("sensors") else None, m.variant, m.frame_mode,
+                     int(m.epoch))
 
 
 def _enc_StateSummary(x: StateSummary, cov_bits: int = 32) -> pb.StateSummary:
     K, S = _rows(x.clone_t, "clone_t"), _rows(x.slam_ids, "slam_ids")
-    m = pb.StateSummary(agent_id=x.agent_id, seq=int(x.seq), t_ns=_ns(x.t))
+    m = pb.StateSummary(agent_id=x.agent_id, seq=int(x.seq), t_ns=_ns(x.t), epoch=int(x.epoch))
     m.imu_state = _pack(x.imu_state, "f8", (), "imu_state")
     m.clone_t_ns = _ns_bytes_short(x.clone_t)
     m.clone_q_ItoG = _pack(x.clone_q_ItoG, "f8", (4,), "clone_q_ItoG")
@@ -449,11 +452,12 @@ def _dec_StateSummary(m: pb.StateSummary) -> StateSummary:
         slam_ids=slam_ids,
         slam_p_FinG=_unpack(m.slam_p_FinG, "f8", (3,), "slam_p_FinG", count=S),
         covariance=_dec_cov_factor(m.covariance, "covariance", dim=15 + 6 * K + 3 * S),
+        epoch=int(m.epoch),
     )
 
 
 def _enc_Keyframe(x: Keyframe) -> pb.Keyframe:
-    m = pb.Keyframe(agent_id=x.agent_id, frame_id=int(x.frame_id), t_ns=_ns(x.t))
+    m = pb.Keyframe(agent_id=x.agent_id, frame_id=int(x.frame_id), t_ns=_ns(x.t), epoch=int(x.epoch))
     m.q_ItoG = _pack(x.q_ItoG, "f8", (), "q_ItoG")
     m.p_IinG = _pack(x.p_IinG, "f8", (), "p_IinG")
     _enc_cov(m.pose_covariance, x.pose_covariance, "Keyframe.pose_covariance")
@@ -473,13 +477,14 @@ def _dec_Keyframe(m: pb.Keyframe) -> Keyframe:
         track_ids=ids,
         keypoints=_unpack(m.keypoints, "f4", (2,), "keypoints", count=M).astype(np.float64),
         descriptors=_unpack(m.descriptors, "u1", (DESCRIPTOR_BYTES,), "descriptors", count=M),
+        epoch=int(m.epoch),
     )
 
 
 def _enc_HistoryWindow(x: HistoryWindow) -> pb.HistoryWindow:
     K = _rows(x.clone_t, "clone_t")
     m = pb.HistoryWindow(agent_id=x.agent_id, window_id=int(x.window_id),
-                         t_start_ns=_ns(x.t_start), t_end_ns=_ns(x.t_end))
+                         t_start_ns=_ns(x.t_start), t_end_ns=_ns(x.t_end), epoch=int(x.epoch))
     m.clone_t_ns = _ns_array(x.clone_t)
     m.clone_q_ItoG = _pack(x.clone_q_ItoG, "f8", (4,), "clone_q_ItoG")
     m.clone_p_IinG = _pack(x.clone_p_IinG, "f8", (3,), "clone_p_IinG")
@@ -533,6 +538,7 @@ def _dec_HistoryWindow(m: pb.HistoryWindow) -> HistoryWindow:
         imu_gyro=_unpack(m.imu_gyro, "f4", (3,), "imu_gyro", count=L).astype(np.float64),
         imu_accel=_unpack(m.imu_accel, "f4", (3,), "imu_accel", count=L).astype(np.float64),
         obs_descriptors=desc if len(desc) else np.zeros((0, DESCRIPTOR_BYTES), np.uint8),
+        epoch=int(m.epoch),
     )
 
 

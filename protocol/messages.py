@@ -6,11 +6,20 @@ field names (ARCHITECTURE.md "Conventions").
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from zenvio.sensors import DESCRIPTOR_BYTES, Calibration, CameraFrame, ImuData, InitialState
+
+
+def new_epoch() -> int:
+    """A session epoch: picked once when an agent process starts, carried in its AgentInfo
+    and every StateSummary, Keyframe and HistoryWindow. The wall clock in ns since 1970
+    (a uint64, never 0, larger after a restart), so that receivers keep sequence numbers per
+    (agent, epoch) and tell a restarted agent's new run from its old one."""
+    return max(1, time.time_ns())
 
 
 @dataclass
@@ -24,6 +33,7 @@ class AgentInfo:
     calibration: Calibration | None = None
     variant: str = ""
     frame_mode: str = "shared"
+    epoch: int = 0  # the sender's session epoch (new_epoch); 0: unknown (schema < 4)
 
 
 @dataclass
@@ -42,6 +52,7 @@ class StateSummary:
     slam_ids: np.ndarray
     slam_p_FinG: np.ndarray
     covariance: np.ndarray
+    epoch: int = 0  # the sender's session epoch (new_epoch); 0: unknown (schema < 4)
 
     @property
     def dim(self) -> int:
@@ -80,6 +91,7 @@ class Keyframe:
     track_ids: np.ndarray
     keypoints: np.ndarray
     descriptors: np.ndarray
+    epoch: int = 0  # the sender's session epoch (new_epoch); 0: unknown (schema < 4)
 
 
 @dataclass
@@ -104,6 +116,7 @@ class HistoryWindow:
     imu_gyro: np.ndarray
     imu_accel: np.ndarray
     obs_descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, DESCRIPTOR_BYTES), np.uint8))
+    epoch: int = 0  # the sender's session epoch (new_epoch); 0: unknown (schema < 4)
 
 
 @dataclass

@@ -93,7 +93,8 @@ def peer_loopback(listen_port: int, connect_ports: list[int] = ()) -> ZenohOptio
 def add_zenoh_args(parser) -> None:
     """The Zenoh session flags every zenvio process takes (an argparse group)."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh session mode")
+    g.add_argument("--mode", default=None, choices=["peer", "client", "router"],
+                   help="zenoh session mode (default: the --zenoh-config file's, else peer)")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="peer or router to connect to")
     g.add_argument("--zenoh-config", metavar="FILE.json5", help="a zenoh config file (deploy/zenoh/*.json5)")
@@ -101,7 +102,20 @@ def add_zenoh_args(parser) -> None:
     g.add_argument("--lease", type=float, metavar="S", help="link lease (leave detection of hung peers)")
 
 
+def config_file_mode(path: str | None) -> str | None:
+    """The mode a zenoh config file sets (None: no file, unreadable, or no mode in it): a
+    `zenvio site` client.json5 makes its session a client without --mode."""
+    if not path or not Path(path).is_file():
+        return None
+    try:
+        mode = json.loads(zenoh.Config.from_file(str(path)).get_json("mode"))
+    except (zenoh.ZError, ValueError):
+        return None  # build_config reports a bad file in one line
+    return mode if mode in MODES else None
+
+
 def zenoh_options_from_args(args) -> ZenohOptions:
     """ZenohOptions from the flags of ``add_zenoh_args``."""
-    return ZenohOptions(mode=args.mode, listen=list(args.listen), connect=list(args.connect),
+    return ZenohOptions(mode=args.mode or config_file_mode(args.zenoh_config) or "peer", listen=list(args.listen),
+                        connect=list(args.connect),
                         multicast_scouting=args.multicast, lease_s=args.lease, config_file=args.zenoh_config)

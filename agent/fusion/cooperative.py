@@ -133,19 +133,28 @@ class CooperativeAgent(OwnFramesMixin):
         self.used_pairs: deque = deque(maxlen=1_000_000)
         self.counters: Counter = Counter()
         self.seq = -1
+        self.epoch = 0  # this agent's session epoch in its shares (the Zenoh node's; 0 in process)
         self._t, self._q, self._p, self._cov, self.frame_time_s = [], [], [], [], []
         self._gate = {}
         self._obs_gate = float(chi2.ppf(0.999, 2))
         self.gate_log: deque = deque(maxlen=1_000_000)   # (my track, {agent: their}, chi2, dof)
 
     # ------------------------------------------------------------------ exchange
-    def receive(self, share: AgentShare) -> None:
-        """Take another agent's latest shared information (keeps the newest per agent)."""
+    def receive(self, share: AgentShare) -> bool:
+        """Take another agent's latest shared information (keeps the newest per agent, per
+        session epoch: a share of a newer epoch — the peer restarted, its seq and track ids
+        from 0 again — starts that peer afresh; one of an older epoch is dropped). True if
+        it was taken."""
         if share.agent_id == self.agent_id:
-            return
+            return False
         old = self.raw_latest.get(share.agent_id)
-        if old is not None and old.seq >= share.seq:
-            return
+        if old is not None and share.epoch < old.epoch:
+            self.counters["peer_shares_stale_epoch"] += 1
+            return False
+        if old is not None and share.epoch == old.epoch and old.seq >= share.seq:
+            return False
+        if old is not None and share.epoch > old.epoch:
+            self._forget_peer_run(share.agent_id)
         self.raw_latest[share.agent_id] = share
         if self.own_frames:
             self._map_peer(share.agent_id)
@@ -157,6 +166,33 @@ class CooperativeAgent(OwnFramesMixin):
             self.history.add_window(share.window, in_order=True)
             if kf is not None:
                 self.history.add_keyframe(kf)
+        return True
+
+    def _forget_peer_run(self, a: int) -> None:
+        """Peer ``a`` restarted (a newer session epoch): what was known of its previous run —
+        its keyframes, the links to its tracks (whose ids it now reuses), the fused-track
+        records and, in own frames, its frame — no longer applies."""
+        self.counters["peer_new_epochs"] += 1
+        self.raw_latest.pop(a, None)
+        self.latest.pop(a, None)
+        self.peer_frames.pop(a, None)
+        self.db.remove_agent(a)
+        for tid in list(self.assoc):
+            self.assoc[tid].pop(a, None)
+            if not self.assoc[tid]:
+                del self.assoc[tid]
+        for tid in list(self.hassoc):
+            self.hassoc[tid].pop(a, None)
+            if not self.hassoc[tid]:
+                del self.hassoc[tid]
+        self._rev = {k: v for k, v in self._rev.items() if k[0] != a}
+        self._used = {k for k in self._used if k[0] != a}
+        self._hused = {k for k in self._hused if k[0] != a}
+        self._used_obs = {k for k in self._used_obs if k[0] != a}
+        self._used_slam = {k for k in self._used_slam if k[0] != a}
+        self._align_links = {k for k in self._align_links if k[0] != a}
+        self._clone_R = {k: v for k, v in self._clone_R.items() if k[0] != a}
+        self._hw_cache = {k: v for k, v in self._hw_cache.items() if k[0] != a}
 
     def add_history_window(self, window: HistoryWindow) -> int:
         """Store another agent's past window (from a hub or a peer's history query).
@@ -186,8 +222,8 @@ class CooperativeAgent(OwnFramesMixin):
         if self._last_frame is not None and self.seq % self.opts.keyframe_every == 0:
             ids, xy, desc = self._last_frame
             _, q, p, cov = self.est.pose()
-            kf = keyframe(self.agent_id, self.seq, (self._t[-1], q, p, cov), ids, xy, desc)
-        return make_share(self.agent_id, self.seq, self.est.st, self.recorder, kf)
+            kf = keyframe(self.agent_id, self.seq, (self._t[-1], q, p, cov), ids, xy, desc, self.epoch)
+        return make_share(self.agent_id, self.seq, self.est.st, self.recorder, kf, self.epoch)
 
     # ------------------------------------------------------------------ frames
     def process_frame(self, imu: ImuData, frame: CameraFrame) -> dict:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from zenvio.hub.service.node import HubNode
 from zenvio.hub.service.options import HubOptions, load_hub_options
+from zenvio.hub.service.store import write_file_atomic
 from zenvio.lifecycle import EventLog, add_exit_with_parent_arg, run_one, stop_event
 from zenvio.protocol.foxglove_live import add_foxglove_arg, view_from_args
 from zenvio.protocol.traffic import TrafficWriter
@@ -77,9 +78,10 @@ def main(args) -> int:
 def _write_report(path, status: dict) -> None:
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(str(path) + ".tmp")
-        tmp.write_text(json.dumps(status, indent=1) + "\n", encoding="utf-8")
-        tmp.replace(path)
+        try:
+            write_file_atomic(path, json.dumps(status, indent=1) + "\n")
+        except OSError as exc:  # a full disk: no report, but no empty .tmp either
+            log.warning("hub: report %s not written: %s", path, exc)
 
 
 def _consolidate_once(options, zopts, events, report) -> int:

@@ -11,10 +11,17 @@ History queries (selector parameters, all optional; times in s):
     ?kind=info[;agent=ID] -> the agents' AgentInfo as last received (kept in the store)
     ?kind=status -> JSON: counts, stored window / keyframe ids per agent as arithmetic runs
         [[first, last, step], ...] (zenvio.hub.service.store.id_runs), recovery and merge counters
+
+Queries are read-only: an agent never stored gets an empty answer (and no store row);
+``limit`` is an integer >= 0, at most MAX_QUERY_LIMIT (larger ones are capped), ``top_k``
+1..MAX_QUERY_LIMIT. A refused query gets an error reply ``<code>: <short reason>`` (codes:
+bad_parameter, bad_kind, bad_payload, store_full, store_corrupt, internal_error); the
+exception itself is logged, never sent.
 """
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import threading
 import time
@@ -22,12 +29,61 @@ import time
 import zenoh
 
 from zenvio.hub.service.gaps import T_MAX_S, T_MIN_S, to_ns
-from zenvio.hub.service.store import HistoryStore
+from zenvio.hub.service.store import HistoryStore, StoreError
 from zenvio.protocol import codec, keys, messages
 from zenvio.protocol.codec import ProtocolError
 from zenvio.protocol.traffic import encoding_for
 
 QUERY_QUEUE = 1000  # queries waiting; beyond, dropped (the asker times out and may ask again)
+MAX_QUERY_LIMIT = 10000  # records one query may return (and its default limit)
+
+log = logging.getLogger(__name__)
+
+
+class QueryError(ValueError):
+    """A query refused for what it asked: ``reason`` is the code of the error reply."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def error_reply(exc: Exception) -> str:
+    """The short error reply for a failed query: ``<code>: <reason>`` (no exception text
+    unless it is one of ours, written to be read)."""
+    if isinstance(exc, QueryError):
+        return f"{exc.reason}: {exc}"
+    if isinstance(exc, ProtocolError):
+        return f"bad_payload: {getattr(exc, 'reason', 'malformed')}"
+    if isinstance(exc, StoreError):
+        return f"{exc.reason}: the hub's history store is unavailable"
+    return "internal_error: see the hub's log"
+
+
+def _int_param(get, name: str, default: int | None, lo: int, hi: int | None = None) -> int | None:
+    raw = get(name)
+    if raw is None or raw == "":
+        return default
+    try:
+        v = int(raw)
+    except ValueError:
+        raise QueryError("bad_parameter", f"{name} must be an integer") from None
+    if v < lo:
+        raise QueryError("bad_parameter", f"{name} must be >= {lo}")
+    return v if hi is None else min(v, hi)
+
+
+def _float_param(get, name: str) -> float | None:
+    raw = get(name)
+    if raw is None or raw == "":
+        return None
+    try:
+        v = float(raw)
+    except ValueError:
+        raise QueryError("bad_parameter", f"{name} must be a number (s)") from None
+    if v != v:
+        raise QueryError("bad_parameter", f"{name} must be a number (s)")
+    return min(max(v, T_MIN_S), T_MAX_S)
 
 # ====================================================================== hub side
 
@@ -63,8 +119,10 @@ class QueryServer:
                     answer(node, reader, query)
                 except Exception as exc:
                     node.rejects.refuse(str(query.key_expr), exc)
+                    if not isinstance(exc, (QueryError, ProtocolError, StoreError)):
+                        log.exception("hub: history query on %s failed", query.key_expr)
                     try:
-                        query.reply_err(str(exc))
+                        query.reply_err(error_reply(exc))
                     except Exception:
                         pass
                 finally:
@@ -100,10 +158,14 @@ def answer(node, reader: HistoryStore, query) -> None:
     if schema.endswith("Keyframe"):
         return _answer_descriptor(node, reader, query, codec.decode("Keyframe", payload), get)
     agent = get("agent")
-    t0 = float(get("t0")) if get("t0") else None
-    t1 = float(get("t1")) if get("t1") else None
-    ids = [int(x) for x in get("ids").split(",") if x.strip()] if get("ids") else None
-    limit = int(get("limit")) if get("limit") else 10000
+    t0, t1 = _float_param(get, "t0"), _float_param(get, "t1")
+    try:
+        ids = [int(x) for x in get("ids").split(",") if x.strip()] if get("ids") else None
+    except ValueError:
+        raise QueryError("bad_parameter", "ids must be integers separated by commas") from None
+    if ids is not None and len(ids) > MAX_QUERY_LIMIT:
+        raise QueryError("bad_parameter", f"at most {MAX_QUERY_LIMIT} ids")
+    limit = _int_param(get, "limit", MAX_QUERY_LIMIT, 0, MAX_QUERY_LIMIT)
     if schema.endswith("HistoryRequest"):
         req = codec.decode("HistoryRequest", payload)
         kind, t0, t1 = "window", req.t_start, req.t_end
@@ -122,14 +184,19 @@ def answer(node, reader: HistoryStore, query) -> None:
                 query.reply(query.key_expr, bytes.fromhex(hexed), encoding=enc)
         return
     if kind not in ("window", "keyframe"):
-        raise ValueError(f"hub history: kind={kind!r} (expected window, keyframe, info or status)")
-    num = node.agent_num(agent) if agent is not None else None
+        raise QueryError("bad_kind", "kind must be window, keyframe, info or status")
+    num = node.known_num(agent) if agent is not None else None
+    if agent is not None and num is None:
+        return  # never stored: an empty answer, and no row for it (queries are read-only)
     t_range = None if t0 is None and t1 is None else (
         to_ns(T_MIN_S if t0 is None else t0), to_ns(T_MAX_S if t1 is None else t1))
     msg_kind = "HistoryWindow" if kind == "window" else "Keyframe"
     enc = encoding_for(msg_kind)
+    if limit == 0:
+        return
     for rec in reader.query(kind, num, t_range, ids, limit):
-        att = json.dumps({"agent_id": node.agent_name(rec.agent_id), "record_id": rec.record_id}).encode()
+        att = json.dumps({"agent_id": node.agent_name(rec.agent_id), "record_id": rec.record_id,
+                          "epoch": rec.epoch}).encode()
         query.reply(query.key_expr, rec.payload, encoding=enc, attachment=att)
         node.meter.sent(f"{msg_kind}(query)", len(rec.payload))
 
@@ -137,11 +204,11 @@ def answer(node, reader: HistoryStore, query) -> None:
 def _answer_descriptor(node, reader: HistoryStore, query, kf: messages.Keyframe, get) -> None:
     """The stored keyframes matching ``kf`` (the hub's keyframe index), best first."""
     exclude = get("exclude")
-    top_k = int(get("top_k")) if get("top_k") else None
+    top_k = _int_param(get, "top_k", None, 1, MAX_QUERY_LIMIT)
     matches = node.kfdb.query(kf.keypoints, kf.descriptors, kf.track_ids,
-                              exclude_agent=node.agent_num(exclude) if exclude else None, top_k=top_k)
+                              exclude_agent=node.known_num(exclude) if exclude else None, top_k=top_k)
     enc = encoding_for("Keyframe")
-    own = (node.agent_num(kf.agent_id), int(kf.frame_id))
+    own = (node.known_num(kf.agent_id), int(kf.frame_id))
     for m in matches:
         if (m.agent_id, m.frame_id) == own:
             continue
@@ -194,6 +261,7 @@ def query_hub(session, fleet: str, *, kind: str = "window", agent: str | None = 
             out.append((json.loads(data), None))
             continue
         att = json.loads(r.ok.attachment.to_bytes()) if r.ok.attachment is not None else {}
-        msg_kind = "Keyframe" if (keyframe is not None or kind == "keyframe") else "HistoryWindow"
+        msg_kind = "Keyframe" if (keyframe is not None or kind == "keyframe") else (
+            "AgentInfo" if kind == "info" else "HistoryWindow")
         out.append((att, codec.decode(msg_kind, data)))
     return out

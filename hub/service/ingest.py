@@ -1,7 +1,9 @@
 """The hub's ingest: agents' keyframes, windows and infos, decoded and stored durably.
 
 Payloads arrive on the ingest thread's queue (the Zenoh callbacks only enqueue); each is
-decoded (refused and counted when malformed, or when its body's agent id is not the key's),
+decoded (refused and counted when malformed, when its body's agent id is not the key's, or
+when zenvio.protocol.plausibility finds it implausible: stale session epoch, sequence jump,
+sensor time far from the fleet's, bad quaternion, std or id),
 written to SQLite (zenvio.hub.service.store, WAL: every committed row survives SIGKILL) and,
 for keyframes, to the in-memory descriptor index. A gap in an agent's window ids asks the
 recovery for the missing ones; every new window counts towards the next consolidation.
@@ -17,6 +19,7 @@ from zenvio.hub.service.consolidate import places_keyframe
 from zenvio.hub.service.gaps import to_ns
 from zenvio.protocol import codec, keys, messages
 from zenvio.protocol.codec import ProtocolError
+from zenvio.protocol.plausibility import SenderGuard
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +38,7 @@ class Ingest:
         self.received: dict[str, int] = defaultdict(int)
         self.stored_new: dict[str, int] = defaultdict(int)
         self.conflicts: dict[str, int] = defaultdict(int)
+        self.guard = SenderGuard()  # per (agent, epoch): sender, sequence, times, values
 
     def enqueue(self, key: str, payload: bytes) -> None:
         """From a Zenoh callback: never blocks."""
@@ -67,8 +71,10 @@ class Ingest:
         except ProtocolError as exc:
             node.rejects.refuse(key, exc)
             return
-        if msg.agent_id != parsed.member:
-            node.rejects.refuse(key, ProtocolError(f"agent id {msg.agent_id!r} on {key}", reason="field"))
+        try:  # the body's agent id is the key's; its epoch, sequence, times and values plausible
+            self.guard.admit(msg, parsed.member)
+        except ProtocolError as exc:
+            node.rejects.refuse(key, exc)
             return
         name = parsed.member
         with self._lock:
@@ -80,37 +86,45 @@ class Ingest:
                 node.recovery.request(name)  # its keyframes can be fetched now
             return
         if kind == "HistoryWindow":
-            self.store_window(msg, payload, source="live")
+            self.store_window(msg, payload, source="live", sender=key)
         else:
-            self.store_keyframe(msg, payload)
+            self.store_keyframe(msg, payload, sender=key)
 
-    def store_window(self, w: messages.HistoryWindow, payload: bytes, source: str) -> bool:
-        """Durably store one window (idempotent); schedules recovery on a gap in its ids."""
+    def _conflict(self, name: str, what: str, record_id: int, epoch: int) -> None:
+        """A record that differs from the stored one of the same (agent, epoch, id): the store
+        kept it aside and recovery asks the agent's own history which one is genuine."""
+        with self._lock:
+            self.conflicts[name] += 1
+            first = self.conflicts[name] == 1
+        if first:
+            log.warning("hub: agent %s sent %s %d (epoch %d) that differs from the stored one: kept aside in "
+                        "conflicts until the agent's own history decides; further ones are only counted",
+                        name, what, record_id, epoch)
+
+    def store_window(self, w: messages.HistoryWindow, payload: bytes, source: str, sender: str = "") -> bool:
+        """Durably store one window under (agent, session epoch, id) (idempotent); schedules
+        recovery on a gap in that session's ids. A differing record for a held identity is
+        kept aside (zenvio.hub.service.store: conflicts), never stored over the held one."""
         node = self._node
         name = w.agent_id
         num = node.agent_num(name)
+        epoch = int(getattr(w, "epoch", 0) or 0)
         span = (to_ns(w.t_start), to_ns(w.t_end))
-        inserted = node.store.put("window", num, int(w.window_id), *span, payload)
-        if not inserted and node.store.span("window", num, w.window_id) != span:
-            # same id, other times: a restarted agent numbering from 0 again. The stored
-            # window is kept (ids are the identity); the new one is counted and refused.
-            with self._lock:
-                self.conflicts[name] += 1
-                first = self.conflicts[name] == 1
-            if first:
-                log.warning("hub: agent %s reuses window id %d with other times (restarted?); such windows are "
-                            "not stored, only counted", name, w.window_id)
+        outcome = node.store.put_outcome("window", num, int(w.window_id), *span, payload, epoch=epoch,
+                                         sender=sender or source)
+        if outcome == "conflict":
+            self._conflict(name, "window", int(w.window_id), epoch)
             return False
+        inserted = outcome == "new"
         gap = False
         with self._lock:
-            prev = self._max_window.get(name)
+            prev = self._max_window.get((name, epoch))
             if prev is None:
-                spans = node.store.spans("window", num)
-                ids = [s[0] for s in spans if s[0] != w.window_id]
+                ids = [s[0] for s in node.store.spans("window", num, epoch) if s[0] != w.window_id]
                 prev = max(ids) if ids else -1
             if source == "live" and w.window_id > prev + 1:
                 gap = True
-            self._max_window[name] = max(prev, int(w.window_id))
+            self._max_window[(name, epoch)] = max(prev, int(w.window_id))
             if inserted:
                 self.stored_new[name] += 1
         if inserted:
@@ -121,11 +135,18 @@ class Ingest:
             node.recovery.request(name)
         return inserted
 
-    def store_keyframe(self, kf: messages.Keyframe, payload: bytes, source: str = "live") -> bool:
-        """Durably store one keyframe (idempotent) and index it for descriptor queries."""
+    def store_keyframe(self, kf: messages.Keyframe, payload: bytes, source: str = "live", sender: str = "") -> bool:
+        """Durably store one keyframe under (agent, session epoch, frame id) (idempotent) and
+        index it for descriptor queries."""
         node = self._node
         num = node.agent_num(kf.agent_id)
-        inserted = node.store.put("keyframe", num, int(kf.frame_id), to_ns(kf.t), to_ns(kf.t), payload)
+        epoch = int(getattr(kf, "epoch", 0) or 0)
+        outcome = node.store.put_outcome("keyframe", num, int(kf.frame_id), to_ns(kf.t), to_ns(kf.t), payload,
+                                         epoch=epoch, sender=sender or source)
+        if outcome == "conflict":
+            self._conflict(kf.agent_id, "keyframe", int(kf.frame_id), epoch)
+            return False
+        inserted = outcome == "new"
         if inserted and len(kf.track_ids):
             node.kfdb.add(places_keyframe(kf, num))
             node.merges.mark_dirty()

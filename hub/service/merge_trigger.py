@@ -6,13 +6,13 @@ connection (bounded per agent so that it fits the memory budget), merges it
 (zenvio.hub.service.consolidate: 4-dof initialization + spanning tree; then, at most every
 ``refine_period_s`` and when the budget has room, the CM refinement), and publishes the
 MergeResult on ``zv/<fleet>/hub/merge`` (``iterations`` > 0 when refined), with a summary in
-``<data_dir>/merge_latest.json``. Serving never waits on it.
+``<data_dir>/merge_latest.json``. Serving never waits on it. A failed run (a corrupt or
+full store) is retried after MERGE_RETRY_S, doubling up to MERGE_RETRY_MAX_S.
 """
 from __future__ import annotations
 
 import json
 import logging
-import os
 import threading
 import time
 from pathlib import Path
@@ -21,7 +21,7 @@ import numpy as np
 
 from zenvio.hub.service import memory
 from zenvio.hub.service.consolidate import AgentHistory, consolidate, merge_result, refine
-from zenvio.hub.service.store import HistoryStore
+from zenvio.hub.service.store import HistoryStore, StoreError, write_file_atomic
 from zenvio.protocol import codec, messages
 
 log = logging.getLogger(__name__)
@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 SNAPSHOT_BUDGET_SHARE = 0.25  # of the memory budget, for one consolidation's snapshot
 SNAPSHOT_EXPANSION = 3.0  # decoded / stored bytes (dense covariances, float64 arrays)
 REFINE_FINAL_MAX_S = 5.0  # the stop's last consolidation refines only if the last ones took less
+MERGE_RETRY_S = 1.0  # a failed consolidation is retried after this, doubling per failure in a row
+MERGE_RETRY_MAX_S = 60.0
 
 
 class MergeTrigger:
@@ -44,6 +46,8 @@ class MergeTrigger:
         self.seq = int(node.store.get_meta("merge_seq", "0"))
         self.merges = 0
         self.errors = 0
+        self.errors_in_row = 0
+        self.last_error: str | None = None
         self.last: dict | None = None
         self.snapshot_limit = (o.consolidation_max_windows, o.consolidation_max_keyframes)
         self._warned_calibration: set[str] = set()
@@ -76,11 +80,15 @@ class MergeTrigger:
         reader = HistoryStore(o.db_path, o.store_options())
         try:
             while not node.stopping.is_set():
-                deadline = time.monotonic() + o.consolidation_period_s
+                retry = self.errors_in_row > 0
+                wait = min(MERGE_RETRY_MAX_S, MERGE_RETRY_S * 2 ** (self.errors_in_row - 1)) if retry \
+                    else o.consolidation_period_s
+                deadline = time.monotonic() + wait
                 with self._cv:
                     while not node.stopping.is_set():
                         left = deadline - time.monotonic()
-                        by_count = o.consolidation_windows and self._new_windows >= o.consolidation_windows
+                        by_count = not retry and o.consolidation_windows and \
+                            self._new_windows >= o.consolidation_windows
                         if by_count or left <= 0:
                             break
                         self._cv.wait(left)
@@ -92,11 +100,21 @@ class MergeTrigger:
                     self._new_windows = 0
                 try:
                     self.consolidate_once(reader)
+                    self.errors_in_row = 0
                 except Exception as exc:
                     with self._cv:
                         self.errors += 1
-                    log.exception("hub: consolidation failed: %s", exc)
-                    node.events.emit("merge_error", error=str(exc))
+                        self.errors_in_row += 1
+                        self.dirty = True  # retried (backoff) rather than waiting for new windows
+                        self.last_error = f"{exc.reason}" if isinstance(exc, StoreError) else type(exc).__name__
+                    if self.errors_in_row == 1 or self.errors_in_row % 10 == 0:
+                        if isinstance(exc, StoreError):
+                            log.warning("hub: consolidation failed (%s), %d in a row; retrying with backoff",
+                                        exc, self.errors_in_row)
+                        else:
+                            log.exception("hub: consolidation failed (%d in a row; retrying with backoff): %s",
+                                          self.errors_in_row, exc)
+                    node.events.emit("merge_error", error=self.last_error, in_row=self.errors_in_row)
         finally:
             reader.close()
 
@@ -120,7 +138,9 @@ class MergeTrigger:
         return limits[0], limits[1]
 
     def snapshot(self, reader: HistoryStore) -> list[AgentHistory]:
-        """The newest stored windows and keyframes of every agent (bounded per agent)."""
+        """The newest stored windows and keyframes of every agent (bounded per agent), of its
+        newest session epoch only: a restarted agent estimates in a new frame, so its earlier
+        runs stay stored and queryable but are not merged into the current one."""
         node = self._node
         out = []
         nums = reader.agents()
@@ -128,11 +148,16 @@ class MergeTrigger:
         self.snapshot_limit = (max_w, max_k)
         for num in nums:
             name = node.agent_name(num)
-            newest = lambda kind, n: [r for r, _, _ in sorted(reader.spans(kind, num), key=lambda s: s[1])][-n:]
+            epoch = reader.latest_epoch("window", num)
+
+            def newest(kind: str, n: int) -> list[int]:
+                spans = sorted(reader.spans(kind, num, epoch), key=lambda s: s[1])
+                return [r for r, _, _ in spans][-n:]
+
             windows = [codec.decode("HistoryWindow", r.payload)
-                       for r in reader.query("window", num, record_ids=newest("window", max_w))]
+                       for r in reader.query("window", num, record_ids=newest("window", max_w), epoch=epoch)]
             kfs = [codec.decode("Keyframe", r.payload)
-                   for r in reader.query("keyframe", num, record_ids=newest("keyframe", max_k))]
+                   for r in reader.query("keyframe", num, record_ids=newest("keyframe", max_k), epoch=epoch)]
             info = node.info(name)
             h = AgentHistory(name, num, windows, kfs)
             if info is not None and info.calibration is not None:
@@ -211,7 +236,10 @@ class MergeTrigger:
             msg.stats["snapshot_windows_per_agent"] = float(self.snapshot_limit[0])
             msg.stats["snapshot_keyframes_per_agent"] = float(self.snapshot_limit[1])
             node.publish_merge(codec.encode(msg))
-            node.store.set_meta("merge_seq", str(self.seq))
+            try:
+                node.store.set_meta("merge_seq", str(self.seq))
+            except StoreError:  # a full store: the published merge stands; the number is kept in memory
+                pass
             summary = {"seq": self.seq, "root": result.root, "components": result.components,
                        "common_features": result.common_features, "pairs": result.pairs,
                        "transforms": {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist(),
@@ -222,9 +250,10 @@ class MergeTrigger:
             if result.initialization is not None:
                 summary["initialization"] = {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist()}
                                              for a, (q, p, c) in result.initialization.items()}
-            tmp = Path(o.data_dir) / "merge_latest.json.tmp"
-            tmp.write_text(json.dumps(summary, indent=1, default=float), encoding="utf-8")
-            os.replace(tmp, Path(o.data_dir) / "merge_latest.json")
+            try:
+                write_file_atomic(Path(o.data_dir) / "merge_latest.json", json.dumps(summary, indent=1, default=float))
+            except OSError as exc:  # a full disk: the merge was published; its summary file waits
+                log.warning("hub: merge_latest.json not written: %s", exc)
             with self._cv:
                 self.merges += 1
                 self.last = summary
@@ -239,4 +268,5 @@ class MergeTrigger:
     def counts(self) -> dict:
         with self._cv:
             return {"merges": self.merges, "merge_seq": self.seq, "merge_errors": self.errors,
+                    "merge_errors_in_row": self.errors_in_row, "merge_last_error": self.last_error,
                     "merge_running": self.running.is_set()}

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import threading
 import time
 from pathlib import Path
@@ -34,7 +33,7 @@ from zenvio.hub.service.ingest import KEYFRAME_HISTORY_CAPABILITY, Ingest
 from zenvio.hub.service.merge_trigger import MergeTrigger
 from zenvio.hub.service.options import HubOptions
 from zenvio.hub.service.recovery import Recovery
-from zenvio.hub.service.store import HistoryStore, id_runs
+from zenvio.hub.service.store import HistoryStore, StoreError, id_runs, write_file_atomic
 from zenvio.lifecycle import EventLog, RejectLog
 from zenvio.places import KeyframeDatabase
 from zenvio.protocol import codec, keys, messages
@@ -75,7 +74,10 @@ class HubNode:
         self.meter = BandwidthMeter()
         self.rejects = RejectLog(log, "hub")
         Path(options.data_dir).mkdir(parents=True, exist_ok=True)
-        self.store = HistoryStore(options.db_path, options.store_options())
+        # integrity-checked: a corrupt file is moved aside and a fresh one started (the
+        # recovery refills it from the agents on their join)
+        self.store = HistoryStore.open_checked(options.db_path, options.store_options())
+        self.store.on_conflict = self._on_conflict
         self.places_options = options.places
         self.kfdb = KeyframeDatabase(self.places_options)
         self.stopping = threading.Event()
@@ -88,6 +90,7 @@ class HubNode:
         self._threads: list[threading.Thread] = []
         self._merge_pub = None
         self._t_start = time.monotonic()
+        self._status_warned_t = -1e18
         self.status_after_close: dict | None = None  # the status once close() is done (its last merge)
         self._load_names()
         self.ingest = Ingest(self)
@@ -119,6 +122,20 @@ class HubNode:
                 self.store.set_meta(f"agent_num/{name}", str(num))
             self._nums[name], self._names[num] = num, name
             return num
+
+    def known_num(self, name: str) -> int | None:
+        """The store's integer id of a wire agent id, without creating one (read-only
+        queries): None for a name never stored."""
+        with self._lock:
+            if name in self._nums:
+                return self._nums[name]
+        if name.isdigit() and str(int(name)) == name and int(name) < NAME_BASE:
+            return int(name)
+        return None
+
+    def _on_conflict(self, kind: str, num: int, epoch: int, record_id: int) -> None:
+        """A differing record for a held identity was kept aside: ask the agent itself."""
+        self.recovery.request(self.agent_name(num))
 
     def agent_name(self, num: int) -> str:
         with self._lock:
@@ -177,6 +194,10 @@ class HubNode:
             self._threads.append(t)
         self._token = s.liveliness().declare_token(keys.alive_key(o.fleet, "hub", o.hub_id))
         counts = self.store.counts()
+        check = self.store.startup_check or {}
+        if check.get("moved_to"):
+            self.events.emit("store_replaced", moved_to=check["moved_to"], check=check.get("mode"),
+                             problem=check.get("result"))
         self.events.emit("ready", id=o.hub_id, stored_windows=sum(counts["window"].values()),
                          stored_keyframes=sum(counts["keyframe"].values()), merge_seq=self.merges.seq)
         log.info("hub %s ready: %s windows, %s keyframes stored in %s", o.hub_id, sum(counts["window"].values()),
@@ -241,7 +262,13 @@ class HubNode:
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict:
-        counts = self.store.counts()
+        health = self.store.health()
+        try:
+            counts = self.store.counts()
+            conflicts = self.store.conflict_counts()
+        except StoreError as exc:  # a corrupt store: say so, report what is known
+            counts, conflicts = {"window": {}, "keyframe": {}}, {}
+            health["store_last_error"] = str(exc)
         with self._lock:
             infos = dict(self._infos)
         st = {
@@ -258,22 +285,35 @@ class HubNode:
             "rss_bytes": memory.rss_bytes(),
             "memory_budget_bytes": int(self.options.memory_budget_mb * 1e6),
         }
+        # the store's health ("ok" | "full" | "corrupt") and the records kept aside per agent
+        # (ingest's own "conflicts" count stays as "ingest_conflicts")
+        st["ingest_conflicts"] = st.pop("conflicts", {})
+        st.update(health)
+        st["store_refused_full"] = {self.agent_name(a): n for a, n in health["store_refused_full"].items()}
+        st["conflicts"] = {self.agent_name(a): c for a, c in conflicts.items()}
+        st["conflicts_total"] = sum(c["kept"] for c in conflicts.values())
         st["memory"] = self.memory.status(st["rss_bytes"])
         st["keyframe_id_runs"] = {}
-        for num in counts["window"]:
-            st["window_id_runs"][self.agent_name(num)] = id_runs(self.store.ids("window", num))
-        for num in counts["keyframe"]:
-            st["keyframe_id_runs"][self.agent_name(num)] = id_runs(self.store.ids("keyframe", num))
+        st["epochs"] = {}
+        try:
+            for num in counts["window"]:
+                name = self.agent_name(num)
+                st["window_id_runs"][name] = id_runs(self.store.ids("window", num))
+                st["epochs"][name] = {str(e): n for e, n in sorted(self.store.epochs("window", num).items())}
+            for num in counts["keyframe"]:
+                st["keyframe_id_runs"][self.agent_name(num)] = id_runs(self.store.ids("keyframe", num))
+        except StoreError as exc:
+            st["store"], st["store_last_error"] = self.store.state, str(exc)
         return st
 
     def write_status(self) -> None:
         try:
-            path = Path(self.options.data_dir) / "status.json"
-            tmp = path.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(self.status(), indent=1), encoding="utf-8")
-            os.replace(tmp, path)
-        except Exception as exc:  # status is informative only
-            log.warning("hub: status not written: %s", exc)
+            write_file_atomic(Path(self.options.data_dir) / "status.json", json.dumps(self.status(), indent=1))
+        except Exception as exc:  # status is informative only (a full disk: no .tmp left behind)
+            now = time.monotonic()
+            if now - self._status_warned_t >= 30.0:
+                self._status_warned_t = now
+                log.warning("hub: status not written: %s", exc)
 
     def _status_loop(self) -> None:
         warned = False
@@ -282,6 +322,10 @@ class HubNode:
                 self.memory.enforce()
             except Exception as exc:  # shedding is best effort; serving goes on
                 log.warning("hub: memory budget enforcement failed: %s", exc)
+            if self.store.probe():  # space is back: refetch what could not be stored
+                self.events.emit("store_writable")
+                for name in sorted(self.recovery.alive):
+                    self.recovery.request(name)
             self.write_status()
             rss, budget = memory.rss_bytes(), self.options.memory_budget_mb * 1e6
             if rss > budget and not warned:

@@ -8,6 +8,14 @@ after the newest stored keyframe) from ``zv/<fleet>/agent/<id>/history?kind=keyf
 with a HistoryRequest payload (time range), answered with Keyframe payloads -- only from
 agents whose AgentInfo lists the capability ``keyframe_history``; the others are reported
 as ``keyframe_recovery: unsupported`` in the status.
+
+The agent's own history queryable is the source of truth for its own history: gaps are
+looked for in the agent's current session epoch (its AgentInfo's, else the newest stored),
+and a record kept aside in the store's ``conflicts`` (a differing second copy of a held
+identity) makes the recovery ask the agent for that record's time range; its answer is put
+authoritatively (it replaces a differing stored record, whose copy goes to ``conflicts``).
+While the store is full the recovery pauses (what it fetched could not be stored); the
+hub's status loop resumes it once a probe write succeeds.
 """
 from __future__ import annotations
 
@@ -19,13 +27,16 @@ from collections import defaultdict
 
 import zenoh
 
-from zenvio.hub.service.gaps import keyframe_missing_ranges, missing_ranges
+from zenvio.hub.service.gaps import EPS_S, keyframe_missing_ranges, missing_ranges, to_ns
 from zenvio.hub.service.ingest import KEYFRAME_HISTORY_CAPABILITY
+from zenvio.hub.service.store import StoreError
 from zenvio.protocol import codec, keys, messages
 from zenvio.protocol.codec import ProtocolError
 from zenvio.protocol.traffic import encoding_for
 
 log = logging.getLogger(__name__)
+
+CONFLICT_TRIES = 3  # times one kept-aside record's range is asked from the agent before giving up
 
 
 class Recovery:
@@ -39,6 +50,9 @@ class Recovery:
         self.alive: set[str] = set()
         self.windows: dict[str, int] = defaultdict(int)
         self.keyframes: dict[str, int] = defaultdict(int)
+        self.replaced: dict[str, int] = defaultdict(int)  # stored records the agent's own answer replaced
+        self.paused = 0  # recoveries skipped while the store was full
+        self._conflict_tries: dict[tuple, int] = defaultdict(int)
         self._unsupported_logged: set[str] = set()
 
     def request(self, name: str) -> None:
@@ -86,6 +100,8 @@ class Recovery:
                         alive = sorted(self.alive)
                     for name in alive:
                         self.request(name)
+            except StoreError as exc:  # full / corrupt: the store logs it (rate-limited)
+                node.rejects.refuse(f"recovery/{item[1] if len(item) > 1 else ''}", exc)
             except Exception as exc:
                 node.rejects.refuse(f"recovery/{item[1] if len(item) > 1 else ''}", exc)
 
@@ -136,15 +152,21 @@ class Recovery:
         then the keyframes of the same gaps (``recover_keyframes``); returns how many
         windows were stored."""
         node = self._node
+        if node.store.state == "full":  # nothing fetched could be stored: wait for the probe
+            with self._lock:
+                self.paused += 1
+            return 0
         num = node.agent_num(name)
         o = node.store.options
-        spans = node.store.spans("window", num)
+        epoch = self.current_epoch(name, num)
+        spans = node.store.spans("window", num, epoch)
         at_limit = o.max_records_per_agent is not None and len(spans) >= o.max_records_per_agent
         window_gaps = missing_ranges(spans, at_limit, o.max_age_s)
         stored = 0
         for t_start, t_end in window_gaps:
             for w, data in self._fetch(name, "HistoryWindow", t_start, t_end):
-                stored += node.ingest.store_window(w, data, source="recovery")
+                stored += self._store_window(name, num, w, data)
+        stored += self.resolve_conflicts(name, num)
         n_kf = self.recover_keyframes(name, window_gaps if spans else [])
         if stored or n_kf:
             with self._lock:
@@ -154,6 +176,92 @@ class Recovery:
             node.events.emit("recovered", agent=name, windows=stored, keyframes=n_kf, total=total,
                              total_keyframes=total_kf)
         return stored
+
+    def current_epoch(self, name: str, num: int) -> int | None:
+        """The session epoch the agent runs now: its AgentInfo's (when it carries one), else the
+        newest stored one (None: nothing stored, every epoch)."""
+        info = self._node.info(name)
+        epoch = int(getattr(info, "epoch", 0) or 0) if info is not None else 0
+        if epoch and epoch in self._node.store.epochs("window", num):
+            return epoch
+        return self._node.store.latest_epoch("window", num)
+
+    def _store_window(self, name: str, num: int, w, data: bytes) -> int:
+        """One window from the agent's own history: stored through ingest when the store
+        does not hold its identity, put authoritatively when it holds a different one."""
+        node = self._node
+        epoch = int(getattr(w, "epoch", 0) or 0)
+        held = node.store.get("window", num, int(w.window_id), epoch)
+        if held is None:
+            return int(node.ingest.store_window(w, data, source="recovery"))
+        return self._put_authoritative(name, num, "window", int(w.window_id), to_ns(w.t_start), to_ns(w.t_end),
+                                       data, epoch, int(getattr(w, "epoch", 0) or 0))
+
+    def _put_authoritative(self, name, num, kind, record_id, t0_ns, t1_ns, data, epoch, msg_epoch) -> int:
+        """The agent's own record put over the stored one -- never over a record of another
+        session epoch (a stored body of another run is another record, not a forgery)."""
+        node = self._node
+        held = node.store.get(kind, num, record_id, epoch)
+        if held is not None:
+            try:
+                held_epoch = int(getattr(codec.decode("HistoryWindow" if kind == "window" else "Keyframe",
+                                                      held.payload), "epoch", 0) or 0)
+            except ProtocolError:
+                held_epoch = msg_epoch  # an undecodable stored copy: the agent's answer wins
+            if held_epoch != msg_epoch:
+                return 0
+        outcome = node.store.put_outcome(kind, num, record_id, t0_ns, t1_ns, data, epoch=epoch,
+                                         sender=f"agent-history/{name}", authoritative=True)
+        if outcome != "replaced":
+            return 0
+        with self._lock:
+            self.replaced[name] += 1
+            first = self.replaced[name] == 1
+        if first:
+            log.warning("hub: agent %s's own history differs from the stored %s %d (epoch %d): replaced, the "
+                        "displaced copy kept in conflicts", name, kind, record_id, epoch)
+        if kind == "window":
+            self.count_window(name)
+            node.merges.window_stored()
+        else:
+            node.merges.mark_dirty()
+        return 1
+
+    def resolve_conflicts(self, name: str, num: int) -> int:
+        """Ask the agent for the time ranges of its records kept aside in ``conflicts`` (both
+        the stored copy's and the other's) and put its answers authoritatively; returns how
+        many stored records were replaced. Each identity is asked at most CONFLICT_TRIES times."""
+        node = self._node
+        rows = node.store.conflicts(agent_id=num, unresolved_only=True)
+        todo: dict[tuple, list] = defaultdict(list)
+        for c in rows:
+            key = (c["kind"], c["epoch"], c["record_id"])
+            if self._conflict_tries[(name, *key)] < CONFLICT_TRIES:
+                todo[key].append((c["t0_ns"], c["t1_ns"]))
+        if not todo:
+            return 0
+        ranges: dict[str, list] = defaultdict(list)
+        for (kind, epoch, rid), spans in todo.items():
+            self._conflict_tries[(name, kind, epoch, rid)] += 1
+            held = node.store.get(kind, num, rid, epoch)
+            if held is not None:
+                spans.append((held.t0_ns, held.t1_ns))
+            ranges[kind] += [(a * 1e-9 - EPS_S, b * 1e-9 + EPS_S) for a, b in spans]
+        replaced = 0
+        for kind, rs in ranges.items():
+            msg_kind = "HistoryWindow" if kind == "window" else "Keyframe"
+            if kind == "keyframe" and not node.keyframe_history_supported(name):
+                continue
+            for t_start, t_end in _merge(rs):
+                for m, data in self._fetch(name, msg_kind, t_start, t_end):
+                    rid = int(m.window_id if kind == "window" else m.frame_id)
+                    epoch = int(getattr(m, "epoch", 0) or 0)
+                    if (kind, epoch, rid) not in todo:
+                        continue
+                    t0, t1 = (to_ns(m.t_start), to_ns(m.t_end)) if kind == "window" else (to_ns(m.t), to_ns(m.t))
+                    replaced += self._put_authoritative(name, num, kind, rid, t0, t1, data, epoch,
+                                                        int(getattr(m, "epoch", 0) or 0))
+        return replaced
 
     def recover_keyframes(self, name: str, window_gaps: list[tuple[float, float]] = ()) -> int:
         """Fetch the keyframes of agent ``name`` the store may miss (keyframe_missing_ranges)
@@ -170,7 +278,7 @@ class Recovery:
             return 0
         num = node.agent_num(name)
         o = node.store.options
-        spans = node.store.spans("keyframe", num)
+        spans = node.store.spans("keyframe", num, self.current_epoch(name, num))
         at_limit = o.max_records_per_agent is not None and len(spans) >= o.max_records_per_agent
         stored = 0
         for t_start, t_end in keyframe_missing_ranges(spans, window_gaps, at_limit):
@@ -181,5 +289,17 @@ class Recovery:
     def counts(self) -> dict:
         with self._lock:
             return {"recovered": dict(self.windows), "recovered_total": sum(self.windows.values()),
+                    "replaced_by_agent": dict(self.replaced), "recovery_paused": self.paused,
                     "recovered_keyframes": dict(self.keyframes),
                     "recovered_keyframes_total": sum(self.keyframes.values()), "alive_agents": sorted(self.alive)}
+
+
+def _merge(ranges: list[tuple[float, float]], join_s: float = 1.0) -> list[tuple[float, float]]:
+    """Sorted ranges with those less than ``join_s`` apart merged (fewer history requests)."""
+    out: list[tuple[float, float]] = []
+    for a, b in sorted(ranges):
+        if out and a <= out[-1][1] + join_s:
+            out[-1] = (out[-1][0], max(out[-1][1], b))
+        else:
+            out.append((a, b))
+    return out

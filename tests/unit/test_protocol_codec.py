@@ -467,7 +467,7 @@ def test_fast_state_decoder_takes_well_formed_summaries_and_leaves_the_unusual_t
     body = data[:-codec._CRC_LEN]
     seq = codec.pb.StateSummary(seq=msg.seq + 7).SerializeToString()
     big = b"\x5a\x06\x20\xa0\x80\x80\x80\x10"  # covariance again (upb merges it): corr_bits 32 + 2^32
-    for extra in (b"\x60\x01", seq, big):
+    for extra in (b"\x68\x01", seq, big):  # field 13: unknown (12 is the epoch)
         calls.clear()
         got = codec.decode("StateSummary", _with_crc(body + extra))
         assert calls == [1]
@@ -539,7 +539,7 @@ def test_camera_model_travels_with_agent_info_and_sensor_init(model):
 
 def test_version_2_payloads_still_decode_and_their_cameras_are_radtan():
     """A hub's stored history and older nodes send schema 2: no camera model (radtan)."""
-    assert codec.SCHEMA_VERSION == 3 and codec.DECODABLE_VERSIONS == (2, 3)
+    assert codec.SCHEMA_VERSION == 4 and codec.DECODABLE_VERSIONS == (2, 3, 4)
     for msg in _sensor_messages("radtan"):
         kind = type(msg).__name__
         m = codec._TYPES[kind][2](msg)
@@ -568,10 +568,10 @@ def test_version_2_state_summaries_take_the_compiled_path_too(monkeypatch):
     _assert_same_outcome(("ok", got), _reference_outcome(data, monkeypatch))
 
 
-@pytest.mark.parametrize("version", [0, 1, 4, 200])
+@pytest.mark.parametrize("version", [0, 1, 5, 200])
 def test_other_versions_are_refused_naming_what_this_build_decodes(version):
     msg = messages.HistoryRequest("a", 1, 0.0, 1.0)
-    with pytest.raises(ProtocolError, match=f"schema_version {version} not supported .*decodes 2, 3") as err:
+    with pytest.raises(ProtocolError, match=f"schema_version {version} not supported .*decodes 2, 3, 4") as err:
         codec.decode("HistoryRequest", _older(codec._enc_HistoryRequest(msg), version))
     assert err.value.reason == "version"
     m = codec._enc_StateSummary(_state(_rng(1)), 32)
