@@ -54,7 +54,9 @@ def cmd_merge(args: argparse.Namespace) -> int:
             g = b["chosen"]
             show(f"component {ci}: chose grid {g} (predicted peak {b.get('predicted_peak_bytes', 0) / 1e6:.0f} MB)")
         grids = [g] if g in ("init", "exact") else ["exact", g] if args.vs_exact else [g]
-        rows = run_solves(prep, grids, methods, opts, fresh_process=not args.in_process, progress=show)
+        # this component only: its grid was chosen for it (each component solved once)
+        rows = run_solves(prep, grids, methods, opts, fresh_process=not args.in_process, progress=show,
+                          components=[ci])
         for b in budgets:
             if b["component"] == ci:
                 chosen_rows = [r for r in rows if r["grid"] == b["chosen"] and r["method"] == "cm"]

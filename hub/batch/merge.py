@@ -93,8 +93,10 @@ def component_constraints(prep: PreparedMerge, ci: int, grid, options: MergeOpti
 def run_solves(
     prep: PreparedMerge, grids: list, methods: tuple = ("cm",), options: MergeOptions | None = None,
     fresh_process: bool = True, truth_positions: list | None = None, progress=None,
+    components: list[int] | None = None,
 ) -> list[dict]:
-    """Solve every component for each grid and method; report rows (ARCHITECTURE.md keys).
+    """Solve each component (every one, or those indexed in ``components``) for each grid and
+    method; report rows (ARCHITECTURE.md keys).
 
     truth_positions: optional per-component (sum K, 3) true keyframe positions in the
     root frame (bench/tests only) for rmsd_vs_truth_m.
@@ -102,7 +104,7 @@ def run_solves(
     opts = options or MergeOptions()
     rows = []
     for ci, comp in enumerate(prep.init.components):
-        if len(comp) < 2:
+        if len(comp) < 2 or (components is not None and ci not in components):
             continue
         exact_pos = None
         ordered = sorted(grids, key=lambda g: 0 if g == "exact" else 1)

@@ -93,6 +93,25 @@ def test_merge_cli_writes_report(problem, tmp_path):
         bad.func(bad)
 
 
+def test_merge_cli_solves_each_component_once(tmp_path):
+    """Two components ({0, 3} and {1, 2}, the pairs this ring overlaps most, with no common
+    feature between them): one row per component, method and grid (the CLI once solved every
+    component for each component)."""
+    maps, common, _, _ = make_problem(3, n_agents=4, n_kf=16, n_landmarks=300)
+    apart = np.isin(common.agent_a, [0, 3]) != np.isin(common.agent_b, [0, 3])
+    save_problem(tmp_path / "p", maps, common.subset(~apart))
+    parser, sub = command_parser()
+    merge_cli.register(sub)
+    out = tmp_path / "r.json"
+    args = parser.parse_args(["-q", "merge", str(tmp_path / "p"), "--grid", "exact", "--in-process",
+                              "--report", str(out)])
+    assert args.func(args) == 0
+    rep = json.loads(out.read_text())
+    assert sorted(map(sorted, rep["initialization"]["components"])) == [[0, 3], [1, 2]]
+    keys = [(s["component"], s["method"], s["grid"]) for s in rep["solves"]]
+    assert sorted(keys) == sorted(set(keys)) and {k[0] for k in keys} == {0, 1} and len(keys) == 2
+
+
 @pytest.mark.parametrize("factor", ["schur", "sparse"])
 def test_fresh_process_cm_reuses_the_spilled_single_map_factors(problem, factor):
     """The solve process reads the single-map factors back from files (§V-C4 reuse) and
