@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import resource
 import threading
 import time
 import zlib
@@ -33,12 +34,13 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from zenvio.agent.estimator import state as sh
+from zenvio.agent.frontend import FrontendOptions, Tracker
 from zenvio.agent.pipeline import AgentPipeline, AgentRun, imu_slices
 from zenvio.agent.shares import WindowPublisher, WindowRecorder, keyframe, state_summary
 from zenvio.geometry.camera import undistort
 from zenvio.geometry.so3 import rot_to_quat
 from zenvio.lifecycle import EventLog, RejectLog
-from zenvio.protocol import codec, keys, messages
+from zenvio.protocol import codec, keys, messages, sensor_images
 from zenvio.protocol.codec import ProtocolError
 from zenvio.protocol.plausibility import Implausible, SenderGuard, check_sender
 from zenvio.protocol.traffic import BandwidthMeter, encoding_for
@@ -187,6 +189,30 @@ class Impairment:
                 "dropped_total": int(sum(self.dropped.values()))}
 
 
+class LatestSlot:
+    """A one-item, latest-wins hand-over from a zenoh callback to the main thread: a put
+    over an item not yet taken replaces it and counts it as ``superseded``. Thread-safe;
+    never holds more than one item, so a fast image stream cannot queue without bound."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._item = None
+        self.received = 0
+        self.superseded = 0
+
+    def put(self, item) -> None:
+        with self._lock:
+            self.received += 1
+            if self._item is not None:
+                self.superseded += 1
+            self._item = item
+
+    def take(self):
+        with self._lock:
+            item, self._item = self._item, None
+            return item
+
+
 class AgentNode:
     """The Zenoh side of one agent. Use as a context manager (the session is always closed)."""
 
@@ -213,6 +239,10 @@ class AgentNode:
         self.history_lock = threading.Lock()
         self._inbox: queue.Queue = queue.Queue(maxsize=10000)
         self.sensor_inbox: queue.Queue = queue.Queue()  # unbounded: sensor data is never dropped
+        # raw images (sensors/image, image_raw): latest wins, the ones the agent cannot keep up with
+        # are dropped and counted (run_zenoh_source); sensor_wake: something arrived
+        self.image_slot = LatestSlot()
+        self.sensor_wake = threading.Event()
         self._stop = threading.Event()
         self._session = None
         self._decls: list = []
@@ -287,7 +317,14 @@ class AgentNode:
         self._enqueue(("sample", str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_sensor(self, sample) -> None:
-        self.sensor_inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+        key = str(sample.key_expr)
+        if key.rsplit("/", 1)[-1] in keys.IMAGE_CHANNELS:
+            att = sample.attachment
+            self.image_slot.put((key, sample.payload.to_bytes(), None if att is None else att.to_bytes(),
+                                 time.time_ns()))
+        else:
+            self.sensor_inbox.put((key, sample.payload.to_bytes()))
+        self.sensor_wake.set()
 
     def _on_liveliness(self, sample) -> None:
         self._enqueue(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
@@ -696,11 +733,65 @@ def run_source(node: AgentNode, sensors, stop: threading.Event, progress=None) -
     return {"run": run, "seconds": covered, "frames_done": done, "frames_total": len(frames)}
 
 
-def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> dict:
-    """Take this agent's sensors from Zenoh (zv/<fleet>/agent/<id>/sensors/*: a live device
-    or ``zenvio replay``), process each frame on arrival with the IMU samples received
-    up to and at its time, publish as configured. Ends ``idle_timeout_s`` after the last
-    sensor message (or on ``stop``); waits at most ``wait_timeout_s`` for the first one.
+def _ms_stats(values) -> dict:
+    """n, mean, p50, p95, max of a list of milliseconds (n 0: none)."""
+    if not values:
+        return {"n": 0}
+    a = np.asarray(values, float)
+    return {"n": len(a), "mean": float(a.mean()), "p50": float(np.median(a)),
+            "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+class _LiveImages:
+    """Raw images from Zenoh through the front-end (run_zenoh_source): what was tracked,
+    what was dropped by reason, how long it took. Every image the callback handed over is
+    tracked or dropped exactly once: received == tracked + sum(dropped)."""
+
+    def __init__(self, frontend: FrontendOptions | None = None):
+        self.frontend = frontend or FrontendOptions()
+        self.tracker: Tracker | None = None
+        self.tracked = 0
+        self.dropped: dict[str, int] = defaultdict(int)
+        self.tracks: list[int] = []
+        self.track_ms: list[float] = []
+        self.receive_ms: list[float] = []     # publish (attachment) -> callback
+        self.estimate_ms: list[float] = []    # publish (attachment) -> estimator updated
+        self.local_ms: list[float] = []       # callback -> estimator updated (no clock sync needed)
+        self.last_t: float | None = None
+        self.inbox_max = 0
+
+    def report(self, slot: LatestSlot) -> dict:
+        dropped = {k: v for k, v in self.dropped.items() if v}
+        if slot.superseded:
+            dropped["superseded"] = slot.superseded
+        rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+        return {"received": slot.received, "tracked": self.tracked, "dropped": sum(dropped.values()),
+                "dropped_by_reason": dropped,
+                "tracks_per_frame_mean": float(np.mean(self.tracks)) if self.tracks else 0.0,
+                "track_ms": _ms_stats(self.track_ms),
+                "latency_publish_to_receive_ms": _ms_stats(self.receive_ms),
+                "latency_publish_to_estimate_ms": _ms_stats(self.estimate_ms),
+                "latency_receive_to_estimate_ms": _ms_stats(self.local_ms),
+                "images_pending_max": 1, "sensor_inbox_max": self.inbox_max, "peak_rss_mb": rss_mb}
+
+
+def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None,
+                     frontend: FrontendOptions | None = None) -> dict:
+    """Take this agent's sensors from Zenoh (zv/<fleet>/agent/<id>/sensors/*: a live device,
+    ``zenvio publish-sensors`` or ``zenvio replay``), process each frame on arrival with the
+    IMU samples received up to and at its time, publish as configured. Ends
+    ``idle_timeout_s`` after the last sensor message (or on ``stop``); waits at most
+    ``wait_timeout_s`` for the first one.
+
+    Two kinds of device: one that tracks itself (sensors/init + camera: CameraObservations)
+    and one that sends raw images (sensors/calibration once and again now and then, then
+    image or image_raw, protocol/sensor_images.py), tracked here by the front-end at the
+    pace they arrive. Images go through a latest-wins slot (AgentNode.image_slot): one the
+    agent could not take before the next arrived is dropped ("superseded"), as are images
+    before the calibration, undecodable ones, ones of the wrong size and ones not after the
+    last tracked; the IMU is kept in full (an unbounded queue, as before), so the frame
+    after a drop integrates the whole gap. The result's "images" has the counts and
+    latencies (_LiveImages.report).
     """
 
     o = node.options
@@ -709,38 +800,48 @@ def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> d
     pend_t, pend_g, pend_a = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
     first_t = last_t = None
     done = 0
+    live = _LiveImages(frontend)
     wall0 = time.perf_counter()
     last_msg = time.monotonic()
-    while not stop.is_set():
-        timeout = o.wait_timeout_s if pipeline is None else o.idle_timeout_s
-        try:
-            key, payload = node.sensor_inbox.get(timeout=0.05)
-        except queue.Empty:
-            if time.monotonic() - last_msg > timeout:
-                break
-            continue
-        last_msg = time.monotonic()
+
+    def step(imu_until: float, frame, frame_id: int) -> None:
+        nonlocal pend_t, pend_g, pend_a, first_t, last_t, done
+        n = int(np.searchsorted(pend_t, imu_until, side="right"))
+        imu = ImuData(pend_t[:n], pend_g[:n], pend_a[:n])
+        pend_t, pend_g, pend_a = pend_t[n:], pend_g[n:], pend_a[n:]
+        pipeline.process_frame(imu, frame)
+        out.after_frame(int(frame_id), imu, frame, last=False)
+        first_t = frame.t if first_t is None else first_t
+        last_t = frame.t
+        done += 1
+        if progress is not None:
+            progress(done, 0)
+
+    def on_message(key: str, payload: bytes) -> None:
+        nonlocal pipeline, out, calibration, pend_t, pend_g, pend_a
         kind = keys.message_type_for_key(key)
         try:
             msg = codec.decode(kind, payload) if kind else None
         except ProtocolError as exc:
             node.rejects.refuse(key, exc)
-            continue
+            return
         if msg is None:
-            continue
+            return
         try:
             check_sender(msg, keys.parse_key(key).member)  # the body's agent id is the key's
         except ProtocolError as exc:
             node.rejects.refuse(key, exc)
-            continue
+            return
         node.meter.received(kind, len(payload))
-        if isinstance(msg, messages.SensorInit):
+        if isinstance(msg, (messages.SensorInit, messages.SensorCalibration)):
             if pipeline is None:
                 calibration = msg.calibration
-                pipeline = AgentPipeline(o.variant, msg.calibration, msg.initial)
+                initial = msg.initial if isinstance(msg, messages.SensorInit) else None  # None: static start
+                pipeline = AgentPipeline(o.variant, msg.calibration, initial)
                 out = _Outputs(node, pipeline, calibration)
+                live.tracker = Tracker(calibration.camera, live.frontend)
                 node.info = messages.AgentInfo(o.agent_id, "agent", o.software_version, node.info.capabilities,
-                                            calibration, o.variant, msg.frame_mode)
+                                               calibration, o.variant, msg.frame_mode)
         elif isinstance(msg, messages.ImuSamples):
             imu = msg.imu
             pend_t = np.concatenate([pend_t, imu.t])
@@ -749,31 +850,81 @@ def run_zenoh_source(node: AgentNode, stop: threading.Event, progress=None) -> d
         elif isinstance(msg, messages.CameraObservations):
             if pipeline is None:
                 node.rejects.refuse(key, ProtocolError("camera frame before SensorInit", reason="order"))
-                continue
-            frame = msg.frame
-            n = int(np.searchsorted(pend_t, frame.t, side="right"))
-            imu = ImuData(pend_t[:n], pend_g[:n], pend_a[:n])
-            pend_t, pend_g, pend_a = pend_t[n:], pend_g[n:], pend_a[n:]
-            pipeline.process_frame(imu, frame)
-            out.after_frame(int(msg.frame_id), imu, frame, last=False)
-            first_t = frame.t if first_t is None else first_t
-            last_t = frame.t
-            done += 1
-            if progress is not None:
-                progress(done, 0)
+                return
+            step(msg.frame.t, msg.frame, msg.frame_id)
+
+    def on_image(key: str, payload: bytes, attachment, recv_ns: int) -> None:
+        if pipeline is None:
+            live.dropped["no_calibration"] += 1
+            return
+        try:
+            t_ns, img = sensor_images.decode_image(key.rsplit("/", 1)[-1], payload)
+        except ProtocolError as exc:
+            node.rejects.refuse(key, exc)
+            live.dropped["undecodable"] += 1
+            return
+        node.meter.received("image", len(payload))
+        cam = calibration.camera
+        if img.shape != (cam.height, cam.width):
+            live.dropped["size"] += 1
+            node.rejects.refuse(key, ProtocolError(f"image {img.shape[1]}x{img.shape[0]}, the calibration's "
+                                                   f"{cam.width}x{cam.height}", reason="size"))
+            return
+        t = t_ns * 1e-9
+        if live.last_t is not None and t <= live.last_t:
+            live.dropped["out_of_order"] += 1
+            return
+        live.last_t = t
+        frame = live.tracker.track(t, img)
+        live.track_ms.append(live.tracker.last.ms)
+        live.tracks.append(len(frame.track_ids))
+        step(t, frame, live.tracked)
+        live.tracked += 1
+        end_ns = time.time_ns()
+        live.local_ms.append((end_ns - recv_ns) / 1e6)
+        pub_ns = sensor_images.wall_from_attachment(attachment)
+        if pub_ns is not None:
+            live.receive_ms.append((recv_ns - pub_ns) / 1e6)
+            live.estimate_ms.append((end_ns - pub_ns) / 1e6)
+
+    while not stop.is_set():
+        node.sensor_wake.clear()
+        got = False
+        live.inbox_max = max(live.inbox_max, node.sensor_inbox.qsize())
+        while not stop.is_set():  # every IMU / calibration message first: an image needs the IMU before it
+            try:
+                key, payload = node.sensor_inbox.get_nowait()
+            except queue.Empty:
+                break
+            got = True
+            on_message(key, payload)
+        item = node.image_slot.take()
+        if item is not None:
+            got = True
+            on_image(*item)
+        if got:
+            last_msg = time.monotonic()
+            continue
+        timeout = o.wait_timeout_s if pipeline is None else o.idle_timeout_s
+        if time.monotonic() - last_msg > timeout:
+            break
+        node.sensor_wake.wait(0.05)
+    if node.image_slot.take() is not None:  # stopped with one image not taken
+        live.dropped["shutdown"] += 1
     if out is not None:
         out.flush_window()
     wall_s = time.perf_counter() - wall0
     covered = float(last_t - first_t) if done > 1 else 0.0
+    images = live.report(node.image_slot) if node.image_slot.received else None
     if pipeline is None:
-        return {"run": None, "seconds": 0.0, "frames_done": 0, "frames_total": 0}
+        return {"run": None, "seconds": 0.0, "frames_done": 0, "frames_total": 0, "images": images}
     try:
         agent_num = int(o.agent_id)
     except ValueError:
         agent_num = -1
     run = AgentRun(agent_num, o.variant, pipeline.estimates(), np.asarray(pipeline.frame_time_s), wall_s, covered,
                    pipeline.counters)
-    return {"run": run, "seconds": covered, "frames_done": done, "frames_total": done}
+    return {"run": run, "seconds": covered, "frames_done": done, "frames_total": done, "images": images}
 
 
 def run_synthetic(node: AgentNode, duration_s: float, stop: threading.Event, rate_hz: float = 10.0,

@@ -229,6 +229,8 @@ def main(args) -> int:
             write_estimates(args.estimates, run, sensors.t0_ns if sensors is not None else 0, agent_id,
                             args.estimates_cov)
             report["estimates"] = str(args.estimates)
+    if result.get("images") is not None:  # raw images over Zenoh: received / tracked / dropped, latency
+        report["images"] = result["images"]
     if frontend is not None:
         report["frames"] = frontend["frames"]
         report["frontend"] = frontend
@@ -254,7 +256,10 @@ def register(subparsers) -> None:
                      help="no estimator: publish a synthetic random-walk stream (wiring tests)")
     add_source_args(p)
     src.add_argument("--sensors-from-zenoh", action="store_true",
-                     help="take the sensors from zv/<fleet>/agent/<id>/sensors/* (a live device or `zenvio replay`)")
+                     help="take the sensors from zv/<fleet>/agent/<id>/sensors/* (a live device, `zenvio "
+                          "publish-sensors` or `zenvio replay`): tracked frames (init, imu, camera) or raw images "
+                          "(calibration, imu, image / image_raw: tracked here, dropped and counted when they come "
+                          "faster than the agent keeps up)")
     src.add_argument("--idle-timeout", type=float, default=2.0,
                      help="with --sensors-from-zenoh: end this long after the last sensor message, s")
     p.add_argument("--publish-sensors", action="store_true",

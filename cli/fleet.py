@@ -77,6 +77,8 @@ class FleetOptions:
     datasets: list[str] = field(default_factory=list)
     camera: str = "cam0"
     calibration: str | None = None
+    image_topic: str | None = None  # an MCAP dataset's channels (zenvio.sources.mcap_bag; None: the single one)
+    imu_topic: str | None = None
     # TUM files of every agent's estimate (zenvio.eval.estimate_files), +covariance files
     estimates: str | None = None
     estimates_cov: bool = False
@@ -121,6 +123,8 @@ class Fleet:
         elif o.datasets:
             source = ["--dataset", str(Path(o.datasets[i]).resolve()), "--camera", o.camera]
             source += ["--calibration", str(Path(o.calibration).resolve())] if o.calibration else []
+            source += ["--image-topic", o.image_topic] if o.image_topic else []
+            source += ["--imu-topic", o.imu_topic] if o.imu_topic else []
         else:
             source = ["--input", str(self.recording)]
         cmd = [sys.executable, "-m", "zenvio.agent.node_cli", *source, "--agent", str(aid),
@@ -467,6 +471,7 @@ def main(args) -> int:
                            drop_prob=args.drop, delay_ms=args.delay_ms, impair_seed=args.impair_seed,
                            max_lead_s=args.max_lead, ci_weights=args.ci_weights, datasets=list(args.dataset),
                            camera=args.camera, calibration=args.calibration,
+                           image_topic=args.image_topic, imu_topic=args.imu_topic,
                            estimates=str(Path(args.estimates).resolve()) if args.estimates else None,
                            estimates_cov=args.estimates_cov)
     if args.estimates_cov and not args.estimates:

@@ -65,6 +65,11 @@ def _track() -> ModuleType:
     return track
 
 
+def _publish_sensors() -> ModuleType:
+    from zenvio.sources import cli
+    return cli
+
+
 def _demo() -> ModuleType:
     from zenvio.cli import demo
     return demo
@@ -74,7 +79,7 @@ def _demo() -> ModuleType:
 COMMANDS: dict[str, Callable[[], ModuleType]] = {
     "sim": _sim, "run": _run, "agent": _agent, "fleet": _fleet, "merge": _merge, "hub": _hub,
     "track": _track, "eval": _eval, "record": _traffic, "replay": _traffic, "site": _traffic,
-    "router": _traffic, "demo": _demo,
+    "router": _traffic, "publish-sensors": _publish_sensors, "demo": _demo,
 }
 
 

@@ -16,10 +16,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from zenvio.agent.dataset_sensors import DatasetOptions, dataset_sensors
+from zenvio.agent.dataset_sensors import DatasetOptions, dataset_sensors, open_dataset
 from zenvio.console import progress_bar
 from zenvio.protocol.recording import write_sensors_file
-from zenvio.sources.asl import open_asl
 
 TAIL = 10  # positions of a track drawn behind it
 
@@ -73,7 +72,7 @@ def main(args: argparse.Namespace) -> int:
           f"{report['ms_per_frame_mean']:.1f} ms per frame, skipped {report['skipped']} -> {out} ({n} messages)",
           file=sys.stderr)
     if args.overlay:
-        k = write_overlays(open_asl(args.source, args.camera, args.calibration), sensors.frames, Path(args.overlay))
+        k = write_overlays(open_dataset(args.source, options), sensors.frames, Path(args.overlay))
         print(f"zenvio track: {k} overlay images -> {args.overlay}", file=sys.stderr)
     return 0
 

@@ -87,6 +87,8 @@ def read_asl_truth(path: str | Path) -> DatasetTruth | None:
     Raises FileNotFoundError if ``path`` is not a dataset folder, ValueError naming file and
     line for a malformed row, a far-from-unit quaternion or a time not after the previous row's.
     """
+    if Path(path).suffix.lower() == ".mcap":  # an MCAP source (zenvio.sources.mcap_bag): no ASL truth
+        return None
     mav0 = resolve_mav0(path)
     for folder, n_cols in _FILES:
         f = mav0 / folder / "data.csv"

@@ -46,6 +46,7 @@ from zenvio.protocol.messages import (
     ImuSamples,
     Keyframe,
     MergeResult,
+    SensorCalibration,
     SensorInit,
     StateSummary,
 )
@@ -139,6 +140,7 @@ DEFAULT_MAX_BYTES: dict[str, int] = {
     "FeatureHistoryResponse": 8 * 1024 * 1024,
     "HistoryRequest": 4 * 1024,
     "SensorInit": 64 * 1024,
+    "SensorCalibration": 64 * 1024,
     "ImuSamples": 4 * 1024 * 1024,
     "CameraObservations": 4 * 1024 * 1024,
 }
@@ -623,6 +625,18 @@ def _dec_SensorInit(m: pb.SensorInit) -> SensorInit:
     return SensorInit(m.agent_id, _dec_calib(m.sensors), init, m.frame_mode)
 
 
+def _enc_SensorCalibration(x: SensorCalibration) -> pb.SensorCalibration:
+    m = pb.SensorCalibration(agent_id=x.agent_id, frame_mode=x.frame_mode)
+    _enc_calib(m.sensors, x.calibration)
+    return m
+
+
+def _dec_SensorCalibration(m: pb.SensorCalibration) -> SensorCalibration:
+    if not m.HasField("sensors"):
+        raise ProtocolError("sensors: missing")
+    return SensorCalibration(m.agent_id, _dec_calib(m.sensors), m.frame_mode or "own")
+
+
 def _enc_ImuSamples(x: ImuSamples) -> pb.ImuSamples:
     return pb.ImuSamples(agent_id=x.agent_id, seq=int(x.seq), t_ns=_ns_array(x.imu.t),
                          gyro=_pack(x.imu.gyro, "f8", (3,), "gyro"), accel=_pack(x.imu.accel, "f8", (3,), "accel"))
@@ -652,7 +666,7 @@ _TYPES = {
     cls.__name__: (cls, getattr(pb, cls.__name__), globals()[f"_enc_{cls.__name__}"], globals()[f"_dec_{cls.__name__}"])
     for cls in (AgentInfo, StateSummary, Keyframe, HistoryWindow, MergeResult,
                 FeatureHistoryRequest, FeatureHistoryResponse, HistoryRequest,
-                SensorInit, ImuSamples, CameraObservations)
+                SensorInit, ImuSamples, CameraObservations, SensorCalibration)
 }
 MESSAGE_TYPES: tuple[str, ...] = tuple(_TYPES)
 

@@ -3,7 +3,10 @@
     zv/<fleet>/agent/<id>/{state,keyframe,window,info}   publications (message per key)
     zv/<fleet>/agent/<id>/history                         queryable (HistoryRequest,
                                                           FeatureHistoryRequest)
-    zv/<fleet>/agent/<id>/sensors/{init,imu,camera}       live sensor streams
+    zv/<fleet>/agent/<id>/sensors/{init,imu,camera}       live sensor streams (tracked frames)
+    zv/<fleet>/agent/<id>/sensors/calibration             SensorCalibration (no initial state)
+    zv/<fleet>/agent/<id>/sensors/{image,image_raw}       raw images: foxglove.CompressedImage
+                                                          (png / jpeg) / foxglove.RawImage (mono8)
     zv/<fleet>/hub/{merge,history}                        hub publication / queryable
     zv/<fleet>/alive/{agent,hub}/<id>                     liveliness tokens (join / leave)
 
@@ -30,7 +33,15 @@ AGENT_TOPICS: dict[str, str] = {
 }
 # Live sensor streams: zv/<fleet>/agent/<id>/sensors/<channel> (not matched by the
 # agents' zv/<fleet>/agent/*/* subscription, so peers never receive raw sensor data).
-SENSOR_CHANNELS: dict[str, str] = {"init": "SensorInit", "imu": "ImuSamples", "camera": "CameraObservations"}
+SENSOR_CHANNELS: dict[str, str] = {"init": "SensorInit", "imu": "ImuSamples", "camera": "CameraObservations",
+                                   "calibration": "SensorCalibration"}
+# Raw camera images (README "Live images"): plain Foxglove protobuf messages (package
+# foxglove, foxglove-schemas-protobuf), no zenvio CRC, so any language's protobuf writes
+# them; timestamp = the image's time on the device's clock (the IMU's), frame_id free.
+# An optional 8-byte attachment holds the publisher's wall clock at the put (int64 LE ns
+# since the Unix epoch): the agent's publish -> estimate latency. message_type_for_key
+# gives None for these (they are not zenvio.v1 messages).
+IMAGE_CHANNELS: dict[str, str] = {"image": "foxglove.CompressedImage", "image_raw": "foxglove.RawImage"}
 HUB_TOPICS: dict[str, str] = {"merge": "MergeResult"}
 ROLES = ("agent", "hub")
 
@@ -54,8 +65,9 @@ def agent_key(fleet: str, agent_id: str, topic: str) -> str:
 
 def sensor_key(fleet: str, agent_id: str, channel: str) -> str:
     """zv/<fleet>/agent/<id>/sensors/<channel>, channel in SENSOR_CHANNELS."""
-    if channel not in SENSOR_CHANNELS and channel != "*":
-        raise ValueError(f"unknown sensor channel {channel!r} (expected one of {sorted(SENSOR_CHANNELS)})")
+    if channel not in SENSOR_CHANNELS and channel not in IMAGE_CHANNELS and channel != "*":
+        raise ValueError(f"unknown sensor channel {channel!r} (expected one of "
+                         f"{sorted(SENSOR_CHANNELS) + sorted(IMAGE_CHANNELS)})")
     return f"{ROOT}/{validate_name(fleet, 'fleet')}/agent/{validate_name(agent_id, 'agent id')}/sensors/{channel}"
 
 
@@ -118,6 +130,8 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(fleet, "agent", parts[3], topic, AGENT_TOPICS.get(topic))
     elif kind == "agent" and len(parts) == 6 and parts[4] == "sensors" and parts[5] in SENSOR_CHANNELS:
         return ParsedKey(fleet, "sensors", parts[3], parts[5], SENSOR_CHANNELS[parts[5]])
+    elif kind == "agent" and len(parts) == 6 and parts[4] == "sensors" and parts[5] in IMAGE_CHANNELS:
+        return ParsedKey(fleet, "sensors", parts[3], parts[5], None)
     elif kind == "hub" and len(parts) == 4 and parts[3] in (*HUB_TOPICS, "history"):
         return ParsedKey(fleet, "hub", None, parts[3], HUB_TOPICS.get(parts[3]))
     elif kind == "alive" and len(parts) == 5 and parts[3] in ROLES:

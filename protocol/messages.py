@@ -188,6 +188,16 @@ class SensorInit:
 
 
 @dataclass
+class SensorCalibration:
+    """A device's calibration alone (sensors/calibration): no initial state, the estimator
+    initializes from the IMU at rest. Re-sent periodically so a late agent gets it."""
+
+    agent_id: str
+    calibration: Calibration
+    frame_mode: str = "own"
+
+
+@dataclass
 class ImuSamples:
     """IMU samples (after the previous frame up to and at the next one)."""
 

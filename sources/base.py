@@ -1,6 +1,7 @@
 """The interface every sensor source implements: calibration, IMU stream, images in time order.
 
-Dataset folders (zenvio.sources.asl) implement it now; MCAP files and live streams will.
+Dataset folders (zenvio.sources.asl) and MCAP files (zenvio.sources.mcap_bag) implement it;
+live streams will.
 Times: ``t`` float seconds since the source's ``t0_ns``, on the source's own clock (the
 camera's stamps as the source wrote them: the IMU's clock reads ``t +
 calibration.time_offset_s``, zenvio.sensors.Calibration). No ground truth here: a dataset's
@@ -21,7 +22,9 @@ SKIP_MISSING_FILE = "missing_file"   # listed, but no image file
 SKIP_CORRUPT = "corrupt"             # the file does not decode as an image
 SKIP_SIZE = "size"                   # not the calibration's resolution
 SKIP_OUTSIDE_IMU = "outside_imu"     # before the first or after the last IMU sample
-SKIP_REASONS = (SKIP_MISSING_FILE, SKIP_CORRUPT, SKIP_SIZE, SKIP_OUTSIDE_IMU)
+SKIP_ENCODING = "encoding"           # a pixel encoding the reader does not read (MCAP: bayer, yuv, float)
+SKIP_OUT_OF_ORDER = "out_of_order"   # a stamp not after the previous image's (MCAP)
+SKIP_REASONS = (SKIP_MISSING_FILE, SKIP_CORRUPT, SKIP_SIZE, SKIP_OUTSIDE_IMU, SKIP_ENCODING, SKIP_OUT_OF_ORDER)
 
 
 @dataclass

@@ -90,6 +90,8 @@ def any_message(draw):
         init = InitialState(t, _quat(rng), rng.normal(size=3), rng.normal(size=3), rng.normal(size=3),
                             rng.normal(size=3), _psd(rng, 15))
         return messages.SensorInit(aid, _calibration(rng), init, draw(st.sampled_from(["shared", "own"])))
+    if kind == "SensorCalibration":
+        return messages.SensorCalibration(aid, _calibration(rng), draw(st.sampled_from(["shared", "own"])))
     if kind == "ImuSamples":
         L = draw(st.integers(0, 80))
         return messages.ImuSamples(aid, draw(st.integers(0, 2**40)),
