@@ -28,7 +28,7 @@ from zenvio.protocol.recording import read_sensors
 from zenvio.protocol.zenoh_config import add_zenoh_args, zenoh_options_from_args
 from zenvio.sim.cli import add_source_args, config_from_args
 from zenvio.sim.simulate import simulate
-from zenvio.trajectory_files import estimate_path, write_openvins, write_tum
+from zenvio.trajectory_files import write_agent_estimates
 
 log = logging.getLogger(__name__)
 
@@ -73,13 +73,8 @@ def write_estimates(path, run, t0_ns: int = 0, agent_id="0", with_cov: bool = Fa
                  frame_time_s=run.frame_time_s, wall_s=run.wall_s, sim_duration_s=run.sim_duration_s,
                  t0_ns=np.int64(t0_ns))
         return [Path(path)]
-    t = np.asarray(est.t, dtype=float) + int(t0_ns) * 1e-9
-    paths = [estimate_path(path, agent_id)]
-    write_tum(paths[0], t, est.p_IinG, est.q_ItoG)
-    if with_cov:
-        paths.append(estimate_path(path, agent_id, "cov"))
-        write_openvins(paths[1], t, est.p_IinG, est.q_ItoG, est.covariance)
-    return paths
+    return write_agent_estimates(path, agent_id, np.asarray(est.t, dtype=float) + int(t0_ns) * 1e-9,
+                                 est.p_IinG, est.q_ItoG, est.covariance if with_cov else None)
 
 
 def _rate(nbytes: float) -> str:

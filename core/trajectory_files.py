@@ -178,3 +178,16 @@ def estimate_path(directory: str | Path, agent_id, kind: str = "tum") -> Path:
     directory = Path(directory)
     return {"tum": directory / f"agent_{agent_id}.tum", "cov": directory / f"agent_{agent_id}_cov.txt",
             "truth": directory / "truth" / f"agent_{agent_id}.tum"}[kind]
+
+
+def write_agent_estimates(directory: str | Path, agent_id, t: np.ndarray, p: np.ndarray, q: np.ndarray,
+                          covariance: np.ndarray | None = None) -> list[Path]:
+    """One agent's poses into an estimates folder (``estimate_path``): ``agent_<id>.tum`` and,
+    given the covariance (N, 6, 6), ``agent_<id>_cov.txt``; t (N,) s on the source's clock.
+    -> the paths written."""
+    paths = [estimate_path(directory, agent_id)]
+    write_tum(paths[0], t, p, q)
+    if covariance is not None:
+        paths.append(estimate_path(directory, agent_id, "cov"))
+        write_openvins(paths[1], t, p, q, covariance)
+    return paths

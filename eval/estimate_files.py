@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from zenvio.eval.metrics import DEFAULT_MAX_DT, associate
-from zenvio.trajectory_files import estimate_path, write_openvins, write_tum
+from zenvio.trajectory_files import estimate_path, write_agent_estimates, write_tum
 
 
 def write_estimate_files(directory: str | Path, agent_id, est, truth=None, t0_ns: int = 0,
@@ -40,12 +40,9 @@ def write_estimate_files(directory: str | Path, agent_id, est, truth=None, t0_ns
     if truth is not None and len(t):
         keep, _ = associate(t, truth.t, max_dt)
     offset = int(t0_ns) * 1e-9
-    paths = [estimate_path(directory, agent_id)]
-    write_tum(paths[0], t[keep] + offset, np.asarray(est.p_IinG)[keep], np.asarray(est.q_ItoG)[keep])
-    if with_cov:
-        paths.append(estimate_path(directory, agent_id, "cov"))
-        write_openvins(paths[-1], t[keep] + offset, np.asarray(est.p_IinG)[keep], np.asarray(est.q_ItoG)[keep],
-                       np.asarray(est.covariance)[keep])
+    paths = write_agent_estimates(directory, agent_id, t[keep] + offset, np.asarray(est.p_IinG)[keep],
+                                  np.asarray(est.q_ItoG)[keep],
+                                  np.asarray(est.covariance)[keep] if with_cov else None)
     if truth is not None:
         paths.append(estimate_path(directory, agent_id, "truth"))
         write_tum(paths[-1], np.asarray(truth.t, dtype=float) + offset, truth.p_IinG, truth.q_ItoG)

@@ -291,21 +291,15 @@ class HistoryStore:
             # aside exactly as found, never checkpointed into by this process
             try:
                 problem = _check_readonly(path, mode)
+                if problem is None:
+                    store = cls(path, options)
+                    store.startup_check = {"mode": mode, "result": "ok", "moved_to": None,
+                                           "s": time.perf_counter() - t0}
+                    return store
             except sqlite3.DatabaseError as exc:
                 if classify(exc) != "corrupt":
                     raise
                 problem = str(exc)
-            if problem is None:
-                try:
-                    store = cls(path, options)
-                except sqlite3.DatabaseError as exc:
-                    if classify(exc) != "corrupt":
-                        raise
-                    problem = str(exc)
-                else:
-                    store.startup_check = {"mode": mode, "result": "ok", "moved_to": None,
-                                           "s": time.perf_counter() - t0}
-                    return store
         moved = None
         if problem is not None:
             moved = move_aside(path)
