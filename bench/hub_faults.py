@@ -167,8 +167,10 @@ def forged(tmp: Path, n_forged: int = 200, seconds: float = 10.0) -> dict:
         procs.append(agent)
         held0 = wait_for(lambda: hub_windows(s, fleet, "0") if len(hub_windows(s, fleet, "0")) >= 2 else None, 30,
                          "the first genuine windows")
-        info = [m for _, m in query_hub(s, fleet, kind="info", agent="0")]
-        epoch = int(getattr(info[0], "epoch", 0) or 0) if info else 0
+        # the forgery carries the agent's own epoch: wait for its AgentInfo (a forged epoch 0
+        # would be refused as stale, and nothing would pre-empt the genuine windows)
+        info = wait_for(lambda: [m for _, m in query_hub(s, fleet, kind="info", agent="0")], 20, "the agent's info")
+        epoch = int(getattr(info[0], "epoch", 0) or 0)
         nxt = max(i for _, i in held0) + 2  # ahead of what the agent has published
         fake = [messages.HistoryWindow(**{**tmpl[k % len(tmpl)].__dict__, "window_id": nxt + k,
                                           "t_start": 0.5 * (nxt + k) + 0.013, "t_end": 0.5 * (nxt + k) + 0.513,
@@ -177,7 +179,7 @@ def forged(tmp: Path, n_forged: int = 200, seconds: float = 10.0) -> dict:
         for w in fake:
             pub.put(codec.encode(w))
         forged_stored = wait_for(lambda: hub_status(s, fleet).get("stored", {}).get("window", {}).get("0", 0)
-                                 >= n_forged, 10, "the forged windows stored") and n_forged
+                                 >= n_forged, 20, "the forged windows stored") and n_forged
         wait_for(lambda: source_done(tmp, "agent0"), 40, "the agent's source done")
         truth = agent_windows(s, fleet, "0")
         t0 = time.monotonic()
