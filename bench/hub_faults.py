@@ -180,6 +180,9 @@ def forged(tmp: Path, n_forged: int = 200, seconds: float = 10.0) -> dict:
             pub.put(codec.encode(w))
         forged_stored = wait_for(lambda: hub_status(s, fleet).get("stored", {}).get("window", {}).get("0", 0)
                                  >= n_forged, 20, "the forged windows stored") and n_forged
+        # the agent may have published an id >= nxt before its forgery was stored: that one was
+        # not pre-empted (the forgery arrived second and is kept aside as 'differs', not 'displaced')
+        held_at_forge = hub_windows(s, fleet, "0")
         wait_for(lambda: source_done(tmp, "agent0"), 40, "the agent's source done")
         truth = agent_windows(s, fleet, "0")
         t0 = time.monotonic()
@@ -193,7 +196,8 @@ def forged(tmp: Path, n_forged: int = 200, seconds: float = 10.0) -> dict:
     c = st.get("conflicts", {}).get("0", {})
     intact = genuine_held_offline(held, truth)
     return {"scenario": "forged (future ids first)", "genuine": len(truth), "forged": forged_stored,
-            "pre_empted": len([i for i in truth if i >= nxt]), "intact": intact, "lost": len(truth) - intact,
+            "pre_empted": len([i for i, t in truth.items()
+                               if i >= nxt and not genuine_held_offline(held_at_forge, {i: t})]), "intact": intact, "lost": len(truth) - intact,
             "recovered": st.get("recovered", {}).get("0", 0),
             "conflicts_kept": c.get("kept", 0), "conflicts_unresolved": c.get("unresolved", 0),
             "displaced": c.get("displaced", 0), "forged_still_stored": sum(1 for (_, i) in held if i not in truth),
