@@ -19,7 +19,10 @@ class AgentRun:
     """The outcome of running one agent: estimates plus timing.
 
     frame_time_s (F,): compute time per frame (propagate + update), s;
-    wall_s: total wall time; sim_duration_s: sensor time covered.
+    wall_s: total wall time; sim_duration_s: sensor time covered;
+    frame_profile_s: per stage (zenvio.agent.fusion.cooperative.PROFILE_STAGES; a single
+    agent: propagation, own_update) its seconds in each frame (F,);
+    outside_frame_s: seconds spent outside the frames (a cooperative agent's receive, share).
     """
 
     agent_id: int
@@ -29,6 +32,8 @@ class AgentRun:
     wall_s: float
     sim_duration_s: float
     counters: dict = field(default_factory=dict)
+    frame_profile_s: dict = field(default_factory=dict)
+    outside_frame_s: dict = field(default_factory=dict)
 
 
 class AgentPipeline:
@@ -42,6 +47,7 @@ class AgentPipeline:
         self._p: list[np.ndarray] = []
         self._cov: list[np.ndarray] = []
         self.frame_time_s: list[float] = []
+        self.frame_profile_s: dict[str, list[float]] = {"propagation": [], "own_update": []}
         self.counters: dict[str, float] = {}
 
     def process_frame(self, imu: ImuData, frame: CameraFrame) -> dict:
@@ -52,9 +58,14 @@ class AgentPipeline:
         t0 = time.perf_counter()
         if len(imu):
             self.estimator.feed_imu_batch(imu.t, imu.gyro, imu.accel)
+        t1 = time.perf_counter()
         result = self.estimator.feed_frame(frame)
-        compute_s = time.perf_counter() - t0
+        t2 = time.perf_counter()
+        compute_s = t2 - t0
         self.frame_time_s.append(compute_s)
+        prop_s = min(float(getattr(result, "propagate_s", 0.0)), t2 - t1)
+        self.frame_profile_s["propagation"].append(t1 - t0 + prop_s)
+        self.frame_profile_s["own_update"].append(t2 - t1 - prop_s)
         info = _as_dict(result)
         # A static initialization has no pose until the device has been still long enough.
         if info.get("initialized", True):
@@ -134,4 +145,5 @@ def run_agent(variant: str, sensors: AgentSensors, options=None, progress=None) 
         wall_s=wall_s,
         sim_duration_s=duration,
         counters=pipeline.counters,
+        frame_profile_s={k: np.asarray(v) for k, v in pipeline.frame_profile_s.items()},
     )

@@ -22,6 +22,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from zenvio.cli.run import limit_blas_threads
 from zenvio.hub.batch.merge import MergeOptions, choose_grid, prepare, run_solves
 from zenvio.hub.batch.recording_problem import problem_from_recording
 from zenvio.hub.solver.budget import parse_size
@@ -83,7 +84,9 @@ def table(result: dict) -> str:
 
 
 def main(config: ConsolidationConfig) -> int:
-    with tempfile.TemporaryDirectory(prefix="zenvio-consolidation-") as d:
+    # the agents' estimators run in this process: single-threaded BLAS, as in every agent
+    # process (zenvio.cli.run.limit_blas_threads; $ZENVIO_BLAS_THREADS=0 lifts the limit)
+    with limit_blas_threads(), tempfile.TemporaryDirectory(prefix="zenvio-consolidation-") as d:
         print(table(run(config, Path(d))))
     return 0
 

@@ -217,13 +217,15 @@ class KeyframeDatabase:
         t_max: float | None = None,
         top_k: int | None = None,
         max_per_agent: int | None = None,
+        relative_pose: bool = True,
     ) -> list[PlaceMatch]:
         """Verified matches of a query frame, best first (at most top_k).
 
         xy_n (N, 2) normalized keypoints, descriptors (N, 32) uint8, track_ids (N,)
         int64 of the query frame. Only keyframes of ``agents`` (default all) minus
         ``exclude_agent``, with t_min <= t <= t_max, are considered; max_per_agent caps
-        the matches (and candidates) per stored agent.
+        the matches (and candidates) per stored agent. relative_pose False: matches without
+        R_QtoK / p_QinK_unit (None; same inliers and pairs), for callers that use the pairs only.
         """
         o = self.options
         xy_n, descriptors, track_ids = _as_features(xy_n, descriptors, track_ids, "query")
@@ -274,7 +276,7 @@ class KeyframeDatabase:
         results = []
         for serial, n_votes in chosen:
             self.stats["verified"] += 1
-            match = self._verify(self._kf[serial], n_votes, xy_n, descriptors, track_ids)
+            match = self._verify(self._kf[serial], n_votes, xy_n, descriptors, track_ids, relative_pose)
             if match is not None:
                 results.append(match)
         results.sort(key=lambda m: (-m.score, m.agent_id, m.frame_id))
@@ -289,7 +291,8 @@ class KeyframeDatabase:
         self.stats["accepted"] += len(results[:top_k])
         return results[:top_k]
 
-    def _verify(self, kf: PlaceKeyframe, n_votes: int, xy_n, descriptors, track_ids) -> PlaceMatch | None:
+    def _verify(self, kf: PlaceKeyframe, n_votes: int, xy_n, descriptors, track_ids,
+                relative_pose: bool = True) -> PlaceMatch | None:
         o = self.options
         qi, kj = match_descriptors(descriptors, kf.descriptors, o.max_hamming, o.ratio)
         if len(qi) < o.min_matches:
@@ -298,6 +301,7 @@ class KeyframeDatabase:
         v = verify_two_view(
             xy_n[qi], kf.xy_n[kj], model=o.verify, threshold=o.ransac_threshold,
             confidence=o.ransac_confidence, max_iters=self._ransac_iters, seed=o.seed,
+            relative_pose=relative_pose,
         )
         n_in = v.n_inliers
         ratio = n_in / len(qi)

@@ -58,11 +58,14 @@ def verify_two_view(
     confidence: float = 0.999,
     max_iters: int = 1000,
     seed: int = 0,
+    relative_pose: bool = True,
 ) -> Verification:
     """RANSAC inliers of matched normalized points xy_q, xy_k (K, 2) under ``model``.
 
     OpenCV's USAC (SPRT early termination, local optimisation) with a seeded random
-    state, so the same input always gives the same result.
+    state, so the same input always gives the same result. relative_pose False: skip the
+    essential matrix's decomposition (R_QtoK, p_QinK_unit stay None; the inliers are the
+    same), for callers that use the inliers only.
     """
     xy_q = np.ascontiguousarray(xy_q, dtype=np.float64).reshape(-1, 2)
     xy_k = np.ascontiguousarray(xy_k, dtype=np.float64).reshape(-1, 2)
@@ -81,7 +84,7 @@ def verify_two_view(
             return none
         E = E[:3]  # several 3x3 solutions may be stacked: the first is OpenCV's best
         inliers = mask.reshape(-1).astype(bool)
-        if inliers.sum() < 5:
+        if inliers.sum() < 5 or not relative_pose:
             return Verification(inliers)
         _, R, t, _ = cv2.recoverPose(E, xy_q, xy_k, eye, mask=mask.copy())
         return Verification(inliers, R_QtoK=R, p_QinK_unit=t.reshape(3))

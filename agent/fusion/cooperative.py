@@ -73,6 +73,27 @@ from zenvio.protocol.messages import HistoryWindow
 from zenvio.protocol.messages import Keyframe as WireKeyframe
 from zenvio.sensors import Calibration, CameraFrame, ImuData, InitialState, PoseEstimates
 
+# The per-frame stage profile (issue #27): seconds per frame of each stage, measured with
+# time.perf_counter around the code that does it; every stage is exclusive (a nested one —
+# history_views inside the candidates and the SLAM rows — is subtracted from its caller),
+# so the stages of a frame sum to its compute time less the untimed glue (list building,
+# the calls between stages: a few per cent).
+PROFILE_STAGES = (
+    "propagation",          # IMU into the estimator and propagation to the frame (eqs 8-11)
+    "own_update",           # cloning, own MSCKF and SLAM updates, SLAM initialization and marginalization
+    "association",          # live keyframe query: descriptor matching + two-view verification, links
+    "history_association",  # the same over the others' past keyframes (dc-full-history)
+    "peer_alignment",       # frames = "own": pairs for each peer's 4-dof transform
+    "vio_candidates",       # consumed linked tracks: the others' live views of them, whitening
+    "history_views",        # the others' historical observations of a linked track (stored windows)
+    "common_triangulation", # robust triangulation of each common feature over every robot's views
+    "common_rows",          # Jacobians, the split projection (eq 24) and the joint chi-square gate
+    "slam_rows",            # SLAM features: the others' new (and historical) observations, gated
+    "ci_update",            # the one CI-EKF update of the frame's common VIO + SLAM rows (eqs 20-22)
+    "slam_constraints",     # dc-full-window: SLAM-feature constraint rows and their CI-EKF update
+    "bookkeeping",          # undistortion, the window recorder, link cleanup, pose history, pruning
+)
+
 
 class CooperativeAgent(OwnFramesMixin):
     """One device of the fleet (see module docstring).
@@ -138,6 +159,20 @@ class CooperativeAgent(OwnFramesMixin):
         self._gate = {}
         self._obs_gate = float(chi2.ppf(0.999, 2))
         self.gate_log: deque = deque(maxlen=1_000_000)   # (my track, {agent: their}, chi2, dof)
+        # Per-frame stage profile (PROFILE_STAGES): seconds, one entry per processed frame;
+        # outside_frame_s: what the runner calls between frames (receive, share), total s.
+        self.frame_profile_s: dict[str, list[float]] = {k: [] for k in PROFILE_STAGES}
+        self.outside_frame_s: Counter = Counter()
+        self._prof = dict.fromkeys(PROFILE_STAGES, 0.0)
+        self._nested = 0.0   # seconds of nested stages (history_views) since the frame began
+        # False: dc-full-history's common VIO features one at a time, as before issue #27
+        # (the same results, slower; bench.fusion_profile times both in one run)
+        self.batch_history_features = True
+        # FusionOptions.budget_ms: the deferred keyframe queries, oldest first:
+        # (frame seq, kind "live" | "history", t, ids, xy, desc); running mean cost per kind (s)
+        self._deferred: deque = deque()
+        self._task_cost = {"live": 0.0, "history": 0.0}
+        self._credit = 0.0   # s of budget not yet spent (see _run_deferred)
 
     # ------------------------------------------------------------------ exchange
     def receive(self, share: AgentShare) -> bool:
@@ -147,6 +182,13 @@ class CooperativeAgent(OwnFramesMixin):
         it was taken."""
         if share.agent_id == self.agent_id:
             return False
+        t0 = time.perf_counter()
+        try:
+            return self._receive(share)
+        finally:
+            self.outside_frame_s["receive"] += time.perf_counter() - t0
+
+    def _receive(self, share: AgentShare) -> bool:
         old = self.raw_latest.get(share.agent_id)
         if old is not None and share.epoch < old.epoch:
             self.counters["peer_shares_stale_epoch"] += 1
@@ -218,23 +260,37 @@ class CooperativeAgent(OwnFramesMixin):
 
     def share(self) -> AgentShare:
         """This agent's information after its latest frame."""
+        t0 = time.perf_counter()
         kf = None
         if self._last_frame is not None and self.seq % self.opts.keyframe_every == 0:
             ids, xy, desc = self._last_frame
             _, q, p, cov = self.est.pose()
             kf = keyframe(self.agent_id, self.seq, (self._t[-1], q, p, cov), ids, xy, desc, self.epoch)
-        return make_share(self.agent_id, self.seq, self.est.st, self.recorder, kf, self.epoch)
+        out = make_share(self.agent_id, self.seq, self.est.st, self.recorder, kf, self.epoch)
+        self.outside_frame_s["share"] += time.perf_counter() - t0
+        return out
 
     # ------------------------------------------------------------------ frames
     def process_frame(self, imu: ImuData, frame: CameraFrame) -> dict:
         """Own VIO update for ``frame`` (IMU up to frame.t given), then the common update."""
-        t0 = time.perf_counter()
+        clock = time.perf_counter
+        t0 = clock()
+        prof = self._prof
+        for k in prof:
+            prof[k] = 0.0
+        self._nested = 0.0
         est = self.est
         self.seq += 1
         if len(imu):
             est.feed_imu_batch(imu.t, imu.gyro, imu.accel)
+        prof["propagation"] = clock() - t0
         before = dict(est.tracks)  # the Track objects the estimator may consume this frame
-        est.feed_frame(frame)
+        t1 = clock()
+        res = est.feed_frame(frame)
+        t2 = clock()
+        prop_s = min(float(getattr(res, "propagate_s", 0.0)), t2 - t1)
+        prof["propagation"] += prop_s
+        prof["own_update"] = t2 - t1 - prop_s
         st = est.st
         info = {"common_features": 0}
         if st is not None and st.clones:
@@ -242,19 +298,27 @@ class CooperativeAgent(OwnFramesMixin):
             xy = undistort(self.calib.camera, np.asarray(frame.uv, float)) if len(ids) else np.zeros((0, 2))
             self.recorder.record(st, ids, xy, imu)
             self._last_frame = (ids, xy, np.asarray(frame.descriptors))
+            prof["bookkeeping"] += clock() - t2
             if self.common:
                 # (history alone is enough: a late joiner fed by the hub has no live peer)
                 heard = self.raw_latest or (self.history is not None and len(self.history.db))
-                if heard and self.seq % self.opts.query_every == 0 and len(ids):
+                if self.opts.budget_ms > 0.0:
+                    if heard and self.seq % self.opts.query_every == 0 and len(ids):
+                        self._defer_queries(frame.t, ids, xy, np.asarray(frame.descriptors))
+                    self._run_deferred()
+                elif heard and self.seq % self.opts.query_every == 0 and len(ids):
                     self._associate(frame.t, ids, xy, np.asarray(frame.descriptors))
                 consumed = [tid for tid in before if tid not in est.tracks and tid not in st.slam]
                 info["common_features"] = self._common_update(before, consumed)
+                t3 = clock()
                 alive = set(est.tracks) | set(st.slam)
                 for tid in [t for t in self.assoc if t not in alive]:
                     for a, b in self.assoc.pop(tid).items():
                         self._rev.pop((a, b), None)
                 for tid in [t for t in self.hassoc if t not in alive]:
                     del self.hassoc[tid]
+                prof["bookkeeping"] += clock() - t3
+        t4 = clock()
         if st is not None:  # (a statically initializing estimator has no pose yet)
             t, q, p, cov = est.pose()
             self._t.append(float(t))
@@ -263,8 +327,12 @@ class CooperativeAgent(OwnFramesMixin):
             self._cov.append(np.asarray(cov, float))
         if self.seq % 100 == 99:
             self._prune_used()
-        dt = time.perf_counter() - t0
+        t5 = clock()
+        prof["bookkeeping"] += t5 - t4
+        dt = t5 - t0
         self.frame_time_s.append(dt)
+        for k, v in prof.items():
+            self.frame_profile_s[k].append(v)
         self.counters["common_features"] += info["common_features"]
         info["compute_s"] = dt
         return info
@@ -285,16 +353,71 @@ class CooperativeAgent(OwnFramesMixin):
     # ------------------------------------------------------------------ association
     def _associate(self, t: float, ids, xy, desc) -> None:
         """§IV-C.2: query the others' keyframes; verified inlier pairs become track links."""
+        self._associate_live(t, ids, xy, desc)
+        if self.history is not None and len(self.history.db):
+            self._associate_history(t, ids, xy, desc)
+
+    def _associate_live(self, t: float, ids, xy, desc) -> None:
+        t0 = time.perf_counter()
         matches = self.db.query(xy, desc, ids, exclude_agent=self.agent_id,
-                                t_min=t - self.opts.keyframe_max_age_s, max_per_agent=1)
+                                t_min=t - self.opts.keyframe_max_age_s, max_per_agent=1,
+                                relative_pose=False)   # (the links need the inlier pairs only)
         self.counters["place_matches"] += len(matches)
         self._link(matches, self.assoc, self._rev)
-        if self.history is not None and len(self.history.db):
-            # §IV-F: the same lookup over the others' past keyframes (older than the live ones).
-            hm = self.history.db.query(xy, desc, ids, exclude_agent=self.agent_id,
-                                       t_max=t - self.opts.history_min_age_s, max_per_agent=1)
-            self.counters["history_place_matches"] += len(hm)
-            self._link(hm, self.hassoc, None)
+        self._prof["association"] += time.perf_counter() - t0
+
+    def _associate_history(self, t: float, ids, xy, desc) -> None:
+        """§IV-F: the same lookup over the others' past keyframes (older than the live ones)."""
+        t1 = time.perf_counter()
+        hm = self.history.db.query(xy, desc, ids, exclude_agent=self.agent_id,
+                                   t_max=t - self.opts.history_min_age_s, max_per_agent=1,
+                                   relative_pose=False)
+        self.counters["history_place_matches"] += len(hm)
+        self._link(hm, self.hassoc, None)
+        self._prof["history_association"] += time.perf_counter() - t1
+
+    def _defer_queries(self, t: float, ids, xy, desc) -> None:
+        """Queue this frame's keyframe queries (FusionOptions.budget_ms), the live one first;
+        a full queue drops its oldest."""
+        kinds = ["live"] + (["history"] if self.history is not None and len(self.history.db) else [])
+        for kind in kinds:
+            if len(self._deferred) >= self.opts.budget_queue:
+                self._deferred.popleft()
+                self.counters["budget_dropped"] += 1
+            self._deferred.append((self.seq, kind, t, ids, xy, desc))
+            self.counters["budget_queued"] += 1
+
+    def _run_deferred(self) -> None:
+        """The queued keyframe queries, oldest first, while their expected cost (each kind's
+        running mean) fits in the budget's credit: each frame adds budget_ms to it, each query
+        done takes its time off, and it is capped at one frame's budget or the next query's
+        expected cost, whichever is larger (so a query costing more than one frame's budget
+        runs every few frames instead of never, and idle frames save no burst)."""
+        budget = 1e-3 * self.opts.budget_ms
+        if not self._deferred:
+            self._credit = min(self._credit + budget, budget)
+            return
+        head = self._task_cost[self._deferred[0][1]]
+        self._credit = min(self._credit + budget, max(budget, head))
+        while self._deferred:
+            seq, kind, t, ids, xy, desc = self._deferred[0]
+            if self._task_cost[kind] > self._credit:
+                self.counters["budget_deferred_frames"] += len(self._deferred)   # waits one more frame
+                break
+            self._deferred.popleft()
+            t0 = time.perf_counter()
+            if kind == "live":
+                self._associate_live(t, ids, xy, desc)
+            else:
+                self._associate_history(t, ids, xy, desc)
+            dt = time.perf_counter() - t0
+            self._credit -= dt
+            c = self._task_cost[kind]
+            self._task_cost[kind] = dt if c == 0.0 else 0.8 * c + 0.2 * dt
+            self.counters["budget_run"] += 1
+            if seq != self.seq:
+                self.counters["budget_run_late"] += 1
+                self.counters["budget_wait_frames"] += self.seq - seq
 
     def _link(self, matches, assoc: dict, rev: dict | None) -> None:
         for m in matches:
@@ -378,13 +501,20 @@ class CooperativeAgent(OwnFramesMixin):
 
     def _common_update(self, before: dict, consumed: list[int]) -> int:
         """All common-feature updates of this frame; returns the number of features fused."""
+        clock, prof = time.perf_counter, self._prof
         if self.own_frames:
+            t0 = clock()
             self._align_peers(before, consumed)
+            prof["peer_alignment"] += clock() - t0
         blocks, pairs, hpairs = self._vio_blocks(before, consumed)
+        t0, n0 = clock(), self._nested
         slam_blocks, slam_pairs = self._slam_blocks(constraints=False) if self.slam_common else ([], [])
+        t1 = clock()
+        prof["slam_rows"] += t1 - t0 - (self._nested - n0)
         used = 0
         if blocks or slam_blocks:
             self._ci_update_inplace(blocks + slam_blocks, self.opts.w_other)
+            prof["ci_update"] += clock() - t1
             used += len(pairs) + len(slam_pairs)
             for tid, theirs in pairs:
                 for a, their in theirs.items():
@@ -403,6 +533,7 @@ class CooperativeAgent(OwnFramesMixin):
                 self.used_history_pairs.extend(self._slam_history_pairs)
                 self.counters["history_slam_updates"] += len(self._slam_history_pairs)
         # Linearized after the update above (the constraint residual uses the new estimates).
+        t2 = clock()
         constraint_blocks, constraint_pairs = self._slam_blocks(constraints=True) if self.slam_constraint else ([], [])
         if constraint_blocks:
             # Eqs 27-29 with their own CI weight and synthetic noise (paper §V: 0.005, 2 cm).
@@ -410,12 +541,22 @@ class CooperativeAgent(OwnFramesMixin):
             used += len(constraint_pairs)
             self.counters["common_slam_constraints"] += len(constraint_pairs)
             self.used_pairs.extend(constraint_pairs)
+        prof["slam_constraints"] += clock() - t2
         return used
 
     def _history_view(self, a: int, their: int):
         """Agent a's observations of its track ``their`` in the stored windows, older than
         a's live window: (View over the windows' concatenated clones, parts) or None.
         parts: [(component key ("h", a, serial), first local clone, clones of that window)]."""
+        t0 = time.perf_counter()
+        try:
+            return self._history_view_untimed(a, their)
+        finally:
+            dt = time.perf_counter() - t0
+            self._prof["history_views"] += dt
+            self._nested += dt
+
+    def _history_view_untimed(self, a: int, their: int):
         if a not in self.calibrations:
             return None
         if self.own_frames and not (a in self.peer_frames and self.peer_frames[a].aligned):
@@ -460,6 +601,8 @@ class CooperativeAgent(OwnFramesMixin):
         results, so all are triangulated (robust_triangulate_views_batch) and linearized
         (view_systems) in one numpy pass each; with history the component cap depends on
         the previous features' gates, so features go one at a time through the same code."""
+        clock, prof = time.perf_counter, self._prof
+        t_rows = clock()
         st = self.est.st
         clones = st.clone_list()
         ctx = {"clones": clones, "k_of": {c.t: k for k, c in enumerate(clones)}, "K": len(clones),
@@ -470,23 +613,60 @@ class CooperativeAgent(OwnFramesMixin):
         ctx["p"] = np.stack([c.p_IinG for c in clones]) if clones else np.zeros((0, 3))
         out = ([], [], [])
         hist_comps = self._frame_hist_comps = set()   # history windows in this frame's CI update
+        t0 = clock()
+        prof["common_rows"] += t0 - t_rows
         if self.history is None:
             cands = [c for c in (self._vio_candidate(tid, before[tid], ctx, hist_comps, whiten=False)
                                  for tid in consumed if self.assoc.get(tid)) if c is not None]
             self._whiten_views([(src[1], src[3]) for _, _, sources in cands for src in sources])
-            self._vio_finish(cands, ctx, hist_comps, out)
-        else:
-            for tid in consumed:
-                if self.assoc.get(tid) or self.hassoc.get(tid):
-                    c = self._vio_candidate(tid, before[tid], ctx, hist_comps)
-                    if c is not None:
-                        self._vio_finish([c], ctx, hist_comps, out)
+            prof["vio_candidates"] += clock() - t0
+            for entry in self._vio_prepare(cands, ctx):
+                self._vio_gate(entry, ctx, hist_comps, out)
+            return out
+        # With history the component cap (history_max_components) makes a feature's sources
+        # depend on the windows the features before it in this frame brought in (accepted
+        # by the gate). Every candidate is built, triangulated and linearized in one batch
+        # against the frame's first component set (none); at its turn the cap is applied
+        # again with the components accepted so far, and a candidate whose sources it
+        # changes is redone alone — the same rows, gates and counts as one feature at a time.
+        n0 = self._nested
+        specs = []
+        for tid in consumed:
+            if self.assoc.get(tid) or self.hassoc.get(tid):
+                parts = self._vio_candidate_parts(tid, before[tid], ctx, whiten=False)
+                if parts is not None:
+                    specs.append(parts)
+        self._whiten_views([(src[1], src[3]) for parts in specs for src in parts[2]])
+        first = [self._select_sources(parts, hist_comps, count=False) if self.batch_history_features else None
+                 for parts in specs]
+        cands = [c for c in first if c is not None]
+        prof["vio_candidates"] += clock() - t0 - (self._nested - n0)
+        entries = iter(self._vio_prepare(cands, ctx))
+        for parts, spec in zip(specs, first):
+            entry = next(entries) if spec is not None else None
+            t1 = clock()
+            cand = self._select_sources(parts, hist_comps, count=True)
+            prof["vio_candidates"] += clock() - t1
+            if cand is None:
+                continue
+            if spec is None or [s[:3] for s in cand[2]] != [s[:3] for s in spec[2]]:
+                if spec is not None:
+                    self.counters["history_cap_redone"] += 1
+                (entry,) = self._vio_prepare([cand], ctx)
+            self._vio_gate(entry, ctx, hist_comps, out)
         return out
 
     def _vio_candidate(self, tid: int, tr, ctx: dict, hist_comps: set, whiten: bool = True):
         """(tid, my View, sources) of one consumed linked track, or None (no usable source).
         sources: (kind, agent, their track, View, parts [(component, first clone, clones)]);
         whiten False: the live sources' W left for _whiten_views."""
+        parts = self._vio_candidate_parts(tid, tr, ctx, whiten)
+        return None if parts is None else self._select_sources(parts, hist_comps, count=True)
+
+    def _vio_candidate_parts(self, tid: int, tr, ctx: dict, whiten: bool = True):
+        """(tid, my View, live sources, historical options) of one consumed linked track, or
+        None (fewer than two of my observations in the window); the historical options are
+        every linked historical track's sources with their component keys, before the cap."""
         links = self.assoc.get(tid) or {}
         hlinks = self.hassoc.get(tid) or {} if self.history is not None else {}
         k_of, st = ctx["k_of"], self.est.st
@@ -494,103 +674,140 @@ class CooperativeAgent(OwnFramesMixin):
         if len(keep) < 2:
             return None
         idx = np.array([k_of[tr.times[m]] for m in keep])
-        sources = []
+        live = []
         for a, their in sorted(links.items()):
             if (a, their) in self._used:
                 continue
             v = self._other_view(a, their, whiten=whiten)
             if v is not None:
-                sources.append(("live", a, their, v, [(a, 0, len(self.latest[a].window.clone_t))]))
-        comps_here: set = set()
+                live.append(("live", a, their, v, [(a, 0, len(self.latest[a].window.clone_t))]))
+        options = []
         for a, their in sorted(hlinks.items()):
             if (a, their) in self._used or (a, their) in self._hused:
                 continue
             got = self._history_view(a, their)
             if got is None:
                 continue
-            keys = {part[0] for part in got[1]}
-            if len(hist_comps | comps_here | keys) > self.opts.history_max_components:
-                self.counters["history_component_cap"] += 1
-                continue
-            comps_here |= keys
-            sources.append(("hist", a, their, got[0], got[1]))
-        if not sources:
+            options.append((("hist", a, their, got[0], got[1]), {part[0] for part in got[1]}))
+        if not live and not options:
             return None
         mine = View(ctx["R"][idx], ctx["p"][idx], np.stack([tr.xn[m] for m in keep]),
                     np.stack([tr.W[m] for m in keep]), st.R_CtoI, st.p_CinI, idx)
-        return tid, mine, sources
+        return tid, mine, live, options
 
-    def _vio_finish(self, cands: list, ctx: dict, hist_comps: set, out: tuple) -> None:
-        """Triangulate, project (eq 24) and gate the candidates; accepted rows into out."""
-        if not cands:
-            return
-        st, eo = self.est.st, self.est.opts
-        blocks, pairs, hpairs = out
-        K, P_cc, clone_cols = ctx["K"], ctx["P_cc"], ctx["clone_cols"]
-        tri = robust_triangulate_views_batch(
+    def _select_sources(self, parts, hist_comps: set, count: bool):
+        """(tid, my View, sources) of _vio_candidate_parts' output: the live sources and the
+        historical ones the component cap admits, given the frame's components ``hist_comps``
+        (count: cap refusals into the counters); None without any source."""
+        tid, mine, live, options = parts
+        sources = list(live)
+        comps_here: set = set()
+        for src, keys in options:
+            if len(hist_comps | comps_here | keys) > self.opts.history_max_components:
+                if count:
+                    self.counters["history_component_cap"] += 1
+                continue
+            comps_here |= keys
+            sources.append(src)
+        return (tid, mine, sources) if sources else None
+
+    def _triangulate_candidates(self, cands: list) -> list:
+        """robust_triangulate_views_batch over each candidate's views (mine first)."""
+        eo = self.est.opts
+        return robust_triangulate_views_batch(
             [[mine] + [src[3] for src in sources] for _, mine, sources in cands], self._obs_gate, 3,
             iters=eo.max_triangulation_iters, min_depth=eo.triangulation_min_depth_m,
             max_depth=eo.triangulation_max_depth_m)
-        good = []
-        for cand, (pf, views, drops) in zip(cands, tri):
-            self.counters["common_outlier_observations"] += drops
-            if pf is None:
-                self.counters["common_triangulation_failed"] += 1
-                continue
-            good.append((cand, pf, views))
-        if not good:
+
+    def _vio_prepare(self, cands: list, ctx: dict) -> list:
+        """Triangulate, linearize and project (eq 24) the candidates in one batch each; per
+        candidate (cand, drops, None) when its triangulation failed, else (cand, drops,
+        (joint_H_i, joint_H_others, joint_r)). Counts nothing: _vio_gate does."""
+        if not cands:
+            return []
+        clock = time.perf_counter
+        t0 = clock()
+        tri = self._triangulate_candidates(cands)
+        t1 = clock()
+        self._prof["common_triangulation"] += t1 - t0
+        K = ctx["K"]
+        entries = [(cand, drops, None) for cand, (_, _, drops) in zip(cands, tri)]
+        good = [(j, pf, views) for j, (pf, views, _) in enumerate(tri) if pf is not None]
+        if good:
+            systems = iter(view_systems([v for _, _, views in good for v in views],
+                                        np.concatenate([np.repeat(pf[None], len(views), 0)
+                                                        for _, pf, views in good])))
+            feats = []
+            for j, pf, views in good:
+                H_i, Hf_i, r_i, _ = next(systems)
+                sys_o = []
+                for src in cands[j][2]:
+                    H_o, Hf_o, r_o, _ = next(systems)
+                    n_local = sum(part[2] for part in src[4])
+                    sys_o.append((pad_cols(H_o, 6 * n_local), Hf_o, r_o))
+                feats.append((pad_cols(H_i, 6 * K), Hf_i, r_i, sys_o))
+            for (j, _, _), joint in zip(good, split_projection_joint_many(feats)):
+                entries[j] = (cands[j], entries[j][1], joint)
+        self._prof["common_rows"] += clock() - t1
+        return entries
+
+    def _vio_gate(self, entry, ctx: dict, hist_comps: set, out: tuple) -> None:
+        """Gate one prepared candidate (joint chi-square with the plain covariances); its
+        accepted rows into out, its history windows into hist_comps."""
+        t0 = time.perf_counter()
+        try:
+            self._vio_gate_untimed(entry, ctx, hist_comps, out)
+        finally:
+            self._prof["common_rows"] += time.perf_counter() - t0
+
+    def _vio_gate_untimed(self, entry, ctx: dict, hist_comps: set, out: tuple) -> None:
+        (tid, _, sources), drops, joint = entry
+        self.counters["common_outlier_observations"] += drops
+        if joint is None:
+            self.counters["common_triangulation_failed"] += 1
             return
-        systems = iter(view_systems([v for _, _, views in good for v in views],
-                                    np.concatenate([np.repeat(pf[None], len(views), 0) for _, pf, views in good])))
-        feats = []
-        for (tid, _, sources), pf, views in good:
-            H_i, Hf_i, r_i, _ = next(systems)
-            sys_o = []
-            for src in sources:
-                H_o, Hf_o, r_o, _ = next(systems)
-                n_local = sum(part[2] for part in src[4])
-                sys_o.append((pad_cols(H_o, 6 * n_local), Hf_o, r_o))
-            feats.append((pad_cols(H_i, 6 * K), Hf_i, r_i, sys_o))
-        for ((tid, _, sources), _, _), (joint_H_i, joint_H_others, joint_r) in zip(
-                good, split_projection_joint_many(feats)):
-            rows = len(joint_r)
-            # Per component: the rows over its state (summary or window), summed over sources.
-            H_others: dict = {}
-            span: dict = {}   # per component, the columns its rows touch (its clones)
-            for src, H_o in zip(sources, joint_H_others):
-                for key, base, n_cl in src[4]:
-                    P_c, off = self._component(key)
-                    H_d = H_others.get(key)
-                    if H_d is None:
-                        H_d = H_others[key] = np.zeros((rows, P_c.shape[0]))
-                    H_d[:, off:off + 6 * n_cl] += H_o[:, 6 * base:6 * (base + n_cl)]
-                    lo, hi = span.get(key, (off, off + 6 * n_cl))
-                    span[key] = (min(lo, off), max(hi, off + 6 * n_cl))
-            # Gate with the plain covariances (w = 1): a wrong association leaves a residual
-            # the robots' pose uncertainty cannot explain.
-            S = joint_H_i @ P_cc @ joint_H_i.T + np.eye(rows)
-            for key, H_d in H_others.items():
-                lo, hi = span[key]   # (the other columns of H_d are zero)
-                S += H_d[:, lo:hi] @ self._component(key)[0][lo:hi, lo:hi] @ H_d[:, lo:hi].T
-            c2 = chi2_of(joint_r, S)
-            live_links = {src[1]: src[2] for src in sources if src[0] == "live"}
-            hist_links = {src[1]: src[2] for src in sources if src[0] == "hist"}
+        joint_H_i, joint_H_others, joint_r = joint
+        st = self.est.st
+        blocks, pairs, hpairs = out
+        P_cc, clone_cols = ctx["P_cc"], ctx["clone_cols"]
+        rows = len(joint_r)
+        # Per component: the rows over its state (summary or window), summed over sources.
+        H_others: dict = {}
+        span: dict = {}   # per component, the columns its rows touch (its clones)
+        for src, H_o in zip(sources, joint_H_others):
+            for key, base, n_cl in src[4]:
+                P_c, off = self._component(key)
+                H_d = H_others.get(key)
+                if H_d is None:
+                    H_d = H_others[key] = np.zeros((rows, P_c.shape[0]))
+                H_d[:, off:off + 6 * n_cl] += H_o[:, 6 * base:6 * (base + n_cl)]
+                lo, hi = span.get(key, (off, off + 6 * n_cl))
+                span[key] = (min(lo, off), max(hi, off + 6 * n_cl))
+        # Gate with the plain covariances (w = 1): a wrong association leaves a residual
+        # the robots' pose uncertainty cannot explain.
+        S = joint_H_i @ P_cc @ joint_H_i.T + np.eye(rows)
+        for key, H_d in H_others.items():
+            lo, hi = span[key]   # (the other columns of H_d are zero)
+            S += H_d[:, lo:hi] @ self._component(key)[0][lo:hi, lo:hi] @ H_d[:, lo:hi].T
+        c2 = chi2_of(joint_r, S)
+        live_links = {src[1]: src[2] for src in sources if src[0] == "live"}
+        hist_links = {src[1]: src[2] for src in sources if src[0] == "hist"}
+        if hist_links:
+            self.gate_log_history.append((tid, live_links, hist_links, c2, rows))
+        else:
+            self.gate_log.append((tid, live_links, c2, rows))
+        if not c2 <= self._gate_threshold(rows):
+            self.counters["common_rejected_chi2"] += 1
             if hist_links:
-                self.gate_log_history.append((tid, live_links, hist_links, c2, rows))
-            else:
-                self.gate_log.append((tid, live_links, c2, rows))
-            if not c2 <= self._gate_threshold(rows):
-                self.counters["common_rejected_chi2"] += 1
-                if hist_links:
-                    self.counters["history_rejected_chi2"] += 1
-                continue
-            hist_comps |= {key for key in H_others if isinstance(key, tuple)}
-            H_full = np.zeros((rows, st.n))
-            H_full[:, clone_cols] = joint_H_i
-            blocks.append((H_full, joint_r, H_others))
-            pairs.append((tid, live_links))
-            if hist_links:
-                hpairs.append((tid, hist_links))
+                self.counters["history_rejected_chi2"] += 1
+            return
+        hist_comps |= {key for key in H_others if isinstance(key, tuple)}
+        H_full = np.zeros((rows, st.n))
+        H_full[:, clone_cols] = joint_H_i
+        blocks.append((H_full, joint_r, H_others))
+        pairs.append((tid, live_links))
+        if hist_links:
+            hpairs.append((tid, hist_links))
 
     def _slam_blocks(self, constraints: bool):
         """§IV-E for this robot's SLAM features linked to another robot's track.

@@ -151,7 +151,9 @@ class CooperativeFleet:
                     counters[f"sent_bytes_{kind}"] = float(b)
             runs.append(AgentRun(agent_id=s.agent_id, variant=self.variant, estimates=agent.estimates(),
                                  frame_time_s=ft, wall_s=float(ft.sum()) if len(ft) else wall,
-                                 sim_duration_s=duration, counters=counters))
+                                 sim_duration_s=duration, counters=counters,
+                                 frame_profile_s={k: np.asarray(v) for k, v in agent.frame_profile_s.items()},
+                                 outside_frame_s=dict(agent.outside_frame_s)))
         return runs
 
     def _count_bytes(self, k: int, share: AgentShare, copies: int) -> None:

@@ -42,6 +42,17 @@ class FusionOptions:
     only once aligned). align_*: that estimator's settings (PeerFrameOptions without the
     prefix: max_pairs, every, min_inliers, inlier_threshold_m, max_yaw_sigma_deg,
     max_pos_sigma_m, max_point_sigma_m); unused with frames = "shared".
+
+    budget_ms: per-frame budget (ms) of the deferrable fusion work — the keyframe queries
+    (descriptor matching and two-view verification) against the others' live keyframes and
+    their history — (0: no budget, every query in its own frame, as before issue #27). The
+    budget is a credit: each frame adds budget_ms (up to one frame's budget, or the next
+    query's expected cost if larger), each query done takes its time off; a query whose
+    expected cost (its kind's running mean) exceeds the credit waits in a queue, done oldest
+    first in later frames before their common update; budget_queue bounds that queue (the
+    oldest is dropped when a new one does not fit). The common updates of the tracks the
+    estimator consumed are never deferred. What was deferred, dropped and how long it
+    waited is counted (``budget_*``).
     """
 
     w_other: float = 0.001
@@ -70,6 +81,8 @@ class FusionOptions:
     align_max_yaw_sigma_deg: float = 2.0
     align_max_pos_sigma_m: float = 0.10
     align_max_point_sigma_m: float = 0.15
+    budget_ms: float = 0.0
+    budget_queue: int = 4
 
     def __post_init__(self) -> None:
         if not 0.0 < self.w_other < 0.5:
@@ -106,6 +119,10 @@ class FusionOptions:
                      "align_max_point_sigma_m"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"fusion option {name} must be > 0, got {getattr(self, name)}")
+        if not self.budget_ms >= 0.0:
+            raise ValueError(f"fusion option budget_ms must be >= 0 (0: no budget), got {self.budget_ms}")
+        if self.budget_queue < 1:
+            raise ValueError(f"fusion option budget_queue must be >= 1, got {self.budget_queue}")
         if not 0.0 < self.gate_prob < 1.0:
             raise ValueError(f"fusion option gate_prob must be in (0, 1), got {self.gate_prob}")
 
