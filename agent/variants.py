@@ -50,11 +50,12 @@ def make_estimator(variant: str, sensors_calibration: Calibration, initial: Init
 
     imu-only: propagation only (the dead-reckoning floor); indp: MSCKF features only;
     indp-slam: MSCKF + FEJ SLAM features (options.max_slam of them). initial None (a source
-    without one) and no options: static initialization (EstimatorOptions.init_mode).
+    without one) and no options: init_mode "auto" (static at rest, else the visual-inertial
+    initialization in motion: EstimatorOptions.init_mode).
     """
     check_variant(variant, SINGLE_AGENT, "single-agent estimator variant")
-    # a source without an initial state (a dataset) starts from the IMU at rest
-    opts = options or EstimatorOptions(init_mode="static" if initial is None else "given")
+    # a source without an initial state (a dataset) starts from the IMU at rest, or in motion
+    opts = options or EstimatorOptions(init_mode="auto" if initial is None else "given")
     if variant == "imu-only":
         return Estimator(sensors_calibration, initial, opts, use_vision=False, max_slam=0)
     if variant == "indp":

@@ -7,20 +7,26 @@ alone with zenvio.sim reads ground truth (ARCHITECTURE.md).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import logging
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+from threadpoolctl import threadpool_limits
+
 from zenvio.agent.dataset_sensors import DatasetOptions, add_dataset_args, dataset_options_from_args, dataset_sensors
+from zenvio.agent.estimator import EstimatorOptions
 from zenvio.agent.fusion.centralized import run_centralized
 from zenvio.agent.fusion.inprocess import run_fleet_inprocess
 from zenvio.agent.fusion.options import CLI_WEIGHTS, FusionOptions
 from zenvio.agent.pipeline import AgentRun, run_agent
-from zenvio.agent.variants import CENTRALIZED, DISTRIBUTED, check_variant, is_distributed
+from zenvio.agent.variants import CENTRALIZED, DISTRIBUTED, SINGLE_AGENT, check_variant, is_distributed
 from zenvio.console import Progress
-from zenvio.eval.datasets import read_asl_truth, truth_in_own_frame
+from zenvio.eval.datasets import agent_truth_from, read_asl_truth, truth_in_own_frame
 from zenvio.eval.estimate_files import add_estimates_args, write_estimate_files
 from zenvio.eval.mcap_export import export_run_mcap, write_run_mcap
 from zenvio.eval.plots import plot_errors, plot_nees, plot_trajectories
@@ -32,6 +38,7 @@ from zenvio.sim.simulate import simulate
 from zenvio.sim.simulation_file import has_truth, read_scenario, read_truth, write_recording
 
 log = logging.getLogger(__name__)
+NAN = float("nan")
 
 
 @dataclass
@@ -46,6 +53,41 @@ class SeedRun:
     sensors: list  # list[AgentSensors]
     frontends: list | None = None  # list[dict]: zenvio.agent.dataset_sensors' front-end reports
     landmarks: object = None  # zenvio.sim.types.Landmarks of a simulated source (None: a dataset's)
+
+
+BLAS_THREADS_ENV = "ZENVIO_BLAS_THREADS"
+
+
+def blas_threads(requested: int | None = None) -> int:
+    """How many BLAS threads the estimators of this process get: ``requested`` (a
+    ``--blas-threads`` flag) if given, else $ZENVIO_BLAS_THREADS, else 1 — as each agent
+    process of ``zenvio fleet`` runs (OMP_NUM_THREADS=1). 0 leaves BLAS as it starts
+    (every core): on the small matrices of one agent, multi-threaded BLAS costs about 3x
+    (issue #27)."""
+    if requested is None:
+        text = os.environ.get(BLAS_THREADS_ENV, "").strip()
+        try:
+            requested = int(text) if text else 1
+        except ValueError:
+            raise ValueError(f"${BLAS_THREADS_ENV}: expected an integer (0: no limit), got {text!r}") from None
+    if requested < 0:
+        raise ValueError(f"BLAS threads must be >= 0 (0: no limit), got {requested}")
+    return requested
+
+
+def limit_blas_threads(requested: int | None = None):
+    """A context manager holding BLAS (OpenBLAS / MKL) and OpenMP (faiss' index search) to
+    ``blas_threads(requested)`` threads, through threadpoolctl, while estimators run in this
+    process — what OMP_NUM_THREADS=1 does for each agent process of ``zenvio fleet``; a
+    no-op context for 0."""
+    n = blas_threads(requested)
+    return contextlib.nullcontext() if n == 0 else threadpool_limits(limits=n)
+
+
+def add_blas_threads_arg(p) -> None:
+    p.add_argument("--blas-threads", type=int, default=None, metavar="N",
+                   help=f"BLAS threads while estimators run in this process (default ${BLAS_THREADS_ENV} or 1, as "
+                        "every agent process of `zenvio fleet`; 0: no limit)")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -152,7 +194,8 @@ def dataset_seed_run(variant: str, paths: list, dataset_options: DatasetOptions 
     for s, run in zip(sensors, runs):
         if not len(run.estimates):
             log.warning("agent %d: never initialized: its IMU shows no still interval of the static "
-                        "initialization's window (EstimatorOptions.static_window_s, static_gyro_thresh)",
+                        "initialization's window (EstimatorOptions.static_window_s, static_gyro_thresh) and no "
+                        "window in motion passed the dynamic initialization (dynamic_window_s, dynamic_*)",
                         s.agent_id)
     truths = []
     for path, s, run in zip(paths, sensors, runs):
@@ -160,6 +203,26 @@ def dataset_seed_run(variant: str, paths: list, dataset_options: DatasetOptions 
         ok = gt is not None and len(run.estimates)
         truths.append(truth_in_own_frame(gt, s.t0_ns, float(run.estimates.t[0]), s.agent_id) if ok else None)
     return SeedRun(0, runs, truths, sensors, frontends)
+
+
+def frame_profile(run: AgentRun) -> dict:
+    """Where an agent's frame time went (issue #27): per stage of
+    zenvio.agent.fusion.cooperative.PROFILE_STAGES (a single-agent variant: propagation and
+    own_update) its mean, median and p95 ms per frame; ``attributed``: the sum of the stage
+    means over the mean frame time (each stage timed on its own, so below 1 by the untimed
+    glue between them); ``outside_frame_ms``: per frame, what the runner does between frames
+    (receiving and building shares: not in the frame time)."""
+    n = len(run.frame_time_s)
+    stages = {}
+    for k, v in run.frame_profile_s.items():
+        ms = 1e3 * np.asarray(v, float)
+        stages[k] = ({"mean": float(ms.mean()), "median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))}
+                     if len(ms) else {"mean": NAN, "median": NAN, "p95": NAN})
+    frame_mean = 1e3 * float(np.mean(run.frame_time_s)) if n else NAN
+    total = float(sum(v["mean"] for v in stages.values()))
+    return {"stages_ms": stages, "stages_sum_ms": total, "frame_mean_ms": frame_mean,
+            "attributed": total / frame_mean if n and frame_mean > 0 else NAN,
+            "outside_frame_ms": {k: 1e3 * float(v) / max(n, 1) for k, v in (run.outside_frame_s or {}).items()}}
 
 
 def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
@@ -180,6 +243,11 @@ def report_for(variant: str, seed_runs: list[SeedRun]) -> dict:
                 segments_m=segments,
             )
             row["id"] = run.agent_id
+            budget = {k[len("budget_"):]: v for k, v in run.counters.items() if k.startswith("budget_")}
+            if budget:   # FusionOptions.budget_ms: the keyframe queries deferred and dropped
+                row["fusion_budget"] = budget
+            if run.frame_profile_s:
+                row["frame_profile"] = frame_profile(run)
             if sr.frontends is not None:  # an image source: what the front-end did
                 fe = sr.frontends[k]
                 row["frames"] = fe["frames"]
@@ -252,6 +320,11 @@ def simulate_record_and_evaluate(config, seed: int, variants: list[str], out: Pa
 
 
 def main(args: argparse.Namespace) -> int:
+    with limit_blas_threads(getattr(args, "blas_threads", None)):
+        return _main(args)
+
+
+def _main(args: argparse.Namespace) -> int:
     check_variant(args.variant, what="--variant")
     options = None
     if getattr(args, "ci_weights", "fixed") != "fixed":
@@ -259,12 +332,24 @@ def main(args: argparse.Namespace) -> int:
             raise ValueError(f"--ci-weights applies to the distributed cooperative variants "
                              f"({', '.join(DISTRIBUTED)}), not {args.variant}")
         options = FusionOptions(weights=args.ci_weights)
+    if getattr(args, "fusion_budget_ms", None):
+        if not is_distributed(args.variant):
+            raise ValueError(f"--fusion-budget-ms applies to the distributed cooperative variants "
+                             f"({', '.join(DISTRIBUTED)}), not {args.variant}")
+        options = dataclasses.replace(options or FusionOptions(), budget_ms=float(args.fusion_budget_ms))
     if args.estimates_cov and not args.estimates:
         raise ValueError("--estimates-cov adds covariance files beside --estimates DIR: give --estimates")
     if args.input and args.dataset:
         raise ValueError("--input and --dataset are two sources: give one")
     if (args.input or args.dataset) and args.seeds:
         raise ValueError("--seeds needs a simulated source: a recording or a dataset holds one noise draw")
+    if args.self_init:
+        if args.dataset:
+            raise ValueError("--self-init: a dataset has no initial state and always initializes itself")
+        if args.variant not in SINGLE_AGENT or options is not None:
+            raise ValueError(f"--self-init applies to the single-agent variants ({', '.join(SINGLE_AGENT)}), "
+                             f"not {args.variant}")
+        options = EstimatorOptions(init_mode="auto")
     if args.dataset:
         seed_runs = [dataset_seed_run(args.variant, args.dataset, dataset_options_from_args(args), options,
                                       quiet=args.quiet)]
@@ -274,6 +359,10 @@ def main(args: argparse.Namespace) -> int:
         config = config_from_args(args)
         seeds = parse_seeds(args.seeds) if args.seeds else [int(getattr(args, "seed", 0) or 0)]
         seed_runs = simulated_seed_runs(args.variant, config, seeds, options, quiet=args.quiet)
+    if args.self_init:
+        for sr in seed_runs:  # judged in the frame each estimator started itself in
+            sr.truths = [agent_truth_from(t, float(r.estimates.t[0])) if t is not None and len(r.estimates) else t
+                         for t, r in zip(sr.truths, sr.runs)]
     report = report_for(args.variant, seed_runs)
     if args.estimates:
         files = write_estimates(Path(args.estimates), seed_runs, args.estimates_cov)
@@ -324,7 +413,16 @@ def register(subparsers) -> None:
     p.add_argument("--mcap", metavar="FILE.mcap", help="also write the first seed's estimates (with truth and "
                    "landmarks when the source has them) as Foxglove-schema MCAP, for Foxglove and rerun")
     add_estimates_args(p)
+    p.add_argument("--self-init", action="store_true",
+                   help="single-agent variants on a simulated or recorded source: ignore its initial state and let "
+                        "each estimator initialize itself (at rest, or in motion from a window of tracks and IMU); "
+                        "judged in the gravity-aligned frame it started in")
     p.add_argument("--ci-weights", choices=CLI_WEIGHTS, default="fixed",
                    help="cooperative variants: CI weights fixed (the paper's, default) or optimized per "
                         "update (trace / log-determinant of the posterior)")
+    p.add_argument("--fusion-budget-ms", type=float, default=None, metavar="MS",
+                   help="cooperative variants: per-frame budget of the keyframe queries (matching and "
+                        "verification against the others' live and past keyframes); what does not fit "
+                        "waits, oldest first, in a bounded queue (default: none, every query in its frame)")
+    add_blas_threads_arg(p)
     p.set_defaults(func=main)

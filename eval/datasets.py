@@ -128,10 +128,50 @@ def truth_in_own_frame(truth: DatasetTruth, t0_ns: int, t_start: float, agent_id
     else:
         R0 = Slerp(t, R_all)([t_start])[0]
         p0 = np.array([np.interp(t_start, t, truth.p_IinW[:, k]) for k in range(3)])
-    T = own_frame_transform(R0.as_quat(), p0)
+    # the frame the estimator defines when it starts itself (a dataset has no initial state):
+    # gravity_aligned_rotation's yaw rule -- the heading of the IMU's x axis, of its y axis when x
+    # is near vertical (EuRoC's IMU: x up; the sim's own_frame_transform would differ by ~90 deg)
+    T = np.eye(4)
+    T[:3, :3] = _estimator_own_rotation(R0.as_matrix())
+    T[:3, 3] = p0
     R_wo = T[:3, :3]
     # Row vectors: x_own = R_wo^T (x_W - p0) is x_W - p0 times R_wo.
     return AgentTruth(
         agent_id=agent_id, t=t, q_ItoG=(Rotation.from_matrix(R_wo.T) * R_all).as_quat(),
         p_IinG=(truth.p_IinW - T[:3, 3]) @ R_wo, v_IinG=truth.v_IinW @ R_wo,
         bg=truth.bg.copy(), ba=truth.ba.copy(), T_ownToWorld=T)
+
+
+def _estimator_own_rotation(R_ItoW: np.ndarray) -> np.ndarray:
+    """R_ownToWorld (3, 3), a yaw, of the frame a self-initialized estimator starts in at the
+    true orientation R_ItoW: gravity along z and the yaw rule of the estimator's
+    gravity_aligned_rotation (zenvio.agent.estimator.static_init; eval may not import the
+    estimator, so the rule is repeated here): G's x axis is the horizontal projection of
+    the IMU's x axis, or of its y axis when x is within ~26 deg of vertical."""
+    z = R_ItoW.T @ np.array([0.0, 0.0, 1.0])            # up, in I
+    e = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = e - z * (e @ z)
+    x /= np.linalg.norm(x)
+    R_GtoI = np.stack([x, np.cross(z, x), z], axis=1)
+    return R_ItoW @ R_GtoI                              # R_ownToWorld = R_ItoW R_ItoG^T
+
+
+def agent_truth_from(truth: AgentTruth, t_start: float) -> AgentTruth:
+    """A simulated agent's truth in the own frame of an estimator that started itself at
+    ``t_start`` (s, the truth's clock): the true pose then with position and yaw zeroed by
+    the estimator's rule (_estimator_own_rotation), every sample mapped into it;
+    T_ownToWorld composes with the truth's own. Samples before t_start stay (ATE is taken
+    over the estimates' times). Raises ValueError if t_start is outside the truth."""
+    t = np.asarray(truth.t, dtype=float)
+    if not t[0] <= t_start <= t[-1]:
+        raise ValueError(f"t_start {t_start:.6f} s is outside the truth's {t[0]:.6f} .. {t[-1]:.6f} s")
+    R_all = Rotation.from_quat(truth.q_ItoG)
+    R0 = Slerp(t, R_all)([t_start])[0] if len(t) > 1 else R_all[0]
+    p0 = np.array([np.interp(t_start, t, truth.p_IinG[:, k]) for k in range(3)])
+    T = np.eye(4)
+    T[:3, :3] = _estimator_own_rotation(R0.as_matrix())
+    T[:3, 3] = p0
+    R_wo = T[:3, :3]
+    return AgentTruth(agent_id=truth.agent_id, t=t.copy(), q_ItoG=(Rotation.from_matrix(R_wo.T) * R_all).as_quat(),
+                      p_IinG=(truth.p_IinG - T[:3, 3]) @ R_wo, v_IinG=truth.v_IinG @ R_wo, bg=truth.bg.copy(),
+                      ba=truth.ba.copy(), T_ownToWorld=np.asarray(truth.T_ownToWorld) @ T)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from zenvio.agent.estimator import state as sh
+from zenvio.agent.estimator.dynamic_init import DynamicInitConfig, dynamic_initialize
 from zenvio.agent.estimator.options import EstimatorOptions
 from zenvio.agent.estimator.propagator import imu_segment, integrate
 from zenvio.agent.estimator.slam_init import slam_initialize_inplace
@@ -33,7 +34,8 @@ class FrameResult:
     slam_initialized / slam_marginalized: counts this frame; outlier_observations: single observations
     dropped by the per-observation gate before triangulation; zupt: a zero-velocity
     update was applied; initialized: the filter is
-    running (False while waiting for a static interval).
+    running (False while waiting for a static interval or a window in motion);
+    init_method: "static" or "dynamic" on the frame the filter started at ("" otherwise).
     """
 
     t: float
@@ -48,6 +50,7 @@ class FrameResult:
     outlier_observations: int = 0
     zupt: bool = False
     initialized: bool = True
+    init_method: str = ""
 
     @property
     def total_s(self) -> float:
@@ -112,6 +115,14 @@ class Estimator:
         # it may update with some of them itself and returns the ones left for the own
         # MSCKF update. None (default): unchanged single-agent behaviour.
         self.msckf_hook = None
+        # Before initialization (init_mode dynamic / auto): the recent frames' bearings,
+        # [(t_cam, track ids (M,), xn (M, 2))] over dynamic_window_s, and what the last
+        # attempt said (init_attempts, last_init_reason, init_info: dynamic_init's diagnostics).
+        self._pre_frames: list = []
+        self.init_attempts = 0
+        self.last_init_reason = ""
+        self.init_info: dict = {}
+        self.init_state: tuple | None = None
         if self.opts.init_mode == "given":
             if initial is None:
                 raise ValueError("init_mode 'given' needs an InitialState, and this source has none (a dataset, or "
@@ -123,6 +134,9 @@ class Estimator:
     # ------------------------------------------------------------------ init
     def _init_from(self, t, R, p, v, bg, ba, cov):
         o = self.opts
+        # what the filter started from (t, R_ItoG, p, v, bg, ba, cov15), for evaluation
+        self.init_state = (float(t), np.array(R, float), np.array(p, float), np.array(v, float),
+                           np.array(bg, float), np.array(ba, float), np.array(cov, float))
         self.st = sh.make_state(t, R, p, v, bg, ba, cov, self.calib.R_CtoI, self.calib.p_CinI,
                                 self.calib.time_offset_s, o.calib_extrinsics,
                                 o.calib_time_offset, o.sigma_extrinsic_rot_rad,
@@ -187,10 +201,12 @@ class Estimator:
         res = FrameResult(t=float(frame.t))
         t0 = time.perf_counter()
         if self.st is None:
-            if not self._try_static_init(frame.t):
+            method = self._try_init(frame)
+            if not method:
                 res.initialized = False
                 res.propagate_s = time.perf_counter() - t0
                 return res
+            res.init_method = method
         st = self.st
         t_cam = float(frame.t) + st.time_offset
         if st.clones and t_cam <= next(reversed(st.clones)):
@@ -368,7 +384,80 @@ class Estimator:
         sh.ekf_update_inplace(st, [st.imu_var], Hw, r)
         res.zupt = True
 
-    # ------------------------------------------------------------------ static init
+    # ------------------------------------------------------------------ initialization
+    def _try_init(self, frame: CameraFrame) -> str:
+        """Start the filter at this frame if the init mode's data allow: "static",
+        "dynamic", or "" (not yet). auto: static when the device is still (the static
+        window passes, its mean gyro is below static_gyro_thresh — a steady turn is not
+        rest — and the tracks barely moved over it), else dynamic."""
+        mode = self.opts.init_mode
+        if mode == "static":
+            return "static" if self._try_static_init(frame.t) else ""
+        self._buffer_frame(frame)
+        if mode == "auto" and self._is_still() and self._try_static_init(frame.t):
+            self._pre_frames = []
+            return "static"
+        return "dynamic" if self._try_dynamic_init(float(frame.t) + self.calib.time_offset_s) else ""
+
+    def _buffer_frame(self, frame: CameraFrame) -> None:
+        """Keep this frame's bearings for the dynamic window, and the IMU both windows need."""
+        o = self.opts
+        t_cam = float(frame.t) + self.calib.time_offset_s
+        ids = np.asarray(frame.track_ids, dtype=np.int64)
+        xn = undistort(self.calib.camera, np.asarray(frame.uv, float)) if len(ids) else np.zeros((0, 2))
+        self._pre_frames.append((t_cam, ids, xn))
+        while self._pre_frames and self._pre_frames[0][0] < t_cam - o.dynamic_window_s - 1e-9:
+            self._pre_frames.pop(0)
+        self.imu.trim(t_cam - max(o.dynamic_window_s, o.static_window_s) - 0.5)
+
+    def _is_still(self) -> bool:
+        """auto mode: no steady turn in the static window's IMU and no image motion across it."""
+        o = self.opts
+        tb, gb, _ = self.imu.arrays()
+        if not len(tb) or not self._pre_frames:
+            return False
+        t_end = self._pre_frames[-1][0]
+        m = tb >= t_end - o.static_window_s
+        if not m.any() or np.linalg.norm(gb[m].mean(axis=0)) > o.static_gyro_thresh:
+            return False
+        old = [f for f in self._pre_frames if f[0] >= t_end - o.static_window_s]
+        if len(old) >= 2:
+            (_, ia, xa), (_, ib, xb) = old[0], old[-1]
+            common, ja, jb = np.intersect1d(ia, ib, return_indices=True)
+            if len(common) >= 10:
+                f = 0.5 * (self.calib.camera.fx + self.calib.camera.fy)
+                if np.median(np.linalg.norm(xa[ja] - xb[jb], axis=1)) * f > 2.0 * o.zupt_max_disparity_px:
+                    return False
+        return True
+
+    def _try_dynamic_init(self, t_cam: float) -> bool:
+        """Visual-inertial initialization in motion over the last dynamic_window_s of
+        buffered frames (dynamic_init.py): the state at t_cam, gravity-aligned with yaw 0
+        and p = 0."""
+        o = self.opts
+        tb, gb, ab = self.imu.arrays()
+        if (not self._pre_frames or len(tb) < 2 or t_cam - self._pre_frames[0][0] < 0.9 * o.dynamic_window_s
+                or tb[0] > self._pre_frames[0][0] or tb[-1] < t_cam - 1e-9):
+            self.last_init_reason = "window not full yet"
+            return False
+        cam = self.calib.camera
+        cfg = DynamicInitConfig(min_tracks=o.dynamic_min_tracks, min_parallax_deg=o.dynamic_min_parallax_deg,
+                                sigma_bg=o.dynamic_sigma_bg, sigma_ba=o.dynamic_sigma_ba,
+                                max_sigma_tilt_deg=o.dynamic_max_sigma_tilt_deg,
+                                max_sigma_v_mps=o.dynamic_max_sigma_v_mps, cov_inflation=o.dynamic_cov_inflation)
+        self.init_attempts += 1
+        out = dynamic_initialize(self._pre_frames, tb, gb, ab, self.calib.R_CtoI, self.calib.p_CinI,
+                                 self.calib.gravity_mps2, self.calib.pixel_sigma / (0.5 * (cam.fx + cam.fy)), cfg,
+                                 self.calib.imu_noise.gyro_white, self.calib.imu_noise.accel_white)
+        self.last_init_reason = out.reason
+        self.init_info = out.info
+        if not out.ok:
+            return False
+        self._init_from(out.t, out.R_ItoG, np.zeros(3), out.v_IinG, out.bg, out.ba, out.cov15)
+        self.imu.trim(self.st.t)
+        self._pre_frames = []
+        return True
+
     def _try_static_init(self, t: float) -> bool:
         tb, gb, ab = self.imu.arrays()
         out = static_initialize(tb, gb, ab, t, self.opts.static_window_s,

@@ -9,7 +9,7 @@ from typing import Any
 
 from zenvio.config import from_mapping
 
-INIT_MODES = ("given", "static")
+INIT_MODES = ("given", "static", "dynamic", "auto")
 
 
 @dataclass
@@ -22,9 +22,19 @@ class EstimatorOptions:
     track must span before it may become a SLAM feature (0 = num_clones);
     min_track_length: observations an MSCKF feature needs; use_fej: first-estimate
     Jacobians for propagation and SLAM features; calib_extrinsics / calib_time_offset:
-    online camera-IMU calibration (off by default); init_mode: "given" | "static";
+    online camera-IMU calibration (off by default); init_mode: "given" (the source's
+    InitialState) | "static" (wait for the IMU at rest) | "dynamic" (visual-inertial
+    initialization in motion, dynamic_init.py) | "auto" (static when the window is still,
+    else dynamic: what a source without an InitialState gets, agent.variants);
     static_window_s / static_gyro_thresh: static-initialization window and motion
-    threshold (rad/s); triangulation_min_depth_m / max_depth_m: accepted depths;
+    threshold (rad/s); dynamic_window_s: the dynamic initialization's window of frames
+    and IMU (s); dynamic_min_tracks / dynamic_min_parallax_deg: tracks (seen in >= 3 of
+    its frames) and median rotation-compensated parallax it needs; dynamic_sigma_bg /
+    dynamic_sigma_ba: its bias priors about 0 (rad/s, m/s^2); dynamic_max_sigma_tilt_deg /
+    dynamic_max_sigma_v_mps: the widest roll/pitch and velocity sigma it accepts;
+    dynamic_cov_inflation: factor on its covariance (2: the refinement leaves out the IMU
+    noise between frames and the biases' nonlinearity; measured in bench/results/vi_init.md,
+    init NEES ~3 of 5 against ~6 with 1); triangulation_min_depth_m / max_depth_m: accepted depths;
     max_triangulation_iters: Gauss-Newton iterations; max_baseline_ratio: reject a
     triangulated feature whose depth exceeds this many times the longest camera baseline
     of its track (low parallax: the linearization is poor and the update overconfident,
@@ -50,6 +60,14 @@ class EstimatorOptions:
     init_mode: str = "given"
     static_window_s: float = 1.0
     static_gyro_thresh: float = 0.05
+    dynamic_window_s: float = 1.5
+    dynamic_min_tracks: int = 15
+    dynamic_min_parallax_deg: float = 2.0
+    dynamic_sigma_bg: float = 0.02
+    dynamic_sigma_ba: float = 0.1
+    dynamic_max_sigma_tilt_deg: float = 2.0
+    dynamic_max_sigma_v_mps: float = 0.15
+    dynamic_cov_inflation: float = 2.0
     triangulation_min_depth_m: float = 0.1
     triangulation_max_depth_m: float = 60.0
     max_triangulation_iters: int = 8
@@ -85,6 +103,14 @@ class EstimatorOptions:
         if self.init_mode not in INIT_MODES:
             raise ValueError(
                 f"estimator option init_mode must be one of {INIT_MODES}, got {self.init_mode!r}")
+        if not self.dynamic_window_s > 0:
+            raise ValueError(f"estimator option dynamic_window_s must be > 0, got {self.dynamic_window_s}")
+        if self.dynamic_min_tracks < 3:
+            raise ValueError(f"estimator option dynamic_min_tracks must be >= 3, got {self.dynamic_min_tracks}")
+        for name in ("dynamic_sigma_bg", "dynamic_sigma_ba", "dynamic_max_sigma_tilt_deg", "dynamic_max_sigma_v_mps",
+                     "dynamic_cov_inflation"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"estimator option {name} must be > 0, got {getattr(self, name)}")
         for name in ("sigma_intrinsic_focal_px", "sigma_intrinsic_center_px",
                      "sigma_intrinsic_radial", "sigma_intrinsic_tangential"):
             if not getattr(self, name) > 0:

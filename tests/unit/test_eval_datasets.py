@@ -187,3 +187,23 @@ def test_t_start_outside_the_truth_is_an_error(tmp_path):
         truth_in_own_frame(truth, T0, 1.5, agent_id=0)
     with pytest.raises(ValueError, match="outside"):
         truth_in_own_frame(truth, T0 + 10_000_000, 0.0 - 0.02, agent_id=0)
+
+
+def test_own_frame_is_the_one_the_estimator_starts_in_even_with_the_imu_x_axis_up():
+    """A dataset's agent starts itself (no initial state): its frame is
+    gravity_aligned_rotation's, which takes the heading of the IMU's y axis when x is near
+    vertical (EuRoC's IMU). The truth is judged in that frame, not one turned about gravity."""
+    from zenvio.agent.estimator.static_init import gravity_aligned_rotation
+    from zenvio.eval.datasets import DatasetTruth
+
+    rng = np.random.default_rng(3)
+    for tilt_deg in (5.0, 80.0, 88.0):  # x axis 85, 10 and 2 deg from vertical
+        R = Rotation.from_euler("zy", [rng.uniform(-3, 3), -tilt_deg], degrees=True)
+        R = Rotation.from_euler("z", rng.uniform(-3, 3)) * R
+        n = 5
+        truth = DatasetTruth(source="t", t_ns=np.arange(n, dtype=np.int64) * 10**8, p_IinW=rng.normal(size=(n, 3)),
+                             q_ItoW=np.tile(R.as_quat(), (n, 1)), v_IinW=np.zeros((n, 3)), bg=np.zeros((n, 3)),
+                             ba=np.zeros((n, 3)))
+        own = truth_in_own_frame(truth, 0, 0.2, agent_id=0)
+        R_est = gravity_aligned_rotation(R.inv().apply([0.0, 0.0, 1.0]))  # at rest: specific force is up
+        _same_rotation(own.q_ItoG[2], Rotation.from_matrix(R_est).as_quat())
