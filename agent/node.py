@@ -590,13 +590,43 @@ class AgentNode:
                 self._live_failed = True
                 log.warning("agent %s: live view %s failed: %s", self.options.agent_id, method, exc)
 
+    def session_anchor(self) -> messages.SessionAnchor | None:
+        """This agent's anchor in the hub's latest merged map (MergeResult.anchors, schema 5):
+        T_AtoSession at its newest merged keyframe, of this run's epoch; None before the hub's
+        first CM refinement (or after a 4-dof-only merge)."""
+        m = self.last_merge
+        for a in (m.anchors if m is not None else []):
+            if a.agent_id == self.options.agent_id and a.epoch in (0, self.epoch):
+                return a
+        return None
+
+    def session_pose(self, q_ItoG: np.ndarray, p_IinG: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """An own-frame pose (q xyzw (4,), p (3,)) in the session (merged-map) frame through
+        the session anchor -> (q_ItoSession, p_IinSession), or None without an anchor."""
+        a = self.session_anchor()
+        if a is None:
+            return None
+        R = Rotation.from_quat(a.q_AtoSession)
+        return (R * Rotation.from_quat(q_ItoG)).as_quat(), R.apply(p_IinG) + a.p_AinSession
+
     def merge_report(self) -> dict | None:
         """This agent's transform into the common (root) frame from the hub's latest
-        MergeResult: {"hub", "seq", "root", "merged", "q_AtoRoot", "p_AinRoot", "std"}."""
+        MergeResult: {"hub", "seq", "root", "merged", "q_AtoRoot", "p_AinRoot", "std"}, and
+        with a session anchor "session": {"t_anchor", "q_AtoSession", "p_AinSession", "std",
+        and the latest pose "t", "p_IinSession", "q_ItoSession"}."""
         m = self.last_merge
         if m is None:
             return None
         out = {"hub": m.hub_id, "seq": m.seq, "root": m.root_agent, "merged": False}
+        a = self.session_anchor()
+        if a is not None:
+            ses = {"t_anchor": a.t, "q_AtoSession": a.q_AtoSession.tolist(), "p_AinSession": a.p_AinSession.tolist(),
+                   "std": np.sqrt(np.clip(np.diag(a.covariance), 0, None)).tolist()}
+            if self.last_pose is not None:
+                t, q, p = self.last_pose
+                qs, ps = self.session_pose(q, p)
+                ses.update(t=t, p_IinSession=ps.tolist(), q_ItoSession=qs.tolist())
+            out["session"] = ses
         for tr in m.transforms:
             if tr.agent_id == self.options.agent_id:
                 out.update(merged=True, q_AtoRoot=tr.q_AtoRoot.tolist(), p_AinRoot=tr.p_AinRoot.tolist(),

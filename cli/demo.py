@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -33,7 +34,7 @@ from zenvio.cli.fleet import FleetOptions, load_estimates, run_fleet
 
 # the live view moved to zenvio.cli.live_view (zenvio fleet uses it too); kept importable from here
 from zenvio.cli.live_view import LiveFleetView, attach_live_view, with_foxglove  # noqa: F401
-from zenvio.cli.run import simulate_record_and_evaluate
+from zenvio.cli.run import add_blas_threads_arg, limit_blas_threads, simulate_record_and_evaluate
 from zenvio.eval.report import merged_frame_metrics, write_json
 from zenvio.eval.rerun_log import add_rerun_args, visualizer_from_args
 from zenvio.protocol.foxglove_live import add_foxglove_arg, view_from_args
@@ -54,9 +55,10 @@ def available_variants(wanted: list[str]) -> list[str]:
 
 
 def summary_table(reports: dict[str, dict]) -> str:
-    """Per agent and variant: path, ATE position / rotation, NEES, real-time factor."""
+    """Per agent and variant: path, ATE position / rotation, NEES, frame time median / p95,
+    real-time factor."""
     head = (f"{'variant':<15} {'agent':>5} {'path m':>8} {'ATE m':>8} {'ATE deg':>8} {'NEES p':>7} "
-            f"{'NEES o':>7} {'x realtime':>10}")
+            f"{'NEES o':>7} {'ms med':>7} {'ms p95':>7} {'x realtime':>10}")
     lines = [head, "-" * len(head)]
     for variant, rep in reports.items():
         for a in list(rep.get("agents", [])) + [dict(rep.get("average", {}), id="avg")]:
@@ -64,16 +66,26 @@ def summary_table(reports: dict[str, dict]) -> str:
                 f"{variant:<15} {str(a.get('id')):>5} {a.get('path_length_m', NAN):>8.1f} "
                 f"{a.get('ate_pos_m', NAN):>8.3f} {a.get('ate_rot_deg', NAN):>8.3f} "
                 f"{a.get('nees_pos', NAN):>7.2f} {a.get('nees_ori', NAN):>7.2f} "
+                f"{_ms(a, 'median'):>7.1f} {_ms(a, 'p95'):>7.1f} "
                 f"{a.get('realtime_factor', NAN):>10.1f}"
             )
     return "\n".join(lines)
 
 
+def _ms(row: dict, key: str) -> float:
+    """A report row's frame time statistic (ms): "median" or "p95"."""
+    v = (row.get("frame_time_ms") or {}).get(key)
+    return NAN if v is None else float(v)
+
+
 def fleet_table(report: dict) -> str:
-    """Per agent of the fleet: own-frame ATE, ATE in the merged frame, uplink."""
+    """Per agent of the fleet: own-frame ATE, ATE in the merged frame, uplink, frame time
+    median / p95."""
     refined = any(a.get("merged_frame_initialization") for a in report.get("agents", []))
+    mapped = any(a.get("merged_map") for a in report.get("agents", []))
     head = (f"{'agent':>5} {'path m':>8} {'ATE own m':>10} {'merged m':>9} {'merged deg':>10} "
-            + (f"{'4-dof init m':>12} " if refined else "") + f"{'uplink kB/s':>11} {'frames':>7}")
+            + (f"{'4-dof init m':>12} " if refined else "") + (f"{'map m':>7} " if mapped else "")
+            + f"{'uplink kB/s':>11} {'ms med':>7} {'ms p95':>7} {'frames':>7}")
     lines = [head, "-" * len(head)]
     for a in report.get("agents", []):
         m = a.get("merged_frame", {})
@@ -84,7 +96,9 @@ def fleet_table(report: dict) -> str:
             f"{m.get('ate_pos_m', NAN) if m.get('merged') else NAN:>9.3f} "
             f"{m.get('ate_rot_deg', NAN) if m.get('merged') else NAN:>10.3f} "
             + (f"{i.get('ate_pos_m', NAN) if i.get('merged') else NAN:>12.3f} " if refined else "")
-            + f"{bw.get('sent_Bps', NAN) / 1e3:>11.1f} {str(a.get('frames_done')):>7}"
+            + (f"{(a.get('merged_map') or {}).get('map_ate_pos_m', NAN):>7.3f} " if mapped else "")
+            + f"{bw.get('sent_Bps', NAN) / 1e3:>11.1f} {_ms(a, 'median'):>7.1f} {_ms(a, 'p95'):>7.1f} "
+            f"{str(a.get('frames_done')):>7}"
         )
     hub = report.get("hub", {})
     merge = hub.get("merge") or {}
@@ -93,6 +107,11 @@ def fleet_table(report: dict) -> str:
         f"last merge ({merge.get('level', 'initialization')} level): root agent {merge.get('root')}, "
         f"components {merge.get('components')}, {merge.get('common_features', 0)} common features"
     )
+    mm = (report.get("average") or {}).get("merged_map")
+    if mm:  # the hub's product, judged as it is (no fitting): its keyframes beside the agents' own estimates
+        lines.append(f"hub's merged map: {mm['keyframes']} keyframes of {mm['agents']} agents at ATE "
+                     f"{mm['map_ate_pos_m']:.3f} m (the agents' own estimates at those times, moved by its "
+                     f"transforms: {mm['own_ate_pos_m']:.3f} m) -- {Path(hub.get('data_dir', '.')) / 'merged_map'}")
     return "\n".join(lines)
 
 
@@ -127,6 +146,9 @@ def run_fleet_part(args, out: Path, live: LiveFleetView | None = None) -> dict:
     write_recording(recording, simulate(config, args.seed))
     print(f"[2/4] fleet: {config.agents.count} agent processes + hub over Zenoh (loopback, "
           f"variant {args.fleet_variant}); traffic -> {out / 'traffic.mcap'}", file=sys.stderr)
+    # each demo starts its hub afresh: a kept history would hold the previous run's agents too
+    # (their older epochs: stored and counted, though not merged)
+    shutil.rmtree(out / "fleet" / "hub", ignore_errors=True)
     options = FleetOptions(variant=args.fleet_variant, fleet="demo", hub=True, workdir=str(out / "fleet"),
                            record=str(out / "traffic.mcap"), speed=args.speed,
                            estimates=str((out / "estimates" / "fleet").resolve()))
@@ -171,7 +193,8 @@ def main(args: argparse.Namespace) -> int:
     config = load_scenario(args.scenario, duration_s=args.inprocess_duration)
     print(f"[3/4] in one process, shared frames, {args.inprocess_duration:.0f} s: {', '.join(variants)}",
           file=sys.stderr)
-    reports = simulate_record_and_evaluate(config, args.seed, variants, out)
+    with limit_blas_threads(args.blas_threads):   # as the fleet's agent processes run (issue #27)
+        reports = simulate_record_and_evaluate(config, args.seed, variants, out)
 
     print("[4/4] summary", file=sys.stderr)
     combined = dict(reports[variants[-1]])
@@ -211,6 +234,7 @@ def register(subparsers) -> None:
                    help="comma-separated variants for the in-process comparison "
                         f"(default {','.join(DEFAULT_VARIANTS)})")
     p.add_argument("--no-fleet", action="store_true", help="skip the fleet part (in-process comparison only)")
+    add_blas_threads_arg(p)  # the in-process comparison's BLAS threads
 
     add_rerun_args(p)  # the fleet's live view; fleet.rrd is saved in every mode
     add_foxglove_arg(p)  # ... and served to Foxglove

@@ -33,7 +33,7 @@ from zenvio.agent.fusion.options import CLI_WEIGHTS
 from zenvio.agent.variants import DISTRIBUTED, SINGLE_AGENT, check_variant, is_distributed
 from zenvio.cli.live_view import LiveFleetView, attach_live_view
 from zenvio.eval.estimate_files import add_estimates_args, write_estimate_files
-from zenvio.eval.report import mean_dicts, merged_frame_metrics, write_json
+from zenvio.eval.report import mean_dicts, merged_frame_metrics, merged_map_metrics, write_json
 from zenvio.lifecycle import run_one
 from zenvio.protocol.foxglove_live import add_foxglove_arg, view_from_args
 from zenvio.protocol.keys import fleet_all_key, validate_name
@@ -377,6 +377,18 @@ def run_fleet(recording: Path, options: FleetOptions, stop: threading.Event | No
                     "ate_pos_m": float(np.mean([m["ate_pos_m"] for m in placed])),
                     "ate_rot_deg": float(np.mean([m["ate_rot_deg"] for m in placed])),
                 }
+            # the hub's product: its merged map (CM refinement), judged as it is, no fitting
+            mmap = merged_map_metrics(recording, results, Path(hub_summary["data_dir"]) / "merged_map")
+            for row in report.get("agents", []):
+                if int(row["id"]) in mmap:
+                    row["merged_map"] = mmap[int(row["id"])]
+            if mmap:
+                vals = list(mmap.values())
+                report["average"]["merged_map"] = {
+                    "agents": len(vals), "keyframes": int(sum(v["keyframes"] for v in vals)),
+                    "map_ate_pos_m": float(np.mean([v["map_ate_pos_m"] for v in vals])),
+                    "own_ate_pos_m": float(np.mean([v.get("own_ate_pos_m", np.nan) for v in vals])),
+                }
     return {"report": report, "exit_codes": codes, "workdir": workdir, "pids": [p.pid for p in fleet.procs.values()]}
 
 
@@ -414,6 +426,11 @@ def _merge_into_rows(rows: list, hub: dict, results: dict) -> None:
             est = res["estimates"]
             row["merge"]["final_p_IinRoot"] = (R.apply(est.p_IinG[-1]) + np.asarray(tr["p_AinRoot"])).tolist()
             row["merge"]["final_q_ItoRoot"] = (R * Rotation.from_quat(est.q_ItoG[-1])).as_quat().tolist()
+            an = merge.get("anchors", {}).get(str(row["id"]))
+            if an is not None:  # through the session anchor: onto the merged map (MergeResult.anchors)
+                Ra = Rotation.from_quat(an["q_AtoSession"])
+                p_ses = Ra.apply(est.p_IinG[-1]) + np.asarray(an["p_AinSession"])
+                row["merge"]["final_p_IinSession"] = p_ses.tolist()
 
 
 class _Recorder:

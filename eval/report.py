@@ -341,3 +341,50 @@ def merged_frame_metrics_from_truth(truths: list, results: dict[int, dict], merg
         out[int(agent_id)] = {"merged": True, "root": root, "ate_pos_m": m["ate_pos_m"],
                               "ate_rot_deg": m["ate_rot_deg"]}
     return out
+
+
+def merged_map_metrics(recording, results: dict[int, dict], map_dir) -> dict[int, dict]:
+    """The hub's merged map (a `merged_map/` or `zenvio merge --out` folder: merge.json and
+    agent_<id>.tum in the root frame) judged against the recording's truth, with no fitting
+    (ARCHITECTURE.md "The merged map"), beside the agents' own estimates at the same keyframe
+    times carried into the root frame by the same merge's transforms.
+
+    -> {agent id: {"keyframes", "map_ate_pos_m", "own_ate_pos_m", "root"}} for the agents of
+    the map's first component; {} without a merge.json.
+    """
+    from zenvio.trajectory_files import read_tum
+
+    d = Path(map_dir)
+    if not (d / "merge.json").is_file():
+        return {}
+    doc = json.loads((d / "merge.json").read_text(encoding="utf-8"))
+    truths, _ = read_truth(recording)
+    by_id = {int(t.agent_id): t for t in truths}
+    out = {}
+    for comp in doc.get("components", [])[:1]:
+        root = int(comp["root"])
+        if root not in by_id:
+            continue
+        T_worldToRoot = np.linalg.inv(np.asarray(by_id[root].T_ownToWorld, dtype=float))
+        for tr in comp["transforms"]:
+            aid = int(tr["agent"])
+            truth = by_id.get(aid)
+            path = d / comp["trajectories"][str(tr["agent"])]
+            if truth is None or not path.is_file():
+                continue
+            t, p_map, _ = read_tum(path)
+            t = t - float(doc.get("t0_s", 0.0))
+            T = T_worldToRoot @ np.asarray(truth.T_ownToWorld, dtype=float)
+            idx = np.clip(np.searchsorted(truth.t, t - 1e-9), 0, len(truth.t) - 1)
+            p_true = truth.p_IinG[idx] @ T[:3, :3].T + T[:3, 3]
+            row = {"root": root, "keyframes": int(len(t)),
+                   "map_ate_pos_m": float(np.sqrt(np.mean(np.sum((p_map - p_true) ** 2, axis=1))))}
+            r = results.get(aid)
+            if r is not None and len(r["estimates"].t):
+                est = r["estimates"]
+                k = np.clip(np.searchsorted(est.t, t - 1e-9), 0, len(est.t) - 1)
+                Rz = Rotation.from_euler("z", float(tr["yaw_rad"]))
+                p_own = Rz.apply(est.p_IinG[k]) + np.asarray(tr["t_AinRoot_m"], float)
+                row["own_ate_pos_m"] = float(np.sqrt(np.mean(np.sum((p_own - p_true) ** 2, axis=1))))
+            out[aid] = row
+    return out

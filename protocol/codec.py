@@ -48,6 +48,7 @@ from zenvio.protocol.messages import (
     MergeResult,
     SensorCalibration,
     SensorInit,
+    SessionAnchor,
     StateSummary,
 )
 from zenvio.sensors import (
@@ -72,10 +73,12 @@ except ImportError:  # pragma: no cover - a checkout that was never built
 # 3: CameraModel.model ("radtan" | "equidistant"); a version-2 camera is radtan.
 # 4: the sender's session epoch (AgentInfo, StateSummary, Keyframe, HistoryWindow); a
 #    version-2 or 3 message has none: epoch 0, "unknown".
-SCHEMA_VERSION = 4
+# 5: MergeResult.anchors (SessionAnchor: an agent's own frame in the session frame at its
+#    newest merged keyframe); a version-4 MergeResult has none.
+SCHEMA_VERSION = 5
 # What decode takes: this version and the ones before it (a hub's stored history holds
-# version-2 and 3 payloads; they differ only in the camera model and the epoch).
-DECODABLE_VERSIONS = (2, 3, 4)
+# version-2 to 4 payloads; they differ only in the camera model, the epoch and the anchors).
+DECODABLE_VERSIONS = (2, 3, 4, 5)
 _OLDER_VERSIONS = frozenset(v for v in DECODABLE_VERSIONS if v != SCHEMA_VERSION)
 PROTO_PACKAGE = "zenvio.v1"
 
@@ -555,6 +558,11 @@ def _enc_MergeResult(x: MergeResult) -> pb.MergeResult:
         _enc_cov(t.covariance, tr.covariance, f"MergeResult.transforms[{tr.agent_id}].covariance")
     for k, v in x.stats.items():
         m.stats[str(k)] = float(v)
+    for an in x.anchors:
+        a = m.anchors.add(agent_id=an.agent_id, t_ns=_ns(an.t), epoch=int(an.epoch))
+        a.q_AtoSession = _pack(an.q_AtoSession, "f8", (), "q_AtoSession")
+        a.p_AinSession = _pack(an.p_AinSession, "f8", (), "p_AinSession")
+        _enc_cov(a.covariance, an.covariance, f"MergeResult.anchors[{an.agent_id}].covariance")
     return m
 
 
@@ -565,8 +573,14 @@ def _dec_MergeResult(m: pb.MergeResult) -> MergeResult:
                        _dec_cov(t.covariance, f"transforms[{i}].covariance", dim=6))
         for i, t in enumerate(m.transforms)
     ]
+    anchors = [
+        SessionAnchor(a.agent_id, _s(a.t_ns), _fixed(a.q_AtoSession, 4, f"anchors[{i}].q_AtoSession"),
+                      _fixed(a.p_AinSession, 3, f"anchors[{i}].p_AinSession"),
+                      _dec_cov(a.covariance, f"anchors[{i}].covariance", dim=6), int(a.epoch))
+        for i, a in enumerate(m.anchors)
+    ]
     return MergeResult(m.hub_id, int(m.seq), _s(m.t_ns), m.root_agent, trs, int(m.iterations),
-                       int(m.constraint_dim), int(m.common_features), float(m.solve_time_s), dict(m.stats))
+                       int(m.constraint_dim), int(m.common_features), float(m.solve_time_s), dict(m.stats), anchors)
 
 
 def _enc_FeatureHistoryRequest(x: FeatureHistoryRequest) -> pb.FeatureHistoryRequest:

@@ -130,6 +130,19 @@ class AgentTransform:
 
 
 @dataclass
+class SessionAnchor:
+    """T_AtoSession at the agent's newest merged keyframe (time t s): q_AtoSession (4,) xyzw,
+    p_AinSession (3,) m, covariance (6, 6) [dtheta, dp]; epoch: the agent's session epoch."""
+
+    agent_id: str
+    t: float
+    q_AtoSession: np.ndarray
+    p_AinSession: np.ndarray
+    covariance: np.ndarray
+    epoch: int = 0
+
+
+@dataclass
 class MergeResult:
     hub_id: str
     seq: int
@@ -141,6 +154,7 @@ class MergeResult:
     common_features: int = 0
     solve_time_s: float = 0.0
     stats: dict[str, float] = field(default_factory=dict)
+    anchors: list[SessionAnchor] = field(default_factory=list)
 
 
 @dataclass

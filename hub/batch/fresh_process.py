@@ -20,6 +20,7 @@ from threadpoolctl import threadpool_limits
 
 from zenvio.hub.solver.bls import GaussNewtonOptions, solve_merged_bls
 from zenvio.hub.solver.cm import solve_cm
+from zenvio.hub.solver.merged_map import merged_map
 from zenvio.hub.solver.problem import positions_in_root
 from zenvio.hub.solver.sparse_chol import SparseCholesky
 
@@ -88,6 +89,8 @@ def _child(path: str, method: str, gn: GaussNewtonOptions, keep: bool, conn) -> 
         "peak_rss_bytes": int(max(0, peak - base)), "total_s": total, "K_bytes": k_bytes,
         "resident_before_KtK_bytes": resident_ktk, "factors_reused": info.factors_reused,
         "yaw": out_tau.yaw, "t": out_tau.t,
+        # the solved maps placed in the root frame: what `zenvio merge --out` writes
+        "merged": merged_map(out_maps, out_tau, common, info.tau_cov if method == "cm" else None, method),
     })
     conn.close()
 

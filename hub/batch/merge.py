@@ -13,6 +13,7 @@ from zenvio.hub.batch.fresh_process import solve_in_fresh_process
 from zenvio.hub.solver.bls import GaussNewtonOptions, solve_merged_bls, solve_single_map
 from zenvio.hub.solver.budget import CostModel, choose, dense_cholesky_coefficient
 from zenvio.hub.solver.cm import solve_cm
+from zenvio.hub.solver.merged_map import MergedMap, merged_map
 from zenvio.hub.solver.problem import AgentMap, CommonFeatures, positions_in_root
 from zenvio.hub.solver.spanning_tree import component_problem, initialize_transforms
 from zenvio.hub.solver.sparsify import SparsifyOptions, sparsify
@@ -93,10 +94,13 @@ def component_constraints(prep: PreparedMerge, ci: int, grid, options: MergeOpti
 def run_solves(
     prep: PreparedMerge, grids: list, methods: tuple = ("cm",), options: MergeOptions | None = None,
     fresh_process: bool = True, truth_positions: list | None = None, progress=None,
-    components: list[int] | None = None,
+    components: list[int] | None = None, merged_maps: dict | None = None,
 ) -> list[dict]:
     """Solve each component (every one, or those indexed in ``components``) for each grid and
     method; report rows (ARCHITECTURE.md keys).
+
+    merged_maps: a dict to fill with {(component, grid label, method): MergedMap} (the
+    solved maps in the root frame, zenvio.hub.solver.merged_map), when given.
 
     truth_positions: optional per-component (sum K, 3) true keyframe positions in the
     root frame (bench/tests only) for rmsd_vs_truth_m.
@@ -119,7 +123,8 @@ def run_solves(
                         continue
                     pos = positions_in_root(cmaps, tau)
                     stats = {"iterations": 0, "time_per_iter_s": 0.0, "cpu_per_iter_s": 0.0, "blocks_s": {},
-                             "peak_rss_bytes": 0, "positions": pos, "converged": True}
+                             "peak_rss_bytes": 0, "positions": pos, "converged": True,
+                             "merged": merged_map(cmaps, tau, method="init")}
                 elif fresh_process:
                     stats = solve_in_fresh_process(cmaps, kept, tau, method, opts.gn, keep,
                                                    G0=[prep.factors[a] for a in comp])
@@ -129,11 +134,13 @@ def run_solves(
                                                    keep_factors=keep)
                     else:
                         om, ot, info, _, _ = solve_merged_bls(cmaps, kept, tau, opts.gn)
+                    tcov = info.tau_cov if method == "cm" else None
                     stats = {"iterations": info.iterations, "time_per_iter_s": info.time_per_iter_s,
                              "cpu_per_iter_s": info.cpu_per_iter_s,
                              "blocks_s": {k: v / info.iterations for k, v in info.blocks_s.items()},
                              "peak_rss_bytes": None, "positions": positions_in_root(om, ot),
-                             "converged": info.converged, "factors_reused": info.factors_reused}
+                             "converged": info.converged, "factors_reused": info.factors_reused,
+                             "merged": merged_map(om, ot, kept, tcov, method)}
                 if grid == "exact" and method == "cm" and exact_pos is None:
                     exact_pos = stats["positions"]
                 row = {
@@ -154,6 +161,12 @@ def run_solves(
                                         if truth_positions is not None else None),
                 }
                 rows.append(row)
+                if merged_maps is not None:
+                    mm: MergedMap = stats["merged"]
+                    mm.grid = row["grid"]
+                    mm.stats = {k: row[k] for k in ("iterations", "converged", "constraint_dim", "common_features",
+                                                    "time_per_iter_s", "peak_rss_bytes", "rmsd_vs_exact_m")}
+                    merged_maps[(ci, row["grid"], method)] = mm
                 if progress:
                     progress(f"{method} grid={row['grid']}: m={row['constraint_dim']}, "
                              f"{row['iterations']} it, {row['time_per_iter_s']:.3g} s/it")

@@ -20,7 +20,7 @@ from zenvio.hub.solver.bls import GaussNewtonOptions, solve_single_map
 from zenvio.hub.solver.common_features import match_agents
 from zenvio.hub.solver.imu_preint import preintegrate
 from zenvio.hub.solver.problem import AgentMap, linearize_single
-from zenvio.protocol.recording import read_sensors
+from zenvio.protocol.recording import read_sensors, recording_t0_ns
 from zenvio.sensors import AgentSensors, ImuData, InitialState
 
 
@@ -281,6 +281,8 @@ def problem_from_sensors(sensors_list, variant: str = DEFAULT_VARIANT, ingest=No
                      f"({einfo['estimator_s']:.1f} s), {m.n_feat} features")
     common, mstats = match_agents(maps, match)
     info["matching"] = mstats
+    # the source clock at the maps' t = 0 (their times are relative to it): outputs keep epoch time
+    info["t0_ns"] = recording_t0_ns(list(sensors_list))
     return maps, common, info
 
 

@@ -125,9 +125,11 @@ def register(subparsers) -> None:
                    help="artificial stall inside every consolidation (tests)")
     p.add_argument("--recovery-interval", type=float, metavar="S", help="recovery sweep period over live agents")
     p.add_argument("--refine-period", type=float, metavar="S",
-                   help="CM refinement of the merge on the stored windows at most every S s (default 0: never)")
+                   help="CM refinement of the merge on the stored windows (the merged map) at most every S s "
+                   "(default 10; 0: never)")
     p.add_argument("--memory-budget-mb", "--memory-budget", type=float, metavar="MB",
-                   help="memory budget, MB (default 512): the hub keeps its RSS within it by evicting from the "
+                   help="memory budget, MB (default 768), of the hub and its solve process together: the hub keeps "
+                   "their RSS within it by evicting from the "
                    "in-memory keyframe index and consolidating fewer windows (history stays on disk)")
     p.add_argument("--memory-warn-only", action="store_true",
                    help="only warn when the RSS exceeds the memory budget (no eviction, no coarser merges)")

@@ -21,19 +21,13 @@ two matched keyframes are not at the same place, so their poses alone do not giv
 transform between frames; the features' 3-D positions in each frame do, and are what
 the paper's 4-dof initialization uses.
 
-5. Refinement (``refine``, optional, when the memory budget allows): the stored windows
-   carry the agents' clone poses, observations and the IMU between clones, so each agent
-   becomes a single-map problem (zenvio.hub.solver.problem.AgentMap: keyframes = every n-th clone, IMU
-   preintegrated between them, features anchored in inverse depth from the triangulated
-   tracks); the RANSAC-inlier common tracks become the CM constraints (one representative
-   per physical point) and zenvio.hub.solver.cm.solve_cm (§V-C, eqs 34-42, Theorem 2) refines the
-   agents' states and the 4-dof transforms from the initialization.
+5. Refinement: the CM solve on the stored windows (zenvio.hub.service.cm_refine), whose
+   merged map is the hub's product.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 
 import numpy as np
 import scipy.sparse as sp
@@ -43,13 +37,8 @@ from scipy.spatial.transform import Rotation
 from zenvio.geometry.align4dof import Align4DofOptions, ransac_align_4dof, yaw_matrix
 from zenvio.geometry.so3 import skew
 from zenvio.geometry.triangulation import intersect_rays, rays_in_G
-from zenvio.hub.solver.bls import GaussNewtonOptions
-from zenvio.hub.solver.cm import solve_cm
-from zenvio.hub.solver.imu_preint import preintegrate
-from zenvio.hub.solver.problem import AgentMap, CommonFeatures, Transforms
 from zenvio.places import KeyframeDatabase, PlaceKeyframe
 from zenvio.protocol import messages
-from zenvio.sensors import ImuNoise
 
 
 @dataclass
@@ -97,6 +86,7 @@ class Consolidation:
     stats: dict
     inlier_tracks: dict = field(default_factory=dict)  # {(agent_id a, agent_id b): (K, 2) tracks}
     initialization: dict | None = None  # the 4-dof transforms, when ``transforms`` were refined
+    anchors: list = field(default_factory=list)  # messages.SessionAnchor per agent, after a CM refinement
 
 
 def triangulate_tracks(windows, R_CtoI, p_CinI, options: ConsolidateOptions | None = None) -> dict[int, np.ndarray]:
@@ -316,230 +306,6 @@ def consolidate(agents: list[AgentHistory], rng: np.random.Generator, options: C
                          [[agents[k].agent_id for k in c] for c in comps], stats, inlier_tracks)
 
 
-@dataclass(frozen=True)
-class RefineOptions:
-    """CM refinement on stored windows. max_keyframes: per agent (every n-th clone is a
-    keyframe, n chosen to fit); min_observations: keyframe observations a track needs;
-    max_iterations: Gauss-Newton iterations of the CM solve; prior_sigma_*: the prior of
-    an agent's first keyframe beyond its pose (the windows carry no velocity or biases:
-    velocity from finite differences, biases 0); min_constraints: common points needed."""
-
-    max_keyframes: int = 60
-    imu_rate_hz: float = 100.0
-    min_observations: int = 3
-    max_iterations: int = 6
-    prior_sigma_v: float = 0.5
-    prior_sigma_bg: float = 0.02
-    prior_sigma_ba: float = 0.2
-    min_constraints: int = 8
-
-
-def _contiguous_newest(windows) -> list:
-    """The newest run of windows with consecutive ids (IMU between them is complete)."""
-    ws = sorted(windows, key=lambda w: w.window_id)
-    start = len(ws) - 1
-    while start > 0 and ws[start - 1].window_id == ws[start].window_id - 1:
-        start -= 1
-    return ws[start:] if ws else []
-
-
-def agent_map_from_windows(h: AgentHistory, options: RefineOptions | None = None):
-    """One agent's single-map problem from its stored windows -> (AgentMap, tracks (F,)
-    the track id of each feature), or (None, reason). Keyframes: every n-th clone of the
-    newest contiguous windows inside the IMU coverage; features: tracks triangulated
-    (``triangulate_tracks``) with >= min_observations keyframe observations, anchored at
-    their first keyframe in inverse depth (alpha, beta, rho) as zenvio.hub.solver.problem expects."""
-
-    o = options or RefineOptions()
-    ws = _contiguous_newest(h.windows)
-    if len(ws) < 2:
-        return None, "too_few_windows"
-    cal = h.calibration
-    t = np.concatenate([w.clone_t for w in ws])
-    q = np.concatenate([w.clone_q_ItoG for w in ws])
-    p = np.concatenate([w.clone_p_IinG for w in ws])
-    cov6 = [np.asarray(w.clone_covariance)[6 * k:6 * k + 6, 6 * k:6 * k + 6] for w in ws for k in range(len(w.clone_t))]
-    offs = np.cumsum([0] + [len(w.clone_t) for w in ws])
-    o_clone = np.concatenate([w.obs_clone + offs[i] for i, w in enumerate(ws)]).astype(np.int64)
-    o_track = np.concatenate([w.obs_track_ids for w in ws]).astype(np.int64)
-    o_uv = np.concatenate([w.obs_uv for w in ws])
-    ti, idx = np.unique(np.concatenate([w.imu_t for w in ws]), return_index=True)
-    gyro = np.concatenate([w.imu_gyro for w in ws])[idx]
-    accel = np.concatenate([w.imu_accel for w in ws])[idx]
-    if len(ti) < 2:
-        return None, "no_imu"
-    n_block = int(max(1, np.floor(1.0 / (o.imu_rate_hz * np.median(np.diff(ti))))))
-    if n_block > 1:
-        n = (len(ti) // n_block) * n_block
-        tail = slice(n, None)
-        block = lambda x: np.concatenate([x[:n].reshape(-1, n_block, *x.shape[1:]).mean(axis=1), x[tail]])
-        ti, gyro, accel = block(ti), block(gyro), block(accel)
-    inside = np.flatnonzero((t >= ti[0]) & (t <= ti[-1]))
-    if len(inside) < 2:
-        return None, "no_imu"
-    every = max(1, int(np.ceil(len(inside) / o.max_keyframes)))
-    sel = inside[::every]
-    kf_of = -np.ones(len(t), np.int64)
-    kf_of[sel] = np.arange(len(sel))
-    keep = kf_of[o_clone] >= 0
-    obs_kf, obs_track, obs_z = kf_of[o_clone[keep]], o_track[keep], o_uv[keep]
-    R_CtoI = np.asarray(h.R_CtoI, float)
-    p_CinI = np.asarray(h.p_CinI, float)
-    tri = triangulate_tracks([SimpleNamespace(clone_t=t[sel], clone_q_ItoG=q[sel], clone_p_IinG=p[sel],
-                                              obs_clone=obs_kf, obs_track_ids=obs_track, obs_uv=obs_z)],
-                             R_CtoI, p_CinI, ConsolidateOptions(min_observations=o.min_observations))
-    if not tri:
-        return None, "no_features"
-    tracks = np.array(sorted(tri), np.int64)
-    feat_of = {int(tk): f for f, tk in enumerate(tracks)}
-    obs_feat = np.array([feat_of.get(int(tk), -1) for tk in obs_track], np.int64)
-    good = obs_feat >= 0
-    obs_feat, obs_kf, obs_z = obs_feat[good], obs_kf[good], obs_z[good]
-    R_ItoG = Rotation.from_quat(q[sel]).as_matrix()
-    p_kf, t_kf = p[sel], t[sel]
-    # anchor: the first keyframe that observes each feature
-    order = np.lexsort((obs_kf, obs_feat))
-    first = np.r_[0, np.flatnonzero(np.diff(obs_feat[order])) + 1]
-    anchor = np.zeros(len(tracks), np.int64)
-    anchor[obs_feat[order][first]] = obs_kf[order][first]
-    R_CtoG = R_ItoG[anchor] @ R_CtoI
-    p_CinG = p_kf[anchor] + np.einsum("nij,j->ni", R_ItoG[anchor], p_CinI)
-    pts = np.array([tri[int(tk)] for tk in tracks])
-    pc = np.einsum("nji,nj->ni", R_CtoG, pts - p_CinG)
-    if np.any(pc[:, 2] <= 0):
-        keepf = pc[:, 2] > 0
-        return None, f"{int((~keepf).sum())} features behind their anchor"
-    param = np.column_stack([pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2], 1.0 / pc[:, 2]])
-    v = np.gradient(p_kf, t_kf, axis=0) if len(t_kf) > 1 else np.zeros_like(p_kf)
-    z3 = np.zeros((len(t_kf), 3))
-    noise = cal.imu_noise if cal is not None else ImuNoise()
-    pre = preintegrate(ti, gyro, accel, t_kf, z3[:-1], z3[:-1], noise)
-    prior = np.zeros((15, 15))
-    c0 = cov6[sel[0]]
-    prior[:6, :6] = 0.5 * (c0 + c0.T) + 1e-10 * np.eye(6)
-    prior[6:9, 6:9] = o.prior_sigma_v ** 2 * np.eye(3)
-    prior[9:12, 9:12] = o.prior_sigma_bg ** 2 * np.eye(3)
-    prior[12:15, 12:15] = o.prior_sigma_ba ** 2 * np.eye(3)
-    sigma_z = (cal.pixel_sigma / cal.camera.fx) if cal is not None else 1e-3
-    m = AgentMap(agent_id=int(h.num), t_kf=t_kf, R_ItoG=R_ItoG, p_IinG=p_kf.copy(), v_IinG=v, bg=z3.copy(),
-                 ba=z3.copy(), feat_anchor=anchor, feat_param=param, obs_feat=obs_feat, obs_kf=obs_kf, obs_z=obs_z,
-                 sigma_z=float(sigma_z), R_CtoI=R_CtoI, p_CinI=p_CinI, pre=pre,
-                 prior_mean=(R_ItoG[0].copy(), p_kf[0].copy(), v[0].copy(), z3[0].copy(), z3[0].copy()),
-                 prior_cov=prior, gravity=float(cal.gravity_mps2) if cal is not None else 9.81)
-    return m, tracks
-
-
-def common_constraints(order: list[str], feat_of: list[dict], inlier_tracks: dict):
-    """CommonFeatures (component-local agent indices) from the RANSAC-inlier common
-    tracks: points linked across agents are grouped (union-find); a group holding two
-    features of one agent is dropped (a wrong match); the lowest agent's feature is the
-    representative of the others, so every duplicate appears once and no representative
-    is a duplicate (full row rank, Theorem 2)."""
-
-    idx = {a: i for i, a in enumerate(order)}
-    parent: dict = {}
-
-    def find(x):
-        while parent.setdefault(x, x) != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for (a, b), pairs in inlier_tracks.items():
-        if a not in idx or b not in idx:
-            continue
-        ia, ib = idx[a], idx[b]
-        for ta, tb in pairs:
-            fa, fb = feat_of[ia].get(int(ta)), feat_of[ib].get(int(tb))
-            if fa is None or fb is None:
-                continue
-            ra, rb = find((ia, fa)), find((ib, fb))
-            if ra != rb:
-                parent[ra] = rb
-    groups: dict = {}
-    for x in list(parent):
-        groups.setdefault(find(x), []).append(x)
-    rows = []
-    for members in groups.values():
-        agents_in = [m[0] for m in members]
-        if len(members) < 2 or len(set(agents_in)) != len(agents_in):
-            continue
-        members.sort()
-        rep = members[0]
-        rows += [(rep[0], rep[1], m[0], m[1]) for m in members[1:]]
-    if not rows:
-        return CommonFeatures.empty()
-    r = np.array(rows, np.int64)
-    return CommonFeatures(r[:, 0], r[:, 1], r[:, 2], r[:, 3])
-
-
-def refine_memory_bytes(n_constraints: int, n_kf: int, n_feat: int) -> float:
-    """Predicted peak bytes of the CM refinement: the dense m x m systems (K^T K, T11..)
-    for m = 3 constraints and the sparse factors / Jacobians of the agents' problems."""
-    m = 3 * n_constraints
-    return 4 * 8.0 * m * m + 2000.0 * (15 * n_kf + 3 * n_feat)
-
-
-def refine(agents: list[AgentHistory], result: Consolidation, options: RefineOptions | None = None,
-           memory_limit_bytes: float | None = None) -> tuple[dict | None, dict]:
-    """CM refinement of an initialization (module doc, step 5) -> (transforms {agent_id:
-    (q_AtoRoot (4,), p_AinRoot (3,), covariance (6, 6))} or None, stats). The covariance
-    stays the initialization's (first order, conservative). None with stats["reason"]
-    when it cannot run: fewer than two agents merged, too few constraints, over the
-    memory limit, or a failed solve."""
-
-    o = options or RefineOptions()
-    t0 = time.perf_counter()
-    by_id = {a.agent_id: a for a in agents}
-    order = [result.root] + sorted(a for a in result.transforms if a != result.root)
-    if len(order) < 2:
-        return None, {"reason": "one_agent"}
-    maps, feat_of = [], []
-    for aid in order:
-        m, tracks = agent_map_from_windows(by_id[aid], o)
-        if m is None:
-            return None, {"reason": f"agent {aid}: {tracks}"}
-        maps.append(m)
-        feat_of.append({int(tk): f for f, tk in enumerate(tracks)})
-    common = common_constraints(order, feat_of, result.inlier_tracks)
-    stats = {"constraints": float(len(common)), "keyframes": float(sum(m.n_kf for m in maps)),
-             "features": float(sum(m.n_feat for m in maps))}
-    if len(common) < o.min_constraints:
-        return None, {**stats, "reason": "too_few_constraints"}
-    need = refine_memory_bytes(len(common), int(stats["keyframes"]), int(stats["features"]))
-    stats["predicted_bytes"] = need
-    if memory_limit_bytes is not None and need > memory_limit_bytes:
-        return None, {**stats, "reason": "memory_budget"}
-    yaw, tr = np.zeros(len(order)), np.zeros((len(order), 3))
-    for i, aid in enumerate(order):
-        q, p, _ = result.transforms[aid]
-        R = Rotation.from_quat(q).as_matrix()
-        yaw[i], tr[i] = np.arctan2(R[1, 0], R[0, 0]), p
-    has = np.ones(len(order), bool)
-    has[0] = False
-    try:
-        om, tau, info, _ = solve_cm(maps, common, Transforms(yaw, tr, has), None,
-                                    GaussNewtonOptions(max_iterations=o.max_iterations), keep_factors=False)
-    except Exception as exc:  # a refinement that fails leaves the initialization standing
-        return None, {**stats, "reason": f"solve failed: {exc}"}
-    if not (np.all(np.isfinite(tau.yaw)) and np.all(np.isfinite(tau.t))):
-        return None, {**stats, "reason": "solve diverged"}
-    # tau relates the refined maps, which stay anchored where the agents' frames are (the
-    # prior on each agent's first keyframe); MergeResult applies it to the agents' own
-    # estimates. (Aligning each agent's estimates onto its refined map first, 4-dof least
-    # squares, measured worse against the true frame transforms here: it averages the
-    # drift instead of keeping the anchor.)
-    out = {}
-    for i, aid in enumerate(order):
-        q = Rotation.from_matrix(yaw_matrix(tau.yaw[i])).as_quat()
-        out[aid] = (q, tau.t[i].copy(), result.transforms[aid][2])
-    stats.update(iterations=float(info.iterations), converged=float(bool(info.converged)),
-                 refine_s=time.perf_counter() - t0,
-                 max_shift_m=float(np.max(np.linalg.norm(tau.t - tr, axis=1))),
-                 max_yaw_change_rad=float(np.max(np.abs(np.angle(np.exp(1j * (tau.yaw - yaw)))))))
-    return out, stats
-
-
 def merge_result(result: Consolidation, hub_id: str, seq: int, t: float) -> messages.MergeResult:
     """The MergeResult message of a consolidation (iterations 0: initialization only;
     after a CM refinement, its iterations and constraint dimension)."""
@@ -549,4 +315,4 @@ def merge_result(result: Consolidation, hub_id: str, seq: int, t: float) -> mess
     return messages.MergeResult(hub_id, int(seq), float(t), result.root, trs, iterations=it, constraint_dim=dim,
                              common_features=int(result.common_features),
                              solve_time_s=float(result.stats.get("run_s", 0.0) + result.stats.get("refine_s", 0.0)),
-                             stats={k: float(v) for k, v in result.stats.items()})
+                             stats={k: float(v) for k, v in result.stats.items()}, anchors=list(result.anchors))

@@ -11,6 +11,12 @@ History queries (selector parameters, all optional; times in s):
     ?kind=info[;agent=ID] -> the agents' AgentInfo as last received (kept in the store)
     ?kind=status -> JSON: counts, stored window / keyframe ids per agent as arithmetic runs
         [[first, last, step], ...] (zenvio.hub.service.store.id_runs), recovery and merge counters
+    ?kind=map[;agent=ID;t0=S;t1=S;region=X0,Y0,Z0,X1,Y1,Z1;landmarks=1] -> JSON, one reply per
+        agent of the latest merged map (the CM refinement's, in its root frame): {"seq",
+        "root", "agent", "grid", "t" (K,), "p_IinRoot" (K, 3), "q_ItoRoot" (K, 4), "transform"
+        {yaw_rad, t_AinRoot_m, covariance_yaw_t}} of the keyframes in the time range and the
+        region (an axis-aligned box in the root frame, m), and with landmarks=1 "landmarks"
+        (L, 3) in the region; no reply before the first refinement
 
 Queries are read-only: an agent never stored gets an empty answer (and no store row);
 ``limit`` is an integer >= 0, at most MAX_QUERY_LIMIT (larger ones are capped), ``top_k``
@@ -26,6 +32,7 @@ import queue
 import threading
 import time
 
+import numpy as np
 import zenoh
 
 from zenvio.hub.service.gaps import T_MAX_S, T_MIN_S, to_ns
@@ -183,8 +190,10 @@ def answer(node, reader: HistoryStore, query) -> None:
             if agent is None or name == agent:
                 query.reply(query.key_expr, bytes.fromhex(hexed), encoding=enc)
         return
+    if kind == "map":
+        return _answer_map(node, query, agent, t0, t1, get)
     if kind not in ("window", "keyframe"):
-        raise QueryError("bad_kind", "kind must be window, keyframe, info or status")
+        raise QueryError("bad_kind", "kind must be window, keyframe, info, status or map")
     num = node.known_num(agent) if agent is not None else None
     if agent is not None and num is None:
         return  # never stored: an empty answer, and no row for it (queries are read-only)
@@ -199,6 +208,50 @@ def answer(node, reader: HistoryStore, query) -> None:
                           "epoch": rec.epoch}).encode()
         query.reply(query.key_expr, rec.payload, encoding=enc, attachment=att)
         node.meter.sent(f"{msg_kind}(query)", len(rec.payload))
+
+
+def _parse_region(text: str | None):
+    if text is None:
+        return None
+    try:
+        v = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        raise QueryError("bad_parameter", "region must be six numbers X0,Y0,Z0,X1,Y1,Z1 (m)") from None
+    if len(v) != 6 or not np.all(np.isfinite(v)) or np.any(v[:3] > v[3:]):
+        raise QueryError("bad_parameter", "region must be six finite numbers X0,Y0,Z0,X1,Y1,Z1 with X0<=X1, ...")
+    return v[:3], v[3:]
+
+
+def _answer_map(node, query, agent, t0, t1, get) -> None:
+    """The latest merged map (the consolidation thread swaps it whole; read once here)."""
+    trig = node.merges
+    mm, seq = trig.merged, trig.merged_seq
+    region = _parse_region(get("region"))
+    want_landmarks = (get("landmarks") or "0") not in ("0", "false", "")
+    if mm is None:
+        return
+    for a in mm.agents:
+        if agent is not None and str(a.agent_id) != agent:
+            continue
+        sel = np.ones(len(a.t), bool)
+        if t0 is not None:
+            sel &= a.t >= t0
+        if t1 is not None:
+            sel &= a.t <= t1
+        if region is not None:
+            sel &= np.all((a.p_IinRoot >= region[0]) & (a.p_IinRoot <= region[1]), axis=1)
+        out = {"seq": seq, "root": str(mm.root), "agent": str(a.agent_id), "grid": mm.grid,
+               "t": a.t[sel].tolist(), "p_IinRoot": a.p_IinRoot[sel].tolist(), "q_ItoRoot": a.q_ItoRoot[sel].tolist(),
+               "transform": {"yaw_rad": a.yaw_rad, "t_AinRoot_m": a.t_AinRoot.tolist(),
+                             "covariance_yaw_t": None if a.transform_cov is None else a.transform_cov.tolist()}}
+        if want_landmarks:
+            lm = a.unique_points()
+            if region is not None:
+                lm = lm[np.all((lm >= region[0]) & (lm <= region[1]), axis=1)]
+            out["landmarks"] = lm.tolist()
+        data = json.dumps(out).encode()
+        query.reply(query.key_expr, data, encoding="application/json")
+        node.meter.sent("MergedMap(query)", len(data))
 
 
 def _answer_descriptor(node, reader: HistoryStore, query, kf: messages.Keyframe, get) -> None:
@@ -227,12 +280,14 @@ def _answer_descriptor(node, reader: HistoryStore, query, kf: messages.Keyframe,
 def query_hub(session, fleet: str, *, kind: str = "window", agent: str | None = None,
               t_range: tuple[float, float] | None = None, ids: list[int] | None = None, limit: int | None = None,
               keyframe: messages.Keyframe | None = None, exclude: str | None = None, top_k: int | None = None,
+              region: tuple | None = None, landmarks: bool = False,
               timeout_s: float = 5.0) -> list[tuple[dict, object]]:
     """Ask the hub's history queryable; returns [(attachment dict, decoded message)].
 
     kind "window" | "keyframe" with filters agent / t_range (s) / ids / limit; or
     ``keyframe`` given: by descriptor (matches best first, attachment with pairs);
-    kind "status": [(status dict, None)].
+    kind "status": [(status dict, None)]; kind "map" (with agent / t_range, ``region`` and
+    ``landmarks``): [(one agent's merged-map dict, None)] (module doc).
     """
 
     params = [] if keyframe is not None else [f"kind={kind}"]
@@ -248,6 +303,10 @@ def query_hub(session, fleet: str, *, kind: str = "window", agent: str | None = 
         params.append(f"exclude={exclude}")
     if top_k is not None:
         params.append(f"top_k={int(top_k)}")
+    if region is not None:
+        params.append("region=" + ",".join(repr(float(x)) for x in region))
+    if landmarks:
+        params.append("landmarks=1")
     selector = keys.hub_key(fleet, "history") + ("?" + ";".join(params) if params else "")
     kw = {}
     if keyframe is not None:
@@ -257,7 +316,7 @@ def query_hub(session, fleet: str, *, kind: str = "window", agent: str | None = 
         if r.ok is None:
             raise ValueError(f"hub history query failed: {r.err.payload.to_bytes().decode(errors='replace')}")
         data = r.ok.payload.to_bytes()
-        if kind == "status" and keyframe is None:
+        if kind in ("status", "map") and keyframe is None:
             out.append((json.loads(data), None))
             continue
         att = json.loads(r.ok.attachment.to_bytes()) if r.ok.attachment is not None else {}

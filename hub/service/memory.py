@@ -70,7 +70,8 @@ class MemoryGovernor:
         o = node.options
         budget = self.budget_bytes
         measured = rss is None
-        rss = rss_bytes() if measured else int(rss)
+        # the budget is the hub's whole: its own process and its solve process (solve_worker)
+        rss = rss_bytes() + node.merges.worker.rss_bytes() if measured else int(rss)
         self.peak_rss_bytes = max(self.peak_rss_bytes, rss)
         if not o.memory_enforce:
             return None
@@ -124,9 +125,10 @@ class MemoryGovernor:
 
     def status(self, rss: int | None = None) -> dict:
         node = self._node
-        rss = rss_bytes() if rss is None else rss
+        worker = node.merges.worker.rss_bytes()
+        rss = rss_bytes() + worker if rss is None else rss
         with self._lock:
-            return {"budget_bytes": int(self.budget_bytes), "rss_bytes": rss,
+            return {"budget_bytes": int(self.budget_bytes), "rss_bytes": rss, "solve_process_rss_bytes": worker,
                     "peak_rss_bytes": max(self.peak_rss_bytes, rss), "enforced": node.options.memory_enforce,
                     "index_keyframes": len(node.kfdb), "index_cap": node.kfdb.options.max_keyframes,
                     "snapshot_scale": self.snapshot_scale, "snapshot_limit": list(node.merges.snapshot_limit),

@@ -13,24 +13,35 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from zenvio.hub.service import memory
-from zenvio.hub.service.consolidate import AgentHistory, consolidate, merge_result, refine
+from zenvio.hub.service.cm_refine import Refinement, refine
+from zenvio.hub.service.consolidate import AgentHistory, consolidate, merge_result
+from zenvio.hub.service.solve_worker import SolveWorker
 from zenvio.hub.service.store import HistoryStore, StoreError, write_file_atomic
+from zenvio.hub.solver.map_files import write_merge_outputs
 from zenvio.protocol import codec, messages
 
 log = logging.getLogger(__name__)
 
 SNAPSHOT_BUDGET_SHARE = 0.25  # of the memory budget, for one consolidation's snapshot
 SNAPSHOT_EXPANSION = 3.0  # decoded / stored bytes (dense covariances, float64 arrays)
-REFINE_FINAL_MAX_S = 5.0  # the stop's last consolidation refines only if the last ones took less
+REFINE_FINAL_MAX_S = 15.0  # the stop's last consolidation refines only if the last ones took less (fleet grace: 30 s)
 MERGE_RETRY_S = 1.0  # a failed consolidation is retried after this, doubling per failure in a row
 MERGE_RETRY_MAX_S = 60.0
+
+
+def _yaw_sin_cos(q) -> tuple[float, float]:
+    """(sin, cos) of the yaw of a z rotation q (4,) xyzw -- arctan2's argument order."""
+    R = Rotation.from_quat(q).as_matrix()
+    return R[1, 0], R[0, 0]
 
 
 class MergeTrigger:
@@ -52,6 +63,13 @@ class MergeTrigger:
         self.snapshot_limit = (o.consolidation_max_windows, o.consolidation_max_keyframes)
         self._warned_calibration: set[str] = set()
         self._last_refine_t: float | None = None
+        # the latest merged map (zenvio.hub.solver.merged_map.MergedMap) and what it was solved
+        # from: served by the history queryable (kind=map), written to <data_dir>/merged_map/
+        self.merged = None
+        self.merged_seq = 0
+        self._warm: tuple[str, dict] | None = None  # (root, {agent: (yaw, t)}) of the last refinement
+        self.worker = SolveWorker()  # the CM refinement's process (started at the first one)
+        self._last_msg: messages.MergeResult | None = None
         self._last_refine_s = float("inf")  # of the last successful refinement
         self._last_consolidation_s = 0.0
 
@@ -177,30 +195,65 @@ class MergeTrigger:
         o = self._node.options
         if o.refine_period_s <= 0:
             return False
-        if final:  # the stop waits on it: only when the last consolidation and refinement were quick
-            return (self._last_refine_t is not None
-                    and self._last_refine_s + self._last_consolidation_s < REFINE_FINAL_MAX_S)
+        if final:  # the stop waits on it: when none ran yet, or the last consolidation and refinement were quick
+            return (self._last_refine_t is None
+                    or self._last_refine_s + self._last_consolidation_s < REFINE_FINAL_MAX_S)
         return self._last_refine_t is None or time.monotonic() - self._last_refine_t >= o.refine_period_s
 
     def _refine_inplace(self, agents: list, result) -> dict:
         """CM refinement of ``result`` (its transforms replaced, the 4-dof ones kept in
-        ``result.initialization``) when the memory budget has room; returns the stats
-        (``reason`` when it did not run)."""
+        ``result.initialization``, the session anchors in ``result.anchors``) within the
+        memory budget: exact CM, or a sparsified one when that does not fit
+        (zenvio.hub.service.cm_refine); it starts from the previous refinement's transforms
+        when the root is the same. Returns the stats (``reason`` when it did not run)."""
         budget = self._node.options.memory_budget_mb * 1e6
-        limit = 0.5 * max(0.0, budget - memory.rss_bytes())
+        # the budget covers the hub and its solve process: what both leave, less a 10 % margin
+        limit = 0.9 * max(0.0, budget - memory.rss_bytes() - self.worker.rss_bytes())
         t0 = time.perf_counter()
-        out, st = refine(agents, result, self._node.options.refine, memory_limit_bytes=limit)
-        self._last_refine_t = time.monotonic()
-        if out is not None:
+        warm = self._warm[1] if self._warm is not None and self._warm[0] == result.root else None
+        kw = dict(memory_limit_bytes=limit, warm=warm,
+                  roll_pitch_sigma=self._node.options.consolidation.roll_pitch_sigma_rad)
+        try:  # in the solve process (zenvio.hub.service.solve_worker): serving keeps its latency
+            ref = self.worker.run(refine, agents, result, self._node.options.refine, **kw)
+        except RuntimeError as exc:
+            ref = Refinement(None, {"reason": str(exc)})
+        st = ref.stats
+        st["worker_rss_bytes"] = float(self.worker.rss_bytes())
+        if ref.transforms is not None:
+            # the period counts from the last refinement that ran; one that could not run
+            # (too few windows or constraints yet) is tried again at the next consolidation
+            self._last_refine_t = time.monotonic()
             self._last_refine_s = time.perf_counter() - t0
             result.initialization = result.transforms
-            result.transforms = out
+            result.transforms = ref.transforms
+            epochs = {a.agent_id: int(getattr(a.windows[-1], "epoch", 0) or 0) if a.windows else 0 for a in agents}
+            result.anchors = [messages.SessionAnchor(aid, t, q, p, c, epochs.get(aid, 0))
+                              for aid, (t, q, p, c) in sorted(ref.anchors.items())]
             result.stats.update(level_refined=1.0, refine_iterations=st["iterations"],
                                 refine_constraints=st["constraints"], refine_s=st["refine_s"],
-                                refine_max_shift_m=st["max_shift_m"])
+                                refine_max_shift_m=st["max_shift_m"], refine_grid_m=st["grid_m"],
+                                refine_warm_started_agents=st["warm_started_agents"])
+            self._warm = (result.root, {aid: (float(np.arctan2(*_yaw_sin_cos(q))), np.asarray(p, float))
+                                        for aid, (q, p, _) in ref.transforms.items()})
+            self.merged = ref.merged
         elif st.get("reason") != "one_agent":
             log.info("hub: no CM refinement: %s", st.get("reason"))
         return st
+
+    def _write_merged_map(self, summary: dict) -> None:
+        """<data_dir>/merged_map/ (zenvio.hub.solver.map_files, as `zenvio merge --out`): written
+        to merged_map.tmp/ and swapped in, so a reader never sees two merges mixed."""
+        base = Path(self._node.options.data_dir)
+        tmp, final, old = base / "merged_map.tmp", base / "merged_map", base / "merged_map.old"
+        for d in (tmp, old):
+            if d.exists():
+                shutil.rmtree(d)
+        write_merge_outputs(tmp, [self.merged], summary)
+        if final.exists():
+            final.rename(old)
+        tmp.rename(final)
+        if old.exists():
+            shutil.rmtree(old)
 
     def final_due(self) -> bool:
         """Whether the stop should consolidate once more: new data, or an unrefined last merge."""
@@ -209,9 +262,60 @@ class MergeTrigger:
             and self.refine_due(final=True)
         return self.dirty or unrefined
 
+    def _publish(self, result, refine_stats: dict, t0: float) -> messages.MergeResult:
+        """Publish one merge (MergeResult, merge_latest.json, the merged map's folder when it
+        is refined) under the next seq."""
+        node = self._node
+        o = node.options
+        self.seq += 1
+        msg = merge_result(result, o.hub_id, self.seq, time.time())
+        refined = result.initialization is not None
+        if self.merged is not None and refined:
+            self.merged_seq = self.seq
+        msg.stats["wall_s"] = time.perf_counter() - t0
+        msg.stats["snapshot_windows_per_agent"] = float(self.snapshot_limit[0])
+        msg.stats["snapshot_keyframes_per_agent"] = float(self.snapshot_limit[1])
+        node.publish_merge(codec.encode(msg))
+        try:
+            node.store.set_meta("merge_seq", str(self.seq))
+        except StoreError:  # a full store: the published merge stands; the number is kept in memory
+            pass
+        summary = {"seq": self.seq, "root": result.root, "components": result.components,
+                   "common_features": result.common_features, "pairs": result.pairs,
+                   "transforms": {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist(),
+                                      "covariance_diag": np.diag(c).tolist()}
+                                  for a, (q, p, c) in result.transforms.items()},
+                   "stats": msg.stats, "level": "cm" if refined else "initialization",
+                   "refine": {k: (v if isinstance(v, str) else float(v)) for k, v in refine_stats.items()}}
+        if refined:
+            summary["initialization"] = {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist()}
+                                         for a, (q, p, c) in result.initialization.items()}
+        if result.anchors:
+            summary["anchors"] = {a.agent_id: {"t": a.t, "epoch": a.epoch, "q_AtoSession": a.q_AtoSession.tolist(),
+                                               "p_AinSession": a.p_AinSession.tolist(),
+                                               "covariance_diag": np.diag(a.covariance).tolist()}
+                                  for a in result.anchors}
+        try:
+            write_file_atomic(Path(o.data_dir) / "merge_latest.json", json.dumps(summary, indent=1, default=float))
+            if self.merged is not None and self.merged_seq == self.seq:
+                self._write_merged_map({"seq": self.seq, "hub": o.hub_id, "stats": msg.stats})
+        except OSError as exc:  # a full disk: the merge was published; its files wait
+            log.warning("hub: merge_latest.json / merged_map not written: %s", exc)
+        with self._cv:
+            self.merges += 1
+            self.last = summary
+        node.events.emit("merge", seq=self.seq, root=result.root, merged=sorted(result.transforms),
+                         components=result.components, common_features=result.common_features,
+                         run_s=msg.stats.get("run_s"), wall_s=msg.stats["wall_s"], level=summary["level"],
+                         refine_iterations=msg.iterations)
+        self._last_msg = msg
+        return msg
+
     # ------------------------------------------------------------------ one run
     def consolidate_once(self, reader: HistoryStore | None = None, final: bool = False) -> messages.MergeResult:
-        """One consolidation run: snapshot, merge (and refine when due), publish MergeResult."""
+        """One consolidation run: snapshot, merge, publish MergeResult; when a refinement is due,
+        the 4-dof merge is published first and the CM-refined one after it (the next seq).
+        Returns the last MergeResult published."""
         node = self._node
         o = node.options
         self.running.set()
@@ -228,39 +332,22 @@ class MergeTrigger:
             rng = np.random.default_rng([o.seed, self.seq + 1])
             result = consolidate(agents, rng, o.consolidation, node.places_options)
             self._last_consolidation_s = time.perf_counter() - t0
-            refine_stats = self._refine_inplace(agents, result) if (
-                len(result.transforms) > 1 and self.refine_due(final)) else {"reason": "not_due"}
-            self.seq += 1
-            msg = merge_result(result, o.hub_id, self.seq, time.time())
-            msg.stats["wall_s"] = time.perf_counter() - t0
-            msg.stats["snapshot_windows_per_agent"] = float(self.snapshot_limit[0])
-            msg.stats["snapshot_keyframes_per_agent"] = float(self.snapshot_limit[1])
-            node.publish_merge(codec.encode(msg))
-            try:
-                node.store.set_meta("merge_seq", str(self.seq))
-            except StoreError:  # a full store: the published merge stands; the number is kept in memory
-                pass
-            summary = {"seq": self.seq, "root": result.root, "components": result.components,
-                       "common_features": result.common_features, "pairs": result.pairs,
-                       "transforms": {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist(),
-                                          "covariance_diag": np.diag(c).tolist()}
-                                      for a, (q, p, c) in result.transforms.items()},
-                       "stats": msg.stats, "level": "cm" if result.initialization is not None else "initialization",
-                       "refine": {k: (v if isinstance(v, str) else float(v)) for k, v in refine_stats.items()}}
-            if result.initialization is not None:
-                summary["initialization"] = {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist()}
-                                             for a, (q, p, c) in result.initialization.items()}
-            try:
-                write_file_atomic(Path(o.data_dir) / "merge_latest.json", json.dumps(summary, indent=1, default=float))
-            except OSError as exc:  # a full disk: the merge was published; its summary file waits
-                log.warning("hub: merge_latest.json not written: %s", exc)
-            with self._cv:
-                self.merges += 1
-                self.last = summary
-            node.events.emit("merge", seq=self.seq, root=result.root, merged=sorted(result.transforms),
-                             components=result.components, common_features=result.common_features,
-                             run_s=msg.stats.get("run_s"), wall_s=msg.stats["wall_s"], level=summary["level"],
-                             refine_iterations=msg.iterations)
+            due = len(result.transforms) > 1 and self.refine_due(final)
+            if due:  # the 4-dof merge goes out at once; the refined one follows when its solve is done
+                self._publish(result, {"reason": "refining"}, t0)
+                node.events.emit("refine_started", seq=self.seq + 1, agents=sorted(result.transforms))
+            refine_stats = self._refine_inplace(agents, result) if due else {"reason": "not_due"}
+            if due and result.initialization is None:  # it did not run: the 4-dof merge stands, saying why
+                with self._cv:
+                    self.last = dict(self.last, refine={k: (v if isinstance(v, str) else float(v))
+                                                        for k, v in refine_stats.items()})
+                try:
+                    write_file_atomic(Path(o.data_dir) / "merge_latest.json",
+                                      json.dumps(self.last, indent=1, default=float))
+                except OSError as exc:
+                    log.warning("hub: merge_latest.json not written: %s", exc)
+                return self._last_msg
+            msg = self._publish(result, refine_stats, t0)
             return msg
         finally:
             self.running.clear()

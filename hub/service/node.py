@@ -218,6 +218,7 @@ class HubNode:
                 self.merges.consolidate_once(self.store, final=True)
             except Exception as exc:
                 log.warning("hub: final consolidation failed: %s", exc)
+        self.merges.worker.close()
         if self.session is not None:
             try:
                 self.session.close()

@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from zenvio.config import from_mapping
-from zenvio.hub.service.consolidate import ConsolidateOptions, RefineOptions
+from zenvio.hub.service.cm_refine import RefineOptions
+from zenvio.hub.service.consolidate import ConsolidateOptions
 from zenvio.hub.service.store import StoreOptions
 from zenvio.places import PlacesOptions
 from zenvio.protocol import keys
@@ -28,19 +29,20 @@ class HubOptions:
     keyframes per agent it queries with; ``consolidation`` the merge's own gates
     (ConsolidateOptions: triangulation, common features, 4-dof RANSAC). ``refine_period_s``:
     a consolidation also runs the CM refinement on the stored windows (``refine``:
-    RefineOptions, zenvio.hub.service.consolidate) when the
-    last one is at least this old and the memory budget has room (0 = never, the
-    default: on the demo scenario the refined transforms placed the agents' own
-    estimates worse than the 4-dof initialization, README "zenvio hub"); the stop's
-    last consolidation refines only when the last consolidation + refinement took < 5 s.
+    RefineOptions, zenvio.hub.service.cm_refine) when the last one is at least this old
+    (default 10 s; 0 = never), within the memory budget (exact CM, else sparsified on the
+    finest grid that fits); its merged map is the hub's product (kind=map queries,
+    <data_dir>/merged_map/, MergeResult.anchors). The stop's last consolidation refines only
+    when the last consolidation + refinement took < 15 s (or none ran yet).
     Recovery: on every agent's join and every ``recovery_interval_s`` s, the hub asks
     the agent's history queryable for the windows it misses (timeout
     ``recovery_timeout_s``). memory_budget_mb bounds the in-memory keyframe index
     (half of it, at ``keyframe_bytes_estimate`` per keyframe) and each consolidation's
     snapshot (a quarter, from the mean stored sizes: fewer of the newest windows and
-    keyframes per agent when it would not fit); history itself is on disk; the RSS is
-    reported beside the budget. ``places``: the keyframe index's options (PlacesOptions;
-    its max_keyframes defaults to half the memory budget, ``max_index_keyframes``).
+    keyframes per agent when it would not fit); history itself is on disk; the RSS (the hub's
+    and its solve process's together, default budget 768 MB) is reported beside the budget.
+    ``places``: the keyframe index's options (PlacesOptions; its max_keyframes defaults to
+    half the memory budget, ``max_index_keyframes``).
     """
 
     fleet: str = "default"
@@ -54,11 +56,11 @@ class HubOptions:
     consolidation_max_windows: int = 300
     consolidation_max_keyframes: int = 400
     consolidation: ConsolidateOptions = field(default_factory=ConsolidateOptions)
-    refine_period_s: float = 0.0
+    refine_period_s: float = 10.0
     refine: RefineOptions = field(default_factory=RefineOptions)
     recovery_interval_s: float = 5.0
     recovery_timeout_s: float = 5.0
-    memory_budget_mb: float = 512.0
+    memory_budget_mb: float = 768.0
     memory_enforce: bool = True
     keyframe_bytes_estimate: int = 16_000
     status_interval_s: float = 1.0

@@ -158,6 +158,8 @@ class SolveInfo:
     # (every G_j spilled), max over iterations; 0 otherwise (zenvio.hub.solver.budget's P_K)
     rss_before_KtK: int = 0
     factors_reused: int = 0  # CM: single-map factors G_j used in the first iteration (§V-C4)
+    # CM: Cov(x_tau) = (T22 T22ᵀ)⁻¹ (App. C) at the last linearization, tau_columns order
+    tau_cov: np.ndarray | None = None
 
     def add_block(self, name: str, dt: float) -> None:
         self.blocks_s[name] = self.blocks_s.get(name, 0.0) + dt

@@ -409,6 +409,8 @@ def solve_cm(
         T11, T21, T22 = _T_blocks(KtK, A_tau)
         del KtK
         dtau, lam = _lam_tau(T11, T21, T22, -c, Kty)
+        # App. C: Cov(tau) = (T22 T22ᵀ)⁻¹ -- n_tau x n_tau, kept whatever keep_factors says
+        info.tau_cov = sla.cho_solve((T22, True), np.eye(T22.shape[0])) if T22.size else np.zeros((0, 0))
         if not keep_factors:
             T11 = T21 = T22 = None  # m x m: not needed for the second back-substitution
         t_T = time.process_time() - a

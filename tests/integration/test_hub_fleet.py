@@ -85,3 +85,18 @@ def test_fleet_with_hub_on_simulated_agents_in_own_frames_merges_them(tmp_path):
         own = json.loads((tmp_path / "work" / f"agent_{aid}.json").read_text())["merge"]
         assert own is not None and own["merged"] and own["root"] == "0", own
         assert np.linalg.norm(np.asarray(own["p_IinRoot"]) - p_true) < 0.3
+    # the hub's product: a CM-refined merged map, written as files, judged with no fitting
+    # against the truth (and beside the agents' own estimates moved by its transforms)
+    assert report["hub"]["merge"]["level"] == "cm", report["hub"]["merge"].get("refine")
+    mdir = Path(report["hub"]["data_dir"]) / "merged_map"
+    doc = json.loads((mdir / "merge.json").read_text())
+    assert doc["components"][0]["agents"] == ["0", "1"] and (mdir / "agent_1.tum").is_file()
+    mm = report["average"]["merged_map"]
+    assert mm["agents"] == 2 and mm["map_ate_pos_m"] < 0.1, mm
+    # each agent's last pose placed on the merged map through its session anchor (the agents
+    # of a 10 s run stop before the final, refined merge reaches them: the fleet applies it)
+    for row in report["agents"]:
+        aid = str(row["id"])
+        truth = T[aid]
+        p_true = (np.linalg.inv(T["0"].T_ownToWorld) @ truth.T_ownToWorld @ np.r_[truth.p_IinG[-1], 1.0])[:3]
+        assert np.linalg.norm(np.asarray(row["merge"]["final_p_IinSession"]) - p_true) < 0.3, row["merge"]

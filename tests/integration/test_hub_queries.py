@@ -11,7 +11,7 @@ import pytest
 import zenoh
 from scipy.spatial.transform import Rotation
 
-from tests.unit.test_hub_service_consolidate import R_CtoI, make_agent, p_CinI, room_landmarks
+from tests.unit.test_hub_service_consolidate import R_CtoI, _sim_histories, make_agent, p_CinI, room_landmarks
 from zenvio.hub.service.history_queries import query_hub
 from zenvio.hub.service.node import HubNode
 from zenvio.hub.service.options import HubOptions
@@ -112,11 +112,74 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
         client.close()
         hub.close()
     # the merge counter is durable: a new hub on the same data continues it
+    last_seq = hub.merges.seq  # 1, or 2 when the stop's last consolidation ran (a refinement was due)
     again = HubNode(opts, ZenohOptions(listen=[loopback_endpoint(free_tcp_port())]))
     try:
-        assert again.merges.seq == 1
+        assert last_seq >= 1 and again.merges.seq == last_seq
         assert again.store.ids("window", 1) == {w.window_id for w in w1}
         num = again.agent_num("phone-a")
         assert num >= 1_000_000 and again.store.ids("window", num) == {0}
     finally:
         again.store.close()
+
+
+@pytest.mark.timeout(120)
+def test_the_merged_map_is_served_by_agent_time_and_region(tmp_path):
+    """Stored history with IMU (two simulated agents in own frames): a consolidation publishes
+    the 4-dof merge, then the CM-refined one with session anchors, and the refinement's
+    merged map answers ?kind=map queries (filters by agent, time range, region)."""
+    agents, _ = _sim_histories(1, drift_m=0.03)
+    fleet = f"hm{threading.get_ident() % 100000}"
+    port = free_tcp_port()
+    opts = HubOptions(fleet=fleet, data_dir=str(tmp_path / "hub"), consolidation_period_s=3600.0,
+                      consolidation_windows=0, memory_budget_mb=8192.0)
+    hub = HubNode(opts, ZenohOptions(listen=[loopback_endpoint(port)]))
+    hub.start()
+    client = zenoh.open(build_config(ZenohOptions(connect=[loopback_endpoint(port)])))
+    merges = []
+    sub = client.declare_subscriber(keys.hub_key(fleet, "merge"),
+                                    lambda s: merges.append(codec.decode("MergeResult", s.payload.to_bytes())))
+    try:
+        for h in agents:
+            info = messages.AgentInfo(h.agent_id, "agent", "test", [], h.calibration)
+            hub.ingest.ingest(keys.agent_key(fleet, h.agent_id, "info"), codec.encode(info))
+            for w in h.windows:
+                assert hub.ingest.store_window(w, codec.encode(w), source="live")
+            for kf in h.keyframes:
+                assert hub.ingest.store_keyframe(kf, codec.encode(kf))
+        time.sleep(0.5)  # the client's subscription reaches the hub
+        assert query_hub(client, fleet, kind="map") == []  # nothing refined yet: no answer
+        msg = hub.merges.consolidate_once()
+        deadline = time.monotonic() + 5
+        while len(merges) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert [m.iterations > 0 for m in merges] == [False, True] and merges[-1].seq == msg.seq
+        # the CM refinement followed (in the hub's solve process): its merged map is served
+        assert hub.merges.last["level"] == "cm", hub.merges.last["refine"]
+        assert merges[-1].iterations > 0 and {a.agent_id for a in merges[-1].anchors} == {"0", "1"}
+        rows = query_hub(client, fleet, kind="map")
+        maps = {m["agent"]: m for m, _ in rows}
+        assert set(maps) == {"0", "1"} and all(m["root"] == "0" and m["seq"] == msg.seq for m in maps.values())
+        t1 = np.array(maps["1"]["t"])
+        assert len(t1) > 10 and np.all(np.diff(t1) > 0)
+        # by agent and time range; by region (a box in the root frame) with landmarks
+        (m1, _), = query_hub(client, fleet, kind="map", agent="1", t_range=(4.0, 6.0))
+        assert m1["t"] and all(4.0 <= t <= 6.0 for t in m1["t"]) and len(m1["t"]) < len(t1)
+        pos = np.array(maps["0"]["p_IinRoot"])
+        lo, hi = pos.min(axis=0) - 0.01, np.median(pos, axis=0)
+        (m0, _), = query_hub(client, fleet, kind="map", agent="0", region=(*lo, *hi), landmarks=True)
+        inside = np.array(m0["p_IinRoot"])
+        assert 0 < len(inside) < len(pos) and np.all((inside >= lo) & (inside <= hi))
+        (mall, _), = query_hub(client, fleet, kind="map", agent="0", landmarks=True)
+        lm_all = np.array(mall["landmarks"])
+        lo, hi = lm_all.min(axis=0) - 0.01, np.median(lm_all, axis=0)
+        (mlm, _), = query_hub(client, fleet, kind="map", agent="0", region=(*lo, *hi), landmarks=True)
+        lm = np.array(mlm["landmarks"])
+        assert 0 < len(lm) < len(lm_all) and np.all((lm >= lo) & (lm <= hi))
+        with pytest.raises(ValueError, match="region"):
+            query_hub(client, fleet, kind="map", region=(1, 2, 3))
+        assert (tmp_path / "hub" / "merged_map" / "agent_1.tum").is_file()
+    finally:
+        sub.undeclare()
+        client.close()
+        hub.close()

@@ -190,3 +190,18 @@ def test_factor_chooser_tries_each_kind_then_picks_the_cheaper_for_the_rhs_count
     assert c.pick(300) == FACTOR_KINDS[1] and c.pick(5000) == FACTOR_KINDS[1]
     c.record(FACTOR_KINDS[0], nnz=1000, factor_s=1.0)  # no right-hand sides: solve cost kept
     assert c.pick(300) == FACTOR_KINDS[1]
+
+
+def test_transform_covariance_of_the_memory_lean_solve_is_the_bls_one(merged):
+    """info.tau_cov = (T22 T22ᵀ)⁻¹ (App. C), kept by the memory-lean solve too, equals the tau
+    block of the inverse BLS Hessian at the solution (what `zenvio merge --out` and the hub
+    report as each transform's covariance)."""
+    init = merged["init"]
+    cmaps, ctau, info, _ = solve_cm(merged["maps"], merged["common"], init.tau[0], None, TIGHT, keep_factors=False)
+    assert info.converged and info.tau_cov.shape == (4 * int(ctau.has.sum()),) * 2
+    H, lay = merged_hessian(cmaps, merged["common"], ctau)
+    cols = np.concatenate([lay.tau_col[j] + np.arange(4) for j in np.flatnonzero(ctau.has)])
+    E = np.zeros((H.shape[0], len(cols)))
+    E[cols, np.arange(len(cols))] = 1.0
+    P_bls = SparseCholesky(H).solve(E)[cols]
+    np.testing.assert_allclose(info.tau_cov, P_bls, rtol=1e-4, atol=1e-9 * np.abs(P_bls).max())

@@ -131,3 +131,78 @@ def test_fresh_process_cm_reuses_the_spilled_single_map_factors(problem, factor)
     np.testing.assert_allclose(fresh["positions"], positions_in_root(om, ot), atol=1e-9)
     assert all(getattr(g, "_spill", None) is None for g in G0)  # still usable in memory
     assert np.isfinite(np.asarray(G0[0].solve(np.ones(G0[0].n)))).all()
+
+
+@pytest.mark.parametrize("grid", ["init", "exact", "4"])
+def test_merge_out_folder_holds_the_merged_map(tmp_path, grid):
+    """`zenvio merge --out DIR` (no --report needed): one TUM per agent in its component's
+    root frame, a PLY of the landmarks, merge.json with transforms, a plot; nothing else
+    ending in .tum or .txt. The trajectories are the true ones to within the merge's error,
+    with no fitting (agent 0 is the root, its frame the truth's root frame)."""
+    from bench.merge_synth import truth_tau
+    from zenvio.hub.solver.map_files import read_ply
+    from zenvio.trajectory_files import read_tum
+
+    maps, common, truth, true_maps = make_problem(3, n_agents=3, n_kf=16, n_landmarks=300)
+    save_problem(tmp_path / "p", maps, common)
+    parser, sub = command_parser()
+    merge_cli.register(sub)
+    out = tmp_path / "out"
+    args = parser.parse_args(["-q", "merge", str(tmp_path / "p"), "--grid", grid, "--in-process", "--out", str(out)])
+    assert args.func(args) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["agent_0.tum", "agent_1.tum", "agent_2.tum", "landmarks_0.ply", "merge.json", "merged_map.png"]
+    doc = json.loads((out / "merge.json").read_text())
+    (comp,) = doc["components"]
+    assert comp["agents"][0] == 0 and sorted(comp["agents"]) == [0, 1, 2] and comp["grid"] == (
+        grid if grid in ("init", "exact") else 4.0)
+    yaw, t, _ = truth_tau(truth)
+    errs = []
+    for a in range(3):
+        tt, p, q = read_tum(out / f"agent_{a}.tum")
+        m = true_maps[a]
+        np.testing.assert_allclose(tt, m.t_kf, atol=1e-9)
+        c, s = np.cos(yaw[a]), np.sin(yaw[a])
+        p_true = m.p_IinG @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]).T + t[a]
+        errs.append(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1))))
+        tr = next(x for x in comp["transforms"] if x["agent"] == a)
+        assert abs(np.angle(np.exp(1j * (tr["yaw_rad"] - yaw[a])))) < np.deg2rad(1.0)
+        if a != 0 and grid != "init":  # the CM solve's covariance of the transform (App. C)
+            cov = np.array(tr["covariance_yaw_t"])
+            assert cov.shape == (4, 4) and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert max(errs) < (0.25 if grid == "init" else 0.1), errs
+    pts, agent = read_ply(out / "landmarks_0.ply")
+    assert len(pts) == comp["landmarks"] > 100 and set(agent) == {0, 1, 2}
+    # duplicates a solve's constraints made one are written once: fewer points than features
+    n_feat = sum(m.n_feat for m in maps)
+    assert (len(pts) == n_feat) if grid == "init" else (len(pts) < n_feat)
+
+
+def test_merge_refuses_without_an_output(tmp_path):
+    parser, sub = command_parser()
+    merge_cli.register(sub)
+    args = parser.parse_args(["merge", str(tmp_path / "p")])
+    with pytest.raises(ValueError, match="--report FILE.json, --out DIR"):
+        args.func(args)
+
+
+def test_merge_refuses_a_budget_too_small_for_any_grid_naming_one_that_would_do(tmp_path):
+    """--grid auto with a budget below even the coarsest sparsification's predicted peak:
+    a refusal that names the smallest budget that would do (and that budget then runs)."""
+    import re
+
+    maps, common, _, _ = make_problem(3, n_agents=2, n_kf=12, n_landmarks=200)
+    save_problem(tmp_path / "p", maps, common)
+    parser, sub = command_parser()
+    merge_cli.register(sub)
+    args = parser.parse_args(["-q", "merge", str(tmp_path / "p"), "--grid", "auto", "--memory-budget", "1kB",
+                              "--out", str(tmp_path / "o")])
+    with pytest.raises(ValueError, match="too small for even the coarsest merge") as err:
+        args.func(args)
+    need = re.search(r"would do: (\d+)MB", str(err.value))
+    assert need is not None, err.value
+    ok = parser.parse_args(["-q", "merge", str(tmp_path / "p"), "--grid", "auto", "--memory-budget",
+                            f"{int(need.group(1)) + 1}MB", "--out", str(tmp_path / "o")])
+    assert ok.func(ok) == 0
+    doc = json.loads((tmp_path / "o" / "merge.json").read_text())
+    assert doc["components"][0]["grid"] != "init" and doc["budget"][0]["chosen"] != "init"

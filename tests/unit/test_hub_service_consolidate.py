@@ -15,15 +15,13 @@ from scipy.spatial.transform import Rotation
 
 from zenvio.geometry.align4dof import yaw_matrix
 from zenvio.hub.service import memory
+from zenvio.hub.service.cm_refine import RefineOptions, agent_map_from_windows, refine
 from zenvio.hub.service.consolidate import (
     AgentHistory,
-    RefineOptions,
-    agent_map_from_windows,
     compose_jacobians,
     consolidate,
     inverse_jacobian,
     merge_result,
-    refine,
     triangulate_tracks,
 )
 from zenvio.hub.service.gaps import EPS_S, T_MAX_S, T_MIN_S, keyframe_missing_ranges, missing_ranges
@@ -405,16 +403,48 @@ def test_cm_refinement_on_stored_windows_improves_the_4dof_initialization(seed):
     assert set(res.transforms) == {"0", "1"}, res.pairs
     m, tracks = agent_map_from_windows(agents[1])
     assert m.n_kf <= RefineOptions().max_keyframes and m.n_feat == len(tracks) > 50
-    out, st = refine(agents, res)
+    ref = refine(agents, res)
+    out, st = ref.transforms, ref.stats
     assert out is not None, st
     init_pos, init_deg = _transform_error(res.transforms, T, res.root, "1")
     ref_pos, ref_deg = _transform_error(out, T, res.root, "1")
-    assert st["constraints"] >= 15 and st["iterations"] >= 1 and st["converged"]
+    assert st["constraints"] >= 15 and st["iterations"] >= 1 and st["converged"] and st["grid_m"] == 0.0
     assert ref_deg < 0.5 * init_deg and ref_pos < 0.1, (init_pos, init_deg, ref_pos, ref_deg)
     assert np.allclose(out["0"][1], 0) and np.allclose(out["0"][0], [0, 0, 0, 1])  # the root stays put
-    # the memory check refuses a problem that does not fit, leaving the initialization
-    none, why = refine(agents, res, memory_limit_bytes=1e3)
-    assert none is None and why["reason"] == "memory_budget"
+    # the transform's covariance is the solve's (App. C), not the initialization's
+    c = out["1"][2]
+    assert np.all(np.linalg.eigvalsh(c[2:, 2:]) > 0) and not np.allclose(c, res.transforms["1"][2])
+    # the merged map: both agents' keyframes in the root frame, with the agent ids on the wire
+    mm = ref.merged
+    assert [a.agent_id for a in mm.agents] == ["0", "1"] and all(len(a.t) > 10 for a in mm.agents)
+    # the session anchor maps the agent's own pose at its newest keyframe onto the merged map's
+    m1, _ = agent_map_from_windows(agents[1])
+    t_a, q_a, p_a, cov_a = ref.anchors["1"]
+    a1 = mm.agent("1")
+    assert abs(t_a - a1.t[-1]) < 1e-9 and np.all(np.linalg.eigvalsh(cov_a) > 0)
+    R_a = Rotation.from_quat(q_a)
+    np.testing.assert_allclose(R_a.apply(m1.p_IinG[-1]) + p_a, a1.p_IinRoot[-1], atol=1e-9)
+    # a warm start from the solution converges at once to the same transforms
+    warm = {aid: (float(np.arctan2(Rotation.from_quat(q).as_matrix()[1, 0], Rotation.from_quat(q).as_matrix()[0, 0])),
+                  p) for aid, (q, p, _) in out.items()}
+    again = refine(agents, res, warm=warm)
+    assert again.stats["warm_started_agents"] == 1 and again.stats["iterations"] <= st["iterations"]
+    np.testing.assert_allclose(again.transforms["1"][1], out["1"][1], atol=2e-3)
+    # a budget too small for exact CM sparsifies; too small for any grid refuses, saying what would do
+    sparse = refine(agents, res, memory_limit_bytes=0.999 * st["predicted_bytes"])
+    assert sparse.transforms is not None and sparse.stats["grid_m"] > 0 and \
+        sparse.stats["constraints"] < st["constraints"]
+    # an agent whose windows give no single-map problem is left out, at its 4-dof placement
+    import dataclasses
+
+    bad = dataclasses.replace(agents[1], agent_id="2", num=2, windows=agents[1].windows[:1])
+    res3 = dataclasses.replace(res, transforms={**res.transforms, "2": res.transforms["1"]})
+    three = refine(agents + [bad], res3)
+    assert three.transforms is not None and three.stats["skipped_agents"] == 1
+    assert three.transforms["2"] is res3.transforms["2"] and "2" not in three.anchors
+    none = refine(agents, res, memory_limit_bytes=1e3)
+    assert none.transforms is None and none.stats["reason"] == "memory_budget"
+    assert none.stats["smallest_budget_bytes"] > 1e3
 
 
 def test_memory_enforcement_stops_acting_when_nothing_is_left_to_shed(tmp_path):

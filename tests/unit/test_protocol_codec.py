@@ -541,7 +541,7 @@ def test_camera_model_travels_with_agent_info_and_sensor_init(model):
 
 def test_version_2_payloads_still_decode_and_their_cameras_are_radtan():
     """A hub's stored history and older nodes send schema 2: no camera model (radtan)."""
-    assert codec.SCHEMA_VERSION == 4 and codec.DECODABLE_VERSIONS == (2, 3, 4)
+    assert codec.SCHEMA_VERSION == 5 and codec.DECODABLE_VERSIONS == (2, 3, 4, 5)
     for msg in _sensor_messages("radtan"):
         kind = type(msg).__name__
         m = codec._TYPES[kind][2](msg)
@@ -570,10 +570,10 @@ def test_version_2_state_summaries_take_the_compiled_path_too(monkeypatch):
     _assert_same_outcome(("ok", got), _reference_outcome(data, monkeypatch))
 
 
-@pytest.mark.parametrize("version", [0, 1, 5, 200])
+@pytest.mark.parametrize("version", [0, 1, 6, 200])
 def test_other_versions_are_refused_naming_what_this_build_decodes(version):
     msg = messages.HistoryRequest("a", 1, 0.0, 1.0)
-    with pytest.raises(ProtocolError, match=f"schema_version {version} not supported .*decodes 2, 3, 4") as err:
+    with pytest.raises(ProtocolError, match=f"schema_version {version} not supported .*decodes 2, 3, 4, 5") as err:
         codec.decode("HistoryRequest", _older(codec._enc_HistoryRequest(msg), version))
     assert err.value.reason == "version"
     m = codec._enc_StateSummary(_state(_rng(1)), 32)
@@ -587,3 +587,21 @@ def test_unknown_camera_model_is_refused_naming_the_field():
     m.sensors.camera.model = "omni"
     with pytest.raises(ProtocolError, match="sensors.camera.model: 'omni'"):
         codec.decode("SensorInit", _reframe(m))
+
+
+def test_merge_result_carries_session_anchors_and_version_4_has_none():
+    """Schema 5: MergeResult.anchors round-trip; a version-4 MergeResult decodes with none."""
+    rng = _rng(9)
+    tr = messages.AgentTransform("1", _quat(rng), rng.normal(size=3), _psd(rng, 6))
+    an = messages.SessionAnchor("1", 12.25, _quat(rng), rng.normal(size=3), _psd(rng, 6), epoch=77)
+    msg = messages.MergeResult("hub", 3, 100.5, "0", [tr], iterations=2, stats={"grid_m": 0.0}, anchors=[an])
+    back = codec.decode("MergeResult", codec.encode(msg))
+    (b,) = back.anchors
+    assert b.agent_id == "1" and b.epoch == 77 and abs(b.t - 12.25) < 1e-9
+    np.testing.assert_allclose(b.q_AtoSession, an.q_AtoSession)
+    np.testing.assert_allclose(b.p_AinSession, an.p_AinSession)
+    np.testing.assert_allclose(b.covariance, an.covariance, rtol=1e-6, atol=1e-12)
+    old = codec._enc_MergeResult(msg)
+    old.ClearField("anchors")  # version 4 had no such field
+    back4 = codec.decode("MergeResult", _older(old, 4))
+    assert back4.anchors == [] and back4.transforms[0].agent_id == "1"
