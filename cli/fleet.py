@@ -526,9 +526,19 @@ def main(args) -> int:
     ate = f"ATE {avg['ate_pos_m']:.3f} m, " if "ate_pos_m" in avg else "no ATE (no estimates judged), "
     print(f"{args.variant} (fleet of {len(out['exit_codes'])}): {ate}"
           f"uplink {avg.get('bandwidth', {}).get('sent_Bps', float('nan')) / 1e3:.1f} kB/s per agent -> {args.report}")
+    for row in out["report"].get("agents", []):  # beside the accuracy, what it cost per frame
+        ft = row.get("frame_time_ms") or {}
+        if ft.get("n"):
+            a = f"ATE {row['ate_pos_m']:.3f} m, " if row.get("ate_pos_m") is not None else ""
+            p95 = ft.get("p95", float("nan"))
+            print(f"  agent {row['id']}: {a}frame time median {ft['median']:.1f} ms, p95 {p95:.1f} ms", file=sys.stderr)
     hub = out["report"].get("hub")
     if hub is not None:
         merge = hub.get("merge") or {}
+        mm = avg.get("merged_map")
+        if mm:
+            print(f"hub's merged map: ATE {mm['map_ate_pos_m']:.3f} m over {mm['keyframes']} keyframes "
+                  f"(the agents' own estimates there: {mm['own_ate_pos_m']:.3f} m)", file=sys.stderr)
         print(f"hub: {sum(hub.get('windows_stored', {}).values())} windows stored, recovered "
               f"{hub.get('recovered_total', 0)}, {hub.get('merges', 0)} merges; last merge root "
               f"{merge.get('root')} with {sorted(merge.get('transforms', {}))}", file=sys.stderr)

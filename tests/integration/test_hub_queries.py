@@ -22,15 +22,9 @@ from zenvio.protocol.zenoh_config import ZenohOptions, build_config, free_tcp_po
 from zenvio.sensors import Calibration, CameraModel, ImuNoise
 
 
-@pytest.mark.timeout(60)
-def test_history_queries_and_merge_from_stored_history(tmp_path):
-    rng = np.random.default_rng(3)
-    L, D = room_landmarks(rng)
-    yaw, p = -0.9, np.array([0.5, 1.5, -0.2])
-    w0, k0 = make_agent("0", L, D, rng, duration=10.0)
-    w1, k1 = make_agent("1", L, D, rng, yaw, p, phase=1.5, duration=10.0, track_offset=10_000)
-    held_out = k1[7]  # never stored: the descriptor query
-    fleet = f"hq{threading.get_ident() % 100000}"
+def _hub_and_client(tmp_path, fleet: str):
+    """An in-process hub (consolidating only when asked) and a client session subscribed to
+    its merges -> (options, hub, client, subscriber, merges heard)."""
     port = free_tcp_port()
     # the hub runs inside this test process: its memory budget must not count what other
     # tests left in the process (the enforcement would evict the index this test queries)
@@ -42,6 +36,19 @@ def test_history_queries_and_merge_from_stored_history(tmp_path):
     merges = []
     sub = client.declare_subscriber(keys.hub_key(fleet, "merge"),
                                     lambda s: merges.append(codec.decode("MergeResult", s.payload.to_bytes())))
+    return opts, hub, client, sub, merges
+
+
+@pytest.mark.timeout(60)
+def test_history_queries_and_merge_from_stored_history(tmp_path):
+    rng = np.random.default_rng(3)
+    L, D = room_landmarks(rng)
+    yaw, p = -0.9, np.array([0.5, 1.5, -0.2])
+    w0, k0 = make_agent("0", L, D, rng, duration=10.0)
+    w1, k1 = make_agent("1", L, D, rng, yaw, p, phase=1.5, duration=10.0, track_offset=10_000)
+    held_out = k1[7]  # never stored: the descriptor query
+    fleet = f"hq{threading.get_ident() % 100000}"
+    opts, hub, client, sub, merges = _hub_and_client(tmp_path, fleet)
     try:
         cam = CameraModel(640, 480, 450.0, 450.0, 320.0, 240.0)
         calib = Calibration(cam, R_CtoI, p_CinI, ImuNoise(1e-3, 1e-4, 1e-2, 1e-3))
@@ -130,15 +137,7 @@ def test_the_merged_map_is_served_by_agent_time_and_region(tmp_path):
     merged map answers ?kind=map queries (filters by agent, time range, region)."""
     agents, _ = _sim_histories(1, drift_m=0.03)
     fleet = f"hm{threading.get_ident() % 100000}"
-    port = free_tcp_port()
-    opts = HubOptions(fleet=fleet, data_dir=str(tmp_path / "hub"), consolidation_period_s=3600.0,
-                      consolidation_windows=0, memory_budget_mb=8192.0)
-    hub = HubNode(opts, ZenohOptions(listen=[loopback_endpoint(port)]))
-    hub.start()
-    client = zenoh.open(build_config(ZenohOptions(connect=[loopback_endpoint(port)])))
-    merges = []
-    sub = client.declare_subscriber(keys.hub_key(fleet, "merge"),
-                                    lambda s: merges.append(codec.decode("MergeResult", s.payload.to_bytes())))
+    _, hub, client, sub, merges = _hub_and_client(tmp_path, fleet)
     try:
         for h in agents:
             info = messages.AgentInfo(h.agent_id, "agent", "test", [], h.calibration)
