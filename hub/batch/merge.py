@@ -124,7 +124,7 @@ def run_solves(
                     pos = positions_in_root(cmaps, tau)
                     stats = {"iterations": 0, "time_per_iter_s": 0.0, "cpu_per_iter_s": 0.0, "blocks_s": {},
                              "peak_rss_bytes": 0, "positions": pos, "converged": True,
-                             "merged": merged_map(cmaps, tau, method="init")}
+                             "merged": merged_map(cmaps, tau, method="init") if merged_maps is not None else None}
                 elif fresh_process:
                     stats = solve_in_fresh_process(cmaps, kept, tau, method, opts.gn, keep,
                                                    G0=[prep.factors[a] for a in comp])
@@ -140,7 +140,7 @@ def run_solves(
                              "blocks_s": {k: v / info.iterations for k, v in info.blocks_s.items()},
                              "peak_rss_bytes": None, "positions": positions_in_root(om, ot),
                              "converged": info.converged, "factors_reused": info.factors_reused,
-                             "merged": merged_map(om, ot, kept, tcov, method)}
+                             "merged": merged_map(om, ot, kept, tcov, method) if merged_maps is not None else None}
                 if grid == "exact" and method == "cm" and exact_pos is None:
                     exact_pos = stats["positions"]
                 row = {

@@ -210,12 +210,14 @@ class Refinement:
     """One CM refinement: transforms {agent_id: (q_AtoRoot (4,), p_AinRoot (3,), covariance (6, 6)
     [dtheta, dp])} of the refined component, or None (``stats["reason"]`` says why); the
     merged map (agent ids: the wire ids); anchors {agent_id: (t s, q_AtoSession (4,),
-    p_AinSession (3,), covariance (6, 6))}; stats: floats and the reason."""
+    p_AinSession (3,), covariance (6, 6))}; solution: the refined (yaw, t) per agent, in the
+    form ``refine``'s ``warm`` takes; stats: floats and the reason."""
 
     transforms: dict | None
     stats: dict
     merged: MergedMap | None = None
     anchors: dict = field(default_factory=dict)
+    solution: dict = field(default_factory=dict)  # {agent_id: (yaw, t (3,))}: the next refine's ``warm``
 
 
 def transform_covariance6(cov4: np.ndarray | None, roll_pitch_sigma: float) -> np.ndarray:
@@ -362,4 +364,5 @@ def refine(agents: list[AgentHistory], result: Consolidation, options: RefineOpt
                  refine_s=time.perf_counter() - t0,
                  max_shift_m=float(np.max(np.linalg.norm(tau.t - tr, axis=1))),
                  max_yaw_change_rad=float(np.max(np.abs(np.angle(np.exp(1j * (tau.yaw - yaw)))))))
-    return Refinement(out, stats, mm, anchors)
+    solution = {aid: (float(tau.yaw[i]), tau.t[i].copy()) for i, aid in enumerate(order)}
+    return Refinement(out, stats, mm, anchors, solution)

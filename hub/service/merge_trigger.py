@@ -19,7 +19,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from zenvio.hub.service import memory
 from zenvio.hub.service.cm_refine import Refinement, refine
@@ -38,10 +37,9 @@ MERGE_RETRY_S = 1.0  # a failed consolidation is retried after this, doubling pe
 MERGE_RETRY_MAX_S = 60.0
 
 
-def _yaw_sin_cos(q) -> tuple[float, float]:
-    """(sin, cos) of the yaw of a z rotation q (4,) xyzw -- arctan2's argument order."""
-    R = Rotation.from_quat(q).as_matrix()
-    return R[1, 0], R[0, 0]
+def _json_stats(stats: dict) -> dict:
+    """A refinement's stats for merge_latest.json: floats, and the reason as text."""
+    return {k: (v if isinstance(v, str) else float(v)) for k, v in stats.items()}
 
 
 class MergeTrigger:
@@ -233,8 +231,7 @@ class MergeTrigger:
                                 refine_constraints=st["constraints"], refine_s=st["refine_s"],
                                 refine_max_shift_m=st["max_shift_m"], refine_grid_m=st["grid_m"],
                                 refine_warm_started_agents=st["warm_started_agents"])
-            self._warm = (result.root, {aid: (float(np.arctan2(*_yaw_sin_cos(q))), np.asarray(p, float))
-                                        for aid, (q, p, _) in ref.transforms.items()})
+            self._warm = (result.root, ref.solution)
             self.merged = ref.merged
         elif st.get("reason") != "one_agent":
             log.info("hub: no CM refinement: %s", st.get("reason"))
@@ -286,7 +283,7 @@ class MergeTrigger:
                                       "covariance_diag": np.diag(c).tolist()}
                                   for a, (q, p, c) in result.transforms.items()},
                    "stats": msg.stats, "level": "cm" if refined else "initialization",
-                   "refine": {k: (v if isinstance(v, str) else float(v)) for k, v in refine_stats.items()}}
+                   "refine": _json_stats(refine_stats)}
         if refined:
             summary["initialization"] = {a: {"q_AtoRoot": q.tolist(), "p_AinRoot": p.tolist()}
                                          for a, (q, p, c) in result.initialization.items()}
@@ -339,8 +336,7 @@ class MergeTrigger:
             refine_stats = self._refine_inplace(agents, result) if due else {"reason": "not_due"}
             if due and result.initialization is None:  # it did not run: the 4-dof merge stands, saying why
                 with self._cv:
-                    self.last = dict(self.last, refine={k: (v if isinstance(v, str) else float(v))
-                                                        for k, v in refine_stats.items()})
+                    self.last = dict(self.last, refine=_json_stats(refine_stats))
                 try:
                     write_file_atomic(Path(o.data_dir) / "merge_latest.json",
                                       json.dumps(self.last, indent=1, default=float))
