@@ -135,8 +135,10 @@ def test_hub_sigkill_restart_loses_no_window_and_consolidation_resumes(tmp_path)
 
         wait_for(lambda: hub_ids() == truth, 20, "the restarted hub holds every window id")
         kf_truth = agent_keyframe_ids(session, fleet, "1")
+        # keyframes come back by recovery sweeps (every 2 s), after the windows; on a loaded CI
+        # machine, with the hub's CM solve process starting beside two agents, 20 s was once too few
         wait_for(lambda: {att["record_id"] for att, _ in query_hub(session, fleet, kind="keyframe", agent="1")}
-                 == kf_truth, 20, "the restarted hub holds every keyframe id of agent 1")
+                 == kf_truth, 40, "the restarted hub holds every keyframe id of agent 1")
         wait_for(lambda: any(t > t_restart and m.seq > seq_before for t, m in merges), 15,
                  "a MergeResult after the restart")
         assert all(p.poll() is None for p in agents.values()), "an agent exited during the hub's restart"
